@@ -1,0 +1,1 @@
+"""One module per `cvml` subcommand (see cvmljax/cli.py for the protocol)."""
