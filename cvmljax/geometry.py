@@ -24,8 +24,9 @@ _NORMALIZE_EPS = 1e-12
 
 
 def _normalize(v: jnp.ndarray) -> jnp.ndarray:
-    norm = jnp.linalg.norm(v, axis=-1, keepdims=True)
-    return v / jnp.maximum(norm, _NORMALIZE_EPS)
+    # sqrt of the clamped square sum, not max(norm, eps): the norm's own gradient is NaN at 0.
+    norm = jnp.sqrt(jnp.maximum(jnp.sum(v * v, axis=-1, keepdims=True), _NORMALIZE_EPS**2))
+    return v / norm
 
 
 def rot6d_to_matrix(x_6: jnp.ndarray) -> jnp.ndarray:
