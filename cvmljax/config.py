@@ -1,0 +1,147 @@
+"""Frozen dataclass configs for the autoencoder, presets, and "section.field=value" overrides.
+
+Presets are functions returning configs (big_vision's `get_config`): `paper()` is the paper's
+setting (SPEC sections 3-4), `demo()` a small net that trains on a laptop CPU in minutes,
+`tiny()` the smallest thing that runs every code path (tests).
+"""
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+
+ARCHS = ("base", "resnet18", "resnet34", "aae")
+DTYPES = ("float32", "bfloat16")
+
+
+class ConfigError(ValueError):
+    """A bad config value or override: one line naming the field and what was expected."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The autoencoder's architecture (SPEC section 3)."""
+
+    arch: str = "base"  # "base" (CVML-base), "resnet18" (CVML-18), "resnet34" (CVML-34), "aae"
+    image_size: int = 128  # input and output side in px; a multiple of 32 in [32, 256]
+    latent_dim: int = 128  # n, the size of mu and logvar
+    width: float = 1.0  # channel multiplier: every conv width c becomes max(1, round(c * width))
+    fast_decoder: bool = True  # upsample+5x5 conv computed as an exact 3x3 conv + depth-to-space
+    dtype: str = "float32"  # compute dtype ("bfloat16" on accelerators); params stay float32
+
+    def __post_init__(self):
+        if self.arch not in ARCHS:
+            raise ConfigError(f"model.arch: expected one of {ARCHS}, got {self.arch!r}")
+        if self.dtype not in DTYPES:
+            raise ConfigError(f"model.dtype: expected one of {DTYPES}, got {self.dtype!r}")
+        if not (32 <= self.image_size <= 256 and self.image_size % 32 == 0):
+            raise ConfigError(
+                f"model.image_size: expected a multiple of 32 in [32, 256], got {self.image_size}"
+            )
+        if self.latent_dim < 1:
+            raise ConfigError(f"model.latent_dim: expected >= 1, got {self.latent_dim}")
+        if not self.width > 0:
+            raise ConfigError(f"model.width: expected > 0, got {self.width}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Autoencoder training (SPEC section 4)."""
+
+    batch_size: int = 128  # images per step (global, over all devices)
+    learning_rate: float = 1e-4  # AdamW initial learning rate
+    b1: float = 0.9  # AdamW beta1
+    b2: float = 0.999  # AdamW beta2
+    eps: float = 1e-8  # AdamW epsilon
+    weight_decay: float = 1e-2  # AdamW decoupled weight decay (PyTorch's default, not optax's)
+    kl_weight: float = 0.1  # alpha of the ELBO; 0 = plain autoencoder, no sampling
+    augment: bool = True  # online input augmentation (ColorJitter, blur, affine)
+    augment_prob: float = 0.3  # probability of each augmentation, per sample
+    random_erasing: bool = False  # RandomErasing after the others (tried and dropped by the paper)
+    plateau_factor: float = 0.5  # lr multiplier when the validation loss plateaus
+    plateau_patience: int = 30  # epochs without relative improvement before reducing the lr
+    plateau_threshold: float = 1e-4  # relative improvement that counts as better
+    lr_floor: float = 1e-6  # the lr never goes below this
+    early_stop_patience: int = 30  # epochs without a new best, once at the floor, before stopping
+    max_epochs: int = 1000  # hard limit on epochs
+    seed: int = 0  # seeds init, shuffling, augmentation and sampling
+    val_fraction: float = 0.1  # share of the crops held out for validation
+    recon_grid_every: int = 5  # epochs between reconstruction-grid PNGs (0 = never)
+
+
+@dataclass(frozen=True)
+class AEConfig:
+    """Everything that defines one autoencoder training run."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+def paper(arch: str = "base") -> AEConfig:
+    """The paper's setting: 128x128 input, n = 128, full width, batch 128, alpha 0.1."""
+    return AEConfig(model=ModelConfig(arch=arch), train=TrainConfig())
+
+
+def demo(arch: str = "base") -> AEConfig:
+    """A quarter-width net on 64x64 crops: trains on a 2-core CPU in minutes, still learns."""
+    return AEConfig(
+        model=ModelConfig(arch=arch, image_size=64, latent_dim=128, width=0.25),
+        train=TrainConfig(batch_size=64, max_epochs=30, plateau_patience=5, early_stop_patience=5,
+                          recon_grid_every=5),
+    )
+
+
+def tiny(arch: str = "base") -> AEConfig:
+    """The smallest config that runs every code path: 32x32, width 1/16, n = 8 (tests)."""
+    return AEConfig(
+        model=ModelConfig(arch=arch, image_size=32, latent_dim=8, width=1 / 16),
+        train=TrainConfig(batch_size=8, max_epochs=2, plateau_patience=1, early_stop_patience=1,
+                          recon_grid_every=1),
+    )
+
+
+PRESETS = {"paper": paper, "demo": demo, "tiny": tiny}
+
+
+def _parse_value(text: str, kind, where: str):
+    if kind is bool:
+        lowered = text.strip().lower()
+        if lowered in ("1", "true", "yes", "on"):
+            return True
+        if lowered in ("0", "false", "no", "off"):
+            return False
+        raise ConfigError(f"{where}: expected a boolean (true/false), got {text!r}")
+    if kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            raise ConfigError(f"{where}: expected {kind.__name__}, got {text!r}") from None
+    if kind is str:
+        return text
+    raise ConfigError(f"{where}: cannot override a field of type {kind}")
+
+
+def with_overrides(cfg: AEConfig, *overrides: str) -> AEConfig:
+    """Returns `cfg` with "section.field=value" overrides applied, e.g. "train.batch_size=32".
+
+    Values are converted to the field's type; an unknown section or field, a missing "=",
+    or an unparsable value raises ConfigError naming it.
+    """
+    sections = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
+    changes: dict[str, dict[str, object]] = {name: {} for name in sections}
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not sep or not dot:
+            raise ConfigError(f"override {item!r}: expected SECTION.FIELD=VALUE, e.g. train.batch_size=32")
+        if section not in sections:
+            raise ConfigError(f"override {item!r}: unknown section {section!r} (known: {', '.join(sections)})")
+        sub = sections[section]
+        hints = typing.get_type_hints(type(sub))
+        if name not in hints:
+            known = ", ".join(f.name for f in dataclasses.fields(sub))
+            raise ConfigError(f"override {item!r}: unknown field {section}.{name} (known: {known})")
+        changes[section][name] = _parse_value(text.strip(), hints[name], f"{section}.{name}")
+    return dataclasses.replace(
+        cfg, **{name: dataclasses.replace(sub, **changes[name]) for name, sub in sections.items()}
+    )
