@@ -67,6 +67,7 @@ class TrainConfig:
     seed: int = 0  # seeds init, shuffling, augmentation and sampling
     val_fraction: float = 0.1  # share of the crops held out for validation
     recon_grid_every: int = 5  # epochs between reconstruction-grid PNGs (0 = never)
+    checkpoint_every_steps: int = 500  # steps between mid-epoch 'latest' checkpoints (0 = epoch ends only)
 
 
 @dataclass(frozen=True)
