@@ -1,0 +1,997 @@
+"""BOP-format files in and out, validated (bop_toolkit docs/bop_datasets_format.md); no pyrender.
+
+Units: translations in mm, rotations 3x3 (row-major in the files), boxes [x, y, w, h] in px.
+Every reader checks what it reads and raises BopFormatError with one line naming the file,
+the scene / image / instance and what was expected. Every writer runs the same checks on what
+it is about to write and writes atomically (temporary name, then os.replace), so a file on disk
+is either complete and valid or absent.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+
+# Max |R R^T - I| accepted. Not 1e-3: the real LM-O ground truth (scene_gt.json of
+# lmo/test/000002) deviates by up to 0.0096; a reflection, a scaled or garbled matrix is far off.
+ROTATION_TOLERANCE = 0.02
+# visib_fract is a ratio of pixel counts; allow rounding of a stored float.
+FRACTION_TOLERANCE = 1e-6
+IMAGE_KINDS = ("rgb", "depth", "gray")
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
+RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
+# bop_toolkit marks an instance with no visible pixel by this box (bbox_obj and bbox_visib).
+INVISIBLE_BOX = (-1, -1, -1, -1)
+
+
+class BopFormatError(ValueError):
+    """A BOP file is missing or malformed; the message names the file, the item and the rule."""
+
+
+# --------------------------------------------------------------------------------------------
+# Records
+
+
+@dataclass(frozen=True, eq=False)
+class ModelInfo:
+    """One entry of models_info.json; lengths in mm."""
+
+    obj_id: int
+    diameter: float  # largest distance between two model vertices, mm
+    min_xyz: np.ndarray  # (3,) corner of the axis-aligned model box, mm
+    size_xyz: np.ndarray  # (3,) extent of that box, mm
+    symmetries_discrete: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    # (n, 4, 4) model-frame transforms, translation in mm
+    symmetries_continuous: tuple = ()  # of (axis (3,), offset (3,) mm)
+
+
+@dataclass(frozen=True, eq=False)
+class PlyMesh:
+    """A triangle mesh read from a .ply file, in the file's units (mm for BOP models)."""
+
+    vertices: np.ndarray  # (N, 3) float64 mm
+    faces: np.ndarray  # (F, 3) int64 vertex indices
+    colors: np.ndarray | None  # (N, 3) uint8 RGB per vertex, None if the file has none
+    normals: np.ndarray | None  # (N, 3) float64 per vertex, None if the file has none
+
+
+@dataclass(frozen=True, eq=False)
+class SceneCamera:
+    """One entry of scene_camera.json."""
+
+    K: np.ndarray  # (3, 3) intrinsics, px
+    depth_scale: float  # depth image value * depth_scale = depth in mm
+
+
+@dataclass(frozen=True, eq=False)
+class GtPose:
+    """One instance of scene_gt.json: model-to-camera pose, OpenCV camera frame."""
+
+    obj_id: int
+    cam_R_m2c: np.ndarray  # (3, 3)
+    cam_t_m2c: np.ndarray  # (3,) mm
+
+
+@dataclass(frozen=True, eq=False)
+class GtInfo:
+    """One instance of scene_gt_info.json. Boxes [x, y, w, h] px with bop_toolkit's extent
+    convention w = x_max - x_min (so a one-pixel-wide box has w = 0); [-1, -1, -1, -1] when
+    no pixel of the instance is visible (px_count_visib == 0)."""
+
+    bbox_obj: np.ndarray  # (4,) int64, box of the whole projected silhouette
+    bbox_visib: np.ndarray  # (4,) int64, box of the visible part
+    px_count_all: int  # pixels of the unoccluded silhouette
+    px_count_visib: int  # visible pixels
+    px_count_valid: int  # silhouette pixels with a valid depth measurement
+    visib_fract: float  # px_count_visib / px_count_all
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """One scene folder of a split, every file read and cross-checked."""
+
+    scene_id: int
+    path: Path
+    camera: dict  # im_id -> SceneCamera
+    gt: dict  # im_id -> list[GtPose]
+    gt_info: dict  # im_id -> list[GtInfo]
+    instances: dict  # flat arrays, one row per instance sorted by (im_id, inst_idx)
+
+
+@dataclass(frozen=True, eq=False)
+class BopDataset:
+    """A split of a BOP dataset: root/models/models_info.json and root/SPLIT/%06d scenes."""
+
+    root: Path
+    split: str
+    models_info: dict  # obj_id -> ModelInfo
+    scenes: dict  # scene_id -> Scene
+
+    @property
+    def models_dir(self) -> Path:
+        return self.root / "models"
+
+    def _scene(self, scene_id: int) -> Scene:
+        if scene_id not in self.scenes:
+            raise BopFormatError(
+                f"{self.root / self.split}: scene {scene_id} not loaded "
+                f"(have {sorted(self.scenes)})"
+            )
+        return self.scenes[scene_id]
+
+    def image_path(self, scene_id: int, im_id: int, kind: str = "rgb") -> Path:
+        """Path of an image of kind rgb / depth / gray; its extension is found on disk."""
+        if kind not in IMAGE_KINDS:
+            raise BopFormatError(f"image kind {kind!r}: expected one of {IMAGE_KINDS}")
+        scene = self._scene(scene_id)
+        if im_id not in scene.camera:
+            raise BopFormatError(
+                f"{scene.path / 'scene_camera.json'}: scene {scene_id} has no im_id {im_id}"
+            )
+        folder = scene.path / kind
+        for ext in IMAGE_EXTENSIONS:
+            candidate = folder / f"{im_id:06d}{ext}"
+            if candidate.is_file():
+                return candidate
+        present = len(list(folder.iterdir())) if folder.is_dir() else 0
+        raise BopFormatError(
+            f"{folder / f'{im_id:06d}'}.(png|jpg|tif): {kind} image of scene {scene_id}, "
+            f"im_id {im_id} not found ({present} of {len(scene.camera)} images of this scene "
+            f"are on disk)"
+        )
+
+    def mask_path(self, scene_id: int, im_id: int, inst: int, visib: bool = True) -> Path:
+        """Path of the instance mask (mask_visib/ when visib, else mask/), %06d_%06d.png."""
+        scene = self._scene(scene_id)
+        count = len(scene.gt.get(im_id, ()))
+        if not 0 <= inst < count:
+            raise BopFormatError(
+                f"{scene.path / 'scene_gt.json'}: scene {scene_id}, im_id {im_id} has "
+                f"{count} instances, no instance {inst}"
+            )
+        path = scene.path / ("mask_visib" if visib else "mask") / f"{im_id:06d}_{inst:06d}.png"
+        if not path.is_file():
+            raise BopFormatError(
+                f"{path}: mask of scene {scene_id}, im_id {im_id}, instance {inst} not found"
+            )
+        return path
+
+
+# --------------------------------------------------------------------------------------------
+# Low-level checks shared by readers and writers
+
+
+def _fail(source: Any, where: str | None, message: str) -> BopFormatError:
+    return BopFormatError(f"{source}: {where}: {message}" if where else f"{source}: {message}")
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = json.dumps(value, default=str)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _read_json(path: Path) -> Any:
+    path = Path(path)
+    if not path.is_file():
+        raise BopFormatError(f"{path}: file not found")
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except json.JSONDecodeError as err:
+        raise BopFormatError(
+            f"{path}: malformed JSON at line {err.lineno} column {err.colno}: {err.msg}"
+        ) from None
+    except UnicodeDecodeError:
+        raise BopFormatError(f"{path}: not a UTF-8 JSON text file") from None
+
+
+def _int_key(key: Any, source: Any, what: str) -> int:
+    # JSON object keys are strings; BOP writes ids as decimal strings ("3", not "03" is fine too).
+    if isinstance(key, str) and key.isascii() and key.isdigit():
+        return int(key)
+    raise _fail(source, None, f"key {key!r}: expected {what} as a string of digits")
+
+
+def _is_int(value: Any) -> bool:
+    return type(value) is int  # bool is not an id
+
+
+def _is_number(value: Any) -> bool:
+    return type(value) in (int, float) and math.isfinite(value)
+
+
+def _number_rows(
+    rows: list, width: int, source: Any, name: str, locate: Callable[[int], str],
+    integer: bool = False,
+) -> np.ndarray:
+    """rows (list of lists) -> (n, width) array; the slow per-row scan runs only on failure."""
+    kind = "integers" if integer else "numbers"
+    if not rows:
+        return np.zeros((0, width), np.int64 if integer else np.float64)
+    try:
+        arr = np.array(rows)
+    except (ValueError, TypeError, OverflowError):
+        arr = None
+    if (
+        arr is not None
+        and arr.shape == (len(rows), width)
+        and arr.dtype.kind in ("i" if integer else "if")
+        and (integer or np.isfinite(arr).all())
+    ):
+        return arr.astype(np.int64 if integer else np.float64)
+    check = _is_int if integer else _is_number
+    for i, row in enumerate(rows):
+        if not (isinstance(row, list) and len(row) == width and all(check(v) for v in row)):
+            raise _fail(source, locate(i), f"{name} must be a list of {width} {kind}, "
+                        f"got {_short(row)}")
+    raise _fail(source, None, f"{name}: expected lists of {width} {kind}")
+
+
+def _scalar_column(
+    values: list, source: Any, name: str, locate: Callable[[int], str], integer: bool
+) -> np.ndarray:
+    check = _is_int if integer else _is_number
+    for i, v in enumerate(values):
+        if not check(v):
+            kind = "an integer" if integer else "a finite number"
+            raise _fail(source, locate(i), f"{name} must be {kind}, got {_short(v)}")
+    return np.asarray(values, dtype=np.int64 if integer else np.float64).reshape(len(values))
+
+
+def _rotation_errors(R_Nx3x3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    eye = np.eye(3)
+    ortho = np.abs(R_Nx3x3 @ np.swapaxes(R_Nx3x3, -1, -2) - eye).max(axis=(-2, -1), initial=0.0)
+    return ortho, np.linalg.det(R_Nx3x3) if len(R_Nx3x3) else np.zeros(0)
+
+
+def _check_rotations(
+    R_Nx3x3: np.ndarray, source: Any, name: str, locate: Callable[[int], str]
+) -> None:
+    ortho, det = _rotation_errors(R_Nx3x3)
+    bad = np.flatnonzero((ortho > ROTATION_TOLERANCE) | (det <= 0))
+    if bad.size:
+        i = int(bad[0])
+        raise _fail(
+            source, locate(i),
+            f"{name} is not a rotation (max |R R^T - I| = {ortho[i]:.2g}, det = {det[i]:.4g}); "
+            f"expected orthonormal within {ROTATION_TOLERANCE:g} with det > 0",
+        )
+
+
+def _require_keys(record: Any, keys: Sequence[str], source: Any, where: str) -> None:
+    if not isinstance(record, dict):
+        raise _fail(source, where, f"expected a JSON object with keys {list(keys)}, "
+                    f"got {_short(record)}")
+    missing = [k for k in keys if k not in record]
+    if missing:
+        raise _fail(source, where, f"missing key(s) {missing}")
+
+
+def _image_instances(raw: Any, source: Any, what: str) -> list[tuple[int, int, Any]]:
+    """{"im_id": [inst, ...]} -> [(im_id, inst_idx, inst)] with checked structure."""
+    if not isinstance(raw, dict):
+        raise _fail(source, None, f"expected a JSON object {{im_id: [{what}, ...]}}")
+    flat = []
+    for key, instances in raw.items():
+        im_id = _int_key(key, source, "im_id")
+        if not isinstance(instances, list):
+            raise _fail(source, f"im_id {im_id}", f"expected a list of {what}, "
+                        f"got {_short(instances)}")
+        flat.extend((im_id, i, inst) for i, inst in enumerate(instances))
+    return flat
+
+
+def _sorted_by_image(table: dict, image_ids: np.ndarray) -> dict:
+    order = np.lexsort((table["inst_idx"], table["im_id"]))
+    table = {k: v[order] for k, v in table.items()}
+    table["image_ids"] = np.unique(image_ids).astype(np.int64)
+    return table
+
+
+# --------------------------------------------------------------------------------------------
+# Parsers of in-memory JSON (shared by the readers and by the writers' self-check)
+
+
+def _parse_scene_camera(raw: Any, source: Any) -> dict[int, SceneCamera]:
+    if not isinstance(raw, dict):
+        raise _fail(source, None, "expected a JSON object {im_id: {cam_K, depth_scale}}")
+    im_ids, Ks, scales = [], [], []
+    for key, entry in raw.items():
+        im_id = _int_key(key, source, "im_id")
+        _require_keys(entry, ("cam_K", "depth_scale"), source, f"im_id {im_id}")
+        im_ids.append(im_id)
+        Ks.append(entry["cam_K"])
+        scales.append(entry["depth_scale"])
+
+    def locate(i: int) -> str:
+        return f"im_id {im_ids[i]}"
+
+    K = _number_rows(Ks, 9, source, "cam_K", locate).reshape(-1, 3, 3)
+    depth_scale = _scalar_column(scales, source, "depth_scale", locate, integer=False)
+    bad = np.flatnonzero(
+        (np.abs(K[:, 2] - (0.0, 0.0, 1.0)).max(axis=1, initial=0.0) > 1e-9)
+        | (K[:, 0, 0] <= 0) | (K[:, 1, 1] <= 0) | (depth_scale <= 0)
+    )
+    if bad.size:
+        i = int(bad[0])
+        raise _fail(source, locate(i), f"cam_K {K[i].ravel().tolist()} / depth_scale "
+                    f"{depth_scale[i]}: expected fx, fy > 0, last row [0, 0, 1], depth_scale > 0")
+    return {im: SceneCamera(K=K[i], depth_scale=float(depth_scale[i]))
+            for i, im in enumerate(im_ids)}
+
+
+def _parse_scene_gt(raw: Any, source: Any) -> dict:
+    flat = _image_instances(raw, source, "{cam_R_m2c, cam_t_m2c, obj_id}")
+
+    def locate(i: int) -> str:
+        return f"im_id {flat[i][0]}, instance {flat[i][1]}"
+
+    for i, (_, _, inst) in enumerate(flat):
+        _require_keys(inst, ("cam_R_m2c", "cam_t_m2c", "obj_id"), source, locate(i))
+    obj_id = _scalar_column([f[2]["obj_id"] for f in flat], source, "obj_id", locate, True)
+    R = _number_rows([f[2]["cam_R_m2c"] for f in flat], 9, source, "cam_R_m2c", locate)
+    R = R.reshape(-1, 3, 3)
+    t = _number_rows([f[2]["cam_t_m2c"] for f in flat], 3, source, "cam_t_m2c", locate)
+    _check_rotations(R, source, "cam_R_m2c", locate)
+    table = {
+        "im_id": np.array([f[0] for f in flat], np.int64).reshape(len(flat)),
+        "inst_idx": np.array([f[1] for f in flat], np.int64).reshape(len(flat)),
+        "obj_id": obj_id, "cam_R_m2c": R, "cam_t_m2c": t,
+    }
+    return _sorted_by_image(table, np.array([_int_key(k, source, "im_id") for k in raw], np.int64))
+
+
+_GT_INFO_KEYS = ("bbox_obj", "bbox_visib", "px_count_all", "px_count_visib", "px_count_valid",
+                 "visib_fract")
+
+
+def _parse_scene_gt_info(raw: Any, source: Any) -> dict:
+    flat = _image_instances(raw, source, "{bbox_obj, bbox_visib, px_count_*, visib_fract}")
+
+    def locate(i: int) -> str:
+        return f"im_id {flat[i][0]}, instance {flat[i][1]}"
+
+    for i, (_, _, inst) in enumerate(flat):
+        _require_keys(inst, _GT_INFO_KEYS, source, locate(i))
+    table = {
+        "im_id": np.array([f[0] for f in flat], np.int64).reshape(len(flat)),
+        "inst_idx": np.array([f[1] for f in flat], np.int64).reshape(len(flat)),
+    }
+    for name in ("bbox_obj", "bbox_visib"):
+        table[name] = _number_rows([f[2][name] for f in flat], 4, source, name, locate, True)
+    for name in ("px_count_all", "px_count_visib", "px_count_valid"):
+        table[name] = _scalar_column([f[2][name] for f in flat], source, name, locate, True)
+        bad = np.flatnonzero(table[name] < 0)
+        if bad.size:
+            raise _fail(source, locate(int(bad[0])), f"{name} must be >= 0")
+    fract = _scalar_column([f[2]["visib_fract"] for f in flat], source, "visib_fract", locate,
+                           False)
+    bad = np.flatnonzero((fract < -FRACTION_TOLERANCE) | (fract > 1 + FRACTION_TOLERANCE))
+    if bad.size:
+        raise _fail(source, locate(int(bad[0])),
+                    f"visib_fract {fract[bad[0]]} must lie in [0, 1]")
+    table["visib_fract"] = fract
+    invisible_count = table["px_count_visib"] == 0
+    for name in ("bbox_obj", "bbox_visib"):
+        box = table[name]
+        marker = (box == -1).all(axis=1)
+        bad_marker = np.flatnonzero(marker & ~invisible_count)
+        if bad_marker.size:
+            i = int(bad_marker[0])
+            raise _fail(source, locate(i), f"{name} [-1, -1, -1, -1] marks an invisible "
+                        f"instance but px_count_visib is {table['px_count_visib'][i]}")
+        bad = np.flatnonzero(~marker & ((box[:, 2] < 0) | (box[:, 3] < 0)))
+        if bad.size:
+            i = int(bad[0])
+            raise _fail(source, locate(i), f"{name} {box[i].tolist()}: expected [x, y, w, h] "
+                        "with w, h >= 0, or [-1, -1, -1, -1] for an invisible instance")
+    return _sorted_by_image(table, np.array([_int_key(k, source, "im_id") for k in raw], np.int64))
+
+
+def _parse_models_info(raw: Any, source: Any) -> dict[int, ModelInfo]:
+    if not isinstance(raw, dict):
+        raise _fail(source, None, "expected a JSON object {obj_id: {diameter, min_x, ...}}")
+    keys = ("diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z")
+    out = {}
+    for key, entry in raw.items():
+        obj_id = _int_key(key, source, "obj_id")
+        where = f"obj_id {obj_id}"
+        _require_keys(entry, keys, source, where)
+        for k in keys:
+            if not _is_number(entry[k]):
+                raise _fail(source, where, f"{k} must be a finite number, got {_short(entry[k])}")
+        if entry["diameter"] <= 0:
+            raise _fail(source, where, f"diameter {entry['diameter']} must be > 0 (mm)")
+        size = np.array([entry["size_x"], entry["size_y"], entry["size_z"]], np.float64)
+        if (size < 0).any():
+            raise _fail(source, where, f"size_x/y/z {size.tolist()} must be >= 0 (mm)")
+
+        def locate(i: int, where: str = where) -> str:
+            return f"{where}, symmetry {i}"
+
+        sym_d = entry.get("symmetries_discrete", [])
+        if not isinstance(sym_d, list):
+            raise _fail(source, where, "symmetries_discrete must be a list of 16-number lists")
+        sym_d = _number_rows(sym_d, 16, source, "symmetries_discrete", locate).reshape(-1, 4, 4)
+        bad = np.flatnonzero(np.abs(sym_d[:, 3] - (0, 0, 0, 1)).max(axis=1, initial=0) > 1e-6)
+        if bad.size:
+            raise _fail(source, locate(int(bad[0])),
+                        "symmetries_discrete: last row of the 4x4 must be [0, 0, 0, 1]")
+        _check_rotations(sym_d[:, :3, :3], source, "symmetries_discrete", locate)
+        sym_c = entry.get("symmetries_continuous", [])
+        if not isinstance(sym_c, list):
+            raise _fail(source, where, "symmetries_continuous must be a list of {axis, offset}")
+        continuous = []
+        for i, sym in enumerate(sym_c):
+            _require_keys(sym, ("axis", "offset"), source, locate(i))
+            axis, offset = (
+                _number_rows([sym[k]], 3, source, f"symmetries_continuous {k}",
+                             lambda _, i=i: locate(i))[0]
+                for k in ("axis", "offset")
+            )
+            if np.linalg.norm(axis) == 0:
+                raise _fail(source, locate(i), "symmetries_continuous axis must be non-zero")
+            continuous.append((axis, offset))
+        out[obj_id] = ModelInfo(
+            obj_id=obj_id,
+            diameter=float(entry["diameter"]),
+            min_xyz=np.array([entry["min_x"], entry["min_y"], entry["min_z"]], np.float64),
+            size_xyz=size,
+            symmetries_discrete=sym_d,
+            symmetries_continuous=tuple(continuous),
+        )
+    return out
+
+
+def _parse_test_targets(raw: Any, source: Any) -> dict:
+    keys = ("scene_id", "im_id", "obj_id", "inst_count")
+    if not isinstance(raw, list):
+        raise _fail(source, None, f"expected a JSON list of {{{', '.join(keys)}}}")
+
+    def locate(i: int) -> str:
+        return f"target {i}"
+
+    for i, entry in enumerate(raw):
+        _require_keys(entry, keys, source, locate(i))
+    cols = {k: _scalar_column([e[k] for e in raw], source, k, locate, True) for k in keys}
+    bad = np.flatnonzero(cols["inst_count"] < 1)
+    if bad.size:
+        raise _fail(source, locate(int(bad[0])), "inst_count must be >= 1")
+    order = np.lexsort((cols["obj_id"], cols["im_id"], cols["scene_id"]))
+    cols = {k: v[order] for k, v in cols.items()}
+    key = np.stack([cols["scene_id"], cols["im_id"], cols["obj_id"]], axis=1)
+    dup = np.flatnonzero((key[1:] == key[:-1]).all(axis=1))
+    if dup.size:
+        s, im, o = key[dup[0]].tolist()
+        raise _fail(source, None, f"scene {s}, im_id {im}, obj_id {o} is listed twice")
+    return cols
+
+
+# --------------------------------------------------------------------------------------------
+# Readers
+
+
+def load_models_info(path: str | os.PathLike) -> dict[int, ModelInfo]:
+    """models_info.json -> {obj_id: ModelInfo} (mm)."""
+    return _parse_models_info(_read_json(Path(path)), Path(path))
+
+
+def _ply_vertex_properties(path: Path) -> list[str]:
+    with open(path, "rb") as f:
+        if f.readline().strip() != b"ply":
+            raise BopFormatError(f"{path}: not a PLY file (first line is not 'ply')")
+        props, in_vertex = [], False
+        for _ in range(200):
+            line = f.readline().decode("ascii", "replace").split()
+            if not line:
+                continue
+            if line[0] == "end_header":
+                return props
+            if line[0] == "element":
+                in_vertex = line[1] == "vertex"
+            elif line[0] == "property" and in_vertex:
+                props.append(line[-1])
+    raise BopFormatError(f"{path}: PLY header without end_header")
+
+
+def load_ply(path: str | os.PathLike) -> PlyMesh:
+    """A .ply mesh (BOP models: mm, per-vertex normals and colours) -> PlyMesh."""
+    import trimesh  # heavy; only needed here
+
+    path = Path(path)
+    if not path.is_file():
+        raise BopFormatError(f"{path}: file not found")
+    props = _ply_vertex_properties(path)
+    try:
+        # process=False keeps the file's vertex order, count and normals; force="mesh" would
+        # drop the stored normals (trimesh 5.2 recomputes them).
+        mesh = trimesh.load(path, file_type="ply", process=False)
+    except Exception as err:  # trimesh raises many types for bad files
+        raise BopFormatError(f"{path}: cannot read PLY mesh ({type(err).__name__}: {err})") \
+            from None
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise BopFormatError(f"{path}: expected a triangle mesh, got {type(mesh).__name__}")
+    vertices = np.asarray(mesh.vertices, np.float64)
+    faces = np.asarray(mesh.faces, np.int64)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0:
+        raise BopFormatError(f"{path}: expected vertices with x, y, z, got {vertices.shape}")
+    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
+        raise BopFormatError(f"{path}: expected triangle faces, got {faces.shape}")
+    colors = None
+    if "red" in props and getattr(mesh.visual, "kind", None) == "vertex":
+        colors = np.asarray(mesh.visual.vertex_colors)[:, :3].astype(np.uint8)
+    normals = np.asarray(mesh.vertex_normals, np.float64) if "nx" in props else None
+    return PlyMesh(vertices=vertices, faces=faces, colors=colors, normals=normals)
+
+
+def load_model_points(models_dir: str | os.PathLike, obj_id: int) -> np.ndarray:
+    """Vertices (N, 3) mm of models_dir/obj_%06d.ply."""
+    return load_ply(Path(models_dir) / f"obj_{obj_id:06d}.ply").vertices
+
+
+def load_scene_camera(path: str | os.PathLike) -> dict[int, SceneCamera]:
+    """scene_camera.json -> {im_id: SceneCamera}."""
+    return _parse_scene_camera(_read_json(Path(path)), Path(path))
+
+
+def load_scene_gt(path: str | os.PathLike) -> dict[int, list[GtPose]]:
+    """scene_gt.json -> {im_id: [GtPose, ...]} in file instance order."""
+    return _gt_from_table(_parse_scene_gt(_read_json(Path(path)), Path(path)))
+
+
+def load_scene_gt_info(path: str | os.PathLike) -> dict[int, list[GtInfo]]:
+    """scene_gt_info.json -> {im_id: [GtInfo, ...]} in file instance order."""
+    return _gt_info_from_table(_parse_scene_gt_info(_read_json(Path(path)), Path(path)))
+
+
+def _group_rows(table: dict) -> dict[int, range]:
+    im = table["im_id"]
+    starts = np.searchsorted(im, table["image_ids"], side="left")
+    ends = np.searchsorted(im, table["image_ids"], side="right")
+    return {int(i): range(int(s), int(e)) for i, s, e in zip(table["image_ids"], starts, ends)}
+
+
+def _gt_from_table(table: dict) -> dict[int, list[GtPose]]:
+    obj, R, t = table["obj_id"].tolist(), table["cam_R_m2c"], table["cam_t_m2c"]
+    return {
+        im: [GtPose(obj_id=obj[r], cam_R_m2c=R[r], cam_t_m2c=t[r]) for r in rows]
+        for im, rows in _group_rows(table).items()
+    }
+
+
+def _gt_info_from_table(table: dict) -> dict[int, list[GtInfo]]:
+    cols = {k: table[k].tolist() for k in ("px_count_all", "px_count_visib", "px_count_valid",
+                                            "visib_fract")}
+    return {
+        im: [
+            GtInfo(bbox_obj=table["bbox_obj"][r], bbox_visib=table["bbox_visib"][r],
+                   px_count_all=cols["px_count_all"][r], px_count_visib=cols["px_count_visib"][r],
+                   px_count_valid=cols["px_count_valid"][r], visib_fract=cols["visib_fract"][r])
+            for r in rows
+        ]
+        for im, rows in _group_rows(table).items()
+    }
+
+
+def load_test_targets(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """test_targets_bop19.json -> int64 arrays scene_id, im_id, obj_id, inst_count, sorted."""
+    return _parse_test_targets(_read_json(Path(path)), Path(path))
+
+
+def _load_scene(scene_dir: Path, scene_id: int, models_info: Mapping[int, ModelInfo]) -> Scene:
+    camera = load_scene_camera(scene_dir / "scene_camera.json")
+    gt_path, info_path = scene_dir / "scene_gt.json", scene_dir / "scene_gt_info.json"
+    gt = _parse_scene_gt(_read_json(gt_path), gt_path)
+    info = _parse_scene_gt_info(_read_json(info_path), info_path)
+    if not (np.array_equal(gt["image_ids"], info["image_ids"])
+            and np.array_equal(gt["im_id"], info["im_id"])):
+        gt_rows, info_rows = _group_rows(gt), _group_rows(info)
+        for im in sorted(set(gt_rows) | set(info_rows)):
+            n_gt, n_info = len(gt_rows.get(im, ())), len(info_rows.get(im, ()))
+            if im not in gt_rows or im not in info_rows or n_gt != n_info:
+                raise BopFormatError(
+                    f"{info_path}: im_id {im}: {n_info if im in info_rows else 'no'} instances "
+                    f"but {gt_path.name} has {n_gt if im in gt_rows else 'no entry'}; expected "
+                    "one gt_info entry per scene_gt instance"
+                )
+    missing_cam = np.setdiff1d(gt["image_ids"], np.array(sorted(camera), np.int64))
+    if missing_cam.size:
+        raise BopFormatError(f"{scene_dir / 'scene_camera.json'}: no entry for im_id "
+                             f"{int(missing_cam[0])} of {gt_path.name}")
+    unknown = np.setdiff1d(gt["obj_id"], np.array(sorted(models_info), np.int64))
+    if unknown.size:
+        row = int(np.flatnonzero(gt["obj_id"] == unknown[0])[0])
+        raise BopFormatError(
+            f"{gt_path}: im_id {gt['im_id'][row]}, instance {gt['inst_idx'][row]}: obj_id "
+            f"{int(unknown[0])} is not in models_info.json (has {sorted(models_info)})"
+        )
+    cam_ids = gt["im_id"]
+    Ks = np.stack([camera[int(i)].K for i in gt["image_ids"]]) if len(gt["image_ids"]) \
+        else np.zeros((0, 3, 3))
+    scales = np.array([camera[int(i)].depth_scale for i in gt["image_ids"]], np.float64)
+    at = np.searchsorted(gt["image_ids"], cam_ids)
+    instances = {
+        "scene_id": np.full(len(cam_ids), scene_id, np.int64),
+        "im_id": cam_ids,
+        "inst_idx": gt["inst_idx"],
+        "obj_id": gt["obj_id"],
+        "cam_R_m2c": gt["cam_R_m2c"],
+        "cam_t_m2c": gt["cam_t_m2c"],
+        "K": Ks[at].reshape(len(cam_ids), 3, 3),
+        "depth_scale": scales[at].reshape(len(cam_ids)),
+        **{k: info[k] for k in _GT_INFO_KEYS},
+    }
+    return Scene(scene_id=scene_id, path=scene_dir, camera=camera, gt=_gt_from_table(gt),
+                 gt_info=_gt_info_from_table(info), instances=instances)
+
+
+def list_splits(root: str | os.PathLike) -> list[str]:
+    """Split folders of a BOP dataset root: those holding at least one %06d scene folder."""
+    root = Path(root)
+    if not root.is_dir():
+        raise BopFormatError(f"{root}: dataset root not found")
+    return sorted(
+        p.name for p in root.iterdir()
+        if p.is_dir() and p.name != "models" and not p.name.startswith("models_")
+        and any(s.is_dir() and s.name.isdigit() for s in p.iterdir())
+    )
+
+
+def load_dataset(
+    root: str | os.PathLike, split: str, scene_ids: Iterable[int] | None = None
+) -> BopDataset:
+    """Read and cross-check root/models/models_info.json and every root/SPLIT/%06d scene
+    (scene_camera, scene_gt, scene_gt_info). Images are only located, by image_path."""
+    root = Path(root)
+    if not root.is_dir():
+        raise BopFormatError(f"{root}: dataset root not found")
+    split_dir = root / split
+    if not split_dir.is_dir():
+        raise BopFormatError(f"{split_dir}: split folder not found (splits here: "
+                             f"{list_splits(root)})")
+    models_info = load_models_info(root / "models" / "models_info.json")
+    if scene_ids is None:
+        ids = sorted(int(p.name) for p in split_dir.iterdir() if p.is_dir() and p.name.isdigit())
+        if not ids:
+            raise BopFormatError(f"{split_dir}: no scene folders (%06d) found")
+    else:
+        ids = sorted(int(s) for s in scene_ids)
+    scenes = {}
+    for scene_id in ids:
+        scene_dir = split_dir / f"{scene_id:06d}"
+        if not scene_dir.is_dir():
+            raise BopFormatError(f"{scene_dir}: scene {scene_id} folder not found")
+        scenes[scene_id] = _load_scene(scene_dir, scene_id, models_info)
+    return BopDataset(root=root, split=split, models_info=models_info, scenes=scenes)
+
+
+GT_TABLE_KEYS = ("scene_id", "im_id", "inst_idx", "obj_id", "cam_R_m2c", "cam_t_m2c", "K",
+                 "depth_scale") + _GT_INFO_KEYS
+
+
+def gt_table(dataset: BopDataset, obj_ids: Iterable[int] | None = None) -> dict[str, np.ndarray]:
+    """One row per GT instance, sorted by (scene_id, im_id, inst_idx): ids int64, cam_R_m2c
+    (N,3,3), cam_t_m2c (N,3) mm, K (N,3,3), depth_scale, boxes (N,4) px, pixel counts,
+    visib_fract. obj_ids keeps only those objects."""
+    scenes = [dataset.scenes[s].instances for s in sorted(dataset.scenes)]
+    table = {k: np.concatenate([s[k] for s in scenes]) for k in GT_TABLE_KEYS}
+    if obj_ids is not None:
+        keep = np.isin(table["obj_id"], np.fromiter(obj_ids, np.int64))
+        table = {k: v[keep] for k, v in table.items()}
+    return table
+
+
+def load_detections(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """BOP detections JSON (list of {scene_id, image_id, category_id, bbox, score, time}) ->
+    arrays scene_id, im_id, obj_id (int64), bbox (N,4) [x, y, w, h] px, score, time
+    (s per image; -1 where the file gives none). im_id / obj_id are accepted as key names."""
+    path = Path(path)
+    raw = _read_json(path)
+    if not isinstance(raw, list):
+        raise _fail(path, None, "expected a JSON list of {scene_id, image_id, category_id, "
+                    "bbox, score}")
+
+    def locate(i: int) -> str:
+        return f"detection {i}"
+
+    im_key = "image_id" if raw and "image_id" in raw[0] else "im_id"
+    obj_key = "category_id" if raw and "category_id" in raw[0] else "obj_id"
+    for i, det in enumerate(raw):
+        _require_keys(det, ("scene_id", im_key, obj_key, "bbox", "score"), path, locate(i))
+    out = {
+        "scene_id": _scalar_column([d["scene_id"] for d in raw], path, "scene_id", locate, True),
+        "im_id": _scalar_column([d[im_key] for d in raw], path, im_key, locate, True),
+        "obj_id": _scalar_column([d[obj_key] for d in raw], path, obj_key, locate, True),
+        "bbox": _number_rows([d["bbox"] for d in raw], 4, path, "bbox", locate),
+        "score": _scalar_column([d["score"] for d in raw], path, "score", locate, False),
+        "time": _scalar_column([d.get("time", -1.0) for d in raw], path, "time", locate, False),
+    }
+    bad = np.flatnonzero((out["bbox"][:, 2] <= 0) | (out["bbox"][:, 3] <= 0))
+    if bad.size:
+        raise _fail(path, locate(int(bad[0])),
+                    f"bbox {out['bbox'][bad[0]].tolist()}: expected [x, y, w, h] with w, h > 0")
+    return out
+
+
+def best_detections(dets: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Keep per (scene_id, im_id, obj_id) the highest-scoring detection (first on ties),
+    rows sorted by (scene_id, im_id, obj_id)."""
+    n = len(dets["score"])
+    order = np.lexsort((np.arange(n), -np.asarray(dets["score"]), dets["obj_id"], dets["im_id"],
+                        dets["scene_id"]))
+    key = np.stack([np.asarray(dets[k])[order] for k in ("scene_id", "im_id", "obj_id")], axis=1)
+    first = np.ones(n, bool)
+    first[1:] = (key[1:] != key[:-1]).any(axis=1)
+    keep = order[first]
+    return {k: np.asarray(v)[keep] for k, v in dets.items()}
+
+
+# --------------------------------------------------------------------------------------------
+# Results CSV (BOP19 format)
+
+
+def results_filename(method: str, dataset: str, split: str = "test") -> str:
+    """METHOD_DATASET-SPLIT.csv, the name the BOP evaluation parses (so no "_" in METHOD)."""
+    if not method or "_" in method:
+        raise BopFormatError(f"method name {method!r}: must be non-empty without '_' "
+                             "(BOP splits the file name METHOD_DATASET-SPLIT.csv at '_')")
+    for name, value in (("dataset", dataset), ("split", split)):
+        if not value or "_" in value or (name == "dataset" and "-" in value):
+            raise BopFormatError(f"{name} name {value!r}: must be non-empty without '_'"
+                                 + (" or '-'" if name == "dataset" else ""))
+    return f"{method}_{dataset}-{split}.csv"
+
+
+def _check_time_per_image(res: Mapping[str, np.ndarray], source: Any,
+                          locate: Callable[[int], str]) -> None:
+    # The BOP evaluation rejects a file whose rows of one image disagree on the time.
+    n = len(res["time"])
+    order = np.lexsort((np.arange(n), res["im_id"], res["scene_id"]))
+    s, im, tm = res["scene_id"][order], res["im_id"][order], res["time"][order]
+    same = (s[1:] == s[:-1]) & (im[1:] == im[:-1])
+    bad = np.flatnonzero(same & (tm[1:] != tm[:-1]))
+    if bad.size:
+        i = int(order[bad[0] + 1])
+        raise _fail(source, locate(i), f"time {res['time'][i]} differs from another row of "
+                    f"scene {res['scene_id'][i]}, im_id {res['im_id'][i]}; expected one time "
+                    "per image")
+
+
+def _check_results(res: Mapping[str, Any], source: Any,
+                   locate: Callable[[int], str]) -> dict[str, np.ndarray]:
+    missing = [k for k in ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
+               if k not in res]
+    if missing:
+        raise _fail(source, None, f"results miss key(s) {missing}")
+    n = len(res["score"])
+    out = {k: np.asarray(res[k], np.int64).reshape(-1) for k in ("scene_id", "im_id", "obj_id")}
+    out["score"] = np.asarray(res["score"], np.float64).reshape(-1)
+    out["time"] = np.asarray(res["time"], np.float64).reshape(-1)
+    out["R"] = np.asarray(res["R"], np.float64)
+    out["t"] = np.asarray(res["t"], np.float64)
+    for k, shape in (("scene_id", (n,)), ("im_id", (n,)), ("obj_id", (n,)), ("score", (n,)),
+                     ("time", (n,)), ("R", (n, 3, 3)), ("t", (n, 3))):
+        if out[k].shape != shape:
+            raise _fail(source, None, f"results {k} has shape {out[k].shape}, expected {shape}")
+    for k in ("score", "time", "R", "t"):
+        bad = np.flatnonzero(~np.isfinite(out[k].reshape(n, -1)).all(axis=1))
+        if bad.size:
+            raise _fail(source, locate(int(bad[0])), f"{k} must be finite")
+    _check_rotations(out["R"], source, "R", locate)
+    _check_time_per_image(out, source, locate)
+    return out
+
+
+def _fmt(x: float) -> str:
+    return repr(float(x))  # shortest text that reads back to the same float64
+
+
+def write_results_csv(path: str | os.PathLike, results: Mapping[str, Any]) -> None:
+    """Write BOP19 results (scene_id, im_id, obj_id, score, R (N,3,3), t (N,3) mm, time s per
+    image, -1 unknown) as CSV, atomically."""
+    path = Path(path)
+    res = _check_results(results, path, lambda i: f"row {i}")
+    lines = [RESULTS_HEADER]
+    for i in range(len(res["score"])):
+        lines.append(",".join((
+            str(res["scene_id"][i]), str(res["im_id"][i]), str(res["obj_id"][i]),
+            _fmt(res["score"][i]), " ".join(map(_fmt, res["R"][i].ravel())),
+            " ".join(map(_fmt, res["t"][i])), _fmt(res["time"][i]),
+        )))
+    _write_text_atomic(path, "\n".join(lines) + "\n")
+
+
+def load_results_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """BOP19 results CSV -> arrays scene_id, im_id, obj_id (int64), score, R (N,3,3),
+    t (N,3) mm, time (s per image), in file order."""
+    path = Path(path)
+    if not path.is_file():
+        raise BopFormatError(f"{path}: file not found")
+    with open(path, encoding="utf-8-sig") as f:
+        lines = f.read().splitlines()
+    if not lines or lines[0].strip().replace(" ", "") != RESULTS_HEADER:
+        got = lines[0][:80] if lines else "an empty file"
+        raise BopFormatError(f"{path}: line 1: expected header {RESULTS_HEADER!r}, got {got!r}")
+    line_numbers, cols = [], {k: [] for k in ("scene_id", "im_id", "obj_id", "score", "R", "t",
+                                              "time")}
+    names = RESULTS_HEADER.split(",")
+    for n, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        fields = line.split(",")
+        if len(fields) != 7:
+            raise BopFormatError(f"{path}: line {n}: expected 7 comma-separated columns "
+                                 f"({RESULTS_HEADER}), got {len(fields)}")
+        for name, text, width in zip(names, fields, (0, 0, 0, 0, 9, 3, 0)):
+            try:
+                if width:
+                    values = [float(v) for v in text.split()]
+                    if len(values) != width:
+                        raise BopFormatError(f"{path}: line {n}: column {name}: expected {width} "
+                                             f"space-separated numbers, got {len(values)}")
+                    cols[name].append(values)
+                elif name in ("scene_id", "im_id", "obj_id"):
+                    cols[name].append(int(text))
+                else:
+                    cols[name].append(float(text))
+            except ValueError as err:
+                if isinstance(err, BopFormatError):
+                    raise
+                kind = "an integer" if name.endswith("_id") else "numbers"
+                raise BopFormatError(f"{path}: line {n}: column {name}: expected {kind}, got "
+                                     f"{text.strip()[:40]!r}") from None
+        line_numbers.append(n)
+    count = len(line_numbers)
+    res = {
+        "scene_id": np.array(cols["scene_id"], np.int64).reshape(count),
+        "im_id": np.array(cols["im_id"], np.int64).reshape(count),
+        "obj_id": np.array(cols["obj_id"], np.int64).reshape(count),
+        "score": np.array(cols["score"], np.float64).reshape(count),
+        "R": np.array(cols["R"], np.float64).reshape(count, 3, 3),
+        "t": np.array(cols["t"], np.float64).reshape(count, 3),
+        "time": np.array(cols["time"], np.float64).reshape(count),
+    }
+    return _check_results(res, path, lambda i: f"line {line_numbers[i]}")
+
+
+# --------------------------------------------------------------------------------------------
+# Writers (used by the synthetic generator): BOP layout, checked, atomic
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot write {type(value).__name__} as JSON")
+
+
+def _json_line(value: Any) -> str:
+    return json.dumps(value, default=_json_default, allow_nan=False)
+
+
+def _numeric_key(key: Any) -> tuple:
+    text = str(key)
+    return (0, int(text), text) if text.isascii() and text.isdigit() else (1, 0, text)
+
+
+def _bop_json_text(obj: Any) -> str:
+    # bop_toolkit's layout: one top-level entry per line (diff-friendly, still plain JSON).
+    if isinstance(obj, Mapping):
+        if not obj:
+            return "{}\n"
+        items = sorted(obj.items(), key=lambda kv: _numeric_key(kv[0]))
+        body = ",\n".join(f"  {json.dumps(str(k.item() if isinstance(k, np.generic) else k))}: "
+                          f"{_json_line(v)}" for k, v in items)
+        return "{\n" + body + "\n}\n"
+    if isinstance(obj, (list, tuple)):
+        if not obj:
+            return "[]\n"
+        return "[\n" + ",\n".join(f"  {_json_line(v)}" for v in obj) + "\n]\n"
+    return _json_line(obj) + "\n"
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
+    """Write obj as JSON in bop_toolkit's layout (numpy values allowed), atomically."""
+    path = Path(path)
+    try:
+        text = _bop_json_text(obj)
+    except (TypeError, ValueError) as err:
+        raise BopFormatError(f"{path}: cannot write as JSON ({err})") from None
+    _write_text_atomic(path, text)
+
+
+def _flat(values: Any) -> list:
+    return np.asarray(values).reshape(-1).tolist()
+
+
+def _roundtrip(raw: Any) -> Any:
+    # Normalise numpy values to JSON types so the writers check exactly what the readers read.
+    return json.loads(_json_line(raw))
+
+
+def write_scene_camera(path: str | os.PathLike, cameras: Mapping[int, SceneCamera]) -> None:
+    """{im_id: SceneCamera} -> scene_camera.json (cam_K row-major, depth_scale)."""
+    raw = _roundtrip({str(int(im)): {"cam_K": _flat(c.K), "depth_scale": float(c.depth_scale)}
+                      for im, c in cameras.items()})
+    _parse_scene_camera(raw, Path(path))
+    write_json_atomic(path, raw)
+
+
+def write_scene_gt(path: str | os.PathLike, gt: Mapping[int, Sequence[GtPose]]) -> None:
+    """{im_id: [GtPose]} -> scene_gt.json (cam_R_m2c row-major, cam_t_m2c mm, obj_id)."""
+    raw = _roundtrip({
+        str(int(im)): [{"cam_R_m2c": _flat(p.cam_R_m2c), "cam_t_m2c": _flat(p.cam_t_m2c),
+                        "obj_id": int(p.obj_id)} for p in poses]
+        for im, poses in gt.items()
+    })
+    _parse_scene_gt(raw, Path(path))
+    write_json_atomic(path, raw)
+
+
+def write_scene_gt_info(path: str | os.PathLike, gt_info: Mapping[int, Sequence[GtInfo]]) -> None:
+    """{im_id: [GtInfo]} -> scene_gt_info.json."""
+    raw = _roundtrip({
+        str(int(im)): [{"bbox_obj": _flat(g.bbox_obj), "bbox_visib": _flat(g.bbox_visib),
+                        "px_count_all": g.px_count_all, "px_count_valid": g.px_count_valid,
+                        "px_count_visib": g.px_count_visib, "visib_fract": float(g.visib_fract)}
+                       for g in infos]
+        for im, infos in gt_info.items()
+    })
+    _parse_scene_gt_info(raw, Path(path))
+    write_json_atomic(path, raw)
+
+
+def write_models_info(path: str | os.PathLike, models_info: Mapping[int, ModelInfo]) -> None:
+    """{obj_id: ModelInfo} -> models_info.json (symmetry keys only where there are some)."""
+    raw = {}
+    for obj_id, info in models_info.items():
+        entry = {"diameter": float(info.diameter)}
+        entry.update({f"min_{a}": float(v) for a, v in zip("xyz", np.ravel(info.min_xyz))})
+        entry.update({f"size_{a}": float(v) for a, v in zip("xyz", np.ravel(info.size_xyz))})
+        if len(info.symmetries_discrete):
+            entry["symmetries_discrete"] = [_flat(s) for s in info.symmetries_discrete]
+        if len(info.symmetries_continuous):
+            entry["symmetries_continuous"] = [{"axis": _flat(a), "offset": _flat(o)}
+                                              for a, o in info.symmetries_continuous]
+        raw[str(int(obj_id))] = entry
+    raw = _roundtrip(raw)
+    _parse_models_info(raw, Path(path))
+    write_json_atomic(path, raw)
+
+
+def write_test_targets(path: str | os.PathLike, targets: Mapping[str, Any]) -> None:
+    """Arrays scene_id, im_id, obj_id, inst_count -> test_targets_bop19.json, sorted."""
+    path = Path(path)
+    keys = ("im_id", "inst_count", "obj_id", "scene_id")
+    missing = [k for k in keys if k not in targets]
+    if missing:
+        raise _fail(path, None, f"targets miss key(s) {missing}")
+    cols = {k: _flat(targets[k]) for k in keys}
+    if len({len(v) for v in cols.values()}) != 1:
+        raise _fail(path, None, f"targets columns differ in length "
+                    f"{ {k: len(v) for k, v in cols.items()} }")
+    raw = _roundtrip([dict(zip(keys, row)) for row in zip(*(cols[k] for k in keys))])
+    parsed = _parse_test_targets(raw, path)
+    write_json_atomic(path, [dict(zip(keys, row)) for row in
+                             zip(*(parsed[k].tolist() for k in keys))])
