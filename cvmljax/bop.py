@@ -779,7 +779,7 @@ def _check_results(res: Mapping[str, Any], source: Any,
         if out[k].shape != shape:
             raise _fail(source, None, f"results {k} has shape {out[k].shape}, expected {shape}")
     for k in ("score", "time", "R", "t"):
-        bad = np.flatnonzero(~np.isfinite(out[k].reshape(n, -1)).all(axis=1))
+        bad = np.flatnonzero(~np.isfinite(out[k].reshape(n, -1 if n else 1)).all(axis=1))
         if bad.size:
             raise _fail(source, locate(int(bad[0])), f"{k} must be finite")
     _check_rotations(out["R"], source, "R", locate)
