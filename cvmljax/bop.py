@@ -98,8 +98,8 @@ class Scene:
     scene_id: int
     path: Path
     camera: dict  # im_id -> SceneCamera
-    gt: dict  # im_id -> list[GtPose]
-    gt_info: dict  # im_id -> list[GtInfo]
+    gt: Mapping  # im_id -> list[GtPose] (read-only mapping, lists built on first access)
+    gt_info: Mapping  # im_id -> list[GtInfo] (likewise)
     instances: dict  # flat arrays, one row per instance sorted by (im_id, inst_idx)
 
 
@@ -235,12 +235,17 @@ def _number_rows(
 def _scalar_column(
     values: list, source: Any, name: str, locate: Callable[[int], str], integer: bool
 ) -> np.ndarray:
+    types = set(map(type, values))
+    if types <= ({int} if integer else {int, float}):
+        arr = np.asarray(values, dtype=np.int64 if integer else np.float64).reshape(len(values))
+        if integer or np.isfinite(arr).all():
+            return arr
     check = _is_int if integer else _is_number
     for i, v in enumerate(values):
         if not check(v):
             kind = "an integer" if integer else "a finite number"
             raise _fail(source, locate(i), f"{name} must be {kind}, got {_short(v)}")
-    return np.asarray(values, dtype=np.int64 if integer else np.float64).reshape(len(values))
+    raise _fail(source, None, f"{name}: expected {'integers' if integer else 'numbers'}")
 
 
 def _rotation_errors(R_Nx3x3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -272,18 +277,39 @@ def _require_keys(record: Any, keys: Sequence[str], source: Any, where: str) -> 
         raise _fail(source, where, f"missing key(s) {missing}")
 
 
-def _image_instances(raw: Any, source: Any, what: str) -> list[tuple[int, int, Any]]:
-    """{"im_id": [inst, ...]} -> [(im_id, inst_idx, inst)] with checked structure."""
+def _image_instances(
+    raw: Any, source: Any, keys: Sequence[str]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, list], Callable[[int], str]]:
+    """{"im_id": [{key: value}, ...]} -> (image_ids, per-row im_id, per-row inst_idx,
+    {key: per-row values}, locate(row) for messages), the structure checked."""
+    what = "{" + ", ".join(keys) + "}"
     if not isinstance(raw, dict):
         raise _fail(source, None, f"expected a JSON object {{im_id: [{what}, ...]}}")
-    flat = []
-    for key, instances in raw.items():
-        im_id = _int_key(key, source, "im_id")
+    image_ids = np.array([_int_key(k, source, "im_id") for k in raw], np.int64)
+    lists = list(raw.values())
+    for im_id, instances in zip(image_ids.tolist(), lists):
         if not isinstance(instances, list):
             raise _fail(source, f"im_id {im_id}", f"expected a list of {what}, "
                         f"got {_short(instances)}")
-        flat.extend((im_id, i, inst) for i, inst in enumerate(instances))
-    return flat
+    counts = np.array([len(v) for v in lists], np.int64)
+    row_im = np.repeat(image_ids, counts)
+    starts = np.cumsum(counts) - counts
+    row_inst = np.arange(int(counts.sum()), dtype=np.int64) - np.repeat(starts, counts)
+
+    def locate(i: int) -> str:
+        return f"im_id {row_im[i]}, instance {row_inst[i]}"
+
+    flat = [inst for instances in lists for inst in instances]
+    try:
+        # Fast path: plain lookups; any missing key or non-object falls to the checks below.
+        columns = {k: [inst[k] for inst in flat] for k in keys}
+        if all(type(inst) is dict for inst in flat):
+            return image_ids, row_im, row_inst, columns, locate
+    except (KeyError, TypeError, IndexError):
+        pass
+    for i, inst in enumerate(flat):
+        _require_keys(inst, keys, source, locate(i))
+    raise _fail(source, None, f"expected lists of {what}")  # unreachable after the checks
 
 
 def _sorted_by_image(table: dict, image_ids: np.ndarray) -> dict:
@@ -326,24 +352,15 @@ def _parse_scene_camera(raw: Any, source: Any) -> dict[int, SceneCamera]:
 
 
 def _parse_scene_gt(raw: Any, source: Any) -> dict:
-    flat = _image_instances(raw, source, "{cam_R_m2c, cam_t_m2c, obj_id}")
-
-    def locate(i: int) -> str:
-        return f"im_id {flat[i][0]}, instance {flat[i][1]}"
-
-    for i, (_, _, inst) in enumerate(flat):
-        _require_keys(inst, ("cam_R_m2c", "cam_t_m2c", "obj_id"), source, locate(i))
-    obj_id = _scalar_column([f[2]["obj_id"] for f in flat], source, "obj_id", locate, True)
-    R = _number_rows([f[2]["cam_R_m2c"] for f in flat], 9, source, "cam_R_m2c", locate)
-    R = R.reshape(-1, 3, 3)
-    t = _number_rows([f[2]["cam_t_m2c"] for f in flat], 3, source, "cam_t_m2c", locate)
+    image_ids, row_im, row_inst, cols, locate = _image_instances(
+        raw, source, ("cam_R_m2c", "cam_t_m2c", "obj_id"))
+    obj_id = _scalar_column(cols["obj_id"], source, "obj_id", locate, True)
+    R = _number_rows(cols["cam_R_m2c"], 9, source, "cam_R_m2c", locate).reshape(-1, 3, 3)
+    t = _number_rows(cols["cam_t_m2c"], 3, source, "cam_t_m2c", locate)
     _check_rotations(R, source, "cam_R_m2c", locate)
-    table = {
-        "im_id": np.array([f[0] for f in flat], np.int64).reshape(len(flat)),
-        "inst_idx": np.array([f[1] for f in flat], np.int64).reshape(len(flat)),
-        "obj_id": obj_id, "cam_R_m2c": R, "cam_t_m2c": t,
-    }
-    return _sorted_by_image(table, np.array([_int_key(k, source, "im_id") for k in raw], np.int64))
+    table = {"im_id": row_im, "inst_idx": row_inst, "obj_id": obj_id, "cam_R_m2c": R,
+             "cam_t_m2c": t}
+    return _sorted_by_image(table, image_ids)
 
 
 _GT_INFO_KEYS = ("bbox_obj", "bbox_visib", "px_count_all", "px_count_visib", "px_count_valid",
@@ -351,26 +368,16 @@ _GT_INFO_KEYS = ("bbox_obj", "bbox_visib", "px_count_all", "px_count_visib", "px
 
 
 def _parse_scene_gt_info(raw: Any, source: Any) -> dict:
-    flat = _image_instances(raw, source, "{bbox_obj, bbox_visib, px_count_*, visib_fract}")
-
-    def locate(i: int) -> str:
-        return f"im_id {flat[i][0]}, instance {flat[i][1]}"
-
-    for i, (_, _, inst) in enumerate(flat):
-        _require_keys(inst, _GT_INFO_KEYS, source, locate(i))
-    table = {
-        "im_id": np.array([f[0] for f in flat], np.int64).reshape(len(flat)),
-        "inst_idx": np.array([f[1] for f in flat], np.int64).reshape(len(flat)),
-    }
+    image_ids, row_im, row_inst, cols, locate = _image_instances(raw, source, _GT_INFO_KEYS)
+    table = {"im_id": row_im, "inst_idx": row_inst}
     for name in ("bbox_obj", "bbox_visib"):
-        table[name] = _number_rows([f[2][name] for f in flat], 4, source, name, locate, True)
+        table[name] = _number_rows(cols[name], 4, source, name, locate, True)
     for name in ("px_count_all", "px_count_visib", "px_count_valid"):
-        table[name] = _scalar_column([f[2][name] for f in flat], source, name, locate, True)
+        table[name] = _scalar_column(cols[name], source, name, locate, True)
         bad = np.flatnonzero(table[name] < 0)
         if bad.size:
             raise _fail(source, locate(int(bad[0])), f"{name} must be >= 0")
-    fract = _scalar_column([f[2]["visib_fract"] for f in flat], source, "visib_fract", locate,
-                           False)
+    fract = _scalar_column(cols["visib_fract"], source, "visib_fract", locate, False)
     bad = np.flatnonzero((fract < -FRACTION_TOLERANCE) | (fract > 1 + FRACTION_TOLERANCE))
     if bad.size:
         raise _fail(source, locate(int(bad[0])),
@@ -390,7 +397,7 @@ def _parse_scene_gt_info(raw: Any, source: Any) -> dict:
             i = int(bad[0])
             raise _fail(source, locate(i), f"{name} {box[i].tolist()}: expected [x, y, w, h] "
                         "with w, h >= 0, or [-1, -1, -1, -1] for an invisible instance")
-    return _sorted_by_image(table, np.array([_int_key(k, source, "im_id") for k in raw], np.int64))
+    return _sorted_by_image(table, image_ids)
 
 
 def _parse_models_info(raw: Any, source: Any) -> dict[int, ModelInfo]:
@@ -541,12 +548,12 @@ def load_scene_camera(path: str | os.PathLike) -> dict[int, SceneCamera]:
 
 def load_scene_gt(path: str | os.PathLike) -> dict[int, list[GtPose]]:
     """scene_gt.json -> {im_id: [GtPose, ...]} in file instance order."""
-    return _gt_from_table(_parse_scene_gt(_read_json(Path(path)), Path(path)))
+    return dict(_gt_from_table(_parse_scene_gt(_read_json(Path(path)), Path(path))))
 
 
 def load_scene_gt_info(path: str | os.PathLike) -> dict[int, list[GtInfo]]:
     """scene_gt_info.json -> {im_id: [GtInfo, ...]} in file instance order."""
-    return _gt_info_from_table(_parse_scene_gt_info(_read_json(Path(path)), Path(path)))
+    return dict(_gt_info_from_table(_parse_scene_gt_info(_read_json(Path(path)), Path(path))))
 
 
 def _group_rows(table: dict) -> dict[int, range]:
@@ -556,26 +563,37 @@ def _group_rows(table: dict) -> dict[int, range]:
     return {int(i): range(int(s), int(e)) for i, s, e in zip(table["image_ids"], starts, ends)}
 
 
-def _gt_from_table(table: dict) -> dict[int, list[GtPose]]:
-    obj, R, t = table["obj_id"].tolist(), table["cam_R_m2c"], table["cam_t_m2c"]
-    return {
-        im: [GtPose(obj_id=obj[r], cam_R_m2c=R[r], cam_t_m2c=t[r]) for r in rows]
-        for im, rows in _group_rows(table).items()
-    }
+class _ImageRecords(Mapping):
+    """Read-only {im_id: [record, ...]} whose lists are built on first access from the flat
+    table: a PBR split has millions of instances, most code reads only gt_table."""
+
+    def __init__(self, rows: dict[int, range], build: Callable[[int], Any]):
+        self._rows, self._build, self._cache = rows, build, {}
+
+    def __getitem__(self, im_id: int) -> list:
+        if im_id not in self._cache:
+            self._cache[im_id] = [self._build(r) for r in self._rows[im_id]]
+        return self._cache[im_id]
+
+    def __iter__(self):
+        return iter(self._rows)
+
+    def __len__(self) -> int:
+        return len(self._rows)
 
 
-def _gt_info_from_table(table: dict) -> dict[int, list[GtInfo]]:
-    cols = {k: table[k].tolist() for k in ("px_count_all", "px_count_visib", "px_count_valid",
-                                            "visib_fract")}
-    return {
-        im: [
-            GtInfo(bbox_obj=table["bbox_obj"][r], bbox_visib=table["bbox_visib"][r],
-                   px_count_all=cols["px_count_all"][r], px_count_visib=cols["px_count_visib"][r],
-                   px_count_valid=cols["px_count_valid"][r], visib_fract=cols["visib_fract"][r])
-            for r in rows
-        ]
-        for im, rows in _group_rows(table).items()
-    }
+def _gt_from_table(table: dict) -> _ImageRecords:
+    obj, R, t = table["obj_id"], table["cam_R_m2c"], table["cam_t_m2c"]
+    return _ImageRecords(_group_rows(table), lambda r: GtPose(
+        obj_id=int(obj[r]), cam_R_m2c=R[r], cam_t_m2c=t[r]))
+
+
+def _gt_info_from_table(table: dict) -> _ImageRecords:
+    return _ImageRecords(_group_rows(table), lambda r: GtInfo(
+        bbox_obj=table["bbox_obj"][r], bbox_visib=table["bbox_visib"][r],
+        px_count_all=int(table["px_count_all"][r]), px_count_visib=int(table["px_count_visib"][r]),
+        px_count_valid=int(table["px_count_valid"][r]),
+        visib_fract=float(table["visib_fract"][r])))
 
 
 def load_test_targets(path: str | os.PathLike) -> dict[str, np.ndarray]:
