@@ -191,7 +191,7 @@ def _read_json(path: Path) -> Any:
 
 
 def _int_key(key: Any, source: Any, what: str) -> int:
-    # JSON object keys are strings; BOP writes ids as decimal strings ("3", not "03" is fine too).
+    # JSON object keys are strings; BOP writes ids as decimal strings ("3"; "03" also reads 3).
     if isinstance(key, str) and key.isascii() and key.isdigit():
         return int(key)
     raise _fail(source, None, f"key {key!r}: expected {what} as a string of digits")
@@ -202,7 +202,7 @@ def _is_int(value: Any) -> bool:
 
 
 def _is_number(value: Any) -> bool:
-    return type(value) in (int, float) and math.isfinite(value)
+    return type(value) is int or (type(value) is float and math.isfinite(value))
 
 
 def _number_rows(

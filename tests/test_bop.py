@@ -185,6 +185,24 @@ def test_writers_round_trip_through_readers(tmp_path):
     assert not list(tmp_path.rglob(".*tmp*"))
 
 
+def test_image_and_mask_paths_resolve_on_disk(tmp_path):
+    _write_tiny(tmp_path)
+    scene = tmp_path / "test" / "000000"
+    (scene / "rgb").mkdir()
+    (scene / "rgb" / "000005.jpg").write_bytes(b"")
+    (scene / "mask_visib").mkdir()
+    (scene / "mask_visib" / "000000_000001.png").write_bytes(b"")
+    ds = bop.load_dataset(tmp_path, "test")
+    assert ds.image_path(0, 5) == scene / "rgb" / "000005.jpg"
+    assert ds.mask_path(0, 0, 1) == scene / "mask_visib" / "000000_000001.png"
+    with pytest.raises(bop.BopFormatError, match=r"rgb/000000.*im_id 0 not found \(1 of 2 images"):
+        ds.image_path(0, 0)
+    with pytest.raises(bop.BopFormatError, match="im_id 0 has 2 instances, no instance 2"):
+        ds.mask_path(0, 0, 2)
+    with pytest.raises(bop.BopFormatError, match="image kind 'mask'"):
+        ds.image_path(0, 5, kind="mask")
+
+
 def test_single_file_readers_and_json_layout(tmp_path):
     written = _write_tiny(tmp_path)
     scene = tmp_path / "test" / "000000"
