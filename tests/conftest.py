@@ -23,3 +23,15 @@ def lmo_root() -> Path:
     if not (LMO_ROOT / "test_targets_bop19.json").is_file():
         pytest.skip(f"real LM-O data not found at {LMO_ROOT} (only present in the project checkout)")
     return LMO_ROOT
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory) -> Path:
+    """A synthetic BOP dataset root (tiny preset, seed 0: 6 built-in objects; train_pbr, test
+    (LineMod-like, scene_id = obj_id) and test_lmo (LM-O-like, targets in
+    test_targets_bop19.json)), generated once per session by data_prep.synth."""
+    from data_prep import synth
+
+    root = tmp_path_factory.mktemp("tiny_dataset") / "synth"
+    synth.generate(root, preset="tiny", seed=0, workers=1, progress=False)
+    return root

@@ -1,0 +1,687 @@
+"""The synthetic BOP dataset generator, deterministic from a seed.
+
+`generate(out_root, preset=..., seed=...)` writes a BOP dataset root:
+
+    camera.json                the LineMod camera of train_pbr (640 x 480, depth_scale 0.1)
+    models/, models_eval/      obj_%06d.ply (mm, normals, vertex colours) + models_info.json;
+                               models/objects_genus.json for the built-in objects
+    train_pbr/%06d/            training scenes: several objects per image at random poses,
+                               random backgrounds, lights and distractors, mutual occlusion
+    test/%06d/                 LineMod-like test: one scene per object (scene_id = obj_id), one
+                               annotated target per image, little occlusion, a slightly different
+                               camera K, other lighting, sensor noise and blur (a domain gap)
+    test_lmo/000002/           LM-O-like test: every object in every image, heavy occlusion
+    test_targets_bop19.json    BOP19 targets of test_lmo (as the real lmo/test_targets_bop19.json)
+    test_targets_lm.json       targets of test (scene_id, im_id, obj_id, inst_count = 1)
+    synth_config.json          the settings that made the dataset; a re-run must use the same
+
+Each scene folder holds rgb/ (jpg), depth/ (uint16 png, depth_mm = value * depth_scale),
+mask/ and mask_visib/ (%06d_%06d.png, 0/255), scene_gt.json, scene_gt_info.json and
+scene_camera.json. mask is the object rendered alone; mask_visib is mask & (the object's depth
+equals the scene depth); bbox_obj and px_count_all see the whole silhouette, also outside the
+image (as bop_toolkit's calc_gt_info).
+
+Poses (default "upright", like the LineMod test images): objects stand on a support plane with
+model +z up, at random positions and yaw; the camera looks at them from elevation -15..89 deg
+(mostly above 0), any azimuth, a small roll, 400-1500 mm away. "uniform": uniform SO(3)
+rotations floating in front of the camera, no support.
+
+Determinism and resumability: scene (split, scene_id) draws everything from
+SeedSequence([seed, split_index, scene_id]), so a scene is the same whoever renders it and
+in whatever order. A scene is rendered into a temporary folder and renamed when complete;
+finished scenes are skipped on a re-run.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from cvmljax import bop
+from data_prep import objects as objects_lib
+from data_prep.render import Extra, Light, Renderer, mask_bbox
+
+GENERATOR_VERSION = 1
+WIDTH, HEIGHT = 640, 480
+K_LINEMOD = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+# The test camera differs slightly (focal +2 %, principal point moved): part of the domain gap.
+K_TEST = np.array([[583.9, 0.0, 319.4], [0.0, 585.0, 245.3], [0.0, 0.0, 1.0]])
+DEPTH_SCALE = 0.1  # mm per depth unit, as BOP's PBR renders: 0.1 mm steps, up to 6.5 m
+JPEG_QUALITY = 95
+VISIB_MIN = 0.1  # BOP19: a target instance is at least 10 % visible
+SPLITS = ("train_pbr", "test", "test_lmo")
+LMO_SCENE_ID = 2  # as the real LM-O test scene
+TARGETS_FILES = {"test_lmo": "test_targets_bop19.json", "test": "test_targets_lm.json"}
+POSE_DISTRIBUTIONS = ("upright", "uniform")
+
+
+class SynthError(ValueError):
+    """A generator request that cannot be served: one line naming the setting and what was expected."""
+
+
+@dataclass(frozen=True)
+class SynthPreset:
+    """How much to generate; image counts per split."""
+
+    name: str
+    train_scenes: int  # train_pbr scenes
+    images_per_scene: int  # images per train_pbr and test_lmo scene
+    objects_per_image: tuple[int, int]  # train_pbr: annotated objects per image, inclusive range
+    test_images_per_object: int  # LineMod-like test images per object (one scene each)
+    test_lmo_scenes: int  # LM-O-like scenes, every object in each image
+
+
+PRESETS = {
+    "tiny": SynthPreset("tiny", train_scenes=2, images_per_scene=3, objects_per_image=(4, 6),
+                        test_images_per_object=2, test_lmo_scenes=1),
+    "demo": SynthPreset("demo", train_scenes=12, images_per_scene=25, objects_per_image=(3, 6),
+                        test_images_per_object=10, test_lmo_scenes=1),
+    "full": SynthPreset("full", train_scenes=60, images_per_scene=100, objects_per_image=(3, 6),
+                        test_images_per_object=200, test_lmo_scenes=2),
+}
+
+
+@dataclass(frozen=True)
+class SceneJob:
+    """One scene to render: everything a worker needs, plain values only."""
+
+    root: str
+    split: str
+    scene_id: int
+    n_images: int
+    seed: int
+    pose_distribution: str
+    objects_per_image: tuple[int, int]
+    obj_ids: tuple[int, ...]
+
+
+# ------------------------------------------------------------------------------ geometry helpers
+
+
+def _rot_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """Uniform on SO(3): a normalised Gaussian quaternion."""
+    w, x, y, z = (q := rng.normal(size=4)) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def _look_at(cam_pos_w: np.ndarray, target_w: np.ndarray, roll: float) -> np.ndarray:
+    """4x4 world-to-camera (OpenCV axes) for a camera at cam_pos_w looking at target_w, world z up."""
+    z = target_w - cam_pos_w
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = _rot_z(roll) @ np.stack([x, y, z])  # roll turns the camera about its optical axis
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ cam_pos_w
+    return T
+
+
+def _direction_pose(direction_c: np.ndarray) -> np.ndarray:
+    """4x4 whose +z axis is direction_c (a directional light shining that way)."""
+    z = direction_c / np.linalg.norm(direction_c)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    return T
+
+
+def _project(K: np.ndarray, p_c: np.ndarray) -> np.ndarray:
+    return (K[:2, :2] @ (p_c[:2] / p_c[2])) + K[:2, 2]
+
+
+# ---------------------------------------------------------------------- procedural appearance
+
+
+def _value_noise(rng: np.random.Generator, height: int, width: int, octaves: int = 4) -> np.ndarray:
+    """Smooth multi-octave noise in [0, 1], HxW float32."""
+    out = np.zeros((height, width), np.float32)
+    total = 0.0
+    for o in range(octaves):
+        cells = 2 ** (o + 2)
+        grid = rng.random((cells + 1, cells + 1)).astype(np.float32)
+        out += cv2.resize(grid, (width, height), interpolation=cv2.INTER_CUBIC) / 2**o
+        total += 1.0 / 2**o
+    return np.clip(out / total, 0.0, 1.0)
+
+
+def random_texture(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+    """A random procedural image (noise, gradient, stripes, checker, clutter), uint8 HxWx3."""
+    kind = rng.integers(5)
+    c0, c1 = rng.uniform(0, 255, size=(2, 3)).astype(np.float32)
+    if kind == 0:  # coloured noise
+        t = _value_noise(rng, height, width)[..., None]
+    elif kind == 1:  # linear gradient
+        a = rng.uniform(0, 2 * np.pi)
+        yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+        t = (np.cos(a) * xx / width + np.sin(a) * yy / height)
+        t = ((t - t.min()) / (np.ptp(t) + 1e-6))[..., None]
+    elif kind == 2:  # stripes
+        a = rng.uniform(0, np.pi)
+        period = rng.uniform(8, 60)
+        yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+        t = (0.5 + 0.5 * np.sin((np.cos(a) * xx + np.sin(a) * yy) * 2 * np.pi / period))[..., None]
+    elif kind == 3:  # checker
+        cell = int(rng.integers(10, 60))
+        yy, xx = np.mgrid[0:height, 0:width]
+        t = (((yy // cell) + (xx // cell)) % 2).astype(np.float32)[..., None]
+    else:  # clutter of rectangles and circles over noise
+        t = _value_noise(rng, height, width)[..., None]
+    img = c0 * (1 - t) + c1 * t
+    if kind == 4:
+        img = np.ascontiguousarray(img)
+        for _ in range(int(rng.integers(8, 25))):
+            colour = tuple(float(c) for c in rng.uniform(0, 255, 3))
+            x, y = int(rng.integers(width)), int(rng.integers(height))
+            if rng.random() < 0.5:
+                w, h = int(rng.integers(10, width // 3)), int(rng.integers(10, height // 3))
+                cv2.rectangle(img, (x, y), (x + w, y + h), colour, -1)
+            else:
+                cv2.circle(img, (x, y), int(rng.integers(5, height // 6)), colour, -1)
+    # Fine grain so no background is perfectly flat.
+    img = img + rng.normal(0, 4, size=(height, width, 1)).astype(np.float32)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _distractor(rng: np.random.Generator):
+    """A random primitive (box, sphere, cylinder, cone, capsule, torus), 25-130 mm, coloured."""
+    import trimesh
+
+    size = rng.uniform(25, 130)
+    kind = rng.integers(6)
+    if kind == 0:
+        mesh = trimesh.creation.box(extents=size * rng.uniform(0.3, 1.0, 3))
+    elif kind == 1:
+        mesh = trimesh.creation.icosphere(subdivisions=2, radius=size / 2)
+    elif kind == 2:
+        mesh = trimesh.creation.cylinder(radius=size * rng.uniform(0.15, 0.5), height=size, sections=24)
+    elif kind == 3:
+        mesh = trimesh.creation.cone(radius=size * rng.uniform(0.2, 0.5), height=size, sections=24)
+    elif kind == 4:
+        mesh = trimesh.creation.capsule(height=size * 0.6, radius=size * rng.uniform(0.1, 0.3))
+    else:
+        mesh = trimesh.creation.torus(size * 0.35, size * rng.uniform(0.05, 0.15), 24, 12)
+    mesh.apply_translation(-mesh.bounds.mean(axis=0))
+    base = rng.uniform(0, 255, 3)
+    colours = np.clip(base + rng.normal(0, 20, (len(mesh.vertices), 3)), 0, 255).astype(np.uint8)
+    mesh.visual.vertex_colors = np.concatenate([colours, np.full((len(colours), 1), 255, np.uint8)], axis=1)
+    return mesh
+
+
+def _support_plane(rng: np.random.Generator, half_size_mm: float):
+    """A textured square in the world z = 0 plane, facing +z."""
+    import trimesh
+    from PIL import Image
+
+    h = half_size_mm
+    vertices = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    uv = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    image = Image.fromarray(random_texture(rng, 256, 256))
+    visual = trimesh.visual.TextureVisuals(uv=uv, image=image)
+    return trimesh.Trimesh(vertices, faces, visual=visual, process=False)
+
+
+def _lights(rng: np.random.Generator, R_w2c: np.ndarray | None, n_range=(1, 3), intensity=(1.5, 6.0)):
+    """Random directional lights from above the support (or from the camera side when floating)."""
+    lights = []
+    for _ in range(int(rng.integers(n_range[0], n_range[1] + 1))):
+        if R_w2c is not None:
+            elev, azim = rng.uniform(np.deg2rad(20), np.deg2rad(90)), rng.uniform(0, 2 * np.pi)
+            towards_w = -np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)])
+            direction_c = R_w2c @ towards_w
+        else:
+            direction_c = np.array([rng.uniform(-0.8, 0.8), rng.uniform(-0.8, 0.8), 1.0])
+        colour = tuple(float(c) for c in rng.uniform(0.7, 1.0, 3))
+        lights.append(Light("directional", colour, float(rng.uniform(*intensity)), _direction_pose(direction_c)))
+    return lights
+
+
+# -------------------------------------------------------------------------------- scene layouts
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Posed objects and extras of one image, all in the camera frame."""
+
+    objects: list  # [(obj_id, cam_R_m2c, cam_t_m2c)]
+    extras: list  # [render.Extra]
+    R_w2c: np.ndarray | None  # world-to-camera rotation (upright scenes), for the lights
+
+
+class _ObjectGeometry:
+    """Per-object numbers the layouts need (mm): footprint radius, base height, bounding radius."""
+
+    def __init__(self, vertices_Nx3: np.ndarray):
+        self.radius_xy = float(np.linalg.norm(vertices_Nx3[:, :2], axis=1).max())
+        self.min_z = float(vertices_Nx3[:, 2].min())
+        self.radius = float(np.linalg.norm(vertices_Nx3, axis=1).max())
+
+
+def _scatter(rng, radii: Sequence[float], spread: float, gap: float, tries: int = 200) -> list:
+    """Non-overlapping disc centres (mm) within `spread` of the origin; None where none fitted."""
+    placed: list = []
+    for r in radii:
+        spot = None
+        for _ in range(tries):
+            p = rng.uniform(-spread, spread, 2)
+            if all(np.linalg.norm(p - q) >= r + rq + gap for q, rq in placed if q is not None):
+                spot = p
+                break
+        placed.append((spot, r))
+    return [p for p, _ in placed]
+
+
+def _in_view(K: np.ndarray, p_c: np.ndarray, margin_px: float) -> bool:
+    if p_c[2] < 150.0:
+        return False
+    u, v = _project(K, p_c)
+    return margin_px <= u <= WIDTH - margin_px and margin_px <= v <= HEIGHT - margin_px
+
+
+def _upright_layout(rng, geo: dict, obj_ids, K, *, distance, elevation_deg, n_distractors, spread_factor,
+                    gap_mm, occluders_in_front: bool, distractors_behind: bool, margin_px) -> _Layout:
+    """Objects standing on a support plane (model z up), seen by a look-at camera."""
+    d = rng.uniform(*distance)
+    spread = spread_factor * d * HEIGHT / (2 * K[1, 1])
+    radii = [geo[o].radius_xy for o in obj_ids]
+    spots = _scatter(rng, radii, spread, gap_mm)
+    yaws = rng.uniform(0, 2 * np.pi, len(obj_ids))
+    if rng.random() < 0.07:  # a few views from below the support, as in LineMod
+        elev = np.deg2rad(rng.uniform(-15, 0))
+    else:
+        elev = np.deg2rad(rng.uniform(*elevation_deg))
+    azim = rng.uniform(0, 2 * np.pi)
+    roll = np.deg2rad(np.clip(rng.normal(0, 4), -12, 12))
+    target = np.array([*rng.normal(0, 0.1 * spread, 2), rng.uniform(0, 60)])
+    view = np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)])
+    T_w2c = _look_at(target + d * view, target, roll)
+
+    objects = []
+    for obj_id, spot, yaw in zip(obj_ids, spots, yaws):
+        if spot is None:
+            continue
+        T_m2w = np.eye(4)
+        T_m2w[:3, :3] = _rot_z(yaw)
+        T_m2w[:3, 3] = [spot[0], spot[1], -geo[obj_id].min_z + 0.5]
+        T_m2c = T_w2c @ T_m2w
+        centre_c = T_m2c[:3, 3]
+        if _in_view(K, centre_c, margin_px):
+            objects.append((obj_id, T_m2c[:3, :3].copy(), T_m2c[:3, 3].copy()))
+
+    extras = [Extra(_support_plane(rng, 1200.0), T_w2c)]
+    towards_cam = view[:2] / (np.linalg.norm(view[:2]) + 1e-9)
+    for _ in range(n_distractors):
+        mesh = _distractor(rng)
+        r = float(np.linalg.norm(mesh.vertices[:, :2], axis=1).max())
+        if occluders_in_front:  # between the cluster and the camera: occlusion
+            base = towards_cam * rng.uniform(0.3, 1.2) * spread
+        elif distractors_behind:  # beyond the cluster: clutter that hides nothing
+            base = -towards_cam * rng.uniform(1.2, 2.5) * spread
+        else:
+            base = np.zeros(2)
+        p = base + rng.uniform(-spread, spread, 2) * (0.5 if occluders_in_front else 1.0)
+        if not occluders_in_front and any(
+            np.linalg.norm(p - s) < r + geo[o].radius_xy + 5.0 for o, s in zip(obj_ids, spots) if s is not None
+        ):
+            continue  # would stand inside an object
+        T = np.eye(4)
+        T[:3, :3] = _rot_z(rng.uniform(0, 2 * np.pi))
+        T[:3, 3] = [p[0], p[1], -mesh.bounds[0, 2] + 0.5]
+        extras.append(Extra(mesh, T_w2c @ T))
+    return _Layout(objects, extras, T_w2c[:3, :3])
+
+
+def _uniform_layout(rng, geo: dict, obj_ids, K, *, distance, n_distractors, margin_px) -> _Layout:
+    """Uniform SO(3) rotations floating in the view, no support; bounding spheres kept apart."""
+    def sample_position(radius):
+        z = rng.uniform(*distance)
+        u = rng.uniform(margin_px, WIDTH - margin_px)
+        v = rng.uniform(margin_px, HEIGHT - margin_px)
+        return np.array([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z])
+
+    placed: list = []
+    objects = []
+    for obj_id in obj_ids:
+        r = geo[obj_id].radius
+        for _ in range(100):
+            p = sample_position(r)
+            if all(np.linalg.norm(p - q) >= r + rq for q, rq in placed):
+                placed.append((p, r))
+                objects.append((obj_id, _random_rotation(rng), p))
+                break
+    extras = []
+    for _ in range(n_distractors):
+        mesh = _distractor(rng)
+        r = float(np.linalg.norm(mesh.vertices, axis=1).max())
+        p = sample_position(r)
+        if all(np.linalg.norm(p - q) >= r + rq for q, rq in placed):
+            placed.append((p, r))
+            T = np.eye(4)
+            T[:3, :3] = _random_rotation(rng)
+            T[:3, 3] = p
+            extras.append(Extra(mesh, T))
+    return _Layout(objects, extras, None)
+
+
+# ----------------------------------------------------------------------------- one scene
+
+
+def _sensor(rng, rgb: np.ndarray, depth_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Test-camera effects: colour gain, blur, noise on rgb; noise on depth."""
+    img = rgb.astype(np.float32) * rng.uniform(0.85, 1.15, 3).astype(np.float32)
+    img = cv2.GaussianBlur(img, (0, 0), sigmaX=float(rng.uniform(0.6, 1.2)))
+    img = img + rng.normal(0, rng.uniform(2.0, 6.0), img.shape).astype(np.float32)
+    noisy_depth = np.where(depth_mm > 0, depth_mm + rng.normal(0, 1.5, depth_mm.shape), 0.0)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8), noisy_depth.astype(np.float32)
+
+
+def _image_layout(rng, job: SceneJob, geo: dict, K: np.ndarray) -> _Layout:
+    ids = np.array(job.obj_ids)
+    if job.split == "train_pbr":
+        lo, hi = job.objects_per_image
+        n = int(rng.integers(min(lo, len(ids)), min(hi, len(ids)) + 1))
+        chosen = [int(i) for i in rng.choice(ids, n, replace=False)]
+        n_distractors = int(rng.integers(0, 5))
+        if job.pose_distribution == "uniform":
+            return _uniform_layout(rng, geo, chosen, K, distance=(400, 1500), n_distractors=n_distractors, margin_px=20)
+        return _upright_layout(
+            rng, geo, chosen, K, distance=(400, 1500), elevation_deg=(0, 89), n_distractors=n_distractors,
+            spread_factor=0.8, gap_mm=2.0, occluders_in_front=rng.random() < 0.5, distractors_behind=False,
+            margin_px=20,
+        )
+    if job.split == "test":  # LineMod-like: the target (obj_id = scene_id) alone near the centre
+        if job.pose_distribution == "uniform":
+            return _uniform_layout(rng, geo, [job.scene_id], K, distance=(500, 1200),
+                                   n_distractors=int(rng.integers(1, 4)), margin_px=120)
+        return _upright_layout(
+            rng, geo, [job.scene_id], K, distance=(500, 1200), elevation_deg=(5, 85),
+            n_distractors=int(rng.integers(2, 6)), spread_factor=0.05, gap_mm=0.0,
+            occluders_in_front=False, distractors_behind=True, margin_px=100,
+        )
+    # LM-O-like: every object, a tight cluster, occluders in front
+    chosen = [int(i) for i in rng.permutation(ids)]
+    if job.pose_distribution == "uniform":
+        return _uniform_layout(rng, geo, chosen, K, distance=(600, 1100), n_distractors=6, margin_px=40)
+    return _upright_layout(
+        rng, geo, chosen, K, distance=(650, 1100), elevation_deg=(10, 60), n_distractors=int(rng.integers(4, 8)),
+        spread_factor=0.6, gap_mm=0.0, occluders_in_front=True, distractors_behind=False, margin_px=30,
+    )
+
+
+def _write_png(path: Path, array: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), array):
+        raise OSError(f"{path}: cannot write image")
+
+
+def render_scene_job(job: SceneJob, renderer=None) -> dict:
+    """Render and write one scene (atomically: temporary folder, then rename); return its counts.
+
+    A finished scene (its folder exists) is skipped. Counts: {"split", "scene_id", "images",
+    "instances": {obj_id: n}, "visible": {obj_id: n with visib_fract >= 0.1}, "skipped"}.
+    """
+    split_dir = Path(job.root) / job.split
+    final = split_dir / f"{job.scene_id:06d}"
+    if final.is_dir():
+        return _scene_counts(job, final, skipped=True)
+    if renderer is None:
+        renderer = _worker_renderer(Path(job.root) / "models")
+    for stale in split_dir.glob(f".tmp_{job.scene_id:06d}_*"):
+        shutil.rmtree(stale)
+    tmp = split_dir / f".tmp_{job.scene_id:06d}_{os.getpid()}"
+    for sub in ("rgb", "depth", "mask", "mask_visib"):
+        (tmp / sub).mkdir(parents=True)
+
+    split_index = SPLITS.index(job.split)
+    rng = np.random.default_rng(np.random.SeedSequence([job.seed, split_index, job.scene_id]))
+    geo = {o: _ObjectGeometry(renderer.vertices(o)) for o in job.obj_ids}
+    K = K_LINEMOD if job.split == "train_pbr" else K_TEST
+    cameras, gts, infos = {}, {}, {}
+    for im_id in range(job.n_images):
+        layout = _image_layout(rng, job, geo, K)
+        if job.split == "test":
+            ambient = (0.35, 0.35, 0.35)
+            lights = _lights(rng, layout.R_w2c, (1, 1), (2.0, 4.0))
+        else:
+            ambient = tuple([float(rng.uniform(0.05, 0.35))] * 3)
+            lights = _lights(rng, layout.R_w2c)
+        # The camera's own light, weak: keeps objects facing it from being black.
+            lights.append(Light("directional", (1.0, 1.0, 1.0), float(rng.uniform(0.5, 2.0)), np.eye(4)))
+        rendered = renderer.render_scene(layout.objects, K, WIDTH, HEIGHT, lights=lights, ambient=ambient,
+                                         extras=layout.extras)
+        background = random_texture(rng, HEIGHT, WIDTH)
+        rgb = np.where((rendered.depth > 0)[..., None], rendered.rgb, background)
+        depth = rendered.depth
+        if job.split != "train_pbr":
+            rgb, depth = _sensor(rng, rgb, depth)
+        depth_units = np.clip(np.round(depth / DEPTH_SCALE), 0, 65535).astype(np.uint16)
+        if not cv2.imwrite(str(tmp / "rgb" / f"{im_id:06d}.jpg"), rgb[..., ::-1],
+                           [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
+            raise OSError(f"{tmp}: cannot write rgb image {im_id}")
+        _write_png(tmp / "depth" / f"{im_id:06d}.png", depth_units)
+        valid = depth_units > 0
+        gts[im_id], infos[im_id] = [], []
+        for inst, ((obj_id, R, t), alone, visib) in enumerate(
+            zip(layout.objects, rendered.objects, rendered.masks_visib)
+        ):
+            _write_png(tmp / "mask" / f"{im_id:06d}_{inst:06d}.png", alone.mask.astype(np.uint8) * 255)
+            _write_png(tmp / "mask_visib" / f"{im_id:06d}_{inst:06d}.png", visib.astype(np.uint8) * 255)
+            px_visib = int(visib.sum())
+            gts[im_id].append(bop.GtPose(obj_id=int(obj_id), cam_R_m2c=R, cam_t_m2c=t))
+            infos[im_id].append(bop.GtInfo(
+                bbox_obj=np.array(alone.bbox_obj, np.int64),
+                bbox_visib=np.array(mask_bbox(visib), np.int64),
+                px_count_all=alone.px_count_all,
+                px_count_visib=px_visib,
+                px_count_valid=int((alone.mask & valid).sum()),
+                visib_fract=px_visib / alone.px_count_all if alone.px_count_all else 0.0,
+            ))
+        cameras[im_id] = bop.SceneCamera(K=K, depth_scale=DEPTH_SCALE)
+    bop.write_scene_camera(tmp / "scene_camera.json", cameras)
+    bop.write_scene_gt(tmp / "scene_gt.json", gts)
+    bop.write_scene_gt_info(tmp / "scene_gt_info.json", infos)
+    os.rename(tmp, final)
+    return _scene_counts(job, final, skipped=False)
+
+
+def _scene_counts(job: SceneJob, scene_dir: Path, skipped: bool) -> dict:
+    gt = json.loads((scene_dir / "scene_gt.json").read_text())
+    info = json.loads((scene_dir / "scene_gt_info.json").read_text())
+    instances, visible = Counter(), Counter()
+    for im in gt:
+        for pose, inf in zip(gt[im], info[im]):
+            instances[pose["obj_id"]] += 1
+            visible[pose["obj_id"]] += inf["visib_fract"] >= VISIB_MIN
+    return {"split": job.split, "scene_id": job.scene_id, "images": len(gt), "instances": dict(instances),
+            "visible": dict(visible), "skipped": skipped}
+
+
+_RENDERER = None
+
+
+def _worker_renderer(models_dir: Path):
+    """The process's Renderer (one per worker process), loaded from the dataset's models/."""
+    global _RENDERER
+    if _RENDERER is None:
+        _RENDERER = Renderer.from_models_dir(models_dir)
+    return _RENDERER
+
+
+# ------------------------------------------------------------------------------- the dataset
+
+
+def _resolve_objects(objects: Sequence[str] | None, models_dir: Path | None) -> tuple:
+    """(built-in ProceduralObjects or None, obj_ids) for --objects / --models ("a,b" lists allowed)."""
+    if objects is not None:
+        objects = [part for item in objects for part in str(item).split(",") if part]
+    if models_dir is None:
+        built = objects_lib.builtin_objects(objects)
+        return built, tuple(o.obj_id for o in built)
+    info_path = Path(models_dir) / "models_info.json"
+    if not info_path.is_file():
+        raise SynthError(f"--models {models_dir}: no models_info.json there; expected a BOP models folder")
+    available = sorted(bop.load_models_info(info_path))
+    if objects is None:
+        return None, tuple(available)
+    try:
+        wanted = sorted({int(o) for o in objects})
+    except ValueError:
+        raise SynthError(f"--objects {list(objects)}: with --models expected obj_ids among {available}") from None
+    missing = sorted(set(wanted) - set(available))
+    if missing:
+        raise SynthError(f"--objects: {missing} not in {info_path} (has {available})")
+    return None, tuple(wanted)
+
+
+def plan_jobs(root: Path, preset: SynthPreset, seed: int, pose_distribution: str, obj_ids: tuple) -> list[SceneJob]:
+    """Every scene of the dataset, in a fixed order."""
+    common = dict(root=str(root), seed=seed, pose_distribution=pose_distribution,
+                  objects_per_image=preset.objects_per_image, obj_ids=obj_ids)
+    jobs = [SceneJob(split="train_pbr", scene_id=s, n_images=preset.images_per_scene, **common)
+            for s in range(preset.train_scenes)]
+    jobs += [SceneJob(split="test", scene_id=o, n_images=preset.test_images_per_object, **common) for o in obj_ids]
+    jobs += [SceneJob(split="test_lmo", scene_id=LMO_SCENE_ID + s, n_images=preset.images_per_scene, **common)
+             for s in range(preset.test_lmo_scenes)]
+    return jobs
+
+
+def _write_targets(root: Path, split: str) -> None:
+    rows = []
+    for scene_dir in sorted((root / split).glob("[0-9]" * 6)):
+        gt = bop.load_scene_gt(scene_dir / "scene_gt.json")
+        info = bop.load_scene_gt_info(scene_dir / "scene_gt_info.json")
+        for im_id in sorted(gt):
+            counts = Counter(p.obj_id for p, i in zip(gt[im_id], info[im_id]) if i.visib_fract >= VISIB_MIN)
+            rows += [(int(scene_dir.name), im_id, obj_id, n) for obj_id, n in sorted(counts.items())]
+    table = {k: np.array([r[i] for r in rows], np.int64) for i, k in enumerate(("scene_id", "im_id", "obj_id", "inst_count"))}
+    bop.write_test_targets(root / TARGETS_FILES[split], table)
+
+
+def _check_config(root: Path, config: dict) -> None:
+    path = root / "synth_config.json"
+    config = json.loads(json.dumps(config))  # tuples -> lists, as read back
+    if path.is_file():
+        old = json.loads(path.read_text())
+        if old != config:
+            diff = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k))
+            raise SynthError(
+                f"{root}: holds a dataset generated with other settings ({', '.join(diff)} differ, see "
+                f"{path.name}); use another OUT_ROOT or delete it"
+            )
+    else:
+        bop.write_json_atomic(path, config)
+
+
+def generate(
+    out_root: str | Path,
+    *,
+    preset: str = "demo",
+    seed: int = 0,
+    workers: int = 1,
+    models_dir: str | Path | None = None,
+    objects: Sequence[str] | None = None,
+    pose_distribution: str = "upright",
+    progress: bool = True,
+) -> dict:
+    """Generate (or complete) the synthetic BOP dataset at out_root; return a summary.
+
+    Summary: {"root", "preset", "seconds", "splits": {split: {"images", "scenes",
+    "instances": {obj_id: n}, "visible": {obj_id: n with visib_fract >= 0.1}}}, "rendered", "skipped"}.
+    """
+    if preset not in PRESETS:
+        raise SynthError(f"--preset {preset!r}: expected one of {sorted(PRESETS)}")
+    if pose_distribution not in POSE_DISTRIBUTIONS:
+        raise SynthError(f"--pose-distribution {pose_distribution!r}: expected one of {list(POSE_DISTRIBUTIONS)}")
+    if workers < 1:
+        raise SynthError(f"--workers {workers}: expected >= 1")
+    start = time.perf_counter()
+    root = Path(out_root)
+    spec = PRESETS[preset]
+    built, obj_ids = _resolve_objects(objects, None if models_dir is None else Path(models_dir))
+    config = {
+        "generator_version": GENERATOR_VERSION, "preset": asdict(spec), "seed": int(seed),
+        "pose_distribution": pose_distribution, "obj_ids": list(obj_ids),
+        "models": "built-in" if models_dir is None else str(Path(models_dir).resolve()),
+    }
+    root.mkdir(parents=True, exist_ok=True)
+    _check_config(root, config)
+    if built is not None:
+        objects_lib.write_models(root, built)
+    else:
+        objects_lib.copy_models(models_dir, root, obj_ids)
+    bop.write_json_atomic(root / "camera.json", {
+        "cx": K_LINEMOD[0, 2], "cy": K_LINEMOD[1, 2], "depth_scale": DEPTH_SCALE,
+        "fx": K_LINEMOD[0, 0], "fy": K_LINEMOD[1, 1], "height": HEIGHT, "width": WIDTH,
+    })
+    for split in SPLITS:
+        (root / split).mkdir(exist_ok=True)
+
+    jobs = plan_jobs(root, spec, int(seed), pose_distribution, obj_ids)
+    results = _run_jobs(jobs, workers, progress)
+    for split in TARGETS_FILES:
+        _write_targets(root, split)
+
+    splits = {}
+    for split in SPLITS:
+        rows = [r for r in results if r["split"] == split]
+        inst, vis = Counter(), Counter()
+        for r in rows:
+            inst.update(r["instances"])
+            vis.update(r["visible"])
+        splits[split] = {"scenes": len(rows), "images": sum(r["images"] for r in rows),
+                         "instances": dict(sorted(inst.items())), "visible": dict(sorted(vis.items()))}
+    return {"root": str(root), "preset": preset, "seconds": time.perf_counter() - start, "splits": splits,
+            "rendered": sum(not r["skipped"] for r in results), "skipped": sum(r["skipped"] for r in results)}
+
+
+def _run_jobs(jobs: list[SceneJob], workers: int, progress: bool) -> list[dict]:
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(jobs), desc="synth scenes", unit="scene", disable=not progress)
+    results = []
+    if workers == 1:
+        for job in jobs:
+            results.append(render_scene_job(job))
+            bar.update()
+    else:
+        import multiprocessing
+
+        # spawn: a fresh interpreter per worker, so no GL or thread state is inherited by fork.
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+            for result in pool.imap_unordered(render_scene_job, jobs):
+                results.append(result)
+                bar.update()
+    bar.close()
+    return sorted(results, key=lambda r: (SPLITS.index(r["split"]), r["scene_id"]))
+
+
+def format_summary(summary: dict) -> str:
+    """A few lines: instances (and visible >= 10 %) per object and split, and the time taken."""
+    lines = [f"synthetic dataset {summary['root']} (preset {summary['preset']}): "
+             f"{summary['rendered']} scenes rendered, {summary['skipped']} already there, "
+             f"{summary['seconds']:.1f} s"]
+    for split, s in summary["splits"].items():
+        per_obj = ", ".join(f"{o}: {n} ({s['visible'].get(o, 0)})" for o, n in s["instances"].items())
+        lines.append(f"  {split}: {s['scenes']} scenes, {s['images']} images; instances (visible >= 10 %) "
+                     f"per obj_id: {per_obj}")
+    return "\n".join(lines)
