@@ -1,0 +1,225 @@
+"""Pose heads: sizes, init, the jitted training loop (plateau controller, early stop, best weights),
+the symmetry-aware loss, saving."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from cvmljax import geometry, heads
+
+
+def rotation_problem(n, seed=0, noise=0.01):
+    """Latents = a random linear map of the 6D rotation plus noise."""
+    rng = np.random.default_rng(seed)
+    R = Rotation.random(n, random_state=seed).as_matrix().astype(np.float32)
+    A = rng.normal(size=(6, 128)).astype(np.float32)
+    mu = geometry.matrix_to_rot6d(R) @ A + noise * rng.normal(size=(n, 128)).astype(np.float32)
+    return mu.astype(np.float32), R
+
+
+def test_parameter_counts_match_the_paper():
+    assert heads.count_params(heads.init_rotation_head(jax.random.key(0))) == 10_966
+    assert heads.count_params(heads.init_centre_head(jax.random.key(0))) == 11_338
+
+
+def test_init_is_pytorch_linear_default():
+    head = heads.init_centre_head(jax.random.key(3))
+    for layer, fan_in in zip(head.layers, heads.CENTRE_SIZES[:-1]):
+        bound = 1.0 / math.sqrt(fan_in)
+        for leaf in (layer["kernel"], layer["bias"]):
+            leaf = np.asarray(leaf)
+            assert np.all(np.abs(leaf) <= bound)
+        # Uniform over the whole interval, not a narrower one (checked where there are enough draws).
+        if layer["kernel"].size >= 128:
+            assert np.abs(np.asarray(layer["kernel"])).max() > 0.9 * bound
+    assert not np.allclose(head.layers[0]["kernel"], heads.init_centre_head(jax.random.key(4)).layers[0]["kernel"])
+
+
+def test_rotation_head_learns_a_synthetic_latent_problem():
+    mu, R = rotation_problem(1000)
+    cfg = dataclasses.replace(heads.tiny(), max_epochs=1000)
+    head, hist = heads.train_rotation_head(mu[:800], R[:800], mu[800:], R[800:], cfg, jax.random.key(0))
+    R_pred = heads.predict_rotation(head, mu[800:])
+    err = np.abs(R_pred - R[800:]).mean()
+    # A constant prediction scores ~0.5 here; the latent holds the rotation almost linearly.
+    assert err < 0.05, err
+    np.testing.assert_allclose(err, hist["best_val_loss"], rtol=1e-4)
+    assert hist["train_loss"].shape == hist["val_loss"].shape == hist["lr"].shape == (hist["epochs"],)
+    np.testing.assert_allclose(np.einsum("nij,nkj->nik", R_pred, R_pred), np.broadcast_to(np.eye(3), R_pred.shape), atol=1e-5)
+
+
+def centre_problem(n, seed=0):
+    rng = np.random.default_rng(seed)
+    mu = rng.normal(size=(n, 128)).astype(np.float32)
+    wh = rng.uniform(40, 160, size=(n, 2))
+    xy = rng.uniform(0, 480, size=(n, 2))
+    boxes = np.concatenate([xy, wh], axis=1).astype(np.float32)
+    # The centre sits inside the box, offset by a latent-dependent fraction of its size.
+    offset = np.tanh(mu[:, :2]) * 0.2
+    centre = (xy + wh * (0.5 + offset)).astype(np.float32)
+    return heads.centre_features(mu, boxes), centre
+
+
+def test_centre_head_learns_on_raw_pixel_inputs():
+    x, c = centre_problem(1000)
+    assert x.shape == (1000, 133)
+    # The paper's lr: raw box pixels (~100s) make larger steps erratic.
+    cfg = dataclasses.replace(heads.tiny(), max_epochs=1000, learning_rate=1e-3, lr_floor=1e-5)
+    head, hist = heads.train_centre_head(x[:800], c[:800], x[800:], c[800:], cfg, jax.random.key(1))
+    err = np.abs(heads.predict_centre(head, x[800:]) - c[800:]).mean()
+    baseline = np.abs(c[800:] - c[:800].mean(0)).mean()
+    assert err < 0.1 * baseline, (err, baseline)
+
+
+def test_standardized_inputs_option_keeps_training_statistics():
+    x, c = centre_problem(600, seed=2)
+    cfg = dataclasses.replace(heads.tiny(), max_epochs=90, standardize_inputs=True)
+    head, _ = heads.train_centre_head(x[:500], c[:500], x[500:], c[500:], cfg, jax.random.key(1))
+    np.testing.assert_allclose(head.in_shift, x[:500].astype(np.float64).mean(0), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(head.in_scale, x[:500].astype(np.float64).std(0), rtol=1e-4)
+    raw_cfg = dataclasses.replace(cfg, standardize_inputs=False)
+    raw_head, _ = heads.train_centre_head(x[:500], c[:500], x[500:], c[500:], raw_cfg, jax.random.key(1))
+    np.testing.assert_array_equal(raw_head.in_shift, 0.0)
+    np.testing.assert_array_equal(raw_head.in_scale, 1.0)
+
+
+def reference_schedule(val_losses, cfg):
+    """The reference loop's controller in plain Python (torch ReduceLROnPlateau + mlp_r.py's stop rule),
+    replayed on a validation-loss sequence -> (lr used per epoch, best epoch, stop epoch or None)."""
+    lr, sched_best, num_bad = cfg.learning_rate, math.inf, 0
+    best, best_epoch, no_improve = math.inf, -1, 0
+    lrs = []
+    for epoch, val in enumerate(val_losses):
+        lrs.append(lr)
+        if val < sched_best * (1 - cfg.plateau_threshold):
+            sched_best, num_bad = val, 0
+        else:
+            num_bad += 1
+        if num_bad > cfg.plateau_patience:
+            new_lr = max(lr * cfg.plateau_factor, cfg.lr_floor)
+            if lr - new_lr > cfg.plateau_min_delta:
+                lr = new_lr
+            num_bad = 0
+        if best > val:
+            best, best_epoch, no_improve = val, epoch, 0
+        elif best < val and np.float32(lr) == np.float32(cfg.lr_floor):
+            no_improve += 1
+        if no_improve == cfg.early_stop_patience:
+            return np.array(lrs), best_epoch, epoch
+    return np.array(lrs), best_epoch, None
+
+
+def test_early_stop_fires_and_the_controller_matches_the_reference_loop():
+    # Validation targets unrelated to the inputs: the validation loss soon stops improving.
+    mu, R = rotation_problem(400, seed=5)
+    _, R_other = rotation_problem(100, seed=6)
+    cfg = dataclasses.replace(
+        heads.tiny(), learning_rate=1e-2, plateau_patience=5, early_stop_patience=15, lr_floor=1e-3,
+        max_epochs=2000, epochs_per_chunk=64)
+    head, hist = heads.train_rotation_head(mu[:300], R[:300], mu[300:], R_other, cfg, jax.random.key(0))
+    assert hist["stopped_early"]
+    assert hist["epochs"] < cfg.max_epochs
+    lrs, best_epoch, stop_epoch = reference_schedule(hist["val_loss"].astype(np.float64), cfg)
+    assert stop_epoch == hist["epochs"] - 1
+    assert best_epoch == hist["best_epoch"] == int(np.argmin(hist["val_loss"]))
+    np.testing.assert_allclose(hist["lr"], lrs, rtol=1e-6)
+    assert hist["lr"][-1] == pytest.approx(cfg.lr_floor)
+    assert hist["lr"][0] == pytest.approx(cfg.learning_rate)
+    # The returned weights are those of the best validation epoch, not the last.
+    assert hist["best_epoch"] < hist["epochs"] - 1
+    best_loss = np.abs(heads.predict_rotation(head, mu[300:]) - R_other).mean()
+    np.testing.assert_allclose(best_loss, hist["val_loss"][hist["best_epoch"]], rtol=1e-5)
+    assert best_loss < hist["val_loss"][-1]
+
+
+def test_max_epochs_caps_the_run_and_chunks_do_not_change_the_result():
+    mu, R = rotation_problem(300, seed=7)
+    cfg = dataclasses.replace(heads.tiny(), max_epochs=90, epochs_per_chunk=90)
+    head_a, hist_a = heads.train_rotation_head(mu[:250], R[:250], mu[250:], R[250:], cfg, jax.random.key(2))
+    cfg_b = dataclasses.replace(cfg, epochs_per_chunk=7)
+    head_b, hist_b = heads.train_rotation_head(mu[:250], R[:250], mu[250:], R[250:], cfg_b, jax.random.key(2))
+    assert hist_a["epochs"] == hist_b["epochs"] == 90 and not hist_a["stopped_early"]
+    np.testing.assert_array_equal(hist_a["val_loss"], hist_b["val_loss"])
+    for a, b in zip(jax.tree.leaves(head_a), jax.tree.leaves(head_b)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_symmetric_loss_is_zero_for_a_symmetric_equivalent_prediction():
+    _, R = rotation_problem(50, seed=8)
+    # A 180-degree flip about z and a 90-degree turn about x: a discrete symmetry set.
+    sym = np.stack([Rotation.from_euler("z", 180, degrees=True).as_matrix(),
+                    Rotation.from_euler("x", 90, degrees=True).as_matrix()]).astype(np.float32)
+    which = np.arange(50) % 3  # identity, the flip or the turn per sample
+    S_all = np.concatenate([np.eye(3, dtype=np.float32)[None], sym])[which]
+    pred6 = geometry.matrix_to_rot6d(R @ S_all)
+    plain = float(heads.rotation_l1_loss(pred6, R))
+    symmetric = float(heads.symmetric_rotation_l1_loss(pred6, R, sym))
+    assert plain > 0.1
+    assert symmetric < 1e-6
+    # Without its symmetry a sample keeps its error: the min runs over the given set only.
+    only_flip = float(heads.symmetric_rotation_l1_loss(pred6, R, sym[:1]))
+    assert only_flip > 1e-2
+
+
+def test_symmetry_aware_training_on_a_symmetric_problem():
+    # The object looks the same under a 180-degree flip about z: latents see R and R Rz(pi) alike.
+    n = 1200
+    _, R = rotation_problem(n, seed=9)
+    flip = Rotation.from_euler("z", 180, degrees=True).as_matrix().astype(np.float32)
+    rng = np.random.default_rng(9)
+    # Canonical representative: the one of {R, R flip} whose (0, 0) entry is larger; latents see only it.
+    canon = np.where((R[:, 0, 0] >= (R @ flip)[:, 0, 0])[:, None, None], R, R @ flip)
+    mu = geometry.matrix_to_rot6d(canon) @ rng.normal(size=(6, 128)).astype(np.float32)
+    R_gt = np.where(rng.random(n)[:, None, None] < 0.5, canon, canon @ flip).astype(np.float32)
+    cfg = dataclasses.replace(heads.tiny(), max_epochs=1000, symmetry_aware=True)
+    head, hist = heads.train_rotation_head(mu[:1000], R_gt[:1000], mu[1000:], R_gt[1000:], cfg,
+                                           jax.random.key(0), symmetries=flip[None])
+    R_pred = heads.predict_rotation(head, mu[1000:])
+    sym_err = np.minimum(np.abs(R_pred - R_gt[1000:]).mean((1, 2)), np.abs(R_pred - R_gt[1000:] @ flip).mean((1, 2)))
+    assert sym_err.mean() < 0.1, sym_err.mean()
+
+
+def test_config_and_input_errors_are_clear():
+    mu, R = rotation_problem(20)
+    with pytest.raises(heads.HeadsError, match="symmetry_aware is False"):
+        heads.train_rotation_head(mu, R, mu, R, heads.tiny(), jax.random.key(0), symmetries=np.eye(3)[None])
+    with pytest.raises(heads.HeadsError, match="no symmetries"):
+        heads.train_rotation_head(mu, R, mu, R, dataclasses.replace(heads.tiny(), symmetry_aware=True), jax.random.key(0))
+    with pytest.raises(heads.HeadsError, match=r"mu_train: expected shape \(N>0, 128\)"):
+        heads.train_rotation_head(mu[:, :64], R, mu, R, heads.tiny(), jax.random.key(0))
+    with pytest.raises(heads.HeadsError, match="differ in rows"):
+        heads.train_rotation_head(mu[:10], R, mu, R, heads.tiny(), jax.random.key(0))
+    bad = mu.copy()
+    bad[3, 4] = np.nan
+    with pytest.raises(heads.HeadsError, match="non-finite"):
+        heads.train_rotation_head(bad, R, mu, R, heads.tiny(), jax.random.key(0))
+    with pytest.raises(heads.HeadsError, match="max\\(w, h\\) <= 0"):
+        heads.centre_features(mu[:1], np.zeros((1, 4)))
+    with pytest.raises(heads.HeadsError, match="plateau_factor"):
+        heads.HeadsConfig(plateau_factor=1.5)
+
+
+def test_diverging_training_raises_with_the_epoch():
+    x, c = centre_problem(100)
+    cfg = dataclasses.replace(heads.tiny(), learning_rate=1e30, lr_floor=1e29, max_epochs=90)
+    with pytest.raises(heads.HeadsError, match="non-finite loss at epoch"):
+        heads.train_centre_head(x * 1e30, c, x, c, cfg, jax.random.key(0))
+
+
+def test_save_and_load_round_trip(tmp_path):
+    head = heads.init_rotation_head(jax.random.key(0))
+    meta = {"obj_id": 5, "config": heads.config_dict(heads.paper())}
+    path = heads.save_head(tmp_path / "rotation.npz", head, meta)
+    loaded, meta_back = heads.load_head(path)
+    assert meta_back == meta
+    for a, b in zip(jax.tree.leaves(head), jax.tree.leaves(loaded)):
+        np.testing.assert_array_equal(a, b)
+    assert not list(tmp_path.glob("*.tmp"))
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(heads.HeadsError, match="junk.npz"):
+        heads.load_head(tmp_path / "junk.npz")
