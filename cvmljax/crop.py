@@ -1,9 +1,10 @@
 """The square-crop rule shared by data preparation and inference (SPEC section 2).
 
-Coordinates follow BOP and OpenCV: pixel (i, j) has its centre at (i, j), a box [x, y, w, h]
-covers the pixels x .. x + w - 1, i.e. the continuous span [x - 0.5, x + w - 0.5]. A window
-(x0, y0, side) is a square box in the same convention; it may be fractional and may reach
-outside the image (the outside reads as zeros: we pad, the reference clipped and stretched).
+Coordinates follow OpenCV: pixel (i, j) has its centre at (i, j). A window (x0, y0, side)
+covers the pixels x0 .. x0 + side - 1, the continuous span [x0 - 0.5, x0 + side - 0.5], exactly
+the reference's slice image[y0 : y0 + side, x0 : x0 + side] for integer windows; it may be
+fractional and may reach outside the image (the outside reads as zeros: we pad, the
+reference clipped and stretched).
 """
 from __future__ import annotations
 
@@ -23,15 +24,18 @@ def square_window(bbox_xywh) -> tuple[float, float, float]:
     if w <= 0 or h <= 0:
         raise CropError(f"bbox {[x, y, w, h]} has w or h <= 0 (expected a positive size)")
     side = max(w, h)
-    # The box centre is x + w / 2 - 0.5 and the window's x0 + side / 2 - 0.5: equal here.
+    # As the reference: the window starts at the box centre x + w / 2 minus side / 2. (BOP's
+    # boxes have w = x_max - x_min, so the visible pixels' centre is x + w / 2 and the window's
+    # x0 + side / 2 - 0.5: the reference's crops sit half a pixel off, and so do ours.)
     return x + 0.5 * (w - side), y + 0.5 * (h - side), side
 
 
 def bbox_from_points(uv_Nx2) -> np.ndarray:
-    """The tight box [x, y, w, h] px, BOP convention, around projected points uv (N, 2) px.
+    """The box [x, y, w, h] px whose square window is tight around projected points uv (N, 2).
 
     Points are continuous image coordinates (pixel centres at integers); the span
-    [u_min, u_max] is the box [u_min + 0.5, ..., w = u_max - u_min].
+    [u_min, u_max] becomes x = u_min + 0.5, w = u_max - u_min, so that the window's span
+    [x0 - 0.5, x0 + side - 0.5] is exactly [u_min, u_max] along the longer side.
     """
     uv = np.asarray(uv_Nx2, dtype=np.float64).reshape(-1, 2)
     if len(uv) == 0 or not np.all(np.isfinite(uv)):

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,7 +61,9 @@ def shard_stem(index: int) -> str:
 
 
 def _tmp_path(path: Path) -> Path:
-    return path.with_name(f"{TMP_PREFIX}{os.getpid()}-{path.name}")
+    # Host and pid in the name: pieces of one job on several machines may share a folder.
+    host = socket.gethostname().replace("-", "_")
+    return path.with_name(f"{TMP_PREFIX}{host}-{os.getpid()}-{path.name}")
 
 
 def write_json_atomic(path, obj) -> None:
@@ -130,12 +133,19 @@ def shard_finished(folder, index: int, with_targets: bool) -> bool:
     return all((folder / n).is_file() for n in names)
 
 
-def remove_temporaries(folder) -> int:
-    """Delete leftovers of interrupted writes (temporary names) in a folder; returns how many."""
+def remove_temporaries(folder, stems=None) -> int:
+    """Delete leftovers of interrupted writes (temporary names) in a folder; returns how many.
+
+    stems: only those of these shards (e.g. ["shard_00003"]), so that one piece of a job split
+    across machines never deletes another piece's files in flight; None: all of them.
+    """
     folder = Path(folder)
     if not folder.is_dir():
         return 0
     stale = [p for p in folder.iterdir() if p.name.startswith(TMP_PREFIX)]
+    if stems is not None:
+        wanted = tuple(f"-{stem}." for stem in stems)
+        stale = [p for p in stale if any(w in p.name for w in wanted)]
     for p in stale:
         p.unlink(missing_ok=True)
     return len(stale)

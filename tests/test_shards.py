@@ -127,8 +127,10 @@ def test_combine_refuses_mixed_sizes(tmp_path):
 
 
 def test_remove_temporaries(tmp_path):
-    (tmp_path / ".tmp-123-shard_00000.crops.npy").write_bytes(b"half")
+    (tmp_path / ".tmp-host-123-shard_00000.crops.npy").write_bytes(b"half")
+    (tmp_path / ".tmp-other-7-shard_00001.meta.npz").write_bytes(b"half")
     (tmp_path / "shard_00000.json").write_text("{}")
+    assert shards.remove_temporaries(tmp_path, stems=["shard_00000"]) == 1
     assert shards.remove_temporaries(tmp_path) == 1
     assert [p.name for p in tmp_path.iterdir()] == ["shard_00000.json"]
 
