@@ -22,6 +22,7 @@ import dataclasses
 import functools
 import io
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -92,17 +93,21 @@ class MLPHead(NamedTuple):
     in_scale: jax.Array  # (D,) inputs divided by this after the shift (ones unless standardize_inputs)
 
 
-@functools.partial(jax.jit, static_argnums=1)  # one compile instead of one per random draw
 def init_mlp(key: jax.Array, sizes: tuple[int, ...]) -> MLPHead:
     """PyTorch nn.Linear's default init: kaiming_uniform(a=sqrt(5)) = U(+-1/sqrt(fan_in)), bias alike."""
-    layers = []
-    for layer_key, fan_in, fan_out in zip(jax.random.split(key, len(sizes) - 1), sizes[:-1], sizes[1:]):
-        k_w, k_b = jax.random.split(layer_key)
-        bound = 1.0 / np.sqrt(fan_in)
+    shapes = [s for fan_in, fan_out in zip(sizes[:-1], sizes[1:]) for s in ((fan_in, fan_out), (fan_out,))]
+    # One draw for every weight, cut into layers: a single small random kernel to compile, where a
+    # draw per array (or a jitted init) costs seconds of XLA compile on a CPU.
+    flat = np.asarray(jax.random.uniform(key, (sum(math.prod(s) for s in shapes),), jnp.float32, -1.0, 1.0))
+    layers, start = [], 0
+    for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+        bound = np.float32(1.0 / np.sqrt(fan_in))
+        n_w, n_b = fan_in * fan_out, fan_out
         layers.append({
-            "kernel": jax.random.uniform(k_w, (fan_in, fan_out), jnp.float32, -bound, bound),
-            "bias": jax.random.uniform(k_b, (fan_out,), jnp.float32, -bound, bound),
+            "kernel": jnp.asarray(flat[start:start + n_w].reshape(fan_in, fan_out) * bound),
+            "bias": jnp.asarray(flat[start + n_w:start + n_w + n_b] * bound),
         })
+        start += n_w + n_b
     return MLPHead(tuple(layers), jnp.zeros(sizes[0], jnp.float32), jnp.ones(sizes[0], jnp.float32))
 
 
