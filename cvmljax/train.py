@@ -1,0 +1,561 @@
+"""Autoencoder training: one jitted, donated, data-parallel step and the epoch loop (SPEC section 4).
+
+The pieces, low to high:
+  TrainState                      params, BatchNorm statistics, AdamW state, step (one pytree)
+  init_state(cfg)                 -> (graphdef, state) from cfg.train.seed
+  make_train_step(...)            train_step(state, batch, key) -> (state, metrics), jitted once
+  make_eval_step(...)             eval_step(state, batch, mask) -> summed squared error from mu
+  epoch_batches(n, B, seed, ep)   the shuffled, reproducible batch order of one epoch
+  train_autoencoder(cfg, ...)     the loop: plateau lr, early stop, checkpoints, metrics, plots
+
+Batches: the last partial training batch of an epoch is dropped, so every step has one fixed
+shape and compiles once (at most batch_size - 1 crops sit out an epoch, a different few each
+epoch since the order is reshuffled). Validation pads its last batch and masks the padding, so
+every validation crop counts exactly once.
+
+Reported losses are per crop: the reference's per-batch sums (SPEC section 4) summed over the
+epoch and divided by the number of crops seen. ReduceLROnPlateau's relative test is
+scale-invariant, so this does not change the schedule.
+
+Scale-out (data parallel, `jax.sharding`): a Mesh over all devices with one axis "data"; each
+batch is split along "data", the state is replicated, and XLA inserts the gradient and
+BatchNorm-statistics reductions, so BatchNorm sees the global batch exactly as on one device.
+The same code runs on one CPU, several GPUs of one host, or several hosts. Multi-host launch:
+run the same command on every host with the coordinator's address, e.g. on 2 hosts
+
+    # host 0                                            # host 1
+    CVML_COORDINATOR=10.0.0.1:1234 CVML_NUM_PROCESSES=2 \\
+    CVML_PROCESS_ID=0 cvml train-ae shards/obj_01 --out runs/o1 --preset paper
+                                                        # same, with CVML_PROCESS_ID=1
+
+(`jax.distributed.initialize` is called when CVML_COORDINATOR is set; on SLURM or Cloud TPU,
+CVML_DISTRIBUTED=1 lets JAX detect the cluster itself). Every host must see the same shard
+directory and the same run directory (a shared filesystem): each host reads its own slice of
+every global batch (train.batch_size must be a multiple of the device count), and orbax writes
+each checkpoint once, coordinated across hosts.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx, struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from cvmljax import augment, losses, models
+from cvmljax.config import AEConfig, TrainConfig
+from cvmljax.plateau import PlateauConfig, PlateauState, at_floor, plateau_step
+
+DATA_AXIS = "data"
+
+
+class TrainingDivergedError(ValueError):
+    """A training step produced a NaN or Inf loss; the message names the step."""
+
+
+class TrainDataError(ValueError):
+    """Training data that cannot be used as given (missing targets, wrong shape, too few crops)."""
+
+
+@struct.dataclass
+class TrainState:
+    """Everything a step updates; replicated over the mesh and donated to the step."""
+
+    params: Any  # nnx.State of nnx.Param
+    batch_stats: Any  # nnx.State of nnx.BatchStat (running mean and variance)
+    opt_state: Any  # optax.inject_hyperparams(adamw) state; hyperparams["learning_rate"] is live
+    step: jax.Array  # int32 scalar, number of updates applied so far
+
+
+def maybe_initialize_distributed() -> bool:
+    """Calls jax.distributed.initialize when the environment asks for it (see module docstring).
+
+    CVML_COORDINATOR=host:port with CVML_NUM_PROCESSES and CVML_PROCESS_ID, or CVML_DISTRIBUTED=1
+    to let JAX detect the cluster (SLURM, Cloud TPU). Returns whether it initialised.
+    """
+    coordinator = os.environ.get("CVML_COORDINATOR")
+    if coordinator:
+        try:
+            num_processes = int(os.environ["CVML_NUM_PROCESSES"])
+            process_id = int(os.environ["CVML_PROCESS_ID"])
+        except (KeyError, ValueError):
+            raise ValueError(
+                "CVML_COORDINATOR is set: CVML_NUM_PROCESSES and CVML_PROCESS_ID must be integers"
+            ) from None
+        jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id)
+        return True
+    if os.environ.get("CVML_DISTRIBUTED", "") in ("1", "true", "yes"):
+        jax.distributed.initialize()
+        return True
+    return False
+
+
+def make_mesh() -> Mesh:
+    """A 1-D mesh over every device of every process, axis "data"."""
+    return Mesh(np.asarray(jax.devices()), (DATA_AXIS,))
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, PartitionSpec())
+
+
+def batch_sharded(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, PartitionSpec(DATA_AXIS))
+
+
+def make_optimizer(train: TrainConfig) -> optax.GradientTransformation:
+    """AdamW with PyTorch's defaults (weight decay 1e-2, on every parameter as torch does);
+    the lr is a hyperparameter in the state so the host-side plateau controller can change it."""
+    return optax.inject_hyperparams(optax.adamw)(
+        learning_rate=train.learning_rate, b1=train.b1, b2=train.b2, eps=train.eps,
+        weight_decay=train.weight_decay,
+    )
+
+
+def check_config(cfg: AEConfig) -> None:
+    """Rejects combinations that would train something other than what was asked for."""
+    if cfg.model.arch == "aae" and cfg.train.kl_weight != 0:
+        raise ValueError("model.arch=aae is a plain autoencoder (no variance): set train.kl_weight=0")
+    if cfg.train.batch_size < 1:
+        raise ValueError(f"train.batch_size: expected >= 1, got {cfg.train.batch_size}")
+    if cfg.train.kl_weight < 0:
+        raise ValueError(f"train.kl_weight: expected >= 0, got {cfg.train.kl_weight}")
+
+
+def init_state(cfg: AEConfig, mesh: Mesh | None = None) -> tuple[nnx.GraphDef, TrainState]:
+    """The model's graphdef and the initial state from cfg.train.seed (replicated on mesh)."""
+    init_key = jax.random.fold_in(jax.random.key(cfg.train.seed), 0)
+    model = models.build_autoencoder(cfg.model, nnx.Rngs(params=init_key))
+    graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    tx = make_optimizer(cfg.train)
+    state = TrainState(params=params, batch_stats=batch_stats, opt_state=tx.init(params),
+                       step=jnp.zeros((), jnp.int32))
+    if mesh is not None:
+        state = jax.device_put(state, replicated(mesh))
+    return graphdef, state
+
+
+def abstract_state(cfg: AEConfig, mesh: Mesh) -> tuple[nnx.GraphDef, TrainState]:
+    """Shapes-only state (jax.ShapeDtypeStruct leaves carrying the replicated sharding) for
+    restoring a checkpoint without initialising anything."""
+    graphdef, shapes = nnx.eval_shape(lambda: init_state(cfg))
+    sharding = replicated(mesh)
+    shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), shapes)
+    return graphdef, shapes
+
+
+def to_unit_float(images_uint8: jax.Array) -> jax.Array:
+    """uint8 images -> float32 in [0, 1] (done on the device, inside the step)."""
+    return images_uint8.astype(jnp.float32) / 255.0
+
+
+def make_train_step(graphdef: nnx.GraphDef, cfg: AEConfig, mesh: Mesh) -> Callable:
+    """train_step(state, batch, key) -> (state, metrics), jitted once with the state donated.
+
+    batch: {"crops": uint8 BxSxSx3, "targets": uint8 BxSxSx3} split along "data". key: the run's
+    base key; the step folds in state.step, so the randomness of step k never depends on how
+    the run got there (resume-safe). Augmentation touches the inputs only, never the targets.
+    metrics: {"loss", "recon", "kl"} summed over the batch (the reference's per-batch ELBO).
+    """
+    train, tx = cfg.train, make_optimizer(cfg.train)
+    sample = cfg.train.kl_weight > 0  # alpha = 0: a plain autoencoder, z = mu
+
+    def train_step(state: TrainState, batch: dict, key: jax.Array):
+        key = jax.random.fold_in(key, state.step)
+        augment_key, noise_key = jax.random.split(key)
+        crops = to_unit_float(batch["crops"])
+        targets = to_unit_float(batch["targets"])
+        if train.augment:
+            crops = augment.augment_batch(augment_key, crops, prob=train.augment_prob,
+                                          random_erasing=train.random_erasing)
+
+        def loss_fn(params, batch_stats):
+            # copy=True: fresh Variables at this trace level, so BatchNorm may update them
+            model = nnx.merge(graphdef, params, batch_stats, copy=True)
+            recon, mu, logvar = model(crops, train=True, noise_key=noise_key if sample else None)
+            loss, parts = losses.elbo_loss(recon.astype(jnp.float32), targets,
+                                           mu.astype(jnp.float32), logvar.astype(jnp.float32),
+                                           train.kl_weight)
+            return loss, (parts, nnx.state(model, nnx.BatchStat))
+
+        (loss, (parts, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params, state.batch_stats)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        new_state = state.replace(params=params, batch_stats=batch_stats, opt_state=opt_state,
+                                  step=state.step + 1)
+        metrics = {"loss": loss, "recon": parts["recon"], "kl": parts["kl"]}
+        return new_state, metrics
+
+    rep, data = replicated(mesh), batch_sharded(mesh)
+    return jax.jit(train_step, in_shardings=(rep, data, rep), out_shardings=(rep, rep),
+                   donate_argnums=0)
+
+
+def make_eval_step(graphdef: nnx.GraphDef, mesh: Mesh) -> Callable:
+    """eval_step(state, batch, mask) -> summed squared error of the masked crops, from mu.
+
+    BatchNorm uses its running statistics (train=False) and z = mu (no sampling); mask (B,)
+    float32 is 1 for real crops and 0 for the padding of the last batch.
+    """
+
+    def eval_step(state: TrainState, batch: dict, mask_B: jax.Array):
+        model = nnx.merge(graphdef, state.params, state.batch_stats)
+        recon, _, _ = model(to_unit_float(batch["crops"]), train=False, noise_key=None)
+        keep = mask_B[:, None, None, None]
+        return losses.reconstruction_sse(recon.astype(jnp.float32) * keep,
+                                         to_unit_float(batch["targets"]) * keep)
+
+    rep, data = replicated(mesh), batch_sharded(mesh)
+    return jax.jit(eval_step, in_shardings=(rep, data, data), out_shardings=rep)
+
+
+def make_reconstruct(graphdef: nnx.GraphDef) -> Callable:
+    """reconstruct(state, crops_uint8) -> recon float32 in [0, 1] from mu (for the grids)."""
+
+    @jax.jit
+    def reconstruct(state: TrainState, crops_BxSxSx3):
+        model = nnx.merge(graphdef, state.params, state.batch_stats)
+        return model(to_unit_float(crops_BxSxSx3), train=False, noise_key=None)[0]
+
+    return reconstruct
+
+
+def epoch_batches(n: int, batch_size: int, seed: int, epoch: int) -> np.ndarray:
+    """(n // batch_size, batch_size) int64 crop indices of one epoch, each row sorted.
+
+    The order depends only on (seed, epoch), so a resumed run sees the same batches. Rows are
+    sorted because memory-mapped and combined shard sets read fastest (and some only) in
+    increasing order; BatchNorm and the per-sample augmentation do not care about the order
+    inside a batch.
+    """
+    order = np.random.default_rng([seed, epoch]).permutation(n)
+    steps = n // batch_size
+    return np.sort(order[: steps * batch_size].reshape(steps, batch_size), axis=1)
+
+
+@dataclass(frozen=True)
+class Subset:
+    """A sorted index view of a data object with .crops and .targets (e.g. a ShardSet split)."""
+
+    data: Any
+    indices: np.ndarray  # sorted int64 indices into data
+
+    @property
+    def crops(self):
+        return _IndexedArray(self.data.crops, self.indices)
+
+    @property
+    def targets(self):
+        return None if self.data.targets is None else _IndexedArray(self.data.targets, self.indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+
+@dataclass(frozen=True)
+class _IndexedArray:
+    array: Any
+    indices: np.ndarray
+
+    @property
+    def shape(self):
+        return (len(self.indices),) + tuple(self.array.shape[1:])
+
+    @property
+    def dtype(self):
+        return self.array.dtype
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, idx):
+        return self.array[self.indices[idx]]
+
+
+def check_data(data, name: str, image_size: int) -> int:
+    """Validates a data object's crops and targets; returns its number of crops."""
+    if getattr(data, "targets", None) is None:
+        raise TrainDataError(f"{name}: has no reconstruction targets (shards prepared without targets?)")
+    want = (image_size, image_size, 3)
+    for kind in ("crops", "targets"):
+        arr = getattr(data, kind)
+        if tuple(arr.shape[1:]) != want or np.dtype(arr.dtype) != np.uint8:
+            raise TrainDataError(
+                f"{name}.{kind}: expected uint8 (N, {image_size}, {image_size}, 3) to match "
+                f"model.image_size={image_size}, got {np.dtype(arr.dtype)} {tuple(arr.shape)}"
+            )
+    if data.crops.shape[0] != data.targets.shape[0]:
+        raise TrainDataError(f"{name}: {data.crops.shape[0]} crops but {data.targets.shape[0]} targets")
+    return int(data.crops.shape[0])
+
+
+class BatchFeeder:
+    """Host uint8 batches (gathered from memmaps) -> device arrays split along "data".
+
+    Each process reads only its own slice of a global batch; jax assembles the global array.
+    """
+
+    def __init__(self, data, mesh: Mesh, global_batch: int):
+        n_dev = mesh.devices.size
+        if global_batch % n_dev:
+            raise ValueError(f"train.batch_size={global_batch}: expected a multiple of the {n_dev} devices")
+        self.data, self.global_batch = data, global_batch
+        self.sharding = batch_sharded(mesh)
+        per_process = global_batch // jax.process_count()
+        self.local = slice(jax.process_index() * per_process, (jax.process_index() + 1) * per_process)
+
+    def _put(self, local_np: np.ndarray) -> jax.Array:
+        global_shape = (self.global_batch,) + local_np.shape[1:]
+        return jax.make_array_from_process_local_data(self.sharding, local_np, global_shape)
+
+    def batch(self, indices_B: np.ndarray) -> dict:
+        local = indices_B[self.local]
+        return {"crops": self._put(np.ascontiguousarray(self.data.crops[local])),
+                "targets": self._put(np.ascontiguousarray(self.data.targets[local]))}
+
+    def mask(self, mask_B: np.ndarray) -> jax.Array:
+        return self._put(np.ascontiguousarray(mask_B[self.local]))
+
+
+def validation_loss(eval_step, state, feeder: BatchFeeder, n_val: int) -> float:
+    """Summed squared error over the whole validation set divided by its size (per crop)."""
+    B = feeder.global_batch
+    sums = []
+    for start in range(0, n_val, B):
+        idx = np.arange(start, min(start + B, n_val))
+        mask = np.zeros(B, np.float32)
+        mask[: len(idx)] = 1.0
+        padded = np.concatenate([idx, np.full(B - len(idx), idx[-1], idx.dtype)])
+        sums.append(eval_step(state, feeder.batch(padded), feeder.mask(mask)))
+    total = float(np.sum(np.asarray(jax.device_get(sums), np.float64)))
+    return total / n_val
+
+
+@dataclass
+class TrainResult:
+    """What a training run produced; the weights themselves are in run_dir/checkpoints."""
+
+    run_dir: Path
+    best_val_loss: float  # per-crop summed squared error of the best epoch
+    best_epoch: int  # 0-based epoch whose weights are in the best checkpoint
+    epochs_completed: int
+    steps: int  # optimizer updates applied
+    stop_reason: str  # "early_stop" | "max_epochs"
+    history: list[dict] = field(default_factory=list)  # the metrics.jsonl lines
+
+
+def plateau_config(train: TrainConfig) -> PlateauConfig:
+    return PlateauConfig(factor=train.plateau_factor, patience=train.plateau_patience,
+                         threshold=train.plateau_threshold, min_lr=train.lr_floor)
+
+
+def set_learning_rate(state: TrainState, lr: float, mesh: Mesh) -> TrainState:
+    """The state with AdamW's injected lr replaced (host side, between epochs)."""
+    hyper = dict(state.opt_state.hyperparams)
+    hyper["learning_rate"] = jax.device_put(jnp.asarray(lr, jnp.float32), replicated(mesh))
+    return state.replace(opt_state=state.opt_state._replace(hyperparams=hyper))
+
+
+def _check_finite(step: int, epoch: int, metrics: dict, last_good: str) -> dict:
+    values = {k: float(v) for k, v in jax.device_get(metrics).items()}
+    if not all(math.isfinite(v) for v in values.values()):
+        bad = ", ".join(f"{k}={v}" for k, v in values.items())
+        raise TrainingDivergedError(
+            f"training step {step} (epoch {epoch}): non-finite loss ({bad}); stopped, "
+            f"last good checkpoint kept: {last_good}"
+        )
+    return values
+
+
+def _fresh_host_state(cfg: AEConfig, n_train: int, n_val: int) -> dict:
+    """The host-side part of the training state (JSON; saved with every checkpoint)."""
+    return {
+        "epoch": 0,  # epoch in progress
+        "step_in_epoch": 0,  # batches of that epoch already applied
+        "epoch_sums": {"loss": 0.0, "recon": 0.0, "kl": 0.0},  # of the batches already applied
+        "epoch_seconds": 0.0,  # training time spent in the epoch so far
+        "plateau": vars_of(PlateauState(lr=cfg.train.learning_rate)),
+        "best_val_loss": math.inf,  # strict best, selects the best checkpoint
+        "best_epoch": -1,
+        "epochs_since_best": 0,
+        "stop_reason": None,  # set once the run has finished
+        "seed": cfg.train.seed,
+        "n_train": n_train,  # a resume must see the same data
+        "n_val": n_val,
+    }
+
+
+def vars_of(obj) -> dict:
+    return dict(obj.__dict__)
+
+
+def train_autoencoder(cfg: AEConfig, train_data, val_data, run_dir, *, resume: bool = False,
+                      progress: bool = False, max_steps: int | None = None) -> TrainResult:
+    """Trains one autoencoder; writes checkpoints, metrics.jsonl, curves and grids to run_dir.
+
+    train_data, val_data: objects with .crops and .targets, uint8 (N, S, S, 3), indexable by
+    sorted index arrays (a ShardSet, a Subset of one, numpy arrays in a namespace).
+    resume: continue from run_dir's latest checkpoint (the run ends with the same weights as
+    an uninterrupted one). Without it, run_dir must not hold a run yet.
+    max_steps: stop (as if killed) after this many optimizer updates in total, right after
+    the step's checkpoint -- for tests of resume and for time-boxed runs.
+    """
+    from cvmljax import checkpoint, plots  # plots pulls in matplotlib; checkpoint orbax
+
+    check_config(cfg)
+    run_dir = Path(run_dir)
+    S = cfg.model.image_size
+    n_train = check_data(train_data, "train data", S)
+    n_val = check_data(val_data, "validation data", S)
+    B = cfg.train.batch_size
+    if n_train < B:
+        raise TrainDataError(f"train data: {n_train} crops, fewer than train.batch_size={B}")
+    if n_val < 1:
+        raise TrainDataError("validation data: no crops (raise train.val_fraction?)")
+
+    mesh = make_mesh()
+    run = checkpoint.RunDir.open(run_dir, cfg, resume=resume)
+    graphdef, state = init_state(cfg, mesh)
+    host = _fresh_host_state(cfg, n_train, n_val)
+    if resume and run.latest_step() is not None:
+        _, shapes = abstract_state(cfg, mesh)
+        state, host = run.restore_latest(shapes)
+        if (host["n_train"], host["n_val"]) != (n_train, n_val):
+            raise TrainDataError(
+                f"{run_dir}: the run was trained on {host['n_train']} train / {host['n_val']} "
+                f"validation crops, now given {n_train} / {n_val}; resume needs the same data")
+    history = run.read_history(before_epoch=host["epoch"])
+
+    base_key = jax.random.fold_in(jax.random.key(cfg.train.seed), 1)
+    base_key = jax.device_put(base_key, replicated(mesh))
+    train_step = make_train_step(graphdef, cfg, mesh)
+    eval_step = make_eval_step(graphdef, mesh)
+    reconstruct = make_reconstruct(graphdef)
+    train_feed = BatchFeeder(train_data, mesh, B)
+    val_feed = BatchFeeder(val_data, mesh, B)
+    pcfg = plateau_config(cfg.train)
+    steps_per_epoch = n_train // B
+    every = cfg.train.checkpoint_every_steps
+    grid_idx = np.arange(min(8, n_val))
+
+    def finish(reason: str | None) -> TrainResult:
+        run.close()
+        return TrainResult(run_dir=run_dir, best_val_loss=host["best_val_loss"],
+                           best_epoch=host["best_epoch"], epochs_completed=host["epoch"],
+                           steps=host["epoch"] * steps_per_epoch + host["step_in_epoch"],
+                           stop_reason=reason or "stopped",
+                           history=history)
+
+    if host["stop_reason"] == "early_stop" or (host["stop_reason"] == "max_epochs"
+                                                 and host["epoch"] >= cfg.train.max_epochs):
+        return finish(host["stop_reason"])
+    host["stop_reason"] = None
+
+    state = set_learning_rate(state, host["plateau"]["lr"], mesh)
+    while host["epoch"] < cfg.train.max_epochs:
+        epoch = host["epoch"]
+        order = epoch_batches(n_train, B, cfg.train.seed, epoch)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(total=steps_per_epoch, initial=host["step_in_epoch"],
+                       desc=f"epoch {epoch + 1}/{cfg.train.max_epochs}", leave=False)
+        t0 = time.perf_counter()
+        pending = None  # (global step, batch in epoch, metrics) of the step in flight
+        sums = host["epoch_sums"]
+
+        def settle():
+            """Fetches the in-flight step's metrics (blocking) and adds them to the epoch sums."""
+            nonlocal pending
+            if pending is not None:
+                step_no, metrics = pending
+                pending = None
+                values = _check_finite(step_no, epoch, metrics, run.last_good())
+                for k in sums:
+                    sums[k] += values[k]
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{values['loss'] / B:.2f}", kl=f"{values['kl'] / B:.2f}")
+
+        i = host["step_in_epoch"]
+        next_batch = train_feed.batch(order[i]) if i < steps_per_epoch else None
+        while i < steps_per_epoch:
+            step_no = epoch * steps_per_epoch + i  # updates applied before this one
+            state, metrics = train_step(state, next_batch, base_key)
+            # Gather the next batch on the host while the device runs this step, then block
+            # on the previous step's metrics only.
+            next_batch = train_feed.batch(order[i + 1]) if i + 1 < steps_per_epoch else None
+            settle()
+            pending = (step_no, metrics)
+            i += 1
+            done = step_no + 1
+            stop_now = max_steps is not None and done >= max_steps
+            if i < steps_per_epoch and ((every and done % every == 0) or stop_now):
+                settle()  # never checkpoint a state whose loss was not checked
+                host.update(step_in_epoch=i, epoch_seconds=host["epoch_seconds"] + time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                run.save_latest(done, state, host)
+                if stop_now:
+                    if bar is not None:
+                        bar.close()
+                    return finish(None)
+        settle()
+        if bar is not None:
+            bar.close()
+        epoch_seconds = host["epoch_seconds"] + time.perf_counter() - t0
+
+        val_loss = validation_loss(eval_step, state, val_feed, n_val)
+        lr_used = host["plateau"]["lr"]
+        plateau = plateau_step(PlateauState(**host["plateau"]), val_loss, pcfg)
+        improved = val_loss < host["best_val_loss"]
+        done = (epoch + 1) * steps_per_epoch
+        if improved:
+            host.update(best_val_loss=val_loss, best_epoch=epoch, epochs_since_best=0)
+        else:
+            host["epochs_since_best"] += 1
+        n_seen = steps_per_epoch * B
+        line = {"epoch": epoch, "step": done, "lr": lr_used, "next_lr": plateau.lr,
+                "train_loss": sums["loss"] / n_seen, "train_recon": sums["recon"] / n_seen,
+                "train_kl": sums["kl"] / n_seen, "val_loss": val_loss, "best_val_loss":
+                host["best_val_loss"], "epoch_seconds": epoch_seconds, "time": time.time()}
+        reason = None
+        if at_floor(plateau, pcfg) and host["epochs_since_best"] >= cfg.train.early_stop_patience:
+            reason = "early_stop"
+        elif epoch + 1 >= cfg.train.max_epochs:
+            reason = "max_epochs"
+        host.update(epoch=epoch + 1, step_in_epoch=0, epoch_seconds=0.0, plateau=vars_of(plateau),
+                    epoch_sums={"loss": 0.0, "recon": 0.0, "kl": 0.0}, stop_reason=reason)
+        history.append(line)
+        # The metrics line goes first: a resume drops lines of epochs it replays, so a kill
+        # between any two of these writes neither loses nor duplicates an epoch.
+        run.append_metrics(line)
+        if improved:
+            run.save_best(done, state, host)
+        run.save_latest(done, state, host)
+        state = set_learning_rate(state, plateau.lr, mesh)
+        if jax.process_index() == 0:
+            plots.training_curves(history, run.curves_path)
+            if cfg.train.recon_grid_every and (epoch + 1) % cfg.train.recon_grid_every == 0:
+                crops = np.asarray(val_data.crops[grid_idx])
+                recon = np.asarray(jax.device_get(
+                    reconstruct(state, jax.device_put(crops, replicated(mesh)))))
+                plots.reconstruction_grid(crops, np.asarray(val_data.targets[grid_idx]), recon,
+                                          run.grid_path(epoch), title=f"epoch {epoch + 1}")
+        if progress:
+            print(f"epoch {epoch + 1}: train {line['train_loss']:.3f} (recon {line['train_recon']:.3f}"
+                  f", kl {line['train_kl']:.3f}) val {val_loss:.3f} lr {lr_used:.2e} "
+                  f"{epoch_seconds:.1f}s", flush=True)
+        if max_steps is not None and done >= max_steps:
+            return finish(reason)
+        if reason is not None:
+            return finish(reason)
+    return finish(host["stop_reason"] or "max_epochs")

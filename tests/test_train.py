@@ -1,0 +1,358 @@
+"""Autoencoder training: the step learns, the plateau controller is PyTorch's, resume is exact,
+the NaN guard stops with the step number, 4 fake devices equal 1, and `cvml train-ae` works."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from cvmljax import config, losses, shards, train
+from cvmljax.checkpoint import RunDir, RunDirError, load_autoencoder
+from cvmljax.plateau import PlateauConfig, PlateauState, at_floor, plateau_step
+
+REPO = Path(__file__).resolve().parents[1]
+# The same tiny net everywhere, so the persistent compilation cache below serves most tests.
+N_TRAIN, N_VAL, BATCH = 32, 8, 8
+
+
+@pytest.fixture(scope="module", autouse=True)
+def compilation_cache(tmp_path_factory):
+    """Compiling the tiny step takes most of this file's time: share it between tests and
+    with the subprocesses (the CLI and fake-device tests) through jax's persistent cache."""
+    cache = str(tmp_path_factory.mktemp("jax_cache"))
+    before = {k: getattr(jax.config, k) for k in ("jax_compilation_cache_dir",
+                                                   "jax_persistent_cache_min_compile_time_secs")}
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    yield cache
+    for k, v in before.items():
+        jax.config.update(k, v)
+
+
+def tiny_cfg(**train_changes) -> config.AEConfig:
+    cfg = config.tiny()
+    changes = {"batch_size": BATCH, "max_epochs": 2, "checkpoint_every_steps": 3, **train_changes}
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **changes))
+
+
+def blob_images(n: int, size: int = 32, seed: int = 0):
+    """(crops, targets) uint8: a coloured disc on black (target) and the same with noise and
+    a grey background (crop) -- something a tiny AE can start to learn in a few steps."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[:size, :size]
+    targets = np.zeros((n, size, size, 3), np.uint8)
+    for i in range(n):
+        cy, cx = rng.uniform(0.3, 0.7, 2) * size
+        r = rng.uniform(0.15, 0.3) * size
+        disc = (yy - cy) ** 2 + (xx - cx) ** 2 < r * r
+        targets[i][disc] = rng.integers(80, 256, 3)
+    noise = rng.normal(0, 20, targets.shape)
+    crops = np.clip(targets + 60 * (targets == 0) + noise, 0, 255).astype(np.uint8)
+    return crops, targets
+
+
+def blob_data():
+    crops, targets = blob_images(N_TRAIN + N_VAL)
+    data = types.SimpleNamespace(crops=crops, targets=targets)
+    return (train.Subset(data, np.arange(N_TRAIN)),
+            train.Subset(data, np.arange(N_TRAIN, N_TRAIN + N_VAL)))
+
+
+# ---------------------------------------------------------------- plateau controller
+
+def run_plateau(values, lr=1.0, **kw):
+    cfg = PlateauConfig(**{"factor": 0.5, "patience": 2, "threshold": 0.1, "min_lr": 0.2, **kw})
+    state, lrs = PlateauState(lr=lr), []
+    for v in values:
+        state = plateau_step(state, v, cfg)
+        lrs.append(state.lr)
+    return state, lrs, cfg
+
+
+def test_plateau_reproduces_pytorch_hand_worked():
+    # PyTorch ReduceLROnPlateau(mode=min, factor=.5, patience=2, threshold=.1 rel, min_lr=.2),
+    # worked by hand from torch/optim/lr_scheduler.py:
+    #  v=10  better than inf            best 10, bad 0                       lr 1
+    #  v=9.5 not < 10*0.9=9 (rel thr.)  bad 1                                lr 1
+    #  v=9.2                            bad 2 (= patience, no reduction yet) lr 1
+    #  v=9.1                            bad 3 > 2 -> lr 0.5, bad 0           lr .5
+    #  v=8.9 < 9: better                best 8.9, bad 0                      lr .5
+    #  v=9, 9, 9                        bad 1, 2, 3 -> lr .25, bad 0         lr .25
+    #  v=9, 9, 9                        bad 1, 2, 3 -> max(.125, .2) = .2    lr .2 (floor clamps)
+    #  v=9, 9, 9                        bad 3 -> .2 - max(.1, .2) = 0 <= eps: unchanged
+    values = [10, 9.5, 9.2, 9.1, 8.9, 9, 9, 9, 9, 9, 9, 9, 9, 9]
+    state, lrs, cfg = run_plateau(values)
+    assert lrs == [1, 1, 1, .5, .5, .5, .5, .25, .25, .25, .2, .2, .2, .2]
+    assert state.best == 8.9 and state.num_bad_epochs == 0 and state.last_epoch == len(values)
+    assert at_floor(state, cfg)
+    assert not at_floor(PlateauState(lr=0.25), cfg)
+
+
+def test_plateau_cooldown_and_strictness():
+    # cooldown=1: the epoch after a reduction counts no bad epoch, so the next reduction comes
+    # one epoch later than without cooldown; an equal value is never "better".
+    _, lrs, _ = run_plateau([5, 5, 5, 5, 5, 5, 5, 5, 5], cooldown=1, min_lr=0.0)
+    assert lrs == [1, 1, 1, .5, .5, .5, .5, .25, .25]
+    _, lrs, _ = run_plateau([5, 5, 5, 5, 5, 5, 5], min_lr=0.0)
+    assert lrs == [1, 1, 1, .5, .5, .5, .25]
+
+
+def test_plateau_paper_numbers_reach_the_floor():
+    # factor .5 from 1e-4 hits 1e-6 after 7 reductions (1e-4 / 2^7 = 7.8e-7 is clamped to 1e-6),
+    # each after patience + 1 = 31 flat epochs.
+    cfg = PlateauConfig(factor=0.5, patience=30, threshold=1e-4, min_lr=1e-6)
+    state = PlateauState(lr=1e-4)
+    state = plateau_step(state, 1.0, cfg)
+    for _ in range(31 * 7):
+        state = plateau_step(state, 1.0, cfg)
+    assert state.lr == 1e-6 and at_floor(state, cfg)
+    # One flat epoch fewer leaves it at 1e-4 / 2^6.
+    state = PlateauState(lr=1e-4)
+    for _ in range(1 + 31 * 7 - 1):
+        state = plateau_step(state, 1.0, cfg)
+    assert state.lr == pytest.approx(1e-4 / 64) and not at_floor(state, cfg)
+
+
+# ---------------------------------------------------------------- batches, steps
+
+def test_epoch_batches_reproducible_sorted_and_dropping_the_rest():
+    a = train.epoch_batches(37, 8, seed=3, epoch=2)
+    assert a.shape == (4, 8) and np.array_equal(a, train.epoch_batches(37, 8, seed=3, epoch=2))
+    assert not np.array_equal(a, train.epoch_batches(37, 8, seed=3, epoch=3))
+    assert np.all(np.diff(a, axis=1) > 0) and len(np.unique(a)) == 32
+
+
+def test_a_few_steps_reduce_the_loss():
+    cfg = tiny_cfg(learning_rate=3e-3)
+    mesh = train.make_mesh()
+    graphdef, state = train.init_state(cfg, mesh)
+    step = train.make_train_step(graphdef, cfg, mesh)
+    crops, targets = blob_images(BATCH)
+    batch = {"crops": crops, "targets": targets}
+    key = jax.random.key(0)
+    first = None
+    for _ in range(12):
+        state, metrics = step(state, batch, key)
+        first = float(metrics["loss"]) if first is None else first
+    last = float(metrics["loss"])
+    assert int(state.step) == 12 and np.isfinite(last)
+    assert last < 0.8 * first, (first, last)
+    assert set(metrics) == {"loss", "recon", "kl"}
+
+
+def test_eval_step_masks_the_padding():
+    cfg = tiny_cfg()
+    mesh = train.make_mesh()
+    graphdef, state = train.init_state(cfg, mesh)
+    ev = train.make_eval_step(graphdef, mesh)
+    crops, targets = blob_images(BATCH)
+    batch = {"crops": crops, "targets": targets}
+    full = float(ev(state, batch, np.ones(BATCH, np.float32)))
+    half_mask = (np.arange(BATCH) < 3).astype(np.float32)
+    part = float(ev(state, batch, half_mask))
+    # Per-crop errors from an unmasked run of the first three crops alone (eval BatchNorm uses
+    # running statistics, so crops do not interact).
+    padded = {k: np.concatenate([v[:3], v[:1].repeat(BATCH - 3, 0)]) for k, v in batch.items()}
+    first3 = float(ev(state, padded, half_mask))
+    assert part == pytest.approx(first3, rel=1e-6) and 0 < part < full
+
+
+def test_check_data_refuses_missing_targets_and_wrong_size():
+    cfg = tiny_cfg()
+    crops, _ = blob_images(16)
+    with pytest.raises(train.TrainDataError, match="no reconstruction targets"):
+        train.check_data(types.SimpleNamespace(crops=crops, targets=None), "train data", 32)
+    with pytest.raises(train.TrainDataError, match="model.image_size=64"):
+        train.check_data(types.SimpleNamespace(crops=crops, targets=crops), "train data", 64)
+    few = train.Subset(types.SimpleNamespace(crops=crops, targets=crops), np.arange(4))
+    with pytest.raises(train.TrainDataError, match="fewer than train.batch_size"):
+        train.train_autoencoder(cfg, few, few, "/nonexistent/never-written")
+
+
+# ---------------------------------------------------------------- loop, checkpoints, resume
+
+def _state_leaves(run_dir, which):
+    model, _ = load_autoencoder(run_dir, which)
+    from flax import nnx
+    return [np.asarray(x) for x in jax.tree.leaves(nnx.state(model, (nnx.Param, nnx.BatchStat)))]
+
+
+def _metrics(run_dir):
+    lines = [json.loads(x) for x in (Path(run_dir) / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in line.items() if k not in ("time", "epoch_seconds")} for line in lines]
+
+
+def test_resume_after_a_mid_epoch_stop_equals_an_uninterrupted_run(tmp_path):
+    cfg = tiny_cfg()  # 4 steps per epoch, 2 epochs, latest checkpoint every 3 steps
+    tr, va = blob_data()
+    full = train.train_autoencoder(cfg, tr, va, tmp_path / "full")
+    assert full.stop_reason == "max_epochs" and full.steps == 8 and full.epochs_completed == 2
+
+    killed = train.train_autoencoder(cfg, tr, va, tmp_path / "killed", max_steps=6)
+    assert killed.steps == 6
+    run = RunDir(tmp_path / "killed")
+    assert run.latest_step() == 6  # mid-epoch 1 (steps 4..7)
+    run.close()
+    # A kill -9 between the epoch's metrics line and its checkpoint leaves a line that the
+    # resume replays; a torn last line is dropped too.
+    with open(tmp_path / "killed" / "metrics.jsonl", "a") as f:
+        f.write(json.dumps({"epoch": 1, "val_loss": -1.0}) + "\n" + '{"epoch": 2, "val')
+    with pytest.raises(RunDirError, match="--resume"):
+        train.train_autoencoder(cfg, tr, va, tmp_path / "killed")
+    resumed = train.train_autoencoder(cfg, tr, va, tmp_path / "killed", resume=True)
+    assert resumed.stop_reason == "max_epochs" and resumed.steps == 8
+
+    for which in ("latest", "best"):
+        a, b = _state_leaves(tmp_path / "full", which), _state_leaves(tmp_path / "killed", which)
+        assert len(a) == len(b) > 0
+        for x, y in zip(a, b):
+            np.testing.assert_allclose(x, y, rtol=0, atol=1e-6)
+    assert _metrics(tmp_path / "full") == _metrics(tmp_path / "killed")
+    # Resuming a finished run is a no-op that reports the same result.
+    again = train.train_autoencoder(cfg, tr, va, tmp_path / "killed", resume=True)
+    assert again.steps == 8 and again.best_val_loss == full.best_val_loss
+    # A resume with other settings is refused.
+    other = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, kl_weight=0.5))
+    with pytest.raises(RunDirError, match="train.kl_weight"):
+        train.train_autoencoder(other, tr, va, tmp_path / "killed", resume=True)
+
+
+def test_nan_guard_names_the_step_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    cfg = tiny_cfg(checkpoint_every_steps=1, augment=False)
+    crops, targets = blob_images(N_TRAIN + N_VAL)
+    poisoned = 5  # a training crop whose target is marked all-white
+    targets[poisoned] = 255
+    data = types.SimpleNamespace(crops=crops, targets=targets)
+    tr = train.Subset(data, np.arange(N_TRAIN))
+    va = train.Subset(data, np.arange(N_TRAIN, N_TRAIN + N_VAL))
+    real = losses.elbo_loss
+
+    def elbo_nan_on_white_target(recon, target, mu, logvar, kl_weight):
+        loss, parts = real(recon, target, mu, logvar, kl_weight)
+        white = jax.numpy.any(jax.numpy.all(target == 1.0, axis=(1, 2, 3)))
+        return jax.numpy.where(white, jax.numpy.nan, loss), parts
+
+    monkeypatch.setattr(losses, "elbo_loss", elbo_nan_on_white_target)
+    order = np.concatenate([train.epoch_batches(N_TRAIN, BATCH, cfg.train.seed, e) for e in range(2)])
+    bad_step = int(np.nonzero((order == poisoned).any(axis=1))[0][0])
+    with pytest.raises(train.TrainingDivergedError, match=rf"training step {bad_step} \(epoch 0\)"):
+        train.train_autoencoder(cfg, tr, va, tmp_path / "run")
+    run = RunDir(tmp_path / "run")
+    # Checkpoints go every step, so the last good one is the state just before the bad step
+    # (step 0 has none: nothing before it to keep).
+    assert run.latest_step() == (bad_step if bad_step > 0 else None)
+    run.close()
+    if bad_step > 0:
+        leaves = _state_leaves(tmp_path / "run", "latest")
+        assert all(np.all(np.isfinite(x)) for x in leaves)
+
+
+def test_aae_needs_kl_weight_zero():
+    cfg = dataclasses.replace(tiny_cfg(), model=dataclasses.replace(config.tiny().model, arch="aae"))
+    with pytest.raises(ValueError, match="kl_weight=0"):
+        train.check_config(cfg)
+
+
+# ---------------------------------------------------------------- scale-out
+
+SHARDED_SCRIPT = r"""
+import json, sys
+import jax, numpy as np
+jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+sys.path.insert(0, sys.argv[2])
+from jax.sharding import Mesh
+from tests.test_train import blob_images, tiny_cfg
+from cvmljax import train
+assert jax.device_count() == 4, jax.devices()
+cfg = tiny_cfg()
+out = {}
+for name, devices in (("one", jax.devices()[:1]), ("four", jax.devices())):
+    mesh = Mesh(np.asarray(devices), ("data",))
+    graphdef, state = train.init_state(cfg, mesh)
+    step = train.make_train_step(graphdef, cfg, mesh)
+    losses = []
+    for i in range(3):
+        crops, targets = blob_images(8, seed=i)
+        state, metrics = step(state, {"crops": crops, "targets": targets}, jax.random.key(1))
+        losses.append(float(metrics["loss"]))
+    leaves = [np.asarray(x, np.float64) for x in jax.tree.leaves((state.params, state.batch_stats))]
+    out[name] = {"losses": losses, "leaves": [x.ravel().tolist() for x in leaves],
+                 "devices": len(state.params["fc_mu"]["kernel"][...].sharding.device_set)}
+print(json.dumps(out))
+"""
+
+
+def test_four_fake_devices_match_one_device(tmp_path, compilation_cache):
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+           "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT, compilation_cache, str(REPO)],
+                          env=env, capture_output=True, text=True, timeout=900, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    np.testing.assert_allclose(out["four"]["losses"], out["one"]["losses"], rtol=1e-5)
+    for a, b in zip(out["four"]["leaves"], out["one"]["leaves"]):
+        a, b = np.asarray(a), np.asarray(b)
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * np.max(np.abs(b)))
+    assert out["four"]["devices"] == 4 and out["one"]["devices"] == 1
+
+
+# ---------------------------------------------------------------- CLI on a tiny ShardSet
+
+def write_shard_folder(folder: Path, obj_id: int, n: int, seed: int) -> None:
+    folder.mkdir(parents=True)
+    crops, targets = blob_images(n, seed=seed)
+    meta = {name: np.zeros((n, *shape), dtype) for name, (shape, dtype) in shards.META_FIELDS.items()}
+    meta["obj_id"][:] = obj_id
+    meta["im_id"][:] = np.arange(n)
+    shards.write_shard(folder, 0, crops, targets, meta, {"skips": {}})
+    shards.write_json_atomic(folder / shards.MANIFEST, {
+        "format_version": shards.FORMAT_VERSION, "image_size": 32, "has_targets": True,
+        "obj_id": obj_id, "shards": [{"index": 0, "count": n}]})
+
+
+def cvml(*args, cache):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": cache,
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+    return subprocess.run([sys.executable, "-m", "cvmljax.cli", "train-ae", *args], env=env,
+                          capture_output=True, text=True, timeout=900, cwd=REPO)
+
+
+def test_cli_trains_two_objects_and_writes_the_run(tmp_path, compilation_cache):
+    a, b = tmp_path / "obj_1", tmp_path / "obj_2"
+    write_shard_folder(a, 1, 24, seed=1)
+    write_shard_folder(b, 2, 20, seed=2)
+    out = tmp_path / "run"
+    proc = cvml(str(a), str(b), "--out", str(out), "--preset", "tiny", "--set",
+                "train.max_epochs=2", "--no-progress", cache=compilation_cache)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "object(s) [1, 2]" in proc.stdout
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [x["epoch"] for x in lines] == [0, 1]
+    assert all(np.isfinite(x["val_loss"]) and x["lr"] == 1e-4 for x in lines)
+    assert (out / "curves.png").stat().st_size > 0
+    assert (out / "recon" / "epoch_0001.png").is_file() and (out / "recon" / "epoch_0002.png").is_file()
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["model"]["image_size"] == 32 and saved["train"]["max_epochs"] == 2
+    assert list((out / "checkpoints" / "best").iterdir())
+    assert list((out / "checkpoints" / "latest").iterdir())
+    model, cfg = load_autoencoder(out)
+    mu, _ = model.encode(blob_images(2)[0].astype(np.float32) / 255, train=False)
+    assert mu.shape == (2, cfg.model.latent_dim) and np.all(np.isfinite(mu))
+
+    again = cvml(str(a), "--out", str(out), "--preset", "tiny", cache=compilation_cache)
+    assert again.returncode == 2 and "already holds a training run" in again.stderr
+    assert again.stderr.count("\n") == 1
+    not_a_run = tmp_path / "notes"
+    not_a_run.mkdir()
+    (not_a_run / "keep.txt").write_text("x")
+    refused = cvml(str(a), "--out", str(not_a_run), "--overwrite", cache=compilation_cache)
+    assert refused.returncode == 2 and (not_a_run / "keep.txt").is_file()
