@@ -290,7 +290,7 @@ def _as_f32(name: str, a, shape_tail: tuple[int, ...]) -> jnp.ndarray:
     return jnp.asarray(a)
 
 
-def _fit(kind, head, x_train, y_train, x_val, y_val, sym, cfg: HeadsConfig, progress: bool):
+def _fit(kind, head, x_train, y_train, x_val, y_val, sym, cfg: HeadsConfig, progress: bool, callback):
     if cfg.standardize_inputs:
         x_np = np.asarray(x_train, dtype=np.float64)
         std = x_np.std(axis=0)
@@ -323,6 +323,8 @@ def _fit(kind, head, x_train, y_train, x_val, y_val, sym, cfg: HeadsConfig, prog
             bar.update(epoch - done)
             bar.set_postfix(val=f"{float(state.best_val):.5g}", lr=f"{float(state.lr):.2g}")
         done = epoch
+        if callback is not None:
+            callback(epoch, float(state.best_val), float(state.lr))
         if bool(state.nonfinite):
             raise HeadsError(f"{kind} head: non-finite loss at epoch {epoch - 1} (lr {float(state.hist_lr[epoch - 1]):.3g})")
         if bool(state.stopped) or epoch >= cfg.max_epochs:
@@ -343,11 +345,13 @@ def _fit(kind, head, x_train, y_train, x_val, y_val, sym, cfg: HeadsConfig, prog
 
 
 def train_rotation_head(mu_train, R_train, mu_val, R_val, cfg: HeadsConfig, key: jax.Array,
-                        symmetries=None, progress: bool = False) -> tuple[MLPHead, dict]:
+                        symmetries=None, progress: bool = False, callback=None) -> tuple[MLPHead, dict]:
     """Train the rotation MLP on latents mu (N, 128) against GT cam_R_m2c (N, 3, 3).
 
     symmetries: (S, 3, 3) model symmetry rotations, required when cfg.symmetry_aware (and refused
-    otherwise, so a forgotten flag can't silently change the loss). Returns the best-validation
+    otherwise, so a forgotten flag can't silently change the loss). progress: a tqdm bar;
+    callback(epochs_done, best_val_loss, lr) after every chunk of cfg.epochs_per_chunk epochs
+    (logging, timing). Returns the best-validation
     head and the history (per-epoch "train_loss", "val_loss", "lr" arrays, "best_epoch",
     "best_val_loss", "epochs", "stopped_early").
     """
@@ -366,11 +370,11 @@ def train_rotation_head(mu_train, R_train, mu_val, R_val, cfg: HeadsConfig, key:
         if symmetries is not None:
             raise HeadsError("train_rotation_head: symmetries given but cfg.symmetry_aware is False")
         sym, kind = jnp.eye(3, dtype=jnp.float32)[None], "rotation"
-    return _fit(kind, init_rotation_head(key), x_tr, y_tr, x_va, y_va, sym, cfg, progress)
+    return _fit(kind, init_rotation_head(key), x_tr, y_tr, x_va, y_va, sym, cfg, progress, callback)
 
 
 def train_centre_head(features_train, centre_train, features_val, centre_val, cfg: HeadsConfig,
-                      key: jax.Array, progress: bool = False) -> tuple[MLPHead, dict]:
+                      key: jax.Array, progress: bool = False, callback=None) -> tuple[MLPHead, dict]:
     """Train the centre MLP: features [mu, x, y, w, h, s] (N, 133) (see `centre_features`) against
     the projected object centre (N, 2) px (`geometry.centre_from_translation`). Returns as
     `train_rotation_head`."""
@@ -381,7 +385,7 @@ def train_centre_head(features_train, centre_train, features_val, centre_val, cf
     y_va = _as_f32("train_centre_head centre_val", centre_val, (2,))
     _check_rows("train_centre_head", x_tr, y_tr, x_va, y_va)
     sym = jnp.eye(3, dtype=jnp.float32)[None]
-    return _fit("centre", init_centre_head(key), x_tr, y_tr, x_va, y_va, sym, cfg, progress)
+    return _fit("centre", init_centre_head(key), x_tr, y_tr, x_va, y_va, sym, cfg, progress, callback)
 
 
 def _check_rows(fn, x_tr, y_tr, x_va, y_va):
