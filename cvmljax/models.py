@@ -92,9 +92,12 @@ class UpConv(nnx.Module):
     def __call__(self, x_BxHxWxC: jax.Array) -> jax.Array:
         if not self.fast:
             return self.conv(upsample_nearest_2x(x_BxHxWxC))
-        kernel = phase_kernels(self.conv.kernel[...]).astype(self.dtype)
+        kernel = self.conv.kernel[...]
+        # sum the taps in the wider of param and compute dtype, then round once
+        kernel = phase_kernels(kernel.astype(jnp.promote_types(kernel.dtype, self.dtype)))
+        kernel = kernel.astype(self.dtype)
         cout = self.conv.out_features
-        bias = jnp.tile(self.conv.bias[...], 4).astype(self.dtype)
+        bias = jnp.tile(self.conv.bias[...], 4).astype(self.dtype)[None, None, None, :]
         y = jax.lax.conv_general_dilated(
             x_BxHxWxC.astype(self.dtype), kernel, (1, 1), ((1, 1), (1, 1)),
             dimension_numbers=("NHWC", "HWIO", "NHWC"),
