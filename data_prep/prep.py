@@ -81,6 +81,12 @@ class PrepReport:
             )
             for reason, examples in sorted(o["examples"].items()):
                 lines.append(f"    {reason}: e.g. {examples[0]}")
+        total = sum(o["samples"] for o in self.objects)
+        skips = Counter()
+        for o in self.objects:
+            skips.update(o["skips"])
+        skipped = ", ".join(f"{k} {v}" for k, v in sorted(skips.items())) or "none"
+        lines.append(f"total: {total} samples in {len(self.objects)} objects; skipped: {skipped}")
         return "\n".join(lines)
 
 
@@ -203,7 +209,8 @@ def _sample_digest(samples) -> str:
 def plan_dataset(root, split: str, obj_ids, out, options: PrepOptions, name: str | None = None):
     """Plan a prep run without touching the output: per object, its samples and shard sizes.
 
-    Returns (plans: list[ObjectPlan], fingerprint inputs per object) -- raises PrepError for
+    Returns (plans: list[ObjectPlan], records: list[dict]), a record being what plan.json and
+    the manifest keep (arguments, source fingerprint, planned shards); raises PrepError for
     arguments no run can satisfy (unknown object, missing mesh, an object with no sample).
     """
     root = Path(root)
@@ -271,15 +278,20 @@ def plan_dataset(root, split: str, obj_ids, out, options: PrepOptions, name: str
         n = len(samples["obj_id"])
         ok = np.ones(n, bool)
         paths = []
+        found: dict[tuple[int, int], Path | None] = {}
         for j in range(n):
             where = f"scene {samples['scene_id'][j]} image {samples['im_id'][j]}"
             if samples["inst_idx"][j] >= 0:
                 where += f" instance {samples['inst_idx'][j]}"
             box = samples["crop_box"][j]
-            path = _image_path(dataset, int(samples["scene_id"][j]), int(samples["im_id"][j]))
+            key = (int(samples["scene_id"][j]), int(samples["im_id"][j]))
+            if key not in found:
+                found[key] = _image_path(dataset, *key)
+            path = found[key]
             if path is None:
                 ok[j] = False
-                plan.skip("missing_image", f"{where}: no rgb image in {root / split}")
+                rgb_dir = Path(dataset.scenes[key[0]].path) / "rgb"
+                plan.skip("missing_image", f"{where}: no {key[1]:06d}.(png|jpg|tif) in {rgb_dir}")
             elif not (np.all(np.isfinite(box)) and box[2] > 0 and box[3] > 0):
                 ok[j] = False
                 plan.skip("empty_box", f"{where}: box {box.tolist()} has w or h <= 0 ({path})")
@@ -292,7 +304,7 @@ def plan_dataset(root, split: str, obj_ids, out, options: PrepOptions, name: str
         if not len(samples["obj_id"]):
             why = ", ".join(f"{k} {v}" for k, v in sorted(plan.skips.items())) or "none found"
             raise PrepError(
-                f"object {obj_id} has no usable instance in {root / split_name}"
+                f"object {obj_id} has no usable instance in {root / split}"
                 f" (visib_fract >= {options.min_visib_fract} unless a targets file picks them;"
                 f" dropped: low visibility {dropped}, skipped: {why})"
             )
@@ -587,6 +599,10 @@ def prep_dataset(
     """
     if num_shards < 1 or not 0 <= shard_index < num_shards:
         raise PrepError(f"--shard-index {shard_index} must be in 0..{num_shards - 1}")
+    if overwrite and num_shards > 1:
+        # Every piece would wipe the shards the others are writing.
+        raise PrepError("--overwrite with --num-shards > 1: clear the output once (a run with "
+                        "--overwrite and no --num-shards, or delete it) before the array job")
     workers = (os.cpu_count() or 1) if workers is None else int(workers)
     if workers < 1:
         raise PrepError(f"--workers {workers}: expected >= 1")
