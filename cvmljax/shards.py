@@ -56,6 +56,19 @@ def shard_dir(out_root, dataset: str, split: str, obj_id: int, image_size: int) 
     return Path(out_root) / dataset / split / f"obj_{int(obj_id):06d}" / f"s{int(image_size)}"
 
 
+def find_shard_dirs(out_root, dataset: str, split: str, image_size: int, obj_ids=None) -> list[Path]:
+    """The finished object folders (with manifest.json) of one dataset, split and size, sorted
+    by object id; obj_ids: only these (each must exist)."""
+    base = Path(out_root) / dataset / split
+    if obj_ids is not None:
+        dirs = [shard_dir(out_root, dataset, split, o, image_size) for o in obj_ids]
+        missing = [d for d in dirs if not (d / MANIFEST).is_file()]
+        if missing:
+            raise ShardFormatError(f"{missing[0]}: no finished shards (run cvml prep for it first)")
+        return dirs
+    return sorted(p.parent for p in base.glob(f"obj_*/s{int(image_size)}/{MANIFEST}"))
+
+
 def shard_stem(index: int) -> str:
     return f"shard_{int(index):05d}"
 

@@ -139,3 +139,14 @@ def test_no_pickle_in_shard_files(tmp_path):
     _write_folder(tmp_path / "a", 1, [2])
     with np.load(tmp_path / "a" / "shard_00000.meta.npz", allow_pickle=False) as z:
         assert all(z[k].dtype != object for k in z.files)
+
+
+def test_find_shard_dirs(tmp_path):
+    for obj in (5, 1):
+        _write_folder(shards.shard_dir(tmp_path, "lm", "train_pbr", obj, 8), obj, [2])
+    shards.shard_dir(tmp_path, "lm", "train_pbr", 7, 8).mkdir(parents=True)  # unfinished
+    found = shards.find_shard_dirs(tmp_path, "lm", "train_pbr", 8)
+    assert found == [shards.shard_dir(tmp_path, "lm", "train_pbr", o, 8) for o in (1, 5)]
+    assert shards.find_shard_dirs(tmp_path, "lm", "train_pbr", 8, obj_ids=[5]) == found[1:]
+    with pytest.raises(shards.ShardFormatError, match="obj_000007"):
+        shards.find_shard_dirs(tmp_path, "lm", "train_pbr", 8, obj_ids=[7])
