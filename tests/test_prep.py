@@ -231,6 +231,25 @@ def test_resume_after_partial_and_interrupted_runs(tiny_dataset, tmp_path):
     assert not list(folder.glob(".tmp-*"))
 
 
+def test_array_job_pieces_merge_into_one_manifest(tiny_dataset, tmp_path):
+    from data_prep import prep
+
+    whole = tmp_path / "whole"
+    _prep(tiny_dataset, "train_pbr", [5, 6], whole, shard_size=2, render_targets=False)
+    out = tmp_path / "pieces"
+    reports = [
+        _prep(tiny_dataset, "train_pbr", [5, 6], out, shard_size=2, render_targets=False,
+              num_shards=3, shard_index=i)
+        for i in (2, 0, 1)
+    ]
+    assert [r.complete for r in reports] == [False, False, True]  # the last piece merges
+    for obj in (5, 6):
+        a = _arrays(shards.shard_dir(whole, "synth", "train_pbr", obj, S))
+        _assert_same(a, _arrays(shards.shard_dir(out, "synth", "train_pbr", obj, S)))
+    with pytest.raises(prep.PrepError, match="--overwrite with --num-shards"):
+        _prep(tiny_dataset, "train_pbr", [5], out, num_shards=2, shard_index=0, overwrite=True)
+
+
 def _children_when(pid, folder, timeout=120.0):
     """Wait until the first shard of a run is written; return the run's worker processes."""
     deadline = time.monotonic() + timeout
