@@ -33,6 +33,26 @@ CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 _OFFSCREEN: pyrender.OffscreenRenderer | None = None
 
 
+class _OrderedScene(pyrender.Scene):
+    """A pyrender.Scene that hands its lights and meshes to the renderer in insertion order.
+
+    pyrender keeps nodes in sets, ordered by memory address: the lights' contributions were then
+    summed in a different order from run to run, and a few pixels came out one level apart.
+    Nodes are named by insertion index, and these views sort by it.
+    """
+
+    def add(self, obj, pose=None):
+        return super().add(obj, name=f"{len(self.nodes):04d}", pose=pose)
+
+    @property
+    def light_nodes(self):
+        return sorted(super().light_nodes, key=lambda n: n.name)
+
+    @property
+    def mesh_nodes(self):
+        return sorted(self._mesh_nodes, key=lambda n: n.name)
+
+
 def _offscreen(width: int, height: int) -> pyrender.OffscreenRenderer:
     """The process-wide OffscreenRenderer, resized to width x height px."""
     global _OFFSCREEN
@@ -156,7 +176,7 @@ class Renderer:
     def render_target(self, obj_id: int, cam_R_m2c, cam_t_m2c, K, width: int, height: int) -> np.ndarray:
         """The reconstruction target: the object alone on black, one directional light of
         intensity 5 at the camera, smooth shading; uint8 height x width x 3."""
-        scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0, 0.0, 0.0])
+        scene = _OrderedScene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0, 0.0, 0.0])
         scene.add(self._mesh(obj_id), pose=CV_TO_GL @ pose_matrix(cam_R_m2c, cam_t_m2c))
         scene.add(_camera(K), pose=np.eye(4))
         scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=TARGET_LIGHT_INTENSITY), pose=np.eye(4))
@@ -168,7 +188,7 @@ class Renderer:
         return self._depth_only([(self._mesh(obj_id), pose_matrix(cam_R_m2c, cam_t_m2c))], K, width, height)
 
     def _depth_only(self, meshes_and_poses, K, width, height, cx_shift=0.0, cy_shift=0.0) -> np.ndarray:
-        scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0])
+        scene = _OrderedScene(bg_color=[0.0, 0.0, 0.0, 0.0])
         for mesh, pose_c in meshes_and_poses:
             scene.add(mesh, pose=CV_TO_GL @ pose_c)
         scene.add(_camera(K, cx_shift, cy_shift), pose=np.eye(4))
@@ -220,7 +240,7 @@ class Renderer:
         rgb and depth see everything; each object also gets its alone-render (mask, bbox_obj,
         px_count_all) and its visible mask (alone depth == scene depth within 1 mm).
         """
-        scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=np.asarray(ambient, np.float64))
+        scene = _OrderedScene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=np.asarray(ambient, np.float64))
         for obj_id, R, t in objects:
             scene.add(self._mesh(obj_id), pose=CV_TO_GL @ pose_matrix(R, t))
         for extra in extras:

@@ -446,6 +446,17 @@ def render_scene_job(job: SceneJob, renderer=None) -> dict:
         return _scene_counts(job, final, skipped=True)
     if renderer is None:
         renderer = _worker_renderer(Path(job.root) / "models")
+    # OpenCV's threaded filters may split rows differently from run to run, and float sums in
+    # another order can flip a rounded pixel: one thread keeps the images bit-identical.
+    cv_threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        return _render_scene(job, renderer, split_dir, final)
+    finally:
+        cv2.setNumThreads(cv_threads)
+
+
+def _render_scene(job: SceneJob, renderer, split_dir: Path, final: Path) -> dict:
     for stale in split_dir.glob(f".tmp_{job.scene_id:06d}_*"):
         shutil.rmtree(stale)
     tmp = split_dir / f".tmp_{job.scene_id:06d}_{os.getpid()}"
@@ -516,15 +527,21 @@ def _scene_counts(job: SceneJob, scene_dir: Path, skipped: bool) -> dict:
             "visible": dict(visible), "skipped": skipped}
 
 
-_RENDERER = None
+_RENDERERS: dict = {}
 
 
-def _worker_renderer(models_dir: Path):
-    """The process's Renderer (one per worker process), loaded from the dataset's models/."""
-    global _RENDERER
-    if _RENDERER is None:
-        _RENDERER = Renderer.from_models_dir(models_dir)
-    return _RENDERER
+def _worker_renderer(models_dir: Path) -> Renderer:
+    """This process's Renderer for a models folder (one per worker process and folder).
+
+    Keyed by the folder and its files' sizes and times, so a folder rewritten with other meshes
+    (another dataset in the same process) gets a fresh Renderer, never stale meshes.
+    """
+    files = sorted(Path(models_dir).glob("obj_*.ply"))
+    key = (str(Path(models_dir).resolve()), tuple((f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in files))
+    if key not in _RENDERERS:
+        _RENDERERS.clear()  # the previous dataset's meshes are not needed any more
+        _RENDERERS[key] = Renderer.from_models_dir(models_dir)
+    return _RENDERERS[key]
 
 
 # ------------------------------------------------------------------------------- the dataset
