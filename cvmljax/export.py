@@ -1,0 +1,296 @@
+"""A self-contained predictor folder: write it from a pose run, load it back, refuse bad ones.
+
+Layout of OUT_DIR (format "cvmljax-predictor", FORMAT_VERSION):
+    predictor.json                 format name and version, per-object configs (ModelConfig,
+                                   heads config, K_train, crop size, KNN k, head sizes, model
+                                   box), software versions, and every other file's size + sha256
+    params/                        one orbax checkpoint: {"obj_%06d": {"encoder", "batch_stats",
+                                   "rotation", "centre"}} (encoder weights and BatchNorm
+                                   statistics only, no decoder; MLP heads)
+    obj_%06d/knn.npz               the depth KNN (cvmljax.knn.KnnDepthModel.save)
+    obj_%06d/codebook.npz          the AAE codebook (cvmljax.codebook.save_codebook)
+    obj_%06d/network.jax_export    jax.export serialization of the object's network (crops,
+                                   boxes, weights) -> (mu, R, centre), batch dimension symbolic,
+                                   lowered for CPU and CUDA: runs without cvmljax.models
+
+The folder is written under a temporary name beside OUT_DIR and renamed when complete. Loading
+needs neither the training data nor pickle (npz with allow_pickle=False, orbax, flatbuffers),
+and refuses another format or version, a missing file, or a file whose size or digest differs
+from predictor.json's record (truncated, modified), each with a one-line message.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cvmljax import predictor as pred
+from cvmljax.config import ModelConfig
+
+FORMAT_NAME = "cvmljax-predictor"
+FORMAT_VERSION = 1
+PREDICTOR_JSON = "predictor.json"
+PARAMS_DIR = "params"
+NETWORK_FILE = "network.jax_export"
+KNN_FILE = "knn.npz"
+CODEBOOK_FILE = "codebook.npz"
+# Platforms every network artifact is lowered for (lowering needs no such device present).
+EXPORT_PLATFORMS = ("cpu", "cuda")
+
+
+class PredictorFormatError(pred.PredictorError):
+    """A predictor folder that cannot be loaded (other format or version, missing or broken file)."""
+
+
+def _obj_key(obj_id: int) -> str:
+    return f"obj_{int(obj_id):06d}"
+
+
+def software_versions() -> dict:
+    """Versions of the packages a predictor folder depends on (recorded, not enforced)."""
+    from importlib import metadata
+
+    out = {"python": sys.version.split()[0]}
+    for name in ("cvmljax", "jax", "jaxlib", "flax", "orbax-checkpoint", "numpy", "flatbuffers"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _file_records(folder: Path) -> dict:
+    return {str(p.relative_to(folder)): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def serialize_network(model_cfg: ModelConfig, weights: dict, platforms=EXPORT_PLATFORMS) -> bytes:
+    """jax.export serialization of make_network(model_cfg) with a symbolic batch size "b".
+
+    Arguments of the artifact: (weights tree as in predictor.json's params, crops (b, S, S, 3)
+    uint8, boxes (b, 4) float32 px); results (mu (b, L), R (b, 3, 3), centre (b, 2) px).
+    """
+    try:
+        import flatbuffers  # noqa: F401  (jax.export's serializer needs it)
+    except ImportError:
+        raise PredictorFormatError("exporting the network needs the 'flatbuffers' package "
+                                   "(pip install flatbuffers)") from None
+    (b,) = jax.export.symbolic_shape("b")
+    S = model_cfg.image_size
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), jnp.asarray(x).dtype), weights)
+    exported = jax.export.export(jax.jit(pred.make_network(model_cfg)), platforms=tuple(platforms))(
+        abstract, jax.ShapeDtypeStruct((b, S, S, 3), jnp.uint8), jax.ShapeDtypeStruct((b, 4), jnp.float32))
+    return bytes(exported.serialize())
+
+
+def _object_record(obj: pred.ObjectPredictor) -> dict:
+    box = obj.model_box
+    return {
+        "obj_id": obj.obj_id,
+        "model_config": dataclasses.asdict(obj.model_config),
+        "image_size": obj.image_size,
+        "latent_dim": obj.model_config.latent_dim,
+        "K_train": np.asarray(obj.K_train, np.float64).tolist(),
+        "knn_k": int(obj.depth.k),
+        "knn_train_points": int(len(obj.depth.targets)),
+        "rotation_sizes": list(pred.head_sizes(obj.weights["rotation"])),
+        "centre_sizes": list(pred.head_sizes(obj.weights["centre"])),
+        "has_codebook": obj.codebook is not None,
+        "heads_config": obj.heads_config,
+        "model_box": None if box is None else {"diameter": box.diameter, "min_xyz": box.min_xyz.tolist(),
+                                               "size_xyz": box.size_xyz.tolist()},
+        "files": {"knn": f"{_obj_key(obj.obj_id)}/{KNN_FILE}",
+                  "codebook": f"{_obj_key(obj.obj_id)}/{CODEBOOK_FILE}" if obj.codebook is not None else None,
+                  "network": f"{_obj_key(obj.obj_id)}/{NETWORK_FILE}"},
+    }
+
+
+def write_predictor(predictor: pred.Predictor, out_dir, *, overwrite: bool = False,
+                    source: str | None = None) -> Path:
+    """Write a Predictor as a predictor folder (module docstring), atomically; returns out_dir."""
+    from orbax.checkpoint import v1 as ocp
+
+    from cvmljax import codebook as codebook_lib
+
+    out_dir = Path(out_dir).resolve()
+    if out_dir.exists() and not overwrite:
+        raise FileExistsError(f"{out_dir}: already exists (pass --overwrite to replace it)")
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir.with_name(f".{out_dir.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        objects = {}
+        for obj_id in predictor.obj_ids:
+            obj = predictor.objects[obj_id]
+            folder = tmp / _obj_key(obj_id)
+            folder.mkdir()
+            obj.depth.save(folder / KNN_FILE)
+            if obj.codebook is not None:
+                codebook_lib.save_codebook(folder / CODEBOOK_FILE, obj.codebook)
+            (folder / NETWORK_FILE).write_bytes(serialize_network(obj.model_config, obj.weights))
+            objects[str(obj_id)] = _object_record(obj)
+        ocp.save(tmp / PARAMS_DIR, {_obj_key(o): predictor.objects[o].weights for o in predictor.obj_ids})
+        record = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION,
+                  "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                  "source": source or predictor.source, "software": software_versions(),
+                  "params": PARAMS_DIR, "objects": objects, "files": _file_records(tmp)}
+        (tmp / PREDICTOR_JSON).write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
+        if out_dir.exists():
+            old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
+            os.replace(out_dir, old)
+            os.replace(tmp, out_dir)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out_dir
+
+
+def export_predictor(run_dir, out_dir, *, which: str = "best", models_info=None,
+                     overwrite: bool = False) -> Path:
+    """`cvml export`: the predictor of a pose run directory -> a predictor folder.
+
+    which: the autoencoder checkpoint ("best" or "latest"); models_info: a models_info.json
+    whose boxes go into the folder for overlays (default: the run's dataset, where known).
+    """
+    predictor = pred.from_run(run_dir, which=which)
+    if models_info is not None:
+        from cvmljax import bop
+
+        infos = bop.load_models_info(models_info)
+        predictor = dataclasses.replace(predictor, objects={
+            o: pred.replace(obj, model_box=pred.ModelBox(float(infos[o].diameter),
+                                                         np.asarray(infos[o].min_xyz, np.float64),
+                                                         np.asarray(infos[o].size_xyz, np.float64)))
+            if o in infos else obj for o, obj in predictor.objects.items()})
+    return write_predictor(predictor, out_dir, overwrite=overwrite, source=str(Path(run_dir).resolve()))
+
+
+# -------------------------------------------------------------------------------- loading
+
+
+def read_record(folder) -> dict:
+    """predictor.json of a folder, its format and version checked, and every listed file
+    present with its recorded size and sha256."""
+    folder = Path(folder)
+    path = folder / PREDICTOR_JSON
+    if not path.is_file():
+        raise PredictorFormatError(f"{path}: missing (not a predictor folder; write one with cvml export)")
+    try:
+        record = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise PredictorFormatError(f"{path}: not valid JSON ({err}); truncated?") from None
+    if not isinstance(record, dict) or record.get("format") != FORMAT_NAME:
+        raise PredictorFormatError(f"{path}: format {record.get('format') if isinstance(record, dict) else None!r}, "
+                                   f"expected {FORMAT_NAME!r}")
+    version = record.get("format_version")
+    if version != FORMAT_VERSION:
+        raise PredictorFormatError(f"{path}: format_version {version!r}, this cvmljax reads version "
+                                   f"{FORMAT_VERSION}; re-export the predictor with this version")
+    for key in ("objects", "files", "params"):
+        if key not in record:
+            raise PredictorFormatError(f"{path}: no {key!r} entry")
+    for rel, want in record["files"].items():
+        file = folder / rel
+        if not file.is_file():
+            raise PredictorFormatError(f"{file}: missing from the predictor folder (listed in {PREDICTOR_JSON})")
+        size = file.stat().st_size
+        if size != want["bytes"]:
+            raise PredictorFormatError(f"{file}: {size} bytes, {PREDICTOR_JSON} records {want['bytes']} "
+                                       f"(truncated or modified)")
+        if _sha256(file) != want["sha256"]:
+            raise PredictorFormatError(f"{file}: contents differ from the sha256 in {PREDICTOR_JSON} (corrupted)")
+    return record
+
+
+def _load_network(file: Path):
+    try:
+        return jax.export.deserialize(bytearray(file.read_bytes()))
+    except ImportError:
+        raise PredictorFormatError(f"{file}: loading needs the 'flatbuffers' package (pip install flatbuffers)") from None
+    except Exception as err:  # flatbuffers / version errors come in many types
+        raise PredictorFormatError(f"{file}: not a loadable jax.export artifact ({type(err).__name__}: {err})") from None
+
+
+def _abstract_from_exported(exported) -> dict:
+    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    (args, _kwargs) = jax.tree.unflatten(exported.in_tree, list(exported.in_avals))
+    return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sharding), args[0])
+
+
+def load_exported(folder, backend: str = "model") -> pred.Predictor:
+    """The Predictor of a predictor folder. backend "model": networks from cvmljax.models and
+    the orbax weights; "exported": the serialized jax.export artifacts (no model code)."""
+    from orbax.checkpoint import v1 as ocp
+
+    from cvmljax import codebook as codebook_lib
+    from cvmljax import knn
+
+    folder = Path(folder).resolve()
+    record = read_record(folder)
+    where = folder / PREDICTOR_JSON
+    entries, abstract, networks = {}, {}, {}
+    for key, entry in record["objects"].items():
+        try:
+            obj_id = int(entry["obj_id"])
+            model_cfg = ModelConfig(**entry["model_config"])
+            rot_sizes, cen_sizes = tuple(entry["rotation_sizes"]), tuple(entry["centre_sizes"])
+            files = entry["files"]
+        except (KeyError, TypeError, ValueError) as err:
+            raise PredictorFormatError(f"{where}: object {key}: bad entry ({err})") from None
+        if str(obj_id) != key or model_cfg.image_size != entry.get("image_size"):
+            raise PredictorFormatError(f"{where}: object {key}: inconsistent obj_id / image_size")
+        if backend == "exported":
+            exported = _load_network(folder / files["network"])
+            networks[obj_id] = jax.jit(exported.call)
+            abstract[_obj_key(obj_id)] = _abstract_from_exported(exported)
+        else:
+            networks[obj_id] = pred.jitted_network(model_cfg)
+            abstract[_obj_key(obj_id)] = pred.abstract_weights(model_cfg, rot_sizes, cen_sizes)
+        entries[obj_id] = (model_cfg, entry)
+    try:
+        weights = ocp.load(folder / record["params"], abstract)
+    except Exception as err:  # orbax / tensorstore raise many types for a damaged checkpoint
+        raise PredictorFormatError(f"{folder / record['params']}: cannot load the weights "
+                                   f"({type(err).__name__}: {str(err).splitlines()[0][:300]})") from None
+
+    objects = {}
+    for obj_id, (model_cfg, entry) in entries.items():
+        w = weights[_obj_key(obj_id)]
+        pred.check_weights(w, model_cfg, f"{where} object {obj_id}")
+        depth = knn.KnnDepthModel.load(folder / entry["files"]["knn"])
+        if depth.k != entry["knn_k"] or depth.features.shape[1] != model_cfg.latent_dim + 3:
+            raise PredictorFormatError(f"{folder / entry['files']['knn']}: k {depth.k} / {depth.features.shape[1]} "
+                                       f"features, {PREDICTOR_JSON} expects k {entry['knn_k']} / "
+                                       f"{model_cfg.latent_dim + 3}")
+        book = None
+        if entry["files"].get("codebook"):
+            book = codebook_lib.load_codebook(folder / entry["files"]["codebook"])
+        box = entry.get("model_box")
+        objects[obj_id] = pred.ObjectPredictor(
+            obj_id=obj_id, model_config=model_cfg, weights=w, network=networks[obj_id], depth=depth,
+            codebook=book, K_train=pred.check_K(entry["K_train"], f"{where} object {obj_id} K_train"),
+            heads_config=entry.get("heads_config") or {},
+            model_box=None if box is None else pred.ModelBox(float(box["diameter"]), np.asarray(box["min_xyz"], np.float64),
+                                                             np.asarray(box["size_xyz"], np.float64)))
+    return pred.Predictor(objects=objects, backend=backend, source=str(folder))

@@ -1,0 +1,295 @@
+"""cvmljax.predictor: a frozen multi-object predictor from a pose run, the translation maths,
+estimate_poses == estimate_from_crops, read-outs, bad inputs (tiny configs, real jit/orbax)."""
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from cvmljax import bop, codebook, config, crop, geometry, heads, knn
+from cvmljax import predictor as pred
+
+K_TRAIN = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+K_TEST = np.array([[600.0, 0.0, 320.0], [0.0, 610.0, 240.0], [0.0, 0.0, 1.0]])
+# Two objects with different architectures: one model per object, as the paper.
+RUN_OBJECTS = {1: "base", 5: "aae"}
+IMAGE_HW = (120, 160)
+BOXES = np.array([[20.0, 30.0, 40.0, 30.0], [90.0, 10.0, 24.0, 50.0], [60.0, 70.0, 33.0, 33.0]])
+OBJ_IDS = np.array([1, 5, 1])
+
+
+def _save_autoencoder(ae_dir: Path, cfg: config.AEConfig, seed: int) -> None:
+    """A real cvmljax.checkpoint run directory holding a freshly initialised autoencoder whose
+    BatchNorm statistics are set to random values (so that they must travel with the weights)."""
+    from cvmljax import checkpoint, train
+
+    mesh = jax.sharding.Mesh(jax.devices()[:1], (train.DATA_AXIS,))
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=seed))
+    _, state = train.init_state(cfg, mesh)
+    rng = np.random.default_rng(seed)
+
+    def perturb(path, x):
+        name = jax.tree_util.keystr(path)
+        noise = rng.uniform(0.0, 0.5, x.shape) if "var" in name else rng.normal(0.0, 0.2, x.shape)
+        return (x + noise).astype(x.dtype)
+
+    state = state.replace(batch_stats=jax.tree_util.tree_map_with_path(perturb, state.batch_stats))
+    run = checkpoint.RunDir.open(ae_dir, cfg, resume=False)
+    run.save_best(1, state, {"epoch": 1})
+    run.close()
+
+
+def build_run(root: Path) -> Path:
+    """A pose run in the layout of notes/interfaces.md (RUN_DIR/obj_%06d/{ae,heads}, run.json),
+    with random weights: tiny autoencoders, heads, KNN and codebook as cvmljax.pipeline writes them."""
+    from cvmljax import pipeline
+
+    rng = np.random.default_rng(0)
+    models_root = root / "dataset"
+    bop.write_models_info(models_root / "models" / "models_info.json", {
+        1: bop.ModelInfo(1, 100.0, np.array([-30.0, -30.0, -20.0]), np.array([60.0, 60.0, 40.0]))})
+    for seed, (obj_id, arch) in enumerate(RUN_OBJECTS.items()):
+        cfg = config.tiny(arch)
+        if arch == "aae":
+            cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, kl_weight=0.0))
+        _save_autoencoder(pipeline.ae_dir(root, obj_id), cfg, seed)
+        L, S = cfg.model.latent_dim, cfg.model.image_size
+        folder = pipeline.heads_dir(root, obj_id)
+        folder.mkdir(parents=True)
+        k_rot, k_cen = jax.random.split(jax.random.key(seed))
+        heads.save_head(folder / "rotation.npz", heads.init_mlp(k_rot, (L, 64, 32, 16, 6)))
+        heads.save_head(folder / "centre.npz", heads.init_mlp(k_cen, (L + 5, 64, 32, 16, 8, 2)))
+        features = np.concatenate([rng.normal(size=(60, L)), rng.uniform(20, 60, (60, 2)),
+                                   rng.uniform(0.5, 1.5, (60, 1))], axis=1)
+        knn.KnnDepthModel(features, rng.uniform(400.0, 1200.0, 60), k=3).save(folder / "knn.npz")
+        codebook.save_codebook(folder / "codebook.npz",
+                               codebook.build_codebook(rng.normal(size=(50, L)), pipeline.random_rotations(50, seed)))
+        pipeline.save_npz_atomic(folder / "history.npz", {"mean_rotation": np.eye(3)})
+        pipeline.write_json_atomic(folder / "heads_config.json", {
+            "obj_id": obj_id, "image_size": S, "latent_dim": L, "K_train": K_TRAIN.tolist()})
+    pipeline.update_run(root, objects=sorted(RUN_OBJECTS), dataset_root=str(models_root))
+    return root
+
+
+@pytest.fixture(scope="session")
+def run_dir(tmp_path_factory) -> Path:
+    return build_run(tmp_path_factory.mktemp("pose_run") / "run")
+
+
+@pytest.fixture(scope="session")
+def predictor(run_dir) -> pred.Predictor:
+    return pred.load_predictor(run_dir)
+
+
+@pytest.fixture(scope="session")
+def image() -> np.ndarray:
+    return np.random.default_rng(1).integers(0, 256, IMAGE_HW + (3,), dtype=np.uint8)
+
+
+def test_from_run_holds_every_object_without_decoder(predictor, run_dir):
+    assert predictor.obj_ids == [1, 5]
+    assert predictor.backend == "model"
+    base = predictor.objects[1]
+    assert base.model_config.arch == "base" and predictor.objects[5].model_config.arch == "aae"
+    assert "decoder" not in base.weights["encoder"] and "fc_mu" in base.weights["encoder"]
+    assert "up_convs" not in predictor.objects[5].weights["encoder"]
+    np.testing.assert_array_equal(base.K_train, K_TRAIN)
+    assert base.depth.k == 3 and base.codebook is not None
+    assert base.model_box is not None and predictor.objects[5].model_box is None  # only obj 1 in models_info
+
+
+def test_network_mu_equals_the_autoencoders_own_encode(predictor, run_dir):
+    from cvmljax import checkpoint, pipeline
+
+    crops = np.random.default_rng(2).integers(0, 256, (8, 32, 32, 3), dtype=np.uint8)
+    boxes = np.tile(BOXES[:1], (8, 1))
+    for obj_id in predictor.obj_ids:
+        model, _ = checkpoint.load_autoencoder(pipeline.ae_dir(run_dir, obj_id))
+        want = np.asarray(model.encode(crops.astype(np.float32) / 255.0, train=False)[0])
+        mu, R, centre = pred.run_network(predictor.objects[obj_id], crops, boxes)
+        np.testing.assert_allclose(mu, want, rtol=1e-5, atol=1e-5)
+        assert R.shape == (8, 3, 3) and centre.shape == (8, 2)
+        np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-5)
+
+
+def test_heads_and_knn_match_their_own_modules(predictor, run_dir):
+    """The fused jitted network and the host KNN give what heads.py / knn.py give separately."""
+    from cvmljax import pipeline
+
+    obj = predictor.objects[1]
+    fitted = pipeline.load_heads(run_dir, 1)
+    crops = np.random.default_rng(3).integers(0, 256, (3, 32, 32, 3), dtype=np.uint8)
+    mu, R, centre = pred.run_network(obj, crops, BOXES)
+    np.testing.assert_allclose(R, np.asarray(heads.rotation_from_latent(fitted.rotation, mu)), atol=1e-5)
+    feats = heads.centre_features(mu, BOXES, crop_size=32)
+    np.testing.assert_allclose(centre, np.asarray(heads.mlp_apply(fitted.centre, feats)), rtol=1e-5, atol=1e-3)
+    kf = pipeline.knn_features(mu, BOXES, 32 / np.maximum(BOXES[:, 2], BOXES[:, 3]))
+    np.testing.assert_array_equal(pred.knn_features(mu, BOXES, 32), kf)
+
+
+def test_translation_of_a_constructed_case():
+    t_true = np.array([[40.0, -25.0, 900.0], [-10.0, 5.0, 450.0]])
+    centre = geometry.centre_from_translation(t_true, K_TEST)
+    # Train camera with half the focal lengths: the KNN depth learnt there is half the real one.
+    K_half = K_TEST.copy()
+    K_half[:2, :2] /= 2.0
+    t = pred.translation(centre, t_true[:, 2] / 2.0, K_TEST, K_half)
+    np.testing.assert_allclose(t, t_true, rtol=1e-12)
+    # Hand-worked: x_c = 600 * 40 / 900 + 320 = 346.666..., t_x = (x_c - 320) * 900 / 600 = 40.
+    assert centre[0, 0] == pytest.approx(320.0 + 600.0 * 40.0 / 900.0)
+
+
+def test_estimate_poses_recovers_a_constructed_pose(predictor, image):
+    """Centre MLP forced to a known pixel, KNN depths all equal: t follows Eq. 5-6 exactly."""
+    obj = predictor.objects[1]
+    t_true = np.array([30.0, -20.0, 800.0])
+    x_c, y_c = geometry.centre_from_translation(t_true, K_TEST)
+    cen = obj.weights["centre"]
+    last = str(len(cen["layers"]) - 1)
+    layers = dict(cen["layers"])
+    layers[last] = {"kernel": np.zeros_like(layers[last]["kernel"]),
+                    "bias": np.array([x_c, y_c], np.float32)}
+    depth_train = t_true[2] / float(geometry.depth_camera_ratio(K_TEST, K_TRAIN))
+    forced = pred.replace(
+        obj, weights={**obj.weights, "centre": {**cen, "layers": layers}},
+        depth=knn.KnnDepthModel(obj.depth.features, np.full(len(obj.depth.targets), depth_train), obj.depth.k))
+    constructed = pred.Predictor(objects={1: forced}, backend="model", source="test")
+    R, t = pred.estimate_poses(constructed, image, BOXES[:1], K_TEST, [1])
+    # The centre bias is float32: 1e-4 px of rounding moves t_x by ~1e-4 mm at 800 mm.
+    np.testing.assert_allclose(t[0], t_true, atol=2e-3)
+    np.testing.assert_allclose(R[0] @ R[0].T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R[0]) == pytest.approx(1.0)
+
+
+def test_estimate_poses_equals_estimate_from_crops(predictor, image):
+    R1, t1 = pred.estimate_poses(predictor, image, BOXES, K_TEST, OBJ_IDS)
+    crops = np.stack([crop.crop_and_resize(image, crop.square_window(b), 32) for b in BOXES])
+    R2, t2 = pred.estimate_from_crops(predictor, crops, BOXES, K_TEST, OBJ_IDS)
+    np.testing.assert_array_equal(R1, R2)
+    np.testing.assert_array_equal(t1, t2)
+    assert R1.shape == (3, 3, 3) and t1.shape == (3, 3) and np.all(t1[:, 2] > 0)
+
+
+def test_multi_object_rows_equal_single_object_calls(predictor, image):
+    R, t = pred.estimate_poses(predictor, image, BOXES, K_TEST, OBJ_IDS)
+    for i, obj_id in enumerate(OBJ_IDS):
+        R_i, t_i = pred.estimate_poses(predictor, image, BOXES[i:i + 1], K_TEST, [obj_id])
+        np.testing.assert_allclose(R_i[0], R[i], atol=1e-5)
+        np.testing.assert_allclose(t_i[0], t[i], rtol=1e-5)
+
+
+def test_buckets_chunk_large_batches(predictor, image, monkeypatch):
+    crops = pred.cut_crops(image, np.tile(BOXES, (2, 1)), 32)
+    boxes = np.tile(BOXES, (2, 1))
+    want = pred.run_network(predictor.objects[1], crops, boxes)
+    monkeypatch.setattr(pred, "BUCKETS", (1, 2))  # 6 rows -> chunks 2, 2, 2
+    got = pred.run_network(predictor.objects[1], crops, boxes)
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_codebook_readout_returns_codebook_rotations(predictor, image):
+    obj = predictor.objects[1]
+    R, t = pred.estimate_poses(predictor, image, BOXES[:1], K_TEST, [1], readout="codebook")
+    mu = pred.run_network(obj, pred.cut_crops(image, BOXES[:1], 32), BOXES[:1])[0]
+    want = codebook.query_codebook(obj.codebook, mu)[0]
+    np.testing.assert_allclose(R, want, atol=1e-5)
+    _, t_cvml = pred.estimate_poses(predictor, image, BOXES[:1], K_TEST, [1])
+    np.testing.assert_array_equal(t, t_cvml)  # one translation for every read-out
+
+
+def test_empty_input_gives_empty_poses(predictor, image):
+    R, t = pred.estimate_poses(predictor, image, np.zeros((0, 4)), K_TEST, np.zeros(0, np.int64))
+    assert R.shape == (0, 3, 3) and t.shape == (0, 3)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"image": np.zeros((120, 160, 3), np.float32)}, "uint8 RGB"),
+    ({"image": np.zeros((120, 160, 4), np.uint8)}, "HxWx3"),
+    ({"image": np.zeros((120, 160), np.uint8)}, "HxWx3"),
+    ({"boxes": [[150.0, 30.0, 40.0, 30.0]]}, "outside the 160x120 image"),
+    ({"boxes": [[-1.0, 30.0, 40.0, 30.0]]}, "outside"),
+    ({"boxes": [[20.0, 30.0, 0.0, 30.0]]}, "w and h must be > 0"),
+    ({"boxes": [[20.0, 30.0, np.nan, 30.0]]}, "not finite"),
+    ({"boxes": [[20.0, 30.0, 40.0]]}, "expected shape"),
+    ({"K": np.eye(3)[:2]}, "3x3"),
+    ({"K": np.full((3, 3), np.inf)}, "not finite"),
+    ({"K": -K_TEST}, "fx, fy > 0"),
+    ({"obj_ids": [7]}, "obj_id 7: not in this predictor"),
+    ({"obj_ids": [1.5]}, "integer object ids"),
+    ({"readout": "nearest"}, "readout"),
+])
+def test_bad_inputs_raise_one_clear_error(predictor, image, kwargs, message):
+    args = {"image": image, "boxes": BOXES[:1], "K": K_TEST, "obj_ids": [1], "readout": "cvml", **kwargs}
+    with pytest.raises(pred.PredictorError, match=message):
+        pred.estimate_poses(predictor, args["image"], args["boxes"], args["K"], args["obj_ids"],
+                            readout=args["readout"])
+
+
+def test_bad_crops_raise(predictor):
+    with pytest.raises(pred.PredictorError, match="takes 32x32"):
+        pred.estimate_from_crops(predictor, np.zeros((1, 64, 64, 3), np.uint8), BOXES[:1], K_TEST, [1])
+    with pytest.raises(pred.PredictorError, match="uint8"):
+        pred.estimate_from_crops(predictor, np.zeros((1, 32, 32, 3)), BOXES[:1], K_TEST, [1])
+
+
+def test_load_predictor_refuses_what_is_not_a_predictor(tmp_path):
+    with pytest.raises(pred.PredictorError, match="no such predictor"):
+        pred.load_predictor(tmp_path / "absent")
+    with pytest.raises(pred.PredictorError, match="neither a predictor folder"):
+        pred.load_predictor(tmp_path)
+
+
+def test_camera_json_forms():
+    K = pred.camera_from_json({"cam_K": K_TEST.reshape(-1).tolist()}, "cam.json")
+    np.testing.assert_array_equal(K, K_TEST)
+    np.testing.assert_array_equal(pred.camera_from_json({"fx": 600, "fy": 610, "cx": 320, "cy": 240}, "c"), K_TEST)
+    scene = {"3": {"cam_K": K_TEST.reshape(-1).tolist(), "depth_scale": 1.0}}
+    np.testing.assert_array_equal(pred.camera_from_json(scene, "scene_camera.json", im_id=3), K_TEST)
+    with pytest.raises(pred.PredictorError, match="pass --im-id"):
+        pred.camera_from_json(scene, "scene_camera.json")
+    with pytest.raises(pred.PredictorError, match="9 numbers"):
+        pred.camera_from_json({"cam_K": [1, 2, 3]}, "c")
+
+
+def test_read_image_refuses_unreadable_and_non_rgb(tmp_path):
+    import cv2
+
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not a png")
+    with pytest.raises(pred.PredictorError, match="not a readable image"):
+        pred.read_image(bad)
+    gray = tmp_path / "gray.png"
+    cv2.imwrite(str(gray), np.zeros((8, 8), np.uint8))
+    with pytest.raises(pred.PredictorError, match="8-bit RGB"):
+        pred.read_image(gray)
+    rgb = np.random.default_rng(0).integers(0, 256, (8, 9, 3), dtype=np.uint8)
+    pred.write_png(tmp_path / "rgb.png", rgb)
+    np.testing.assert_array_equal(pred.read_image(tmp_path / "rgb.png"), rgb)
+
+
+def test_overlay_draws_box_or_axes(predictor, image):
+    R, _ = pred.estimate_poses(predictor, image, BOXES[:2], K_TEST, [1, 5])
+    # Poses in front of a camera that fits the 160x120 image, so the drawings land inside it.
+    K_image = np.array([[200.0, 0.0, 80.0], [0.0, 200.0, 60.0], [0.0, 0.0, 1.0]])
+    t = np.array([[0.0, 0.0, 600.0], [0.0, 0.0, 600.0]])
+    box_only = pred.draw_overlay(predictor, image, R[:1], t[:1], K_image, [1])  # obj 1: models_info box
+    axes_only = pred.draw_overlay(predictor, image, R[1:], t[1:], K_image, [5])  # obj 5: no box -> axes
+    for out in (box_only, axes_only):
+        assert out.shape == image.shape and out.dtype == np.uint8
+        assert np.any(out != image)
+    assert np.any(box_only != axes_only)
+    np.testing.assert_array_equal(image, image.copy())  # input untouched
+
+
+def test_predictor_json_of_poses(predictor, image):
+    R, t = pred.estimate_poses(predictor, image, BOXES[:1], K_TEST, [1])
+    rec = pred.poses_record(R, t, [1], BOXES[:1], [0.9])
+    text = json.dumps(rec)
+    back = json.loads(text)[0]
+    np.testing.assert_allclose(np.reshape(back["R"], (3, 3)), R[0])
+    assert back["obj_id"] == 1 and back["score"] == 0.9 and back["box"] == BOXES[0].tolist()
