@@ -21,6 +21,7 @@ import dataclasses
 import json
 import os
 import platform
+import resource
 import sys
 import time
 from pathlib import Path
@@ -49,23 +50,31 @@ def synthetic_latents(n: int, seed: int = 0):
     return mu.astype(np.float32), R, heads.centre_features(mu, boxes), centre
 
 
+def _cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
 def timed_run(train_fn, args, cfg, key, **kwargs):
+    """Train once; the rate (wall and CPU seconds per epoch) is taken over the chunks after the first,
+    which holds the compile."""
     marks = []
     t0 = time.perf_counter()
 
     def callback(epochs, best, lr):
-        marks.append((time.perf_counter() - t0, epochs))
+        marks.append((time.perf_counter() - t0, _cpu_s(), epochs))
 
     head, hist = train_fn(*args, cfg, key, callback=callback, **kwargs)
     total = time.perf_counter() - t0
-    # The first chunk holds the compile; the rate is measured over the chunks after it.
-    (t_first, e_first), (t_last, e_last) = marks[0], marks[-1]
-    rate = (e_last - e_first) / (t_last - t_first) if e_last > e_first else float("nan")
-    compile_s = t_first - e_first / rate if rate == rate else float("nan")
+    (t_first, cpu_first, e_first), (t_last, cpu_last, e_last) = marks[0], marks[-1]
+    span = e_last - e_first
     return head, hist, {
-        "epochs": hist["epochs"], "wall_s": round(total, 2), "epochs_per_s": round(rate, 2),
-        "compile_s_est": round(compile_s, 2), "best_val_loss": hist["best_val_loss"],
-        "best_epoch": hist["best_epoch"], "stopped_early": hist["stopped_early"], "final_lr": float(hist["lr"][-1]),
+        "epochs": hist["epochs"], "wall_s": round(total, 2),
+        "first_chunk_s_incl_compile": round(t_first, 2), "first_chunk_epochs": e_first,
+        "epochs_per_s": round(span / (t_last - t_first), 2) if span else float("nan"),
+        "cpu_s_per_epoch": round((cpu_last - cpu_first) / span, 4) if span else float("nan"),
+        "best_val_loss": hist["best_val_loss"], "best_epoch": hist["best_epoch"],
+        "stopped_early": hist["stopped_early"], "final_lr": float(hist["lr"][-1]),
     }
 
 
@@ -124,6 +133,9 @@ def main(argv=None) -> int:
         rate = stats["epochs_per_s"]
         stats["extrapolated_min_full_run_min"] = round(MIN_PAPER_EPOCHS / rate / 60, 1)
         stats["extrapolated_100k_epochs_min"] = round(100_000 / rate / 60, 1)
+        # What an otherwise idle machine would take: every CPU second of ours, spread on all cores.
+        idle_s_per_epoch = stats["cpu_s_per_epoch"] / os.cpu_count()
+        stats["extrapolated_min_full_run_min_idle_machine"] = round(MIN_PAPER_EPOCHS * idle_s_per_epoch / 60, 1)
         result[name] = stats
         print(name, json.dumps(stats), flush=True)
     if args.symmetry:

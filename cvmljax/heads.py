@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from cvmljax.geometry import rot6d_to_matrix
+from cvmljax.geometry import centre_from_translation, rot6d_to_matrix
 
 ROTATION_SIZES = (128, 64, 32, 16, 6)
 CENTRE_SIZES = (133, 64, 32, 16, 8, 2)
@@ -393,6 +393,44 @@ def _check_rows(fn, x_tr, y_tr, x_va, y_va):
         raise HeadsError(
             f"{fn}: inputs and targets differ in rows (train {x_tr.shape[0]} vs {y_tr.shape[0]}, "
             f"val {x_va.shape[0]} vs {y_va.shape[0]})")
+
+
+def head_data_from_meta(mu_NxL, meta: dict) -> dict[str, np.ndarray]:
+    """Inputs and targets of both heads from latents and shard metadata (cvmljax.shards META_FIELDS).
+
+    -> {"mu": (N, L), "R": cam_R_m2c (N, 3, 3), "features": [mu, crop_box x, y, w, h, crop_scale]
+    (N, L + 5), "centre": the projected object centre (N, 2) px with each row's own K}.
+    """
+    mu = np.asarray(mu_NxL, dtype=np.float32)
+    for name in ("cam_R_m2c", "cam_t_m2c", "K", "crop_box", "crop_scale"):
+        if name not in meta:
+            raise HeadsError(f"head_data_from_meta: metadata lacks field {name!r}")
+        if len(meta[name]) != len(mu):
+            raise HeadsError(f"head_data_from_meta: field {name!r} has {len(meta[name])} rows, mu has {len(mu)}")
+    if "inst_idx" in meta and np.any(np.asarray(meta["inst_idx"]) < 0):
+        raise HeadsError("head_data_from_meta: rows without a GT pose (inst_idx -1) cannot train heads")
+    scale = np.asarray(meta["crop_scale"], dtype=np.float32).reshape(-1, 1)
+    features = np.concatenate([mu, np.asarray(meta["crop_box"], dtype=np.float32), scale], axis=1)
+    centre = centre_from_translation(meta["cam_t_m2c"], meta["K"]).astype(np.float32)
+    return {"mu": mu, "R": np.asarray(meta["cam_R_m2c"], dtype=np.float32), "features": features, "centre": centre}
+
+
+def train_heads(mu_NxL, meta: dict, train_idx, val_idx, cfg: HeadsConfig, key: jax.Array,
+                symmetries=None, progress: bool = False) -> dict[str, tuple[MLPHead, dict]]:
+    """Both heads from latents, shard metadata and a train/validation split (row indices).
+
+    -> {"rotation": (head, history), "centre": (head, history)}; keys are split from `key`.
+    """
+    data = head_data_from_meta(mu_NxL, meta)
+    tr, va = np.asarray(train_idx), np.asarray(val_idx)
+    if len(tr) == 0 or len(va) == 0:
+        raise HeadsError(f"train_heads: need training and validation rows, got {len(tr)} and {len(va)}")
+    key_r, key_c = jax.random.split(key)
+    rotation = train_rotation_head(data["mu"][tr], data["R"][tr], data["mu"][va], data["R"][va], cfg, key_r,
+                                   symmetries=symmetries, progress=progress)
+    centre = train_centre_head(data["features"][tr], data["centre"][tr], data["features"][va],
+                               data["centre"][va], cfg, key_c, progress=progress)
+    return {"rotation": rotation, "centre": centre}
 
 
 _apply_jit = jax.jit(mlp_apply)

@@ -13,6 +13,11 @@ from scipy.spatial.transform import Rotation
 from cvmljax import geometry, heads
 
 
+# Every training test uses 800 training and 200 validation rows and max_epochs = EPOCHS, so the
+# jitted loop compiles once per loss kind (its shapes are the compile key).
+N_TRAIN, N_VAL, EPOCHS = 800, 200, 1000
+
+
 def rotation_problem(n, seed=0, noise=0.01):
     """Latents = a random linear map of the 6D rotation plus noise."""
     rng = np.random.default_rng(seed)
@@ -41,9 +46,10 @@ def test_init_is_pytorch_linear_default():
 
 
 def test_rotation_head_learns_a_synthetic_latent_problem():
-    mu, R = rotation_problem(1000)
-    cfg = dataclasses.replace(heads.tiny(), max_epochs=1000)
+    mu, R = rotation_problem(N_TRAIN + N_VAL)
+    cfg = dataclasses.replace(heads.tiny(), max_epochs=EPOCHS)
     head, hist = heads.train_rotation_head(mu[:800], R[:800], mu[800:], R[800:], cfg, jax.random.key(0))
+    assert hist["epochs"] <= EPOCHS
     R_pred = heads.predict_rotation(head, mu[800:])
     err = np.abs(R_pred - R[800:]).mean()
     # A constant prediction scores ~0.5 here; the latent holds the rotation almost linearly.
@@ -65,25 +71,31 @@ def centre_problem(n, seed=0):
     return heads.centre_features(mu, boxes), centre
 
 
-def test_centre_head_learns_on_raw_pixel_inputs():
-    x, c = centre_problem(1000)
+# The paper's lr: raw box pixels (~100s) make larger steps erratic.
+CENTRE_CFG = dataclasses.replace(heads.tiny(), max_epochs=EPOCHS, learning_rate=1e-3, lr_floor=1e-5)
+
+
+@pytest.fixture(scope="module")
+def centre_run():
+    x, c = centre_problem(N_TRAIN + N_VAL)
+    head, hist = heads.train_centre_head(x[:800], c[:800], x[800:], c[800:], CENTRE_CFG, jax.random.key(1))
+    return x, c, head, hist
+
+
+def test_centre_head_learns_on_raw_pixel_inputs(centre_run):
+    x, c, head, hist = centre_run
     assert x.shape == (1000, 133)
-    # The paper's lr: raw box pixels (~100s) make larger steps erratic.
-    cfg = dataclasses.replace(heads.tiny(), max_epochs=1000, learning_rate=1e-3, lr_floor=1e-5)
-    head, hist = heads.train_centre_head(x[:800], c[:800], x[800:], c[800:], cfg, jax.random.key(1))
     err = np.abs(heads.predict_centre(head, x[800:]) - c[800:]).mean()
     baseline = np.abs(c[800:] - c[:800].mean(0)).mean()
     assert err < 0.1 * baseline, (err, baseline)
 
 
-def test_standardized_inputs_option_keeps_training_statistics():
-    x, c = centre_problem(600, seed=2)
-    cfg = dataclasses.replace(heads.tiny(), max_epochs=90, standardize_inputs=True)
-    head, _ = heads.train_centre_head(x[:500], c[:500], x[500:], c[500:], cfg, jax.random.key(1))
-    np.testing.assert_allclose(head.in_shift, x[:500].astype(np.float64).mean(0), rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(head.in_scale, x[:500].astype(np.float64).std(0), rtol=1e-4)
-    raw_cfg = dataclasses.replace(cfg, standardize_inputs=False)
-    raw_head, _ = heads.train_centre_head(x[:500], c[:500], x[500:], c[500:], raw_cfg, jax.random.key(1))
+def test_standardized_inputs_option_keeps_training_statistics(centre_run):
+    x, c, raw_head, _ = centre_run
+    cfg = dataclasses.replace(CENTRE_CFG, standardize_inputs=True)
+    head, _ = heads.train_centre_head(x[:800], c[:800], x[800:], c[800:], cfg, jax.random.key(1))
+    np.testing.assert_allclose(head.in_shift, x[:800].astype(np.float64).mean(0), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(head.in_scale, x[:800].astype(np.float64).std(0), rtol=1e-4)
     np.testing.assert_array_equal(raw_head.in_shift, 0.0)
     np.testing.assert_array_equal(raw_head.in_scale, 1.0)
 
@@ -116,12 +128,13 @@ def reference_schedule(val_losses, cfg):
 
 def test_early_stop_fires_and_the_controller_matches_the_reference_loop():
     # Validation targets unrelated to the inputs: the validation loss soon stops improving.
-    mu, R = rotation_problem(400, seed=5)
-    _, R_other = rotation_problem(100, seed=6)
+    mu, R = rotation_problem(N_TRAIN, seed=5)
+    mu_val, _ = rotation_problem(N_VAL, seed=6)
+    _, R_other = rotation_problem(N_VAL, seed=7)
     cfg = dataclasses.replace(
         heads.tiny(), learning_rate=1e-2, plateau_patience=5, early_stop_patience=15, lr_floor=1e-3,
-        max_epochs=2000, epochs_per_chunk=64)
-    head, hist = heads.train_rotation_head(mu[:300], R[:300], mu[300:], R_other, cfg, jax.random.key(0))
+        max_epochs=EPOCHS, epochs_per_chunk=64)
+    head, hist = heads.train_rotation_head(mu, R, mu_val, R_other, cfg, jax.random.key(0))
     assert hist["stopped_early"]
     assert hist["epochs"] < cfg.max_epochs
     lrs, best_epoch, stop_epoch = reference_schedule(hist["val_loss"].astype(np.float64), cfg)
@@ -132,21 +145,23 @@ def test_early_stop_fires_and_the_controller_matches_the_reference_loop():
     assert hist["lr"][0] == pytest.approx(cfg.learning_rate)
     # The returned weights are those of the best validation epoch, not the last.
     assert hist["best_epoch"] < hist["epochs"] - 1
-    best_loss = np.abs(heads.predict_rotation(head, mu[300:]) - R_other).mean()
+    best_loss = np.abs(heads.predict_rotation(head, mu_val) - R_other).mean()
     np.testing.assert_allclose(best_loss, hist["val_loss"][hist["best_epoch"]], rtol=1e-5)
     assert best_loss < hist["val_loss"][-1]
 
-
-def test_max_epochs_caps_the_run_and_chunks_do_not_change_the_result():
-    mu, R = rotation_problem(300, seed=7)
-    cfg = dataclasses.replace(heads.tiny(), max_epochs=90, epochs_per_chunk=90)
-    head_a, hist_a = heads.train_rotation_head(mu[:250], R[:250], mu[250:], R[250:], cfg, jax.random.key(2))
-    cfg_b = dataclasses.replace(cfg, epochs_per_chunk=7)
-    head_b, hist_b = heads.train_rotation_head(mu[:250], R[:250], mu[250:], R[250:], cfg_b, jax.random.key(2))
-    assert hist_a["epochs"] == hist_b["epochs"] == 90 and not hist_a["stopped_early"]
-    np.testing.assert_array_equal(hist_a["val_loss"], hist_b["val_loss"])
-    for a, b in zip(jax.tree.leaves(head_a), jax.tree.leaves(head_b)):
+    # Chunking (the progress granularity) changes nothing: same epochs, losses and weights.
+    head_b, hist_b = heads.train_rotation_head(mu, R, mu_val, R_other, dataclasses.replace(cfg, epochs_per_chunk=7),
+                                               jax.random.key(0))
+    assert hist_b["epochs"] == hist["epochs"]
+    np.testing.assert_array_equal(hist_b["val_loss"], hist["val_loss"])
+    for a, b in zip(jax.tree.leaves(head), jax.tree.leaves(head_b)):
         np.testing.assert_array_equal(a, b)
+
+    # Without the early stop, max_epochs ends the run (same compiled loop: the schedule is traced).
+    capped = dataclasses.replace(cfg, early_stop_patience=10**6, epochs_per_chunk=400)
+    _, hist_c = heads.train_rotation_head(mu, R, mu_val, R_other, capped, jax.random.key(0))
+    assert hist_c["epochs"] == EPOCHS and not hist_c["stopped_early"]
+    np.testing.assert_array_equal(hist_c["val_loss"][:hist["epochs"]], hist["val_loss"])
 
 
 def test_symmetric_loss_is_zero_for_a_symmetric_equivalent_prediction():
@@ -168,7 +183,7 @@ def test_symmetric_loss_is_zero_for_a_symmetric_equivalent_prediction():
 
 def test_symmetry_aware_training_on_a_symmetric_problem():
     # The object looks the same under a 180-degree flip about z: latents see R and R Rz(pi) alike.
-    n = 1200
+    n = N_TRAIN + N_VAL
     _, R = rotation_problem(n, seed=9)
     flip = Rotation.from_euler("z", 180, degrees=True).as_matrix().astype(np.float32)
     rng = np.random.default_rng(9)
@@ -176,11 +191,11 @@ def test_symmetry_aware_training_on_a_symmetric_problem():
     canon = np.where((R[:, 0, 0] >= (R @ flip)[:, 0, 0])[:, None, None], R, R @ flip)
     mu = geometry.matrix_to_rot6d(canon) @ rng.normal(size=(6, 128)).astype(np.float32)
     R_gt = np.where(rng.random(n)[:, None, None] < 0.5, canon, canon @ flip).astype(np.float32)
-    cfg = dataclasses.replace(heads.tiny(), max_epochs=1000, symmetry_aware=True)
-    head, hist = heads.train_rotation_head(mu[:1000], R_gt[:1000], mu[1000:], R_gt[1000:], cfg,
+    cfg = dataclasses.replace(heads.tiny(), max_epochs=EPOCHS, symmetry_aware=True)
+    head, hist = heads.train_rotation_head(mu[:800], R_gt[:800], mu[800:], R_gt[800:], cfg,
                                            jax.random.key(0), symmetries=flip[None])
-    R_pred = heads.predict_rotation(head, mu[1000:])
-    sym_err = np.minimum(np.abs(R_pred - R_gt[1000:]).mean((1, 2)), np.abs(R_pred - R_gt[1000:] @ flip).mean((1, 2)))
+    R_pred = heads.predict_rotation(head, mu[800:])
+    sym_err = np.minimum(np.abs(R_pred - R_gt[800:]).mean((1, 2)), np.abs(R_pred - R_gt[800:] @ flip).mean((1, 2)))
     assert sym_err.mean() < 0.1, sym_err.mean()
 
 
@@ -205,10 +220,10 @@ def test_config_and_input_errors_are_clear():
 
 
 def test_diverging_training_raises_with_the_epoch():
-    x, c = centre_problem(100)
-    cfg = dataclasses.replace(heads.tiny(), learning_rate=1e30, lr_floor=1e29, max_epochs=90)
-    with pytest.raises(heads.HeadsError, match="non-finite loss at epoch"):
-        heads.train_centre_head(x * 1e30, c, x, c, cfg, jax.random.key(0))
+    x, c = centre_problem(N_TRAIN + N_VAL)
+    cfg = dataclasses.replace(heads.tiny(), learning_rate=1e30, lr_floor=1e29, max_epochs=EPOCHS)
+    with pytest.raises(heads.HeadsError, match="non-finite loss at epoch 0"):
+        heads.train_centre_head(x[:800] * 1e30, c[:800], x[800:], c[800:], cfg, jax.random.key(0))
 
 
 def test_save_and_load_round_trip(tmp_path):
@@ -223,3 +238,42 @@ def test_save_and_load_round_trip(tmp_path):
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(heads.HeadsError, match="junk.npz"):
         heads.load_head(tmp_path / "junk.npz")
+
+
+def fake_meta(n, seed=0):
+    rng = np.random.default_rng(seed)
+    K = np.tile(np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]]), (n, 1, 1))
+    K[1::2, 0, 0] = 600.0  # per-row cameras
+    t = np.column_stack([rng.uniform(-80, 80, n), rng.uniform(-80, 80, n), rng.uniform(500, 1200, n)])
+    box = np.column_stack([rng.uniform(0, 400, (n, 2)), rng.uniform(30, 150, (n, 2))])
+    return {"cam_R_m2c": Rotation.random(n, random_state=seed).as_matrix(), "cam_t_m2c": t, "K": K,
+            "crop_box": box, "crop_scale": 128.0 / box[:, 2:].max(axis=1), "inst_idx": np.arange(n)}
+
+
+def test_head_data_from_meta_builds_the_reference_inputs_and_targets():
+    meta = fake_meta(6)
+    mu = np.random.default_rng(0).normal(size=(6, 128)).astype(np.float32)
+    data = heads.head_data_from_meta(mu, meta)
+    assert data["features"].shape == (6, 133)
+    np.testing.assert_allclose(data["features"][:, 128:132], meta["crop_box"], rtol=1e-6)
+    np.testing.assert_allclose(data["features"][:, 132], meta["crop_scale"], rtol=1e-6)
+    # Row 1 has fx = 600: x_c = 600 t_x / t_z + 325.3.
+    t = meta["cam_t_m2c"][1]
+    np.testing.assert_allclose(data["centre"][1], [600.0 * t[0] / t[2] + 325.3, 573.6 * t[1] / t[2] + 242.0], rtol=1e-6)
+    bad = dict(meta, inst_idx=np.array([0, 1, -1, 3, 4, 5]))
+    with pytest.raises(heads.HeadsError, match="inst_idx -1"):
+        heads.head_data_from_meta(mu, bad)
+    with pytest.raises(heads.HeadsError, match="lacks field 'K'"):
+        heads.head_data_from_meta(mu, {k: v for k, v in meta.items() if k != "K"})
+
+
+def test_train_heads_trains_both():
+    n = N_TRAIN + N_VAL
+    meta = fake_meta(n, seed=1)
+    mu = np.random.default_rng(1).normal(size=(n, 128)).astype(np.float32)
+    # Targets unrelated to random latents: both stop early, after a few dozen epochs.
+    cfg = dataclasses.replace(heads.tiny(), max_epochs=EPOCHS)
+    out = heads.train_heads(mu, meta, np.arange(N_TRAIN), np.arange(N_TRAIN, n), cfg, jax.random.key(0))
+    assert set(out) == {"rotation", "centre"}
+    assert heads.count_params(out["rotation"][0]) == 10_966 and heads.count_params(out["centre"][0]) == 11_338
+    assert out["rotation"][1]["stopped_early"] and out["centre"][1]["stopped_early"]
