@@ -21,6 +21,9 @@ COMMANDS = (
     "train-heads",
     "evaluate",
     "tsne",
+    "export",
+    "predict",
+    "demo",
 )
 
 
