@@ -14,6 +14,7 @@ import matplotlib
 matplotlib.use("Agg")  # headless: no display, no GUI toolkit
 
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 import numpy as np  # noqa: E402
 
 
@@ -59,6 +60,7 @@ def training_curves(history: list[dict], path) -> Path:
     ax_lr.set(xlabel="epoch", ylabel="learning rate", title="learning rate", yscale="log")
     for ax in (ax_loss, ax_kl, ax_lr):
         ax.grid(alpha=0.3)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.tight_layout()
     return save_figure_atomic(fig, path)
 

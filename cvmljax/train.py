@@ -13,6 +13,11 @@ shape and compiles once (at most batch_size - 1 crops sit out an epoch, a differ
 epoch since the order is reshuffled). Validation pads its last batch and masks the padding, so
 every validation crop counts exactly once.
 
+Schedule: PyTorch's ReduceLROnPlateau on the per-epoch validation loss (cvmljax.plateau), then
+early stopping once the lr is at its floor and train.early_stop_patience epochs pass without a
+new best, at most train.max_epochs epochs. The best checkpoint holds the weights of the epoch
+with the lowest validation loss.
+
 Reported losses are per crop: the reference's per-batch sums (SPEC section 4) summed over the
 epoch and divided by the number of crops seen. ReduceLROnPlateau's relative test is
 scale-invariant, so this does not change the schedule.
@@ -358,6 +363,14 @@ def plateau_config(train: TrainConfig) -> PlateauConfig:
                          threshold=train.plateau_threshold, min_lr=train.lr_floor)
 
 
+def should_stop_early(plateau: PlateauState, pcfg: PlateauConfig, epochs_since_best: int,
+                      patience: int) -> bool:
+    """The reference's stop: the lr is at its floor and `patience` epochs passed without a new
+    best validation loss (a new best is strict, `val < best`, as for keeping the best weights;
+    the plateau controller keeps its own best with PyTorch's relative threshold)."""
+    return at_floor(plateau, pcfg) and epochs_since_best >= patience
+
+
 def set_learning_rate(state: TrainState, lr: float, mesh: Mesh) -> TrainState:
     """The state with AdamW's injected lr replaced (host side, between epochs)."""
     hyper = dict(state.opt_state.hyperparams)
@@ -528,7 +541,7 @@ def train_autoencoder(cfg: AEConfig, train_data, val_data, run_dir, *, resume: b
                 "train_kl": sums["kl"] / n_seen, "val_loss": val_loss, "best_val_loss":
                 host["best_val_loss"], "epoch_seconds": epoch_seconds, "time": time.time()}
         reason = None
-        if at_floor(plateau, pcfg) and host["epochs_since_best"] >= cfg.train.early_stop_patience:
+        if should_stop_early(plateau, pcfg, host["epochs_since_best"], cfg.train.early_stop_patience):
             reason = "early_stop"
         elif epoch + 1 >= cfg.train.max_epochs:
             reason = "max_epochs"

@@ -105,6 +105,14 @@ def test_plateau_cooldown_and_strictness():
     assert lrs == [1, 1, 1, .5, .5, .5, .25]
 
 
+def test_early_stop_needs_the_floor_and_patience():
+    cfg = PlateauConfig(factor=0.5, patience=30, threshold=1e-4, min_lr=1e-6)
+    floor, above = PlateauState(lr=1e-6), PlateauState(lr=2e-6)
+    assert train.should_stop_early(floor, cfg, epochs_since_best=30, patience=30)
+    assert not train.should_stop_early(floor, cfg, epochs_since_best=29, patience=30)
+    assert not train.should_stop_early(above, cfg, epochs_since_best=100, patience=30)
+
+
 def test_plateau_paper_numbers_reach_the_floor():
     # factor .5 from 1e-4 hits 1e-6 after 7 reductions (1e-4 / 2^7 = 7.8e-7 is clamped to 1e-6),
     # each after patience + 1 = 31 flat epochs.
@@ -214,7 +222,7 @@ def test_resume_after_a_mid_epoch_stop_equals_an_uninterrupted_run(tmp_path):
         a, b = _state_leaves(tmp_path / "full", which), _state_leaves(tmp_path / "killed", which)
         assert len(a) == len(b) > 0
         for x, y in zip(a, b):
-            np.testing.assert_allclose(x, y, rtol=0, atol=1e-6)
+            np.testing.assert_array_equal(x, y)  # bitwise: same steps, keys and batches
     assert _metrics(tmp_path / "full") == _metrics(tmp_path / "killed")
     # Resuming a finished run is a no-op that reports the same result.
     again = train.train_autoencoder(cfg, tr, va, tmp_path / "killed", resume=True)
@@ -223,6 +231,47 @@ def test_resume_after_a_mid_epoch_stop_equals_an_uninterrupted_run(tmp_path):
     other = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, kl_weight=0.5))
     with pytest.raises(RunDirError, match="train.kl_weight"):
         train.train_autoencoder(other, tr, va, tmp_path / "killed", resume=True)
+
+
+KILL_SCRIPT = r"""
+import os, signal, sys
+import jax
+jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+sys.path.insert(0, sys.argv[2])
+from tests.test_train import blob_data, tiny_cfg
+from cvmljax import checkpoint, train
+save = checkpoint.RunDir.save_latest
+
+def save_then_die(self, step, state, host):
+    save(self, step, state, host)
+    if step == int(sys.argv[4]):
+        os.kill(os.getpid(), signal.SIGKILL)
+
+checkpoint.RunDir.save_latest = save_then_die
+train.train_autoencoder(tiny_cfg(), *blob_data(), sys.argv[3])
+"""
+
+
+def test_resume_after_kill_9_mid_epoch_equals_an_uninterrupted_run(tmp_path, compilation_cache):
+    cfg = tiny_cfg()
+    tr, va = blob_data()
+    train.train_autoencoder(cfg, tr, va, tmp_path / "full")
+    run_dir = tmp_path / "killed"
+    proc = subprocess.run([sys.executable, "-c", KILL_SCRIPT, compilation_cache, str(REPO),
+                           str(run_dir), "3"], env={**os.environ, "JAX_PLATFORMS": "cpu"},
+                          capture_output=True, text=True, timeout=900, cwd=REPO)
+    assert proc.returncode == -9, proc.stderr[-3000:]
+    # A save killed half-way leaves orbax's temporary directory; the resume must ignore it.
+    torn = run_dir / "checkpoints" / "latest" / "4.orbax-checkpoint-tmp"
+    torn.mkdir()
+    (torn / "junk").write_text("half a checkpoint")
+    resumed = train.train_autoencoder(cfg, tr, va, run_dir, resume=True)
+    assert resumed.steps == 8
+    for which in ("latest", "best"):
+        for x, y in zip(_state_leaves(tmp_path / "full", which), _state_leaves(run_dir, which)):
+            np.testing.assert_array_equal(x, y)
+    assert _metrics(tmp_path / "full") == _metrics(run_dir)
 
 
 def test_nan_guard_names_the_step_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
@@ -243,16 +292,15 @@ def test_nan_guard_names_the_step_and_keeps_the_last_good_checkpoint(tmp_path, m
     monkeypatch.setattr(losses, "elbo_loss", elbo_nan_on_white_target)
     order = np.concatenate([train.epoch_batches(N_TRAIN, BATCH, cfg.train.seed, e) for e in range(2)])
     bad_step = int(np.nonzero((order == poisoned).any(axis=1))[0][0])
+    assert bad_step > 0  # seed 0 puts it in step 2: there is a good checkpoint before it
     with pytest.raises(train.TrainingDivergedError, match=rf"training step {bad_step} \(epoch 0\)"):
         train.train_autoencoder(cfg, tr, va, tmp_path / "run")
     run = RunDir(tmp_path / "run")
-    # Checkpoints go every step, so the last good one is the state just before the bad step
-    # (step 0 has none: nothing before it to keep).
-    assert run.latest_step() == (bad_step if bad_step > 0 else None)
+    # Checkpoints go every step, so the last good one is the state just before the bad step.
+    assert run.latest_step() == bad_step
     run.close()
-    if bad_step > 0:
-        leaves = _state_leaves(tmp_path / "run", "latest")
-        assert all(np.all(np.isfinite(x)) for x in leaves)
+    leaves = _state_leaves(tmp_path / "run", "latest")
+    assert all(np.all(np.isfinite(x)) for x in leaves)
 
 
 def test_aae_needs_kl_weight_zero():
