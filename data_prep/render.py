@@ -173,11 +173,22 @@ class Renderer:
             self._meshes[obj_id] = pyrender.Mesh.from_trimesh(self._trimeshes[obj_id], smooth=True)
         return self._meshes[obj_id]
 
+    def _add_objects(self, scene: pyrender.Scene, posed: Sequence[tuple[int, np.ndarray]]) -> None:
+        """Add the posed objects [(obj_id, 4x4 model-to-camera)] to scene, plus every other cached
+        mesh hidden: pyrender unbinds (and later re-uploads) any mesh missing from a scene."""
+        wanted = {obj_id for obj_id, _ in posed}
+        for obj_id, pose_c in posed:
+            scene.add(self._mesh(obj_id), pose=CV_TO_GL @ pose_c)
+        for obj_id, mesh in self._meshes.items():
+            mesh.is_visible = obj_id in wanted
+            if obj_id not in wanted:
+                scene.add(mesh, pose=np.eye(4))
+
     def render_target(self, obj_id: int, cam_R_m2c, cam_t_m2c, K, width: int, height: int) -> np.ndarray:
         """The reconstruction target: the object alone on black, one directional light of
         intensity 5 at the camera, smooth shading; uint8 height x width x 3."""
         scene = _OrderedScene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0, 0.0, 0.0])
-        scene.add(self._mesh(obj_id), pose=CV_TO_GL @ pose_matrix(cam_R_m2c, cam_t_m2c))
+        self._add_objects(scene, [(obj_id, pose_matrix(cam_R_m2c, cam_t_m2c))])
         scene.add(_camera(K), pose=np.eye(4))
         scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=TARGET_LIGHT_INTENSITY), pose=np.eye(4))
         rgb, _ = _offscreen(width, height).render(scene)
@@ -185,12 +196,11 @@ class Renderer:
 
     def render_depth(self, obj_id: int, cam_R_m2c, cam_t_m2c, K, width: int, height: int) -> np.ndarray:
         """Depth of the object alone, float32 height x width mm (0 off the object)."""
-        return self._depth_only([(self._mesh(obj_id), pose_matrix(cam_R_m2c, cam_t_m2c))], K, width, height)
+        return self._depth_only(obj_id, pose_matrix(cam_R_m2c, cam_t_m2c), K, width, height)
 
-    def _depth_only(self, meshes_and_poses, K, width, height, cx_shift=0.0, cy_shift=0.0) -> np.ndarray:
+    def _depth_only(self, obj_id, pose_c, K, width, height, cx_shift=0.0, cy_shift=0.0) -> np.ndarray:
         scene = _OrderedScene(bg_color=[0.0, 0.0, 0.0, 0.0])
-        for mesh, pose_c in meshes_and_poses:
-            scene.add(mesh, pose=CV_TO_GL @ pose_c)
+        self._add_objects(scene, [(obj_id, pose_c)])
         scene.add(_camera(K, cx_shift, cy_shift), pose=np.eye(4))
         depth = _offscreen(width, height).render(scene, flags=pyrender.RenderFlags.DEPTH_ONLY)
         return np.asarray(depth, np.float32)
@@ -212,7 +222,7 @@ class Renderer:
         y0 = int(np.clip(np.floor(v.min()) - 2, -height, 2 * height - 1))
         x1 = int(np.clip(np.ceil(u.max()) + 3, x0 + 1, 2 * width))
         y1 = int(np.clip(np.ceil(v.max()) + 3, y0 + 1, 2 * height))
-        canvas = self._depth_only([(self._mesh(obj_id), pose_c)], K, x1 - x0, y1 - y0, cx_shift=-x0, cy_shift=-y0)
+        canvas = self._depth_only(obj_id, pose_c, K, x1 - x0, y1 - y0, cx_shift=-x0, cy_shift=-y0)
         silhouette = canvas > 0
         depth = np.zeros((height, width), np.float32)
         # Paste the part of the canvas that overlaps the image.
@@ -241,8 +251,7 @@ class Renderer:
         px_count_all) and its visible mask (alone depth == scene depth within 1 mm).
         """
         scene = _OrderedScene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=np.asarray(ambient, np.float64))
-        for obj_id, R, t in objects:
-            scene.add(self._mesh(obj_id), pose=CV_TO_GL @ pose_matrix(R, t))
+        self._add_objects(scene, [(obj_id, pose_matrix(R, t)) for obj_id, R, t in objects])
         for extra in extras:
             scene.add(pyrender.Mesh.from_trimesh(extra.mesh, smooth=False), pose=CV_TO_GL @ extra.pose_c)
         for light in lights:

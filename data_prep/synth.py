@@ -278,17 +278,21 @@ class _ObjectGeometry:
         self.radius = float(np.linalg.norm(vertices_Nx3, axis=1).max())
 
 
-def _scatter(rng, radii: Sequence[float], spread: float, gap: float, tries: int = 200) -> list:
-    """Non-overlapping disc centres (mm) within `spread` of the origin; None where none fitted."""
+def _scatter(rng, radii: Sequence[float], spread: float, gap: float) -> list:
+    """Non-overlapping disc centres (mm) for discs of these radii, packed around the origin.
+
+    Each disc tries 30 spots within `spread`; where none is free the square grows by 20 %, so
+    every disc gets a spot and small spreads give tight, mutually occluding clusters."""
     placed: list = []
     for r in radii:
-        spot = None
-        for _ in range(tries):
-            p = rng.uniform(-spread, spread, 2)
-            if all(np.linalg.norm(p - q) >= r + rq + gap for q, rq in placed if q is not None):
-                spot = p
+        s = spread
+        while True:
+            spots = rng.uniform(-s, s, (30, 2))
+            free = [p for p in spots if all(np.linalg.norm(p - q) >= r + rq + gap for q, rq in placed)]
+            if free:
+                placed.append((free[0], r))
                 break
-        placed.append((spot, r))
+            s *= 1.2
     return [p for p, _ in placed]
 
 
@@ -309,8 +313,9 @@ def _upright_layout(rng, geo: dict, obj_ids, K, *, distance, elevation_deg, n_di
     yaws = rng.uniform(0, 2 * np.pi, len(obj_ids))
     if rng.random() < 0.07:  # a few views from below the support, as in LineMod
         elev = np.deg2rad(rng.uniform(-15, 0))
-    else:
-        elev = np.deg2rad(rng.uniform(*elevation_deg))
+    else:  # u^1.3: somewhat more low views, where objects hide each other
+        lo, hi = elevation_deg
+        elev = np.deg2rad(lo + (hi - lo) * rng.random() ** 1.3)
     azim = rng.uniform(0, 2 * np.pi)
     roll = np.deg2rad(np.clip(rng.normal(0, 4), -12, 12))
     target = np.array([*rng.normal(0, 0.1 * spread, 2), rng.uniform(0, 60)])
@@ -319,8 +324,6 @@ def _upright_layout(rng, geo: dict, obj_ids, K, *, distance, elevation_deg, n_di
 
     objects = []
     for obj_id, spot, yaw in zip(obj_ids, spots, yaws):
-        if spot is None:
-            continue
         T_m2w = np.eye(4)
         T_m2w[:3, :3] = _rot_z(yaw)
         T_m2w[:3, 3] = [spot[0], spot[1], -geo[obj_id].min_z + 0.5]
@@ -330,21 +333,28 @@ def _upright_layout(rng, geo: dict, obj_ids, K, *, distance, elevation_deg, n_di
             objects.append((obj_id, T_m2c[:3, :3].copy(), T_m2c[:3, 3].copy()))
 
     extras = [Extra(_support_plane(rng, 1200.0), T_w2c)]
+    # Distractors stand on the support, never inside an object or each other: in front of the
+    # cluster (towards the camera: they occlude), behind it (clutter that hides nothing), or around.
     towards_cam = view[:2] / (np.linalg.norm(view[:2]) + 1e-9)
+    side = np.array([-towards_cam[1], towards_cam[0]])
+    cluster = max(np.linalg.norm(p) + r for p, r in zip(spots, radii)) if spots else 0.0
+    footprints = [(p, r) for p, r in zip(spots, radii)]
     for _ in range(n_distractors):
         mesh = _distractor(rng)
         r = float(np.linalg.norm(mesh.vertices[:, :2], axis=1).max())
-        if occluders_in_front:  # between the cluster and the camera: occlusion
-            base = towards_cam * rng.uniform(0.3, 1.2) * spread
-        elif distractors_behind:  # beyond the cluster: clutter that hides nothing
-            base = -towards_cam * rng.uniform(1.2, 2.5) * spread
+        for _try in range(10):
+            if occluders_in_front:
+                along, across = rng.uniform(0.3 * cluster, cluster + 150.0), rng.uniform(-cluster, cluster)
+            elif distractors_behind:
+                along, across = -rng.uniform(cluster + r + 20.0, cluster + r + 300.0), rng.uniform(-cluster, cluster)
+            else:
+                along, across = rng.uniform(-cluster - 200.0, cluster + 200.0, 2)
+            p = along * towards_cam + across * side
+            if all(np.linalg.norm(p - q) >= r + rq + 2.0 for q, rq in footprints):
+                break
         else:
-            base = np.zeros(2)
-        p = base + rng.uniform(-spread, spread, 2) * (0.5 if occluders_in_front else 1.0)
-        if not occluders_in_front and any(
-            np.linalg.norm(p - s) < r + geo[o].radius_xy + 5.0 for o, s in zip(obj_ids, spots) if s is not None
-        ):
-            continue  # would stand inside an object
+            continue
+        footprints.append((p, r))
         T = np.eye(4)
         T[:3, :3] = _rot_z(rng.uniform(0, 2 * np.pi))
         T[:3, 3] = [p[0], p[1], -mesh.bounds[0, 2] + 0.5]
@@ -397,6 +407,16 @@ def _sensor(rng, rgb: np.ndarray, depth_mm: np.ndarray) -> tuple[np.ndarray, np.
 
 
 def _image_layout(rng, job: SceneJob, geo: dict, K: np.ndarray) -> _Layout:
+    """One image's layout; test images hold all their objects (redrawn, up to 20 times, until none
+    falls out of view), training images keep the objects that landed in view."""
+    for _ in range(20):
+        layout, wanted = _draw_layout(rng, job, geo, K)
+        if job.split == "train_pbr" or len(layout.objects) == wanted:
+            return layout
+    raise SynthError(f"{job.split} scene {job.scene_id}: could not fit {wanted} objects in view in 20 tries")
+
+
+def _draw_layout(rng, job: SceneJob, geo: dict, K: np.ndarray) -> tuple[_Layout, int]:
     ids = np.array(job.obj_ids)
     if job.split == "train_pbr":
         lo, hi = job.objects_per_image
@@ -404,29 +424,30 @@ def _image_layout(rng, job: SceneJob, geo: dict, K: np.ndarray) -> _Layout:
         chosen = [int(i) for i in rng.choice(ids, n, replace=False)]
         n_distractors = int(rng.integers(0, 5))
         if job.pose_distribution == "uniform":
-            return _uniform_layout(rng, geo, chosen, K, distance=(400, 1500), n_distractors=n_distractors, margin_px=20)
+            return _uniform_layout(rng, geo, chosen, K, distance=(400, 1500), n_distractors=n_distractors,
+                                   margin_px=20), n
         return _upright_layout(
             rng, geo, chosen, K, distance=(400, 1500), elevation_deg=(0, 89), n_distractors=n_distractors,
-            spread_factor=0.8, gap_mm=2.0, occluders_in_front=rng.random() < 0.5, distractors_behind=False,
+            spread_factor=0.15, gap_mm=2.0, occluders_in_front=rng.random() < 0.6, distractors_behind=False,
             margin_px=20,
-        )
+        ), n
     if job.split == "test":  # LineMod-like: the target (obj_id = scene_id) alone near the centre
         if job.pose_distribution == "uniform":
             return _uniform_layout(rng, geo, [job.scene_id], K, distance=(500, 1200),
-                                   n_distractors=int(rng.integers(1, 4)), margin_px=120)
+                                   n_distractors=int(rng.integers(1, 4)), margin_px=120), 1
         return _upright_layout(
             rng, geo, [job.scene_id], K, distance=(500, 1200), elevation_deg=(5, 85),
             n_distractors=int(rng.integers(2, 6)), spread_factor=0.05, gap_mm=0.0,
             occluders_in_front=False, distractors_behind=True, margin_px=100,
-        )
+        ), 1
     # LM-O-like: every object, a tight cluster, occluders in front
     chosen = [int(i) for i in rng.permutation(ids)]
     if job.pose_distribution == "uniform":
-        return _uniform_layout(rng, geo, chosen, K, distance=(600, 1100), n_distractors=6, margin_px=40)
+        return _uniform_layout(rng, geo, chosen, K, distance=(600, 1100), n_distractors=6, margin_px=40), len(chosen)
     return _upright_layout(
-        rng, geo, chosen, K, distance=(650, 1100), elevation_deg=(10, 60), n_distractors=int(rng.integers(4, 8)),
-        spread_factor=0.6, gap_mm=0.0, occluders_in_front=True, distractors_behind=False, margin_px=30,
-    )
+        rng, geo, chosen, K, distance=(750, 1150), elevation_deg=(10, 45), n_distractors=int(rng.integers(5, 9)),
+        spread_factor=0.1, gap_mm=0.0, occluders_in_front=True, distractors_behind=False, margin_px=30,
+    ), len(chosen)
 
 
 def _write_png(path: Path, array: np.ndarray) -> None:
