@@ -30,8 +30,6 @@ from threadpoolctl import threadpool_limits
 
 # The reference's search range for K (mlp_t.py: range(1, 20)).
 K_MAX = 19
-# Training points per group in the candidate bound of nearest_neighbours.
-_GROUP_SIZE = 64
 _FORMAT_VERSION = 1
 
 
@@ -57,6 +55,19 @@ def _as_targets(y, n: int, name: str) -> np.ndarray:
     return y
 
 
+def _merge_smallest(best_BxK: np.ndarray, rows: np.ndarray, vals: np.ndarray, k: int) -> np.ndarray:
+    """Per row, the k smallest of best and of the (row, value) pairs."""
+    if rows.size == 0:
+        return best_BxK
+    order = np.argsort(rows, kind="stable")
+    rows, vals = rows[order], vals[order]
+    b = best_BxK.shape[0]
+    counts = np.bincount(rows, minlength=b)
+    new = np.full((b, int(counts.max())), np.inf)
+    new[rows, np.arange(rows.size) - (np.cumsum(counts) - counts)[rows]] = vals
+    return np.partition(np.concatenate([best_BxK, new], axis=1), k - 1, axis=1)[:, :k]
+
+
 def _select(rows_C, cols_C, d2_C, n_rows: int, k: int):
     """Per row, the k candidates with the smallest (d2, index): (d2 (n_rows, k), idx (n_rows, k)).
 
@@ -69,44 +80,62 @@ def _select(rows_C, cols_C, d2_C, n_rows: int, k: int):
     return d2_C[take], cols_C[take]
 
 
-def _search_block(q_BxF: np.ndarray, train: np.ndarray, train_aug: np.ndarray, k: int,
-                  chunk: int, tol_scale: float, train_sq_max: float):
+def _search_block(q_BxF: np.ndarray, q_centred: np.ndarray, train: np.ndarray,
+                  train_aug: np.ndarray, k: int, chunk: int, tol_scale: float,
+                  train_sq_max: float):
     """Exact k nearest (d2 (B, k), idx (B, k)) of one block of queries; see nearest_neighbours.
 
-    `train_aug` is [train, |t|^2] padded to whole chunks with rows [0, .., 0, inf], so one
-    GEMM with [-2 q, 1] gives |t|^2 - 2 q.t: the squared distance less |q|^2 (which changes
-    no order) for every training point of a chunk at once.
+    `train_aug` is [t, |t|^2] of the centred training points, in the candidate dtype, padded
+    to whole chunks with rows [0, .., 0, inf], so one GEMM with [-2 q, 1] gives |t|^2 - 2 q.t
+    (the squared distance less |q|^2, which changes no order) for a whole (B, chunk) tile,
+    written into one reused buffer.
     """
     b = q_BxF.shape[0]
-    q_aug = np.concatenate([-2.0 * q_BxF, np.ones((b, 1))], axis=1)
-    q_sq = np.einsum("bf,bf->b", q_BxF, q_BxF)
-    # Twice the rounding bound of the GEMM's value: a point left out is provably farther than
-    # the k-th nearest, so the candidates hold the exact k nearest and all ties at the k-th.
-    slack = 2.0 * tol_scale * (q_sq + 2.0 * train_sq_max)
-    offsets = np.arange(_GROUP_SIZE)
+    dtype = train_aug.dtype
+    q_aug = np.concatenate([-2.0 * q_centred, np.ones((b, 1))], axis=1).astype(dtype)
+    q_sq = np.einsum("bf,bf->b", q_centred, q_centred)
+    # Twice the rounding bound of the tile's values (inputs rounded to dtype, then a dot
+    # product of F + 1 terms): a point left out is provably farther than the k-th nearest, so
+    # the candidates hold the exact k nearest and every tie at the k-th distance.
+    slack = (2.0 * tol_scale * (q_sq + 2.0 * train_sq_max)).astype(dtype)
+    tile = np.empty((b, chunk), dtype=dtype)
+    below = np.empty((b, chunk), dtype=bool)
     best = None  # (b, k) values of actual points: their row maximum bounds the k-th smallest
-    found_rows, found_cols = [], []
-    for start in range(0, train_aug.shape[0], chunk):
-        part = q_aug @ train_aug[start:start + chunk].T
-        minima = part.reshape(b, -1, _GROUP_SIZE).min(axis=2)
+    tau = None
+    found_rows, found_cols, found_vals = [], [], []
+    pending = 0  # found entries not yet merged into best
+    for tile_index, start in enumerate(range(0, train_aug.shape[0], chunk)):
+        np.matmul(q_aug, train_aug[start:start + chunk].T, out=tile)
         if best is None:
-            best = np.partition(part, k - 1, axis=1)[:, :k]
-        else:
-            best = np.partition(np.concatenate([best, minima], axis=1), k - 1, axis=1)[:, :k]
-        tau = best.max(axis=1) + slack
-        # Only groups whose minimum is within the bound can hold candidates: scan just those.
-        g_rows, g_ids = np.nonzero(minima <= tau[:, None])
-        cols = g_ids[:, None] * _GROUP_SIZE + offsets[None, :]
-        hit_p, hit_j = np.nonzero(part[g_rows[:, None], cols] <= tau[g_rows][:, None])
-        found_rows.append(g_rows[hit_p])
-        found_cols.append(start + cols[hit_p, hit_j])
-    rows, cols = np.concatenate(found_rows), np.concatenate(found_cols)
-    diff = q_BxF[rows] - train[cols]
+            best = np.partition(tile, k - 1, axis=1)[:, :k]
+            tau = best.max(axis=1) + slack
+        np.less_equal(tile, tau[:, None], out=below)
+        flat = np.flatnonzero(below)
+        rows, cols = np.divmod(flat, chunk)
+        found_rows.append(rows)
+        found_cols.append(cols + start)
+        found_vals.append(tile.ravel()[flat])
+        if tile_index & (tile_index - 1) == 0 and tile_index > 0:
+            # Tighten the bound on tiles 1, 2, 4, 8, ...: the k smallest of best and what was
+            # found since (a looser bound in between only adds candidates, never drops one).
+            rows = np.concatenate(found_rows[-pending - 1:]) if pending else rows
+            vals = np.concatenate(found_vals[-pending - 1:]) if pending else found_vals[-1]
+            best = _merge_smallest(best, rows, vals, k)
+            tau = best.max(axis=1) + slack
+            pending = 0
+        elif tile_index > 0:
+            pending += 1
+    rows, cols, vals = (np.concatenate(a) for a in (found_rows, found_cols, found_vals))
+    keep = vals <= tau[rows]
+    rows, cols = rows[keep], cols[keep]
+    diff = train[cols]
+    diff -= q_BxF[rows]
     return _select(rows, cols, np.einsum("cf,cf->c", diff, diff), b, k)
 
 
 def nearest_neighbours(train_NxF, queries_QxF, k: int, *, block_rows: int = 256,
-                       chunk: int = 1024, workers: int | None = None):
+                       chunk: int = 1024, workers: int | None = None,
+                       candidate_dtype=np.float32):
     """The k nearest training points of every query, sorted by (distance, training index).
 
     Returns (dist_QxK float64 exact Euclidean distances, idx_QxK int64 training indices).
@@ -121,23 +150,26 @@ def nearest_neighbours(train_NxF, queries_QxF, k: int, *, block_rows: int = 256,
         raise KnnError(f"nearest_neighbours: queries have {queries.shape[1]} features, training set {f}")
     if not 1 <= k <= n:
         raise KnnError(f"nearest_neighbours: k must be in 1..{n} (training points), got {k}")
-    train_sq = np.einsum("nf,nf->n", train, train)
-    chunk = _GROUP_SIZE * max(1, -(-max(chunk, k) // _GROUP_SIZE))
-    chunk = min(chunk, _GROUP_SIZE * -(-n // _GROUP_SIZE))
+    # Centring changes no distance but shrinks the norms, and with them the rounding bound.
+    mean = train.mean(axis=0)
+    centred = train - mean
+    train_sq = np.einsum("nf,nf->n", centred, centred)
+    chunk = min(max(chunk, k), n)  # the first tile must hold k actual points
     padded = chunk * -(-n // chunk)
-    train_aug = np.zeros((padded, f + 1))
-    train_aug[:n, :f] = train
+    train_aug = np.empty((padded, f + 1), dtype=candidate_dtype)
+    train_aug[:n, :f] = centred
     train_aug[:n, f] = train_sq
+    train_aug[n:, :f] = 0.0
     train_aug[n:, f] = np.inf
-    tol_scale = 4.0 * (f + 3) * np.finfo(np.float64).eps
+    tol_scale = 4.0 * (f + 4) * float(np.finfo(candidate_dtype).eps)
     train_sq_max = float(train_sq.max())
     starts = range(0, queries.shape[0], block_rows)
     dist = np.empty((queries.shape[0], k), dtype=np.float64)
     idx = np.empty((queries.shape[0], k), dtype=np.int64)
 
     def run(start: int) -> None:
-        d2, sel = _search_block(queries[start:start + block_rows], train, train_aug, k, chunk,
-                                tol_scale, train_sq_max)
+        q = queries[start:start + block_rows]
+        d2, sel = _search_block(q, q - mean, train, train_aug, k, chunk, tol_scale, train_sq_max)
         dist[start:start + d2.shape[0]] = np.sqrt(d2)
         idx[start:start + d2.shape[0]] = sel
 
