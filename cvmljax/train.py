@@ -41,6 +41,7 @@ each checkpoint once, coordinated across hosts.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -396,7 +397,7 @@ def _fresh_host_state(cfg: AEConfig, n_train: int, n_val: int) -> dict:
         "step_in_epoch": 0,  # batches of that epoch already applied
         "epoch_sums": {"loss": 0.0, "recon": 0.0, "kl": 0.0},  # of the batches already applied
         "epoch_seconds": 0.0,  # training time spent in the epoch so far
-        "plateau": vars_of(PlateauState(lr=cfg.train.learning_rate)),
+        "plateau": dataclasses.asdict(PlateauState(lr=cfg.train.learning_rate)),
         "best_val_loss": math.inf,  # strict best, selects the best checkpoint
         "best_epoch": -1,
         "epochs_since_best": 0,
@@ -405,10 +406,6 @@ def _fresh_host_state(cfg: AEConfig, n_train: int, n_val: int) -> dict:
         "n_train": n_train,  # a resume must see the same data
         "n_val": n_val,
     }
-
-
-def vars_of(obj) -> dict:
-    return dict(obj.__dict__)
 
 
 def train_autoencoder(cfg: AEConfig, train_data, val_data, run_dir, *, resume: bool = False,
@@ -422,7 +419,7 @@ def train_autoencoder(cfg: AEConfig, train_data, val_data, run_dir, *, resume: b
     max_steps: stop (as if killed) after this many optimizer updates in total, right after
     the step's checkpoint -- for tests of resume and for time-boxed runs.
     """
-    from cvmljax import checkpoint, plots  # plots pulls in matplotlib; checkpoint orbax
+    from cvmljax import checkpoint  # orbax, only once training runs
 
     check_config(cfg)
     run_dir = Path(run_dir)
@@ -455,14 +452,28 @@ def train_autoencoder(cfg: AEConfig, train_data, val_data, run_dir, *, resume: b
     reconstruct = make_reconstruct(graphdef)
     train_feed = BatchFeeder(train_data, mesh, B)
     val_feed = BatchFeeder(val_data, mesh, B)
+
+    try:
+        return _epochs(cfg, run, state, host, history, train_step, eval_step, reconstruct,
+                       train_feed, val_feed, val_data, mesh, base_key, progress, max_steps)
+    finally:
+        run.close()
+
+
+def _epochs(cfg, run, state, host, history, train_step, eval_step, reconstruct, train_feed,
+            val_feed, val_data, mesh, base_key, progress, max_steps) -> TrainResult:
+    """The epoch loop of train_autoencoder (resumes at host["epoch"], host["step_in_epoch"])."""
+    from cvmljax import plots  # matplotlib, only once training runs
+
+    B = cfg.train.batch_size
+    n_train, n_val = host["n_train"], host["n_val"]
     pcfg = plateau_config(cfg.train)
     steps_per_epoch = n_train // B
     every = cfg.train.checkpoint_every_steps
     grid_idx = np.arange(min(8, n_val))
 
     def finish(reason: str | None) -> TrainResult:
-        run.close()
-        return TrainResult(run_dir=run_dir, best_val_loss=host["best_val_loss"],
+        return TrainResult(run_dir=run.path, best_val_loss=host["best_val_loss"],
                            best_epoch=host["best_epoch"], epochs_completed=host["epoch"],
                            steps=host["epoch"] * steps_per_epoch + host["step_in_epoch"],
                            stop_reason=reason or "stopped",
@@ -545,7 +556,7 @@ def train_autoencoder(cfg: AEConfig, train_data, val_data, run_dir, *, resume: b
             reason = "early_stop"
         elif epoch + 1 >= cfg.train.max_epochs:
             reason = "max_epochs"
-        host.update(epoch=epoch + 1, step_in_epoch=0, epoch_seconds=0.0, plateau=vars_of(plateau),
+        host.update(epoch=epoch + 1, step_in_epoch=0, epoch_seconds=0.0, plateau=dataclasses.asdict(plateau),
                     epoch_sums={"loss": 0.0, "recon": 0.0, "kl": 0.0}, stop_reason=reason)
         history.append(line)
         # The metrics line goes first: a resume drops lines of epochs it replays, so a kill
@@ -557,10 +568,12 @@ def train_autoencoder(cfg: AEConfig, train_data, val_data, run_dir, *, resume: b
         state = set_learning_rate(state, plateau.lr, mesh)
         if jax.process_index() == 0:
             plots.training_curves(history, run.curves_path)
-            if cfg.train.recon_grid_every and (epoch + 1) % cfg.train.recon_grid_every == 0:
-                crops = np.asarray(val_data.crops[grid_idx])
-                recon = np.asarray(jax.device_get(
-                    reconstruct(state, jax.device_put(crops, replicated(mesh)))))
+        if cfg.train.recon_grid_every and (epoch + 1) % cfg.train.recon_grid_every == 0:
+            # Every process joins the computation (the state lives on the global mesh).
+            crops = np.asarray(val_data.crops[grid_idx])
+            recon = np.asarray(jax.device_get(
+                reconstruct(state, jax.device_put(crops, replicated(mesh)))))
+            if jax.process_index() == 0:
                 plots.reconstruction_grid(crops, np.asarray(val_data.targets[grid_idx]), recon,
                                           run.grid_path(epoch), title=f"epoch {epoch + 1}")
         if progress:
