@@ -9,13 +9,20 @@ EXAMPLE = ("cvml evaluate --bop-root ../shared/data/lmo "
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--bop-root", required=True,
-                        help="BOP dataset root (models/, models_eval/, SPLIT/, targets file)")
+    parser.add_argument("--bop-root", default=None,
+                        help="BOP dataset root (models/, models_eval/, SPLIT/, targets file); "
+                             "required with --results")
     # What is evaluated; one source at a time (a trained run is to become a second source).
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--results", metavar="CSV",
                         help="BOP19 results file: scene_id,im_id,obj_id,score,R,t,time")
-    parser.add_argument("--split", default="test", help="split folder holding the GT (default test)")
+    source.add_argument("--run", metavar="RUN_DIR",
+                        help="a pose run (cvml encode + train-heads): write RUN_DIR/eval/SPLIT/ reports "
+                             "(LineMod ADD(S) and, with test targets, BOP19) for the latents split --split")
+    parser.add_argument("--split", default="test",
+                        help="split folder holding the GT (default test); with --run, the latents split")
+    parser.add_argument("--no-overlays", action="store_true", help="with --run: no overlay PNGs")
+    parser.add_argument("--method", default="cvml", help="with --run: METHOD of the BOP results file names")
     parser.add_argument("--targets", default="test_targets_bop19.json",
                         help="targets file, a path or a name under --bop-root "
                              "(default test_targets_bop19.json)")
@@ -25,6 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from cvmljax import bop, bop19
 
+    if args.run is not None:
+        return _run_pose_run(args)
+    if args.bop_root is None:
+        raise ValueError("--results needs --bop-root (the dataset holding the ground truth)")
     if args.results is not None:
         scores = bop19.evaluate_results_file(args.bop_root, args.results, split=args.split,
                                              targets_filename=args.targets)
@@ -35,4 +46,16 @@ def run(args: argparse.Namespace) -> int:
         bop.write_json_atomic(args.json, {"results": str(label), "bop_root": str(args.bop_root),
                                           "split": args.split, **scores.to_dict()})
         print(f"\nscores -> {args.json}")
+    return 0
+
+
+def _run_pose_run(args: argparse.Namespace) -> int:
+    """--run mode (H8's): reports of a trained pose run, see cvmljax.evaluate."""
+    from cvmljax import evaluate, pipeline
+
+    report = evaluate.evaluate_run(args.run, args.split, method=args.method, overlays=not args.no_overlays)
+    out = pipeline.eval_dir(args.run, args.split)
+    print((out / "report.md").read_text())
+    print(f"reports -> {out / 'report.md'}, {out / 'report.json'}; BOP results: "
+          + ", ".join(str(out / name) for name in report["results_csv"].values()))
     return 0

@@ -1,0 +1,179 @@
+"""Pose-run stages: the layout they write, skipping finished work, the read-outs and Eq. 5-6."""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+from pose_run_fixture import tiny_pose_run  # noqa: F401  (session fixture)
+
+from cvmljax import bop, geometry, pipeline, shards
+
+
+def _is_rotation(R):
+    R = np.asarray(R, np.float64)
+    eye = np.broadcast_to(np.eye(3), R.shape)
+    return np.allclose(R @ np.swapaxes(R, -1, -2), eye, atol=1e-9) and np.allclose(np.linalg.det(R), 1.0)
+
+
+def test_stages_write_the_run_layout(tiny_pose_run):
+    run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
+    info = json.loads((run / "run.json").read_text())
+    assert info["objects"] == [o]
+    assert set(info["shard_dirs"]) == {"train_pbr", "test", "test_lmo"}
+    assert info["versions"]["jax"]
+    for split in ("train_pbr", "test", "test_lmo"):
+        lat = pipeline.load_latents(run, o, split)
+        data = shards.open_shards(tiny_pose_run.shard[(split, o)])
+        assert lat.mu.shape == (len(data), 128) and lat.mu.dtype == np.float32
+        assert np.all(np.isfinite(lat.mu))
+        for name in shards.META_FIELDS:
+            np.testing.assert_array_equal(lat.meta[name], data.meta[name])
+        # Only a training split (targets rendered) carries the AE's validation rows.
+        assert (lat.is_val is not None) == (split == "train_pbr")
+    lat = pipeline.load_latents(run, o, "train_pbr")
+    data = shards.open_shards(tiny_pose_run.shard[("train_pbr", o)])
+    cfg = pipeline.ae_config_of(run, o)
+    _, val_idx = data.split(seed=cfg.train.seed, val_fraction=cfg.train.val_fraction)
+    np.testing.assert_array_equal(np.flatnonzero(lat.is_val), val_idx)
+    folder = pipeline.heads_dir(run, o)
+    for name in pipeline.HEADS_FILES + ("curves.png",):
+        assert (folder / name).is_file(), name
+    summary = json.loads((folder / "heads_config.json").read_text())
+    assert summary["n_train"] + summary["n_val"] == len(lat)
+    assert 1 <= summary["knn"]["k"] <= summary["knn"]["k_max"] == min(19, summary["n_train"])
+    np.testing.assert_allclose(summary["K_train"], lat.meta["K"][~lat.is_val][0])
+
+
+def _mtimes(paths):
+    return {p: p.stat().st_mtime_ns for p in paths}
+
+
+def test_rerun_skips_finished_stages_and_redoes_changed_ones(tiny_pose_run):
+    run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
+    lat = pipeline.latents_path(run, o, "test")
+    heads_files = [pipeline.heads_dir(run, o) / n for n in pipeline.HEADS_FILES]
+    poses = pipeline.poses_path(run, o, "test")
+    before = _mtimes([lat, poses, *heads_files])
+    pipeline.encode_split(run, o, tiny_pose_run.shard[("test", o)], "test", batch_size=2)
+    pipeline.train_heads(run, o, tiny_pose_run.heads_cfg)
+    first = pipeline.predict_split(run, o, "test")
+    assert _mtimes([lat, poses, *heads_files]) == before
+
+    # A changed config redoes the heads, and the poses that depend on them; then the old
+    # config redoes them again (the fingerprint is of the config, not of "has run once").
+    changed = dataclasses.replace(tiny_pose_run.heads_cfg, max_epochs=50)
+    pipeline.train_heads(run, o, changed)
+    assert json.loads((pipeline.heads_dir(run, o) / "heads_config.json").read_text())["heads"]["max_epochs"] == 50
+    pipeline.predict_split(run, o, "test")
+    assert poses.stat().st_mtime_ns != before[poses]
+    pipeline.train_heads(run, o, tiny_pose_run.heads_cfg)
+    again = pipeline.predict_split(run, o, "test")
+    for r in pipeline.READOUTS:  # same seeds, same inputs -> the same poses
+        np.testing.assert_allclose(again.R[r], first.R[r], atol=1e-6)
+    np.testing.assert_allclose(again.t, first.t, rtol=1e-6)
+
+
+def test_predict_split_gives_every_readout_with_one_translation(tiny_pose_run):
+    run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
+    poses = pipeline.predict_split(run, o, "test_lmo")
+    n = len(pipeline.load_latents(run, o, "test_lmo"))
+    assert set(poses.R) == set(pipeline.READOUTS)
+    for r in pipeline.READOUTS:
+        assert poses.R[r].shape == (n, 3, 3) and _is_rotation(poses.R[r])
+    assert poses.t.shape == (n, 3) and np.all(np.isfinite(poses.t)) and np.all(poses.t[:, 2] > 0)
+    assert np.allclose(poses.R["mean_rotation"], poses.R["mean_rotation"][0])
+    assert not np.allclose(poses.R["chance"], poses.R["cvml"])
+    # The codebook answers with training rotations only.
+    train = pipeline.load_latents(run, o, "train_pbr")
+    R_train = train.meta["cam_R_m2c"][~train.is_val]
+    for R in poses.R["codebook"]:
+        assert np.min(np.abs(R_train - R).max(axis=(1, 2))) < 1e-5
+
+
+def test_translation_uses_the_test_camera(tiny_pose_run):
+    """Eq. 5-6 with the sample's own K, and t_z scaled by the focal-length ratio (SPEC section 5)."""
+    run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
+    lat = pipeline.load_latents(run, o, "test")
+    fitted = pipeline.load_heads(run, o)
+    base = pipeline.estimate_poses(lat, fitted, o, "test")
+    K2 = lat.meta["K"].copy()
+    K2[:, 0, 0] *= 2.0
+    K2[:, 1, 1] *= 2.0
+    other = pipeline.estimate_poses(dataclasses.replace(lat, meta={**lat.meta, "K": K2}), fitted, o, "test")
+    ratio = geometry.depth_camera_ratio(K2, fitted.K_train) / geometry.depth_camera_ratio(lat.meta["K"], fitted.K_train)
+    np.testing.assert_allclose(ratio, 2.0)
+    np.testing.assert_allclose(other.t[:, 2], 2.0 * base.t[:, 2], rtol=1e-9)
+    # The centre MLP's pixels do not depend on K, so the back-projected centre must be the same.
+    np.testing.assert_allclose(geometry.centre_from_translation(other.t, K2),
+                               geometry.centre_from_translation(base.t, lat.meta["K"]), atol=1e-6)
+
+
+def test_symmetry_rotations_follow_models_info(tiny_pose_run):
+    info = bop.load_models_info(tiny_pose_run.root / "models" / "models_info.json")
+    assert pipeline.symmetry_rotations(info[2]).shape == (0, 3, 3)  # mug: none
+    crate = pipeline.symmetry_rotations(info[4])  # 180 deg about z
+    np.testing.assert_allclose(crate, np.diag([-1.0, -1.0, 1.0])[None], atol=1e-12)
+    bottle = pipeline.symmetry_rotations(info[5])  # continuous about z: ceil(pi / 0.01) - identity
+    assert bottle.shape == (314, 3, 3) and _is_rotation(bottle)
+
+
+def test_symmetry_aware_heads_on_a_symmetric_object(tiny_pose_run, tmp_path):
+    """Object 2's training latents relabelled as the crate (obj 4, 180 deg about z), so that the
+    crate's symmetry enters the rotation loss: the option runs end to end."""
+    run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
+    import shutil
+
+    other = tmp_path / "run"
+    shutil.copytree(pipeline.obj_dir(run, o), pipeline.obj_dir(other, 4))
+    lat_path = pipeline.latents_path(other, 4, "train_pbr")
+    from cvmljax import encode
+
+    mu, meta = encode.load_latents(lat_path)
+    meta["obj_id"] = np.full(len(mu), 4)
+    encode.save_latents(lat_path, mu, meta)
+    info = json.loads(lat_path.with_suffix(".json").read_text())
+    pipeline.write_json_atomic(lat_path.with_suffix(".json"), {**info, "obj_id": 4})
+    cfg = dataclasses.replace(tiny_pose_run.heads_cfg, symmetry_aware=True, max_epochs=20)
+    folder = pipeline.train_heads(other, 4, cfg, train_split="train_pbr")
+    summary = json.loads((folder / "heads_config.json").read_text())
+    assert summary["symmetry_rotations"] == 1 and summary["heads"]["symmetry_aware"] is True
+
+
+def test_stage_errors_name_the_missing_file(tiny_pose_run, tmp_path):
+    shard = tiny_pose_run.shard[("test", tiny_pose_run.obj_id)]
+    with pytest.raises(pipeline.PipelineError, match="no trained autoencoder"):
+        pipeline.encode_split(tmp_path / "empty_run", tiny_pose_run.obj_id, shard, "test")
+    with pytest.raises(pipeline.PipelineError, match="holds object"):
+        # The AE of object 2 asked to encode object 4's shards.
+        run = tmp_path / "wrong"
+        import shutil
+
+        shutil.copytree(pipeline.ae_dir(tiny_pose_run.run_dir, tiny_pose_run.obj_id), pipeline.ae_dir(run, 2))
+        pipeline.encode_split(run, 2, tiny_pose_run.shard[("test", tiny_pose_run.other_obj)], "test")
+    with pytest.raises(pipeline.PipelineError, match="no latents"):
+        pipeline.predict_split(tmp_path / "empty_run", 2, "test")
+
+
+def test_random_rotations_are_uniform_and_seeded():
+    R = pipeline.random_rotations(4000, 0)
+    assert _is_rotation(R)
+    np.testing.assert_array_equal(R, pipeline.random_rotations(4000, 0))
+    # Uniform on SO(3): the mean matrix vanishes and the angle has density (1 - cos a) / pi.
+    np.testing.assert_allclose(R.mean(axis=0), np.zeros((3, 3)), atol=0.05)
+    angle = np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    np.testing.assert_allclose(np.mean(angle), np.pi / 2 + 2 / np.pi, atol=0.03)
+
+
+def test_commands_encode_and_train_heads(tiny_pose_run, capsys):
+    from cvmljax import cli
+
+    run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
+    assert cli.main(["encode", str(run), str(tiny_pose_run.shard[("test", o)]), "--batch-size", "2"]) == 0
+    assert "split test" in capsys.readouterr().out
+    assert cli.main(["train-heads", str(run), "--preset", "tiny", "--set", "max_epochs=300",
+                     "--set", "epochs_per_chunk=300", "--no-progress"]) == 0
+    assert "KNN K =" in capsys.readouterr().out
+    assert cli.main(["train-heads", str(run), "--set", "max_epochs=many"]) == 2
+    assert "max_epochs expects a value of type int" in capsys.readouterr().err
