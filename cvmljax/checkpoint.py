@@ -2,8 +2,11 @@
 
 Layout of RUN_DIR:
   config.json               the AEConfig of the run (written once, atomically)
-  checkpoints/latest/<step> the two newest "latest" checkpoints (every N steps and each epoch end)
-  checkpoints/best/<step>   the weights of the best validation epoch (one kept)
+  checkpoints/latest/<step> the two newest "latest" checkpoints (every N steps, and the end of
+                            each epoch that sets no new best)
+  checkpoints/best/<step>   the weights of the best validation epoch (one kept); an epoch that
+                            sets a new best is saved here only, so a run resumes from the newer
+                            of latest and best (one orbax save per epoch, not two)
   metrics.jsonl             one JSON line per finished epoch
   curves.png, recon/epoch_XXXX.png
 
@@ -90,7 +93,7 @@ def _checkpointer(directory: Path, keep: int):
     from orbax.checkpoint import v1 as ocp
 
     return ocp.training.Checkpointer(
-        directory,
+        Path(directory).absolute(),  # orbax (tensorstore's OCDBT) refuses relative paths
         preservation_policy=ocp.training.preservation_policies.LatestN(keep),
         cleanup_tmp_directories=True,  # leftovers of a save killed half-way
     )
@@ -144,11 +147,22 @@ class RunDir:
         best = self._best.latest
         return None if best is None else int(best.step)
 
+    def resume_step(self) -> int | None:
+        """The newest step saved anywhere (latest or best): where a resume continues."""
+        steps = [s for s in (self.latest_step(), self.best_step()) if s is not None]
+        return max(steps) if steps else None
+
+    def _resume_source(self):
+        latest, best = self.latest_step(), self.best_step()
+        if best is not None and (latest is None or best > latest):
+            return self._best, best, "best"
+        return self._latest, latest, "latest"
+
     def last_good(self) -> str:
-        step = self.latest_step()
+        _, step, name = self._resume_source()
         if step is None:
             return "none yet"
-        return f"step {step} in {self.path / 'checkpoints' / 'latest'}"
+        return f"step {step} in {self.path / 'checkpoints' / name}"
 
     def save_latest(self, step: int, state, host: dict) -> None:
         self._latest.save_checkpointables(step, {"state": state, "host": host}, force=True)
@@ -165,8 +179,10 @@ class RunDir:
         return restored["state"], restored["host"]
 
     def restore_latest(self, abstract_state):
-        """(state, host) of the newest latest checkpoint, into the shapes of abstract_state."""
-        return self._restore(self._latest, self.latest_step(), abstract_state)
+        """(state, host) of the newest checkpoint (latest or best, see resume_step), into the
+        shapes of abstract_state."""
+        which, step, _ = self._resume_source()
+        return self._restore(which, step, abstract_state)
 
     def restore_best(self, abstract_state):
         if self.best_step() is None:
@@ -224,7 +240,7 @@ def load_autoencoder(run_dir, which: str = "best"):
         if which == "best":
             state, _ = run.restore_best(shapes)
         else:
-            if run.latest_step() is None:
+            if run.resume_step() is None:
                 raise FileNotFoundError(f"{run.path / 'checkpoints' / 'latest'}: no checkpoint yet")
             state, _ = run.restore_latest(shapes)
     finally:

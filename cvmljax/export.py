@@ -147,7 +147,7 @@ def write_predictor(predictor: pred.Predictor, out_dir, *, overwrite: bool = Fal
                 codebook_lib.save_codebook(folder / CODEBOOK_FILE, obj.codebook)
             (folder / NETWORK_FILE).write_bytes(serialize_network(obj.model_config, obj.weights))
             objects[str(obj_id)] = _object_record(obj)
-        ocp.save(tmp / PARAMS_DIR, {_obj_key(o): predictor.objects[o].weights for o in predictor.obj_ids})
+        ocp.save((tmp / PARAMS_DIR).absolute(), {_obj_key(o): predictor.objects[o].weights for o in predictor.obj_ids})
         record = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION,
                   "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                   "source": source or predictor.source, "software": software_versions(),
@@ -269,7 +269,7 @@ def load_exported(folder, backend: str = "model") -> pred.Predictor:
             abstract[_obj_key(obj_id)] = pred.abstract_weights(model_cfg, rot_sizes, cen_sizes)
         entries[obj_id] = (model_cfg, entry)
     try:
-        weights = ocp.load(folder / record["params"], abstract)
+        weights = ocp.load((folder / record["params"]).absolute(), abstract)
     except Exception as err:  # orbax / tensorstore raise many types for a damaged checkpoint
         raise PredictorFormatError(f"{folder / record['params']}: cannot load the weights "
                                    f"({type(err).__name__}: {str(err).splitlines()[0][:300]})") from None
