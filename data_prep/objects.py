@@ -17,7 +17,8 @@ survive the boolean operations that build the shapes. Everything here is determi
 randomness at all.
 
 `write_models(root, objects)` writes the BOP model folders of a dataset root: `models/` and
-`models_eval/` (the same meshes: they are already dense enough for the metrics) with
+`models_eval/` (the same surfaces resampled to about one vertex per EVAL_CELL_MM cube, like
+BOP's models_eval: the metrics' cost grows with the vertex count, their values hardly) with
 `obj_%06d.ply` (binary PLY, vertex normals and colours, as BOP's) and `models_info.json`, plus
 the side file `models/objects_genus.json` ({obj_id: {"name", "genus"}}).
 """
@@ -36,6 +37,7 @@ from cvmljax import bop
 
 MODELS_DIRS = ("models", "models_eval")
 MAX_EDGE_MM = 6.0  # longest mesh edge: fine enough for the colour patterns
+EVAL_CELL_MM = 5.0  # models_eval: vertices clustered on this grid (LM-O's have 2.8k-10k vertices)
 
 
 class ModelsError(ValueError):
@@ -353,6 +355,23 @@ def model_info(obj: ProceduralObject) -> bop.ModelInfo:
     )
 
 
+def eval_mesh(mesh: trimesh.Trimesh, cell_mm: float = EVAL_CELL_MM) -> trimesh.Trimesh:
+    """The mesh resampled for evaluation: vertices clustered on a cell_mm grid (each cluster
+    replaced by its mean position and colour), faces that collapse dropped. Deterministic."""
+    vertices = np.asarray(mesh.vertices, np.float64)
+    cells = np.floor(vertices / cell_mm).astype(np.int64)
+    _, first, cluster = np.unique(cells, axis=0, return_index=True, return_inverse=True)
+    cluster = cluster.reshape(-1)
+    count = np.bincount(cluster).astype(np.float64)
+    centres = np.stack([np.bincount(cluster, vertices[:, i]) for i in range(3)], axis=1) / count[:, None]
+    colours = np.asarray(mesh.visual.vertex_colors, np.float64)
+    rgba = np.stack([np.bincount(cluster, colours[:, i]) for i in range(4)], axis=1) / count[:, None]
+    faces = cluster[np.asarray(mesh.faces)]
+    keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    faces = np.unique(_rotate_min_first(faces[keep]), axis=0)
+    return trimesh.Trimesh(centres, faces, vertex_colors=np.round(rgba).astype(np.uint8), process=False)
+
+
 def write_models(root: str | Path, objects: Sequence[ProceduralObject]) -> dict[int, bop.ModelInfo]:
     """Write models/ and models_eval/ of dataset `root` (atomic per file); return models_info."""
     root = Path(root)
@@ -361,7 +380,8 @@ def write_models(root: str | Path, objects: Sequence[ProceduralObject]) -> dict[
         folder = root / sub
         folder.mkdir(parents=True, exist_ok=True)
         for o in objects:
-            _write_bytes_atomic(folder / f"obj_{o.obj_id:06d}.ply", ply_bytes(o.mesh))
+            mesh = o.mesh if sub == "models" else eval_mesh(o.mesh)
+            _write_bytes_atomic(folder / f"obj_{o.obj_id:06d}.ply", ply_bytes(mesh))
         bop.write_models_info(folder / "models_info.json", info)
     bop.write_json_atomic(
         root / "models" / "objects_genus.json", {str(o.obj_id): {"name": o.name, "genus": o.genus} for o in objects}

@@ -118,13 +118,16 @@ def test_write_models_gives_bop_files(tmp_path, builtins):
         assert sorted(loaded) == [1, 2, 3, 4, 5, 6]
         for o in builtins:
             ply = bop.load_ply(tmp_path / sub / f"obj_{o.obj_id:06d}.ply")
-            np.testing.assert_allclose(ply.vertices, o.mesh.vertices, atol=1e-4)  # float32 in the file
+            mesh = o.mesh if sub == "models" else objects.eval_mesh(o.mesh)
+            np.testing.assert_allclose(ply.vertices, mesh.vertices, atol=1e-4)  # float32 in the file
             assert ply.colors is not None and ply.normals is not None
-            np.testing.assert_array_equal(ply.colors, o.mesh.visual.vertex_colors[:, :3])
+            np.testing.assert_array_equal(ply.colors, mesh.visual.vertex_colors[:, :3])
             m = loaded[o.obj_id]
             assert m.diameter == pytest.approx(info[o.obj_id].diameter)
-            np.testing.assert_allclose(m.min_xyz, ply.vertices.min(axis=0), atol=1e-3)
-            np.testing.assert_allclose(m.size_xyz, np.ptp(ply.vertices, axis=0), atol=1e-3)
+            # one models_info for both folders (as BOP's LM-O): that of the dense mesh
+            tol = 1e-3 if sub == "models" else objects.EVAL_CELL_MM
+            np.testing.assert_allclose(m.min_xyz, ply.vertices.min(axis=0), atol=tol)
+            np.testing.assert_allclose(m.size_xyz, np.ptp(ply.vertices, axis=0), atol=2 * tol)
     header = (tmp_path / "models" / "obj_000001.ply").read_bytes()[:400]
     assert b"binary_little_endian" in header and b"red" in header and b"nx" in header
     raw = json.loads((tmp_path / "models" / "models_info.json").read_text())
@@ -144,3 +147,20 @@ def test_copy_models_from_a_bop_folder(tmp_path, lmo_root):
         (lmo_root / "models_eval" / "obj_000001.ply").read_bytes()
     with pytest.raises(ValueError, match="no object"):
         objects.copy_models(lmo_root / "models", tmp_path / "x", [3])
+
+
+def test_models_eval_is_a_resampled_copy_of_the_surface(tmp_path):
+    """models_eval keeps the surface (diameter within 2 %, every vertex near the dense mesh) with
+    a BOP-like vertex count, which keeps ADD-S / MSSD affordable."""
+    built = objects.builtin_objects()
+    objects.write_models(tmp_path, built)
+    for o in built:
+        dense = bop.load_model_points(tmp_path / "models", o.obj_id)
+        sparse = bop.load_model_points(tmp_path / "models_eval", o.obj_id)
+        assert 1000 < len(sparse) < 0.4 * len(dense)
+        assert objects.mesh_diameter(sparse) == pytest.approx(objects.mesh_diameter(dense), rel=0.02)
+        gap, _ = cKDTree(dense).query(sparse)
+        assert gap.max() < objects.EVAL_CELL_MM * np.sqrt(3)
+        # and the dense surface is everywhere close to an evaluation vertex
+        back, _ = cKDTree(sparse).query(dense)
+        assert back.max() < 2 * objects.EVAL_CELL_MM * np.sqrt(3)
