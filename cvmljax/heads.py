@@ -78,11 +78,21 @@ def paper() -> HeadsConfig:
     return HeadsConfig()
 
 
+def demo() -> HeadsConfig:
+    """The paper's schedule with patience and cap cut 5-16x: a few hundred training latents per
+    object converge in a few thousand full-batch epochs (seconds on a CPU)."""
+    return HeadsConfig(plateau_patience=200, early_stop_patience=300, lr_floor=1e-6, max_epochs=6000,
+                       epochs_per_chunk=500)
+
+
 def tiny() -> HeadsConfig:
     """Seconds on a CPU, for tests: short patience, a few thousand epochs at most."""
     return HeadsConfig(
         learning_rate=1e-2, plateau_patience=20, early_stop_patience=30, lr_floor=1e-4,
         max_epochs=3000, epochs_per_chunk=500)
+
+
+PRESETS = {"paper": paper, "demo": demo, "tiny": tiny}
 
 
 class MLPHead(NamedTuple):
@@ -111,14 +121,19 @@ def init_mlp(key: jax.Array, sizes: tuple[int, ...]) -> MLPHead:
     return MLPHead(tuple(layers), jnp.zeros(sizes[0], jnp.float32), jnp.ones(sizes[0], jnp.float32))
 
 
-def init_rotation_head(key: jax.Array) -> MLPHead:
-    """128 -> 64 -> 32 -> 16 -> 6 (10,966 parameters)."""
-    return init_mlp(key, ROTATION_SIZES)
+def init_rotation_head(key: jax.Array, latent_dim: int = ROTATION_SIZES[0]) -> MLPHead:
+    """L -> 64 -> 32 -> 16 -> 6 (10,966 parameters for the paper's L = 128)."""
+    return init_mlp(key, (latent_dim, *ROTATION_SIZES[1:]))
 
 
-def init_centre_head(key: jax.Array) -> MLPHead:
-    """133 -> 64 -> 32 -> 16 -> 8 -> 2 (11,338 parameters)."""
-    return init_mlp(key, CENTRE_SIZES)
+def init_centre_head(key: jax.Array, latent_dim: int = ROTATION_SIZES[0]) -> MLPHead:
+    """L + 5 -> 64 -> 32 -> 16 -> 8 -> 2 (11,338 parameters for L = 128)."""
+    return init_mlp(key, (latent_dim + 5, *CENTRE_SIZES[1:]))
+
+
+def input_dim(head: MLPHead) -> int:
+    """Features a head takes: L for the rotation head, L + 5 for the centre head."""
+    return int(head.layers[0]["kernel"].shape[0])
 
 
 def count_params(head: MLPHead) -> int:
@@ -355,7 +370,7 @@ def train_rotation_head(mu_train, R_train, mu_val, R_val, cfg: HeadsConfig, key:
     head and the history (per-epoch "train_loss", "val_loss", "lr" arrays, "best_epoch",
     "best_val_loss", "epochs", "stopped_early").
     """
-    latent_dim = ROTATION_SIZES[0]
+    latent_dim = np.shape(mu_train)[-1] if np.ndim(mu_train) == 2 else ROTATION_SIZES[0]
     x_tr = _as_f32("train_rotation_head mu_train", mu_train, (latent_dim,))
     x_va = _as_f32("train_rotation_head mu_val", mu_val, (latent_dim,))
     y_tr = _as_f32("train_rotation_head R_train", R_train, (3, 3))
@@ -370,7 +385,7 @@ def train_rotation_head(mu_train, R_train, mu_val, R_val, cfg: HeadsConfig, key:
         if symmetries is not None:
             raise HeadsError("train_rotation_head: symmetries given but cfg.symmetry_aware is False")
         sym, kind = jnp.eye(3, dtype=jnp.float32)[None], "rotation"
-    return _fit(kind, init_rotation_head(key), x_tr, y_tr, x_va, y_va, sym, cfg, progress, callback)
+    return _fit(kind, init_rotation_head(key, latent_dim), x_tr, y_tr, x_va, y_va, sym, cfg, progress, callback)
 
 
 def train_centre_head(features_train, centre_train, features_val, centre_val, cfg: HeadsConfig,
@@ -378,14 +393,16 @@ def train_centre_head(features_train, centre_train, features_val, centre_val, cf
     """Train the centre MLP: features [mu, x, y, w, h, s] (N, 133) (see `centre_features`) against
     the projected object centre (N, 2) px (`geometry.centre_from_translation`). Returns as
     `train_rotation_head`."""
-    in_dim = CENTRE_SIZES[0]
+    in_dim = np.shape(features_train)[-1] if np.ndim(features_train) == 2 else CENTRE_SIZES[0]
+    if in_dim < 6:
+        raise HeadsError(f"train_centre_head features_train: expected (N, L + 5) features, got {np.shape(features_train)}")
     x_tr = _as_f32("train_centre_head features_train", features_train, (in_dim,))
     x_va = _as_f32("train_centre_head features_val", features_val, (in_dim,))
     y_tr = _as_f32("train_centre_head centre_train", centre_train, (2,))
     y_va = _as_f32("train_centre_head centre_val", centre_val, (2,))
     _check_rows("train_centre_head", x_tr, y_tr, x_va, y_va)
     sym = jnp.eye(3, dtype=jnp.float32)[None]
-    return _fit("centre", init_centre_head(key), x_tr, y_tr, x_va, y_va, sym, cfg, progress, callback)
+    return _fit("centre", init_centre_head(key, in_dim - 5), x_tr, y_tr, x_va, y_va, sym, cfg, progress, callback)
 
 
 def _check_rows(fn, x_tr, y_tr, x_va, y_va):
@@ -438,13 +455,13 @@ _rotation_jit = jax.jit(rotation_from_latent)
 
 
 def predict_rotation(head: MLPHead, mu_NxL) -> np.ndarray:
-    """Rotation matrices cam_R_m2c (N, 3, 3) float32 from latents (N, 128); jitted."""
-    return np.asarray(_rotation_jit(head, _as_f32("predict_rotation mu", mu_NxL, (ROTATION_SIZES[0],))))
+    """Rotation matrices cam_R_m2c (N, 3, 3) float32 from latents (N, L); jitted."""
+    return np.asarray(_rotation_jit(head, _as_f32("predict_rotation mu", mu_NxL, (input_dim(head),))))
 
 
 def predict_centre(head: MLPHead, features_NxD) -> np.ndarray:
-    """Projected object centres (N, 2) px from `centre_features` rows (N, 133); jitted."""
-    return np.asarray(_apply_jit(head, _as_f32("predict_centre features", features_NxD, (CENTRE_SIZES[0],))))
+    """Projected object centres (N, 2) px from `centre_features` rows (N, L + 5); jitted."""
+    return np.asarray(_apply_jit(head, _as_f32("predict_centre features", features_NxD, (input_dim(head),))))
 
 
 def save_head(path, head: MLPHead, meta: dict | None = None) -> Path:

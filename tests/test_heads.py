@@ -205,7 +205,8 @@ def test_config_and_input_errors_are_clear():
         heads.train_rotation_head(mu, R, mu, R, heads.tiny(), jax.random.key(0), symmetries=np.eye(3)[None])
     with pytest.raises(heads.HeadsError, match="no symmetries"):
         heads.train_rotation_head(mu, R, mu, R, dataclasses.replace(heads.tiny(), symmetry_aware=True), jax.random.key(0))
-    with pytest.raises(heads.HeadsError, match=r"mu_train: expected shape \(N>0, 128\)"):
+    # the head takes the latent width of its training latents (128 in the paper); others must match
+    with pytest.raises(heads.HeadsError, match=r"mu_val: expected shape \(N>0, 64\), got \(20, 128\)"):
         heads.train_rotation_head(mu[:, :64], R, mu, R, heads.tiny(), jax.random.key(0))
     with pytest.raises(heads.HeadsError, match="differ in rows"):
         heads.train_rotation_head(mu[:10], R, mu, R, heads.tiny(), jax.random.key(0))

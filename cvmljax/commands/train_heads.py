@@ -12,8 +12,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("run_dir", metavar="RUN_DIR", help="pose run with training latents (cvml encode)")
     parser.add_argument("--obj", dest="obj_ids", type=int, action="append", default=None,
                         help="object id (repeatable; default every object of the run)")
-    parser.add_argument("--preset", choices=("paper", "tiny"), default="paper",
-                        help="heads schedule: paper (SPEC section 5) or tiny (seconds, tests)")
+    parser.add_argument("--preset", choices=("paper", "demo", "tiny"), default="paper",
+                        help="heads schedule: paper (SPEC section 5), demo (patience and cap cut for a "
+                             "few hundred latents) or tiny (seconds, tests)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                         help="override a HeadsConfig field, e.g. max_epochs=20000 (repeatable)")
     parser.add_argument("--symmetry-aware", action="store_true",
@@ -28,7 +29,7 @@ def add_arguments(parser) -> None:
 def build_config(args):
     from cvmljax import heads
 
-    cfg = heads.paper() if args.preset == "paper" else heads.tiny()
+    cfg = heads.PRESETS[args.preset]()
     hints = typing.get_type_hints(heads.HeadsConfig)
     changes = {}
     for item in args.overrides:
