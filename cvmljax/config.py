@@ -84,11 +84,14 @@ def paper(arch: str = "base") -> AEConfig:
 
 
 def demo(arch: str = "base") -> AEConfig:
-    """A quarter-width net on 64x64 crops: trains on a 2-core CPU in minutes, still learns."""
+    """A quarter-width net on 64x64 crops: trains on a 2-core CPU in minutes, still learns.
+
+    lr 1e-3 (the paper's 1e-4 is tuned for ~40k crops and 1000 epochs): on the demo's ~200
+    crops per object it halves the validation loss reached in 30 epochs."""
     return AEConfig(
         model=ModelConfig(arch=arch, image_size=64, latent_dim=128, width=0.25),
-        train=TrainConfig(batch_size=64, max_epochs=30, plateau_patience=5, early_stop_patience=5,
-                          recon_grid_every=5),
+        train=TrainConfig(batch_size=64, learning_rate=1e-3, max_epochs=30, plateau_patience=5,
+                          early_stop_patience=5, recon_grid_every=5),
     )
 
 

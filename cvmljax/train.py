@@ -436,7 +436,7 @@ def train_autoencoder(cfg: AEConfig, train_data, val_data, run_dir, *, resume: b
     run = checkpoint.RunDir.open(run_dir, cfg, resume=resume)
     graphdef, state = init_state(cfg, mesh)
     host = _fresh_host_state(cfg, n_train, n_val)
-    if resume and run.latest_step() is not None:
+    if resume and run.resume_step() is not None:
         _, shapes = abstract_state(cfg, mesh)
         state, host = run.restore_latest(shapes)
         if (host["n_train"], host["n_val"]) != (n_train, n_val):
@@ -471,6 +471,7 @@ def _epochs(cfg, run, state, host, history, train_step, eval_step, reconstruct, 
     steps_per_epoch = n_train // B
     every = cfg.train.checkpoint_every_steps
     grid_idx = np.arange(min(8, n_val))
+    last_plot = -math.inf
 
     def finish(reason: str | None) -> TrainResult:
         return TrainResult(run_dir=run.path, best_val_loss=host["best_val_loss"],
@@ -562,12 +563,16 @@ def _epochs(cfg, run, state, host, history, train_step, eval_step, reconstruct, 
         # The metrics line goes first: a resume drops lines of epochs it replays, so a kill
         # between any two of these writes neither loses nor duplicates an epoch.
         run.append_metrics(line)
-        if improved:
+        if improved:  # resumes take the newer of best and latest: one save per epoch
             run.save_best(done, state, host)
-        run.save_latest(done, state, host)
+        else:
+            run.save_latest(done, state, host)
         state = set_learning_rate(state, plateau.lr, mesh)
-        if jax.process_index() == 0:
+        last_epoch = reason is not None or (max_steps is not None and done >= max_steps)
+        if jax.process_index() == 0 and (last_epoch or time.perf_counter() - last_plot >= 20.0):
+            # matplotlib takes ~0.5 s a figure: at most one every 20 s, and the final one
             plots.training_curves(history, run.curves_path)
+            last_plot = time.perf_counter()
         if cfg.train.recon_grid_every and (epoch + 1) % cfg.train.recon_grid_every == 0:
             # Every process joins the computation (the state lives on the global mesh).
             crops = np.asarray(val_data.crops[grid_idx])

@@ -391,7 +391,10 @@ def test_cli_trains_two_objects_and_writes_the_run(tmp_path, compilation_cache):
     saved = json.loads((out / "config.json").read_text())
     assert saved["model"]["image_size"] == 32 and saved["train"]["max_epochs"] == 2
     assert list((out / "checkpoints" / "best").iterdir())
-    assert list((out / "checkpoints" / "latest").iterdir())
+    # every epoch set a new best: saved under best only, which is then also the resume point
+    run = RunDir(out)
+    assert run.resume_step() == run.best_step() is not None
+    run.close()
     model, cfg = load_autoencoder(out)
     mu, _ = model.encode(blob_images(2)[0].astype(np.float32) / 255, train=False)
     assert mu.shape == (2, cfg.model.latent_dim) and np.all(np.isfinite(mu))
