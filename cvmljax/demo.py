@@ -1,0 +1,444 @@
+"""The main job end to end on the built-in synthetic dataset: `cvml demo` (and `bin/demo`).
+
+    synth -> prep (train_pbr, test, test_lmo) -> per object: autoencoder -> latents -> heads
+    -> evaluation on both test splits (CVML and codebook read-outs side by side)
+    -> one multi-object autoencoder -> t-SNE of its test latents -> OUT/report.md
+
+Everything lands under one folder (default runs/demo/):
+
+    dataset/          the synthetic BOP dataset (data_prep.synth)
+    shards/           the prepared crops and targets (data_prep.prep, cvmljax.shards)
+    obj_%06d/, eval/  the pose run (cvmljax.pipeline layout) and its reports (cvmljax.evaluate)
+    multi/ae/         the multi-object autoencoder; tsne.png its latent study (cvmljax.tsne)
+    report.md, summary.json
+
+Each stage is one of the library's functions and keeps their reuse rules: synth and prep skip
+finished scenes and shards, the pose stages skip outputs whose input fingerprints match, and
+an autoencoder run is reused when its config and shard manifest are unchanged (else redone).
+A re-run therefore reuses what is finished and says so per stage.
+
+Real data: `run_demo(..., real_lmo=ROOT)` renders the training set from ROOT's meshes
+(`cvml synth --models ROOT/models`) and evaluates on ROOT's real test images (GT boxes).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from cvmljax import config as ae_config
+from cvmljax import heads as heads_lib
+from cvmljax import pipeline, shards
+
+SYNTH_DATASET = "dataset"
+SHARDS = "shards"
+MULTI_AE = Path("multi") / "ae"
+_AE_STAGE = "demo_stage.json"  # in an AE run directory: what it was trained from
+
+
+class DemoError(ValueError):
+    """A demo that cannot run as asked, in one line."""
+
+
+@dataclass(frozen=True)
+class DemoPreset:
+    """How big each stage of the demo is."""
+
+    name: str
+    synth_preset: str  # data_prep.synth preset
+    ae: Callable[[], ae_config.AEConfig]  # per-object autoencoder
+    heads: Callable[[], heads_lib.HeadsConfig]
+    multi_max_epochs: int  # epochs of the multi-object autoencoder (t-SNE study)
+    tsne_per_object: int  # test latents per object in the t-SNE plot, at most
+    synth_objects: tuple[str, ...] | None = None  # built-in objects (None: all)
+    overlays: bool = True
+    notes: tuple[str, ...] = field(default=())
+
+
+def _tiny_ae() -> ae_config.AEConfig:
+    return ae_config.with_overrides(ae_config.tiny(), "train.max_epochs=2", "train.batch_size=2")
+
+
+PRESETS = {
+    "demo": DemoPreset("demo", synth_preset="demo", ae=ae_config.demo, heads=heads_lib.demo,
+                       multi_max_epochs=5, tsne_per_object=150),
+    "bench": DemoPreset("bench", synth_preset="full", ae=ae_config.paper, heads=heads_lib.paper,
+                        multi_max_epochs=100, tsne_per_object=500,
+                        notes=("the paper's nets and schedules on the full synthetic preset: "
+                               "hours on an accelerator",)),
+    "tiny": DemoPreset("tiny", synth_preset="tiny", ae=_tiny_ae, heads=heads_lib.tiny,
+                       multi_max_epochs=1, tsne_per_object=20, overlays=False),
+}
+
+
+@dataclass
+class StageLog:
+    """Per stage: seconds and whether it was reused; printed as it goes, kept for the report."""
+
+    echo: Callable[[str], None] = print
+    rows: list = field(default_factory=list)
+
+    def done(self, stage: str, seconds: float, reused: bool, detail: str = "") -> None:
+        self.rows.append({"stage": stage, "seconds": round(seconds, 2), "reused": reused, "detail": detail})
+        state = "reused (inputs and config unchanged)" if reused else f"{seconds:.1f} s"
+        self.echo(f"[demo] {stage}: {state}" + (f"; {detail}" if detail else ""))
+
+
+def _mtime(path: Path) -> float | None:
+    return path.stat().st_mtime_ns if path.exists() else None
+
+
+def _shard_dir(out: Path, dataset: str, split: str, obj_id: int, size: int) -> Path:
+    return shards.shard_dir(out / SHARDS, dataset, split, obj_id, size)
+
+
+def _prep(log: StageLog, root: Path, split: str, obj_ids, out: Path, size: int, workers: int,
+          targets_file: str | None, dataset: str, progress: bool) -> list[Path]:
+    from data_prep import prep
+
+    folders = [_shard_dir(out, dataset, split, o, size) for o in obj_ids]
+    before = [_mtime(f / shards.MANIFEST) for f in folders]
+    start = time.perf_counter()
+    options = prep.PrepOptions(image_size=size, targets_file=targets_file)
+    report = prep.prep_dataset(root, split, obj_ids, out / SHARDS, options, name=dataset, workers=workers,
+                               progress=progress)
+    if not report.complete:
+        raise DemoError(f"prep of {root}/{split} did not finish:\n{report.summary()}")
+    reused = before == [_mtime(f / shards.MANIFEST) for f in folders]
+    total = sum(o["samples"] for o in report.objects)
+    log.done(f"prep {split}", time.perf_counter() - start, reused, f"{total} crops of {len(folders)} objects")
+    return folders
+
+
+def _ae_record(cfg, shard_dirs) -> dict:
+    return {"config": dataclasses.asdict(cfg),
+            "shards": [pipeline.sha256_file(Path(d) / shards.MANIFEST) for d in shard_dirs]}
+
+
+def _train_ae(log: StageLog, stage: str, run_dir: Path, cfg, shard_dirs, progress: bool,
+              train_fn: Callable[[], object]):
+    """Run train_fn (which trains or resumes the AE in run_dir), after wiping a run of another config."""
+    record = _ae_record(cfg, shard_dirs)
+    marker = run_dir / _AE_STAGE
+    if run_dir.exists():
+        try:
+            same = json.loads(marker.read_text())["fingerprint"] == pipeline.fingerprint(record)
+        except (OSError, ValueError, KeyError):
+            same = False
+        if not same:
+            log.echo(f"[demo] {stage}: config or data changed since {run_dir} was trained: training afresh")
+            shutil.rmtree(run_dir)
+    epochs_before = _epochs_logged(run_dir)
+    start = time.perf_counter()
+    result = train_fn()
+    pipeline.write_json_atomic(marker, {"fingerprint": pipeline.fingerprint(record), "inputs": record})
+    reused = epochs_before == _epochs_logged(run_dir) and result.stop_reason in ("early_stop", "max_epochs")
+    log.done(stage, time.perf_counter() - start, reused,
+             f"{result.stop_reason} after {result.epochs_completed} epochs, best val loss "
+             f"{result.best_val_loss:.1f} per crop (epoch {result.best_epoch + 1})")
+    return result
+
+
+def _epochs_logged(run_dir: Path) -> int:
+    path = run_dir / "metrics.jsonl"
+    return sum(1 for ln in path.read_text().splitlines() if ln.strip()) if path.is_file() else 0
+
+
+def _timed_stage(log: StageLog, stage: str, outputs: list[Path], fn: Callable[[], object], detail: str = ""):
+    before = [_mtime(p) for p in outputs]
+    start = time.perf_counter()
+    value = fn()
+    log.done(stage, time.perf_counter() - start, before == [_mtime(p) for p in outputs] and None not in before,
+             detail)
+    return value
+
+
+def table(report: dict, names: dict | None = None) -> str:
+    """The paper-style per-object table of one split: ADD(S) accuracy (%) of every read-out."""
+    lm = report["linemod"]
+    readouts = lm["readouts"]
+    head = f"{'object':<16}{'metric':<7}{'N':>5}" + "".join(f"{r:>15}" for r in readouts)
+    lines = [head, "-" * len(head)]
+    for o, e in lm["objects"].items():
+        label = (names or {}).get(int(o)) or f"obj {o}"
+        lines.append(f"{label:<16}{e['metric']:<7}{e['n']:>5}"
+                     + "".join(f"{100 * e['accuracy'][r]:>15.2f}" for r in readouts))
+    m = lm["mean"]
+    lines.append("-" * len(head))
+    lines.append(f"{'AP(ADD(S))':<16}{'':<7}{m['instances']:>5}"
+                 + "".join(f"{100 * m['ap_adds'][r]:>15.2f}" for r in readouts))
+    b = report.get("bop19")
+    if b:
+        lines.append(f"{'BOP19 AR_MSSD':<28}" + "".join(f"{b['scores'][r]['bop19_average_recall_mssd']:>15.4f}"
+                                                      for r in readouts))
+        lines.append(f"{'BOP19 AR_MSPD':<28}" + "".join(f"{b['scores'][r]['bop19_average_recall_mspd']:>15.4f}"
+                                                      for r in readouts))
+    return "\n".join(lines)
+
+
+def _export_and_predict(log: StageLog, out: Path, obj_ids, test_sets: dict, seed: int) -> dict:
+    """cvml export of the run, then load_predictor + estimate_poses on the first image of the last
+    test split with its GT boxes: the API path, with an overlay PNG (GT green, estimate blue)."""
+    from cvmljax import bop, export, overlays
+    from cvmljax import predictor as pred
+
+    folder = out / "predictor"
+    record = {"objects": [int(o) for o in obj_ids],
+              "heads": [pipeline.sha256_file(pipeline.heads_dir(out, o) / ("heads_config.json" + pipeline.STAGE_SUFFIX))
+                        for o in obj_ids],
+              "ae": [pipeline.sha256_tree(pipeline.ae_dir(out, o) / "checkpoints" / "best") for o in obj_ids]}
+    start = time.perf_counter()
+    reused = pipeline.stage_is_current(folder, record) and (folder / export.PREDICTOR_JSON).is_file()
+    if not reused:
+        export.export_predictor(out, folder, overwrite=True)
+        pipeline._write_stage(folder, record)
+    log.done("export predictor", time.perf_counter() - start, reused, f"-> {folder}")
+
+    start = time.perf_counter()
+    root, split, _ = list(test_sets.values())[-1]
+    dataset = bop.load_dataset(root, split)
+    table = bop.gt_table(dataset)
+    scene_id, im_id = _first_image_on_disk(dataset, table)
+    rows = ((table["scene_id"] == scene_id) & (table["im_id"] == im_id) & (table["visib_fract"] >= 0.1)
+            & np.isin(table["obj_id"], obj_ids))
+    image = pred.read_image(dataset.image_path(scene_id, im_id))
+    K = np.asarray(table["K"][rows][0], np.float64)
+    boxes = np.asarray(table["bbox_visib"][rows], np.float64)
+    ids = table["obj_id"][rows]
+    predictor = pred.load_predictor(folder)
+    R, t = pred.estimate_poses(predictor, image, boxes, K, ids)
+    picture = image.copy()
+    infos = bop.load_models_info(Path(root) / "models" / "models_info.json")
+    for i, o in enumerate(ids.tolist()):
+        info = infos[int(o)]
+        gt = (table["cam_R_m2c"][rows][i], table["cam_t_m2c"][rows][i])
+        picture = overlays.draw_poses(picture, info, K, gt, [(R[i], t[i], (40, 110, 255))], thickness=2)
+    png = pred.write_png(out / "predict_overlay.png", picture)
+    from cvmljax import metrics
+
+    rot_err = metrics.rotation_error_deg(R, table["cam_R_m2c"][rows])
+    t_err = metrics.translation_error_mm(t, table["cam_t_m2c"][rows])
+    log.done("predict one image", time.perf_counter() - start, False,
+             f"{split} scene {scene_id} image {im_id}: {len(ids)} objects, median rotation error "
+             f"{np.median(rot_err):.1f} deg, median translation error {np.median(t_err):.0f} mm -> {png}")
+    return {"scene_id": scene_id, "im_id": im_id, "png": str(png)}
+
+
+def _first_image_on_disk(dataset, table) -> tuple[int, int]:
+    from cvmljax import bop
+
+    for scene_id, im_id in dict.fromkeys(zip(table["scene_id"].tolist(), table["im_id"].tolist())):
+        try:
+            dataset.image_path(scene_id, im_id)
+            return int(scene_id), int(im_id)
+        except bop.BopFormatError:
+            continue
+    raise DemoError(f"{dataset.root}: no test image with ground truth is on disk")
+
+
+def present_targets(root, split: str, targets_file, out_path) -> tuple[Path, int, int]:
+    """Write the targets of targets_file whose RGB image is on disk (a partial copy of a BOP test
+    set, as ../shared/data/lmo) to out_path: (out_path, instances kept, instances listed)."""
+    from cvmljax import bop
+
+    targets = bop.load_test_targets(targets_file)
+    dataset = bop.load_dataset(root, split, scene_ids=sorted(set(targets["scene_id"].tolist())))
+    keep = []
+    for scene_id, im_id in zip(targets["scene_id"].tolist(), targets["im_id"].tolist()):
+        try:
+            keep.append(dataset.image_path(scene_id, im_id).is_file())
+        except bop.BopFormatError:
+            keep.append(False)
+    keep = np.asarray(keep, bool)
+    if not keep.any():
+        raise DemoError(f"{targets_file}: none of its images is under {Path(root) / split}")
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    bop.write_test_targets(out_path, {k: np.asarray(v)[keep] for k, v in targets.items()})
+    return out_path, int(targets["inst_count"][keep].sum()), int(targets["inst_count"].sum())
+
+
+def _object_names(root: Path) -> dict[int, str]:
+    """Names of the built-in objects (models/objects_genus.json) or of LineMod's."""
+    from cvmljax import metrics, tsne
+
+    path = root / "models" / tsne.GENUS_FILE
+    if path.is_file():
+        return {o: v.get("name", f"obj {o}") for o, v in tsne.read_genus(path).items()}
+    return dict(metrics.LINEMOD_NAMES)
+
+
+def run_demo(out="runs/demo", *, preset: str = "demo", seed: int = 0, workers: int | None = None,
+             real_lmo=None, progress: bool = True, echo: Callable[[str], None] = print) -> dict:
+    """Run (or finish, or reuse) the whole demo under `out`; returns the summary dict.
+
+    real_lmo: a BOP LM-O root (e.g. ../shared/data/lmo): train on synthetic renders of its meshes
+    and evaluate on its real test images with GT boxes, instead of the synthetic test splits.
+    """
+    import os
+
+    from data_prep import synth
+
+    if preset not in PRESETS:
+        raise DemoError(f"--preset {preset!r}: expected one of {sorted(PRESETS)}")
+    p = PRESETS[preset]
+    out = Path(out)
+    workers = workers or os.cpu_count() or 1
+    t0 = time.perf_counter()
+    log = StageLog(echo)
+    ae_cfg = ae_config.with_overrides(p.ae(), f"train.seed={seed}")
+    heads_cfg = p.heads()
+    size = ae_cfg.model.image_size
+
+    # 1. data
+    data_root = out / SYNTH_DATASET
+    models_dir = None
+    if real_lmo is not None:
+        real_lmo = Path(real_lmo).resolve()
+        if not (real_lmo / "models" / "models_info.json").is_file():
+            raise DemoError(f"--real-lmo {real_lmo}: no models/models_info.json; expected a BOP LM-O root")
+        models_dir = real_lmo / "models"
+        data_root = out / "dataset_lmo_meshes"
+    start = time.perf_counter()
+    summary = synth.generate(data_root, preset=p.synth_preset, seed=seed, workers=workers,
+                             models_dir=models_dir, objects=p.synth_objects, progress=progress)
+    obj_ids = sorted(int(o) for o in summary["splits"]["train_pbr"]["instances"])
+    log.done("synth", time.perf_counter() - start, summary["rendered"] == 0,
+             f"{summary['splits']['train_pbr']['images']} train_pbr images, objects {obj_ids}")
+    echo(synth.format_summary(summary))
+
+    dataset = "synth"
+    train_dirs = _prep(log, data_root, "train_pbr", obj_ids, out, size, workers, None, dataset, progress)
+    if real_lmo is None:
+        test_sets = {"test": (data_root, "test", str(data_root / synth.TARGETS_FILES["test"])),
+                     "test_lmo": (data_root, "test_lmo", str(data_root / synth.TARGETS_FILES["test_lmo"]))}
+    else:
+        targets, kept, listed = present_targets(real_lmo, "test", real_lmo / "test_targets_bop19.json",
+                                                out / "lmo_targets_present.json")
+        echo(f"[demo] real LM-O: {kept} of the {listed} BOP19 target instances are in images on disk: "
+             f"evaluating on those ({targets})")
+        test_sets = {"lmo_real": (real_lmo, "test", str(targets))}
+    test_dirs = {}
+    for name, (root, split, targets) in test_sets.items():
+        ds = "lmo" if real_lmo is not None else dataset
+        folders = _prep(log, root, split, obj_ids, out, size, workers, targets, ds, progress)
+        test_dirs[name] = dict(zip(obj_ids, folders))
+
+    # 2. per object: autoencoder -> latents -> heads
+    pipeline.update_run(out, objects=obj_ids, dataset_root=str(data_root.resolve()), train_split="train_pbr",
+                        demo_preset=preset)
+    for obj_id, train_dir in zip(obj_ids, train_dirs):
+        _train_ae(log, f"obj {obj_id} autoencoder", pipeline.ae_dir(out, obj_id), ae_cfg, [train_dir], progress,
+                  lambda: pipeline.train_ae(out, obj_id, train_dir, ae_cfg, progress=progress))
+        splits = {"train_pbr": train_dir, **{name: d[obj_id] for name, d in test_dirs.items()}}
+        for split, folder in splits.items():
+            _timed_stage(log, f"obj {obj_id} encode {split}", [pipeline.latents_path(out, obj_id, split)],
+                         lambda: pipeline.encode_split(out, obj_id, folder, split))
+        _timed_stage(log, f"obj {obj_id} heads", [pipeline.heads_dir(out, obj_id) / "heads_config.json"],
+                     lambda: pipeline.train_heads(out, obj_id, heads_cfg, train_split="train_pbr", seed=seed,
+                                                  progress=progress))
+
+    # 3. evaluation
+    from cvmljax import evaluate
+
+    names = _object_names(real_lmo if real_lmo is not None else data_root)
+    reports = {}
+    for split in test_dirs:
+        start = time.perf_counter()
+        reports[split] = evaluate.evaluate_run(out, split, overlays=p.overlays, seed=seed)
+        log.done(f"evaluate {split}", time.perf_counter() - start, False,
+                 f"report {pipeline.eval_dir(out, split) / 'report.md'}")
+
+    # 4. the trained predictor as users call it: export, reload, poses in one full test image
+    predicted = _export_and_predict(log, out, obj_ids, test_sets, seed)
+
+    # 5. latent study: one autoencoder over every object
+    from cvmljax import train, tsne
+
+    multi_dir = out / MULTI_AE
+    multi_cfg = ae_config.with_overrides(ae_cfg, f"train.max_epochs={p.multi_max_epochs}")
+
+    def train_multi():
+        data = shards.combine([shards.open_shards(d) for d in train_dirs])
+        tr, va = data.split(seed=multi_cfg.train.seed, val_fraction=multi_cfg.train.val_fraction)
+        return train.train_autoencoder(multi_cfg, train.Subset(data, tr), train.Subset(data, va), multi_dir,
+                                       resume=True, progress=progress)
+
+    _train_ae(log, "multi-object autoencoder", multi_dir, multi_cfg, train_dirs, progress, train_multi)
+    start = time.perf_counter()
+    study_dirs = [d for split in test_dirs.values() for d in split.values()]
+    study = tsne.latent_study(multi_dir, study_dirs, out / "tsne.png", seed=seed,
+                              max_per_object=p.tsne_per_object)
+    log.done("t-SNE", time.perf_counter() - start, False, f"{study['points']} test latents -> {study['png']}")
+
+    minutes = (time.perf_counter() - t0) / 60.0
+    result = _summary(preset, reports, study, log, minutes, real_lmo)
+    pipeline.write_json_atomic(out / "summary.json", result)
+    pipeline.write_bytes_atomic(out / "report.md", _report_md(out, p, result, reports, names, study, summary,
+                                                              log).encode())
+    for split, report in reports.items():
+        echo(f"\n{split}: ADD(S) accuracy at 10 % of the diameter, % (GT boxes; all read-outs share one "
+             f"translation)\n" + table(report, names))
+    echo(f"\nt-SNE of the multi-object autoencoder's test latents: {study['png']} (5-NN object agreement "
+         f"in the latent space {study['neighbour_agreement_k5']['object_latent']:.2f})")
+    echo(f"report: {out / 'report.md'}")
+    echo(summary_line(result))
+    return result
+
+
+def _summary(preset: str, reports: dict, study: dict, log: StageLog, minutes: float, real_lmo) -> dict:
+    ap = {split: r["linemod"]["mean"]["ap_adds"] for split, r in reports.items()}
+    out = {"preset": preset, "minutes": round(minutes, 2), "ap_adds": ap, "stages": log.rows,
+           "tsne": study, "real_lmo": None if real_lmo is None else str(real_lmo)}
+    out["bop19"] = {split: {r: {k: s[k] for k in ("bop19_average_recall_mssd", "bop19_average_recall_mspd")}
+                            for r, s in rep["bop19"]["scores"].items()}
+                    for split, rep in reports.items() if rep.get("bop19")}
+    return out
+
+
+def summary_line(result: dict) -> str:
+    """The machine-readable last line (mean ADD(S) accuracies in 0..1 and the wall time)."""
+    ap = result["ap_adds"]
+    if result.get("real_lmo"):
+        real = ap["lmo_real"]
+        return (f"demo summary: lmo_real_cvml={real['cvml']:.4f} lmo_real_codebook={real['codebook']:.4f} "
+                f"lmo_real_chance={real['chance']:.4f} minutes={result['minutes']:.1f}")
+    return (f"demo summary: lm_cvml={ap['test']['cvml']:.4f} lm_codebook={ap['test']['codebook']:.4f} "
+            f"lmo_cvml={ap['test_lmo']['cvml']:.4f} lmo_codebook={ap['test_lmo']['codebook']:.4f} "
+            f"lm_chance={ap['test']['chance']:.4f} minutes={result['minutes']:.1f}")
+
+
+def _report_md(out: Path, p: DemoPreset, result: dict, reports: dict, names: dict, study: dict,
+               synth_summary: dict, log: StageLog) -> str:
+    lines = [f"# cvmljax demo ({p.name} preset)", "",
+             f"Wall time {result['minutes']:.1f} min. Dataset {synth_summary['root']} "
+             f"(synth preset {synth_summary['preset']}). " + " ".join(p.notes), "",
+             "## Results (ADD(S) accuracy at 10 % of the diameter, %; GT boxes)", ""]
+    titles = {"test": "LineMod-like synthetic test split (one object per image, clutter behind)",
+              "test_lmo": "LM-O-like synthetic test split (every object, tight clusters, occluders)",
+              "lmo_real": "real LM-O test images (GT boxes)"}
+    for split, report in reports.items():
+        lines += [f"### {titles.get(split, split)}", "", "```", table(report, names), "```", "",
+                  f"Full report: [eval/{split}/report.md](eval/{split}/report.md)", ""]
+        if report.get("overlays"):
+            lines += [f"![{split} overlay](eval/{split}/{report['overlays'][0]})", ""]
+    agree = study["neighbour_agreement_k5"]
+    lines += ["## Latent study", "",
+              f"One autoencoder over objects {sorted(int(o) for o in study['per_object'])}; "
+              f"t-SNE of {study['points']} test latents. Share of 5 nearest neighbours of the same object: "
+              f"latent space {agree['object_latent']:.2f}, t-SNE plane {agree['object_tsne']:.2f}"
+              + (f"; of the same genus: {agree['genus_latent']:.2f} / {agree['genus_tsne']:.2f}"
+                 if "genus_latent" in agree else "") + ".", "", "![t-SNE](tsne.png)", "",
+              "## Stages", "", "| stage | seconds | reused | detail |", "|---|---:|---|---|"]
+    for row in log.rows:
+        lines.append(f"| {row['stage']} | {row['seconds']:.1f} | {'yes' if row['reused'] else 'no'} | "
+                     f"{row['detail']} |")
+    lines += ["", "Per-object training curves: `obj_*/ae/curves.png`, reconstructions `obj_*/ae/recon/`, "
+              "heads `obj_*/heads/curves.png`.", "", f"`{summary_line(result)}`", ""]
+    return "\n".join(lines)

@@ -1,0 +1,97 @@
+"""cvml demo end to end on the tiny preset: every stage for real (pyrender, jitted training, orbax,
+export), the machine-readable last line, and a re-run that reuses every finished stage."""
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from cvmljax import cli, demo
+
+SUMMARY = re.compile(r"^demo summary: lm_cvml=(\S+) lm_codebook=(\S+) lmo_cvml=(\S+) lmo_codebook=(\S+) "
+                     r"lm_chance=(\S+) minutes=(\S+)$")
+
+
+@pytest.fixture(scope="module")
+def demo_runs(tmp_path_factory):
+    """Two runs of `cvml demo --preset tiny` into a relative --out (orbax needs absolute paths
+    internally: the relative one must still work); the printed lines of each."""
+    import os
+
+    base = tmp_path_factory.mktemp("demo")
+    old = os.getcwd()
+    os.chdir(base)
+    try:
+        outputs = []
+        for _ in range(2):
+            lines: list[str] = []
+            demo.run_demo("runs/demo", preset="tiny", workers=2, progress=False, echo=lines.append)
+            outputs.append(lines)
+    finally:
+        os.chdir(old)
+    return base / "runs" / "demo", outputs
+
+
+def test_demo_writes_reports_and_a_summary_line(demo_runs):
+    out, (first, _) = demo_runs
+    match = SUMMARY.match(first[-1])
+    assert match, first[-1]
+    values = [float(v) for v in match.groups()]
+    assert all(0.0 <= v <= 1.0 for v in values[:5])
+    summary = json.loads((out / "summary.json").read_text())
+    assert values[0] == pytest.approx(summary["ap_adds"]["test"]["cvml"], abs=1e-4)
+    for name in ("report.md", "tsne.png", "predict_overlay.png", "predictor/predictor.json",
+                 "eval/test/report.md", "eval/test_lmo/report.md", "obj_000001/ae/curves.png",
+                 "obj_000001/heads/curves.png"):
+        assert (out / name).is_file(), name
+    report = (out / "report.md").read_text()
+    assert "AP(ADD(S))" in report and "BOP19 AR_MSSD" in report and first[-1] in report
+    # the test split's per-object rows and the paper-style table were printed
+    assert any(line.startswith("test: ADD(S)") for line in first)
+    bop = summary["bop19"]["test_lmo"]["cvml"]
+    assert 0.0 <= bop["bop19_average_recall_mssd"] <= 1.0
+
+
+def test_demo_rerun_reuses_every_finished_stage(demo_runs):
+    out, (first, second) = demo_runs
+    rows = json.loads((out / "summary.json").read_text())["stages"]
+    reusable = [r for r in rows if not r["stage"].startswith(("evaluate", "t-SNE", "predict one"))]
+    assert reusable and all(r["reused"] for r in reusable), [r["stage"] for r in reusable if not r["reused"]]
+    # the same poses, hence the same figures, from the reused stages
+    assert first[-1].rsplit(" minutes=", 1)[0] == second[-1].rsplit(" minutes=", 1)[0]
+    assert any("reused" in line for line in second if line.startswith("[demo] obj 1 autoencoder"))
+
+
+def test_demo_changed_config_retrains(demo_runs, monkeypatch):
+    """A different autoencoder config is not silently reused: the AE stage reruns and says so."""
+    out, _ = demo_runs
+    from cvmljax import config
+
+    tiny = demo.PRESETS["tiny"]
+    changed = demo.DemoPreset(**{**tiny.__dict__, "ae": lambda: config.with_overrides(
+        tiny.ae(), "train.max_epochs=1", "train.batch_size=2")})
+    monkeypatch.setitem(demo.PRESETS, "tiny", changed)
+    lines: list[str] = []
+    demo.run_demo(out, preset="tiny", workers=2, progress=False, echo=lines.append)
+    assert any("config or data changed" in line for line in lines)
+    rows = json.loads((out / "summary.json").read_text())["stages"]
+    assert not next(r for r in rows if r["stage"] == "obj 1 autoencoder")["reused"]
+
+
+def test_cli_demo_rejects_unknown_preset(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["demo", "--preset", "huge"])
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_present_targets_keeps_images_on_disk(lmo_root, tmp_path):
+    path, kept, listed = demo.present_targets(lmo_root, "test", lmo_root / "test_targets_bop19.json",
+                                              tmp_path / "t.json")
+    from cvmljax import bop
+
+    t = bop.load_test_targets(path)
+    assert listed == 1445 and 0 < kept < listed
+    assert int(t["inst_count"].sum()) == kept
+    assert len(np.unique(t["im_id"])) <= 40  # 40 of the 200 images are on disk
