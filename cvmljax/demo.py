@@ -66,8 +66,14 @@ def _tiny_ae() -> ae_config.AEConfig:
 
 
 PRESETS = {
+    # Four objects (genus 0, 1 and 2, and the discretely symmetric crate), as the paper's latent
+    # study: within 15 CPU minutes, fewer objects with more crops each (~350) beat six with ~220.
     "demo": DemoPreset("demo", synth_preset="demo", ae=ae_config.demo, heads=heads_lib.demo,
-                       multi_max_epochs=5, tsne_per_object=150),
+                       multi_max_epochs=5, tsne_per_object=150,
+                       synth_objects=("figure", "mug", "plate", "crate")),
+    # Three times the data of "demo" on every object: ~30 CPU minutes for the 8 LM-O objects.
+    "medium": DemoPreset("medium", synth_preset="medium", ae=ae_config.demo, heads=heads_lib.demo,
+                         multi_max_epochs=5, tsne_per_object=150),
     "bench": DemoPreset("bench", synth_preset="full", ae=ae_config.paper, heads=heads_lib.paper,
                         multi_max_epochs=100, tsne_per_object=500,
                         notes=("the paper's nets and schedules on the full synthetic preset: "
@@ -90,6 +96,16 @@ class StageLog:
         self.echo(f"[demo] {stage}: {state}" + (f"; {detail}" if detail else ""))
 
 
+def _compilation_cache(folder: Path) -> None:
+    """JAX's persistent compilation cache: the per-object autoencoders share one shape, so all
+    but the first load their compiled steps (~5 s each on a CPU) instead of compiling again."""
+    import jax
+
+    folder.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(folder.resolve()))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
 def _mtime(path: Path) -> float | None:
     return path.stat().st_mtime_ns if path.exists() else None
 
@@ -102,12 +118,22 @@ def _prep(log: StageLog, root: Path, split: str, obj_ids, out: Path, size: int, 
           targets_file: str | None, dataset: str, progress: bool) -> list[Path]:
     from data_prep import prep
 
+    # Absolute paths: a prep re-run compares its arguments, and the demo may run from elsewhere.
+    root, targets_file = Path(root).resolve(), None if targets_file is None else str(Path(targets_file).resolve())
     folders = [_shard_dir(out, dataset, split, o, size) for o in obj_ids]
     before = [_mtime(f / shards.MANIFEST) for f in folders]
     start = time.perf_counter()
     options = prep.PrepOptions(image_size=size, targets_file=targets_file)
-    report = prep.prep_dataset(root, split, obj_ids, out / SHARDS, options, name=dataset, workers=workers,
-                               progress=progress)
+    try:
+        report = prep.prep_dataset(root, split, obj_ids, out / SHARDS, options, name=dataset, workers=workers,
+                                   progress=progress)
+    except prep.PrepError as err:
+        if "made from other inputs" not in str(err):
+            raise
+        # The demo owns its shard folders: shards of other inputs are redone, not reused.
+        log.echo(f"[demo] prep {split}: the source or arguments changed since the shards were made: redoing them")
+        report = prep.prep_dataset(root, split, obj_ids, out / SHARDS, options, name=dataset, workers=workers,
+                                   progress=progress, overwrite=True)
     if not report.complete:
         raise DemoError(f"prep of {root}/{split} did not finish:\n{report.summary()}")
     reused = before == [_mtime(f / shards.MANIFEST) for f in folders]
@@ -179,6 +205,10 @@ def table(report: dict, names: dict | None = None) -> str:
                                                       for r in readouts))
         lines.append(f"{'BOP19 AR_MSPD':<28}" + "".join(f"{b['scores'][r]['bop19_average_recall_mspd']:>15.4f}"
                                                       for r in readouts))
+    lines.append(f"{'rot. err. median (deg)':<28}"
+                 + "".join(f"{m['rotation_error_deg_median'][r]:>15.1f}" for r in readouts))
+    lines.append(f"translation error median {m['translation_error_mm_median']:.1f} mm, shared by every read-out "
+                 f"(ADD(S) needs the whole error under 10 % of the diameter)")
     return "\n".join(lines)
 
 
@@ -289,6 +319,7 @@ def run_demo(out="runs/demo", *, preset: str = "demo", seed: int = 0, workers: i
         raise DemoError(f"--preset {preset!r}: expected one of {sorted(PRESETS)}")
     p = PRESETS[preset]
     out = Path(out)
+    _compilation_cache(out / ".jax_cache")
     workers = workers or os.cpu_count() or 1
     t0 = time.perf_counter()
     log = StageLog(echo)

@@ -82,8 +82,10 @@ class SynthPreset:
 PRESETS = {
     "tiny": SynthPreset("tiny", train_scenes=2, images_per_scene=3, objects_per_image=(4, 6),
                         test_images_per_object=2, test_lmo_scenes=1),
-    "demo": SynthPreset("demo", train_scenes=12, images_per_scene=25, objects_per_image=(3, 6),
+    "demo": SynthPreset("demo", train_scenes=16, images_per_scene=25, objects_per_image=(3, 6),
                         test_images_per_object=10, test_lmo_scenes=1),
+    "medium": SynthPreset("medium", train_scenes=48, images_per_scene=25, objects_per_image=(3, 6),
+                          test_images_per_object=20, test_lmo_scenes=1),
     "full": SynthPreset("full", train_scenes=60, images_per_scene=100, objects_per_image=(3, 6),
                         test_images_per_object=200, test_lmo_scenes=2),
 }

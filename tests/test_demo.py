@@ -47,9 +47,10 @@ def test_demo_writes_reports_and_a_summary_line(demo_runs):
                  "obj_000001/heads/curves.png"):
         assert (out / name).is_file(), name
     report = (out / "report.md").read_text()
-    assert "AP(ADD(S))" in report and "BOP19 AR_MSSD" in report and first[-1] in report
+    assert "AP(ADD(S))" in report and "BOP19 AR_MSSD" in report
+    assert first[-1].rsplit(" minutes=", 1)[0] in report  # (report.md is the second run's)
     # the test split's per-object rows and the paper-style table were printed
-    assert any(line.startswith("test: ADD(S)") for line in first)
+    assert any(line.lstrip().startswith("test: ADD(S)") for line in first)
     bop = summary["bop19"]["test_lmo"]["cvml"]
     assert 0.0 <= bop["bop19_average_recall_mssd"] <= 1.0
 

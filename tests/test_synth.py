@@ -45,7 +45,7 @@ def test_layout_and_loading(tiny_dataset):
 @pytest.mark.parametrize("split", SPLITS)
 def test_gt_consistent_with_images_and_masks(tiny_dataset, split):
     ds = bop.load_dataset(tiny_dataset, split)
-    points = {o: bop.load_model_points(tiny_dataset / "models_eval", o) for o in ds.models_info}
+    points = {o: bop.load_model_points(tiny_dataset / "models", o) for o in ds.models_info}  # the rendered mesh
     occluded = 0
     for scene_id, scene in ds.scenes.items():
         for im_id, poses in scene.gt.items():

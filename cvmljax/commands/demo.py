@@ -8,9 +8,10 @@ EXAMPLE = "cvml demo --out runs/demo        # or: cvml demo --real-lmo ../shared
 def add_arguments(parser) -> None:
     parser.add_argument("--out", default=None, metavar="DIR",
                         help="where everything goes (default runs/demo, or runs/demo_lmo with --real-lmo)")
-    parser.add_argument("--preset", choices=("demo", "bench", "tiny"), default="demo",
-                        help="demo: minutes on a 2-core CPU; bench: the paper's nets and schedules on the "
-                             "full synthetic set (an accelerator); tiny: seconds, smoke test")
+    parser.add_argument("--preset", choices=("demo", "medium", "bench", "tiny"), default="demo",
+                        help="demo: 4 objects, ~11 minutes on a 2-core CPU; medium: 3x the training images, "
+                             "every object; bench: the paper's nets and schedules on the full synthetic set "
+                             "(an accelerator); tiny: seconds, smoke test")
     parser.add_argument("--real-lmo", metavar="LMO_ROOT", default=None,
                         help="train on renders of this LM-O root's meshes, evaluate on its real test images")
     parser.add_argument("--seed", type=int, default=0, help="seed of every stage (data, training, heads)")
