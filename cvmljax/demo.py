@@ -73,7 +73,7 @@ PRESETS = {
                        synth_objects=("figure", "mug", "plate", "crate")),
     # Three times the data of "demo" on every object: ~30 CPU minutes for the 8 LM-O objects.
     "medium": DemoPreset("medium", synth_preset="medium", ae=ae_config.demo, heads=heads_lib.demo,
-                         multi_max_epochs=5, tsne_per_object=150),
+                         multi_max_epochs=3, tsne_per_object=150),
     "bench": DemoPreset("bench", synth_preset="full", ae=ae_config.paper, heads=heads_lib.paper,
                         multi_max_epochs=100, tsne_per_object=500,
                         notes=("the paper's nets and schedules on the full synthetic preset: "

@@ -133,43 +133,68 @@ def _search_block(q_BxF: np.ndarray, q_centred: np.ndarray, train: np.ndarray,
     return _select(rows, cols, np.einsum("cf,cf->c", diff, diff), b, k)
 
 
-def nearest_neighbours(train_NxF, queries_QxF, k: int, *, block_rows: int = 256,
-                       chunk: int = 1024, workers: int | None = None,
-                       candidate_dtype=np.float32):
-    """The k nearest training points of every query, sorted by (distance, training index).
+@dataclass(frozen=True, eq=False)
+class NeighbourIndex:
+    """The training side of nearest_neighbours, prepared once: centred points and the padded
+    [t, |t|^2] matrix of the candidate GEMM. Reused by every search over the same points."""
 
-    Returns (dist_QxK float64 exact Euclidean distances, idx_QxK int64 training indices).
-    Working memory: one (block_rows, chunk) float64 tile of the distance matrix per worker
-    (2 MiB by default, so it stays in cache). Blocks of queries run on `workers` threads
-    (default: the CPU count) with single-threaded BLAS, as scikit-learn's brute search does.
-    """
+    train: np.ndarray  # (N, F) float64, as given
+    mean: np.ndarray  # (F,)
+    train_aug: np.ndarray  # (padded N, F + 1) candidate dtype
+    chunk: int
+    tol_scale: float
+    train_sq_max: float
+
+
+def build_index(train_NxF, *, chunk: int = 1024, k_max: int = K_MAX,
+                candidate_dtype=np.float32) -> NeighbourIndex:
+    """Prepare training points for searches of up to k_max neighbours (see nearest_neighbours)."""
     train = _as_features(train_NxF, "nearest_neighbours train")
-    queries = _as_features(queries_QxF, "nearest_neighbours queries")
     n, f = train.shape
-    if queries.shape[1] != f:
-        raise KnnError(f"nearest_neighbours: queries have {queries.shape[1]} features, training set {f}")
-    if not 1 <= k <= n:
-        raise KnnError(f"nearest_neighbours: k must be in 1..{n} (training points), got {k}")
     # Centring changes no distance but shrinks the norms, and with them the rounding bound.
     mean = train.mean(axis=0)
     centred = train - mean
     train_sq = np.einsum("nf,nf->n", centred, centred)
-    chunk = min(max(chunk, k), n)  # the first tile must hold k actual points
+    chunk = min(max(chunk, k_max), n)  # the first tile must hold k actual points
     padded = chunk * -(-n // chunk)
     train_aug = np.empty((padded, f + 1), dtype=candidate_dtype)
     train_aug[:n, :f] = centred
     train_aug[:n, f] = train_sq
     train_aug[n:, :f] = 0.0
     train_aug[n:, f] = np.inf
-    tol_scale = 4.0 * (f + 4) * float(np.finfo(candidate_dtype).eps)
-    train_sq_max = float(train_sq.max())
+    return NeighbourIndex(train=train, mean=mean, train_aug=train_aug, chunk=chunk,
+                          tol_scale=4.0 * (f + 4) * float(np.finfo(candidate_dtype).eps),
+                          train_sq_max=float(train_sq.max()))
+
+
+def nearest_neighbours(train_NxF, queries_QxF, k: int, *, block_rows: int = 256,
+                       chunk: int = 1024, workers: int | None = None,
+                       candidate_dtype=np.float32):
+    """The k nearest training points of every query, sorted by (distance, training index).
+
+    Returns (dist_QxK float64 exact Euclidean distances, idx_QxK int64 training indices).
+    train_NxF may be a NeighbourIndex (build_index) to skip preparing the same points again.
+    Working memory: one (block_rows, chunk) tile of the distance matrix per worker
+    (1 MiB by default, so it stays in cache). Blocks of queries run on `workers` threads
+    (default: the CPU count) with single-threaded BLAS, as scikit-learn's brute search does.
+    """
+    index = train_NxF if isinstance(train_NxF, NeighbourIndex) else build_index(
+        train_NxF, chunk=chunk, k_max=k, candidate_dtype=candidate_dtype)
+    train = index.train
+    queries = _as_features(queries_QxF, "nearest_neighbours queries")
+    n, f = train.shape
+    if queries.shape[1] != f:
+        raise KnnError(f"nearest_neighbours: queries have {queries.shape[1]} features, training set {f}")
+    if not 1 <= k <= min(n, index.chunk):
+        raise KnnError(f"nearest_neighbours: k must be in 1..{min(n, index.chunk)} (training points), got {k}")
     starts = range(0, queries.shape[0], block_rows)
     dist = np.empty((queries.shape[0], k), dtype=np.float64)
     idx = np.empty((queries.shape[0], k), dtype=np.int64)
 
     def run(start: int) -> None:
         q = queries[start:start + block_rows]
-        d2, sel = _search_block(q, q - mean, train, train_aug, k, chunk, tol_scale, train_sq_max)
+        d2, sel = _search_block(q, q - index.mean, train, index.train_aug, k, index.chunk, index.tol_scale,
+                                index.train_sq_max)
         dist[start:start + d2.shape[0]] = np.sqrt(d2)
         idx[start:start + d2.shape[0]] = sel
 
@@ -272,7 +297,13 @@ class KnnDepthModel:
 
     def predict(self, queries_QxF) -> np.ndarray:
         """Predicted t_z (Q,) in mm for the training camera (scale by depth_camera_ratio)."""
-        dist, idx = nearest_neighbours(self.features, queries_QxF, self.k)
+        # The prepared training matrix is built on the first call and kept (a predictor calls
+        # this once per image: rebuilding 36,000 x 132 each time was most of its latency).
+        index = self.__dict__.get("_index")
+        if index is None:
+            index = build_index(self.features, k_max=self.k)
+            object.__setattr__(self, "_index", index)
+        dist, idx = nearest_neighbours(index, queries_QxF, self.k)
         return distance_weighted_mean(dist, self.targets[idx])
 
     def save(self, path) -> None:
