@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from sklearn.neighbors import KNeighborsRegressor
 
+from cvmljax import knn
 from cvmljax.knn import (
     KnnDepthModel,
     KnnError,
@@ -178,3 +179,19 @@ def test_bad_inputs_raise_one_line_errors(tmp_path):
     (tmp_path / "junk.npz").write_text("not a zip")
     with pytest.raises(KnnError, match="cannot read"):
         KnnDepthModel.load(tmp_path / "junk.npz")
+
+
+def test_a_prepared_index_gives_the_same_neighbours_and_the_model_reuses_it():
+    rng = np.random.default_rng(5)
+    x, queries = rng.normal(size=(500, 7)), rng.normal(size=(30, 7))
+    index = knn.build_index(x, k_max=19)
+    for k in (1, 5, 19):
+        d_ref, i_ref = nearest_neighbours(x, queries, k)
+        d, i = nearest_neighbours(index, queries, k)
+        np.testing.assert_array_equal(i, i_ref)
+        np.testing.assert_array_equal(d, d_ref)
+    model = knn.KnnDepthModel(features=x, targets=rng.uniform(400, 1500, 500), k=7)
+    first = model.predict(queries)
+    assert isinstance(model.__dict__.get("_index"), knn.NeighbourIndex)
+    np.testing.assert_array_equal(model.predict(queries), first)
+    np.testing.assert_array_equal(first, knn.knn_predict(x, model.targets, queries, 7))
