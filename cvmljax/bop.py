@@ -17,6 +17,8 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from cvmljax import atomic
+
 # Max |R R^T - I| accepted. Not 1e-3: the real LM-O ground truth (scene_gt.json of
 # lmo/test/000002) deviates by up to 0.0096; a reflection, a scaled or garbled matrix is far off.
 ROTATION_TOLERANCE = 0.02
@@ -916,17 +918,7 @@ def _bop_json_text(obj: Any) -> str:
     return _json_line(obj) + "\n"
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+_write_text_atomic = atomic.write_text
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:

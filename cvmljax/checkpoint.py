@@ -23,11 +23,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import jax
 
+from cvmljax import atomic
 from cvmljax.config import AEConfig, ModelConfig, TrainConfig
 
 CONFIG_NAME = "config.json"
@@ -52,20 +52,7 @@ def config_from_dict(obj: dict, where: str = "config") -> AEConfig:
         raise RunDirError(f"{where}: not an AEConfig ({err})") from None
 
 
-def write_text_atomic(path: Path, text: str) -> None:
-    """Writes text to path via a temporary file in the same directory and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+write_text_atomic = atomic.write_text
 
 
 def read_config(run_dir) -> AEConfig:

@@ -21,15 +21,13 @@ import dataclasses
 import hashlib
 import io
 import json
-import os
-import tempfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from cvmljax import bop, geometry, shards
+from cvmljax import atomic, bop, geometry, shards
 
 RUN_JSON = "run.json"
 STAGE_SUFFIX = ".stage.json"
@@ -136,17 +134,7 @@ def update_run(run_dir, **fields) -> dict:
 # ------------------------------------------------------------------------ files and records
 
 
-def write_bytes_atomic(path: Path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+write_bytes_atomic = atomic.write_bytes
 
 
 def save_npz_atomic(path, arrays: dict) -> Path:

@@ -24,7 +24,6 @@ the side file `models/objects_genus.json` ({obj_id: {"name", "genus"}}).
 """
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +32,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull
 
-from cvmljax import bop
+from cvmljax import atomic, bop
 
 MODELS_DIRS = ("models", "models_eval")
 MAX_EDGE_MM = 6.0  # longest mesh edge: fine enough for the colour patterns
@@ -329,10 +328,7 @@ def genus_from_euler(mesh: trimesh.Trimesh) -> int:
     return (2 - chi) // 2
 
 
-def _write_bytes_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+_write_bytes_atomic = atomic.write_bytes
 
 
 def ply_bytes(mesh: trimesh.Trimesh) -> bytes:
