@@ -410,6 +410,7 @@ def run_demo(out="runs/demo", *, preset: str = "demo", seed: int = 0, workers: i
 
     minutes = (time.perf_counter() - t0) / 60.0
     result = _summary(preset, reports, study, log, minutes, real_lmo)
+    result["predict"] = predicted
     pipeline.write_json_atomic(out / "summary.json", result)
     pipeline.write_bytes_atomic(out / "report.md", _report_md(out, p, result, reports, names, study, summary,
                                                               log).encode())
@@ -466,6 +467,10 @@ def _report_md(out: Path, p: DemoPreset, result: dict, reports: dict, names: dic
               f"latent space {agree['object_latent']:.2f}, t-SNE plane {agree['object_tsne']:.2f}"
               + (f"; of the same genus: {agree['genus_latent']:.2f} / {agree['genus_tsne']:.2f}"
                  if "genus_latent" in agree else "") + ".", "", "![t-SNE](tsne.png)", "",
+              "## The exported predictor on one test image", "",
+              f"`cvml export` of this run, reloaded with `load_predictor` and run with `estimate_poses` on "
+              f"scene {result['predict']['scene_id']} image {result['predict']['im_id']} with its GT boxes "
+              "(GT green, estimate blue):", "", "![predict](predict_overlay.png)", "",
               "## Stages", "", "| stage | seconds | reused | detail |", "|---|---:|---|---|"]
     for row in log.rows:
         lines.append(f"| {row['stage']} | {row['seconds']:.1f} | {'yes' if row['reused'] else 'no'} | "
