@@ -71,7 +71,7 @@ PRESETS = {
     "demo": DemoPreset("demo", synth_preset="demo", ae=ae_config.demo, heads=heads_lib.demo,
                        multi_max_epochs=5, tsne_per_object=150,
                        synth_objects=("figure", "mug", "plate", "crate")),
-    # Three times the data of "demo" on every object: ~30 CPU minutes for the 8 LM-O objects.
+    # Three times the data of "demo" on every object: 41 minutes for the 8 LM-O objects on 2 cores.
     "medium": DemoPreset("medium", synth_preset="medium", ae=ae_config.demo, heads=heads_lib.demo,
                          multi_max_epochs=3, tsne_per_object=150),
     "bench": DemoPreset("bench", synth_preset="full", ae=ae_config.paper, heads=heads_lib.paper,
