@@ -8,14 +8,12 @@ dataset's RGB image. Every PNG is written under a temporary name and renamed.
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from cvmljax import bop, crop, geometry
+from cvmljax import atomic, bop, crop, geometry
 
 GT_COLOUR = (0, 200, 0)  # RGB
 READOUT_COLOURS = {"cvml": (230, 30, 30), "codebook": (40, 110, 255), "chance": (200, 0, 200),
@@ -105,19 +103,10 @@ def legend(readouts, width: int) -> np.ndarray:
 def write_png(path, image_rgb: np.ndarray) -> Path:
     """Write an RGB uint8 image as PNG, atomically."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     ok, data = cv2.imencode(".png", cv2.cvtColor(np.asarray(image_rgb, np.uint8), cv2.COLOR_RGB2BGR))
     if not ok:
         raise OverlayError(f"{path}: PNG encoding failed")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data.tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic.write_bytes(path, data.tobytes())
 
 
 def sample_rows(n: int, count: int, seed: int = 0) -> np.ndarray:

@@ -588,16 +588,12 @@ def draw_overlay(predictor: Predictor, image_HxWx3, R_Nx3x3, t_Nx3, K_3x3, obj_i
 
 def write_png(path, image_HxWx3) -> Path:
     """An RGB uint8 image as PNG, written under a temporary name and renamed."""
-    import os
-
     import cv2
+
+    from cvmljax import atomic
 
     path = Path(path)
     ok, data = cv2.imencode(".png", np.ascontiguousarray(image_HxWx3[:, :, ::-1]))
     if not ok:
         raise PredictorError(f"{path}: PNG encoding failed")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_bytes(data.tobytes())
-    os.replace(tmp, path)
-    return path
+    return atomic.write_bytes(path, data.tobytes())
