@@ -227,7 +227,7 @@ def _export_and_predict(log: StageLog, out: Path, obj_ids, test_sets: dict, seed
     reused = pipeline.stage_is_current(folder, record) and (folder / export.PREDICTOR_JSON).is_file()
     if not reused:
         export.export_predictor(out, folder, overwrite=True)
-        pipeline._write_stage(folder, record)
+        pipeline.write_stage(folder, record)
     log.done("export predictor", time.perf_counter() - start, reused, f"-> {folder}")
 
     start = time.perf_counter()

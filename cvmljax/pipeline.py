@@ -197,7 +197,8 @@ def stage_is_current(output, record: dict) -> bool:
         return False
 
 
-def _write_stage(output: Path, record: dict) -> None:
+def write_stage(output: Path, record: dict) -> None:
+    """Record `record`'s fingerprint beside output (read by stage_is_current); write it last."""
     write_json_atomic(_stage_path(Path(output)), {"fingerprint": fingerprint(record), "inputs": record})
 
 
@@ -289,7 +290,7 @@ def encode_split(run_dir, obj_id: int, shard_dir, split_name: str, *, which: str
             "latent_dim": int(mu.shape[1]), "obj_id": int(obj_id), "ae_which": which}
     write_json_atomic(_info_path(out), info)
     encode.save_latents(out, mu, arrays)
-    _write_stage(out, record)
+    write_stage(out, record)
     update_run(run_dir, objects=sorted(set(read_run(run_dir).get("objects", [])) | {int(obj_id)}),
                shard_dirs={split_name: {str(int(obj_id)): str(shard_dir.resolve())}})
     return out
@@ -491,7 +492,7 @@ def train_heads(run_dir, obj_id: int, heads_cfg, *, train_split: str | None = No
         "knn": {"k": depth_model.k, "k_max": k_max, "val_translation_mae_mm": knn_errors.tolist()},
     }
     write_json_atomic(marker, summary)
-    _write_stage(marker, record)
+    write_stage(marker, record)
     return folder
 
 
@@ -611,7 +612,7 @@ def predict_split(run_dir, obj_id: int, split: str, *, seed: int = 0, force: boo
     save_npz_atomic(out, {**{f"R_{name}": poses.R[name] for name in READOUTS}, "t": poses.t,
                           "scene_id": latents.meta["scene_id"], "im_id": latents.meta["im_id"],
                           "inst_idx": latents.meta["inst_idx"]})
-    _write_stage(out, record)
+    write_stage(out, record)
     return poses
 
 
