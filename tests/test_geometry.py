@@ -39,10 +39,14 @@ def test_gram_schmidt_is_orthonormal_with_det_plus_one(x):
     n1, n2 = np.linalg.norm(a1), np.linalg.norm(a2)
     # Non-degenerate: both rows of usable length and not (nearly) parallel.
     assume(n1 > 1e-1 and n2 > 1e-1)
-    assume(np.linalg.norm(np.cross(a1, a2)) / (n1 * n2) > 1e-2)
+    sin_angle = np.linalg.norm(np.cross(a1, a2)) / (n1 * n2)
+    assume(sin_angle > 1e-2)
     R = np.asarray(geometry.rot6d_to_matrix(jnp.asarray(x, dtype=jnp.float32)), dtype=np.float64)
-    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)
-    assert abs(np.linalg.det(R) - 1.0) < 1e-5
+    # One float32 Gram-Schmidt step leaves b1 . b2 ~ eps / sin(angle between a1 and a2): CI found
+    # 1.3e-5 at sin = 0.015, so the tolerance follows the conditioning instead of a flat 1e-5.
+    tol = 1e-5 + 2e-6 / sin_angle
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=tol)
+    assert abs(np.linalg.det(R) - 1.0) < tol
     # The first row keeps a1's direction; the second stays in the plane of a1 and a2.
     np.testing.assert_allclose(R[0], a1 / n1, atol=1e-5)
     assert abs(np.dot(R[1], np.cross(a1, a2))) < 1e-4 * n1 * n2
