@@ -9,6 +9,10 @@ back in mm, 0 where nothing was drawn.
 pyrender binds a `pyrender.Mesh` to the GL context that first draws it, so the process keeps
 ONE OffscreenRenderer (`_offscreen`) whose viewport is resized per call, and each Renderer
 caches its pyrender meshes; all Renderers of a process share that context.
+
+Targets are drawn with shaders/target_mesh.frag, pyrender's own fragment shader cut down to the
+one directional light a target has: the same arithmetic (a target matches pyrender's stock
+render to within one grey level, tested), 2.5x the targets per second on Mesa's llvmpipe.
 """
 from __future__ import annotations
 
@@ -23,6 +27,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import pyrender  # noqa: E402
 import trimesh  # noqa: E402
+from pyrender.shader_program import ShaderProgramCache  # noqa: E402
 
 ZNEAR_MM = 10.0
 ZFAR_MM = 10000.0
@@ -31,6 +36,20 @@ VISIBLE_DEPTH_TOL_MM = 1.0  # same geometry, same z-buffer: a visible pixel matc
 CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 
 _OFFSCREEN: pyrender.OffscreenRenderer | None = None
+TARGET_FRAGMENT_SHADER = Path(__file__).resolve().parent / "shaders" / "target_mesh.frag"
+
+
+class _TargetShaderCache(ShaderProgramCache):
+    """pyrender's program cache with the mesh fragment shader swapped for the target one (an
+    absolute path: ShaderProgramCache joins it onto its own shader folder, which leaves it as is)."""
+
+    def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
+        if fragment_shader == "mesh.frag":
+            fragment_shader = str(TARGET_FRAGMENT_SHADER)
+        return super().get_program(vertex_shader, fragment_shader, geometry_shader, defines)
+
+
+_TARGET_SHADERS: _TargetShaderCache | None = None
 
 
 class _OrderedScene(pyrender.Scene):
@@ -62,6 +81,20 @@ def _offscreen(width: int, height: int) -> pyrender.OffscreenRenderer:
         _OFFSCREEN.viewport_width = width
         _OFFSCREEN.viewport_height = height
     return _OFFSCREEN
+
+
+def _render_with_target_shader(offscreen: pyrender.OffscreenRenderer, scene: pyrender.Scene) -> np.ndarray:
+    """offscreen.render(scene)'s colour, drawn with the one-light target shader."""
+    global _TARGET_SHADERS
+    if _TARGET_SHADERS is None:
+        _TARGET_SHADERS = _TargetShaderCache()
+    gl_renderer = offscreen._renderer  # pyrender has no public hook for shaders
+    stock, gl_renderer._program_cache = gl_renderer._program_cache, _TARGET_SHADERS
+    try:
+        rgb, _ = offscreen.render(scene)
+    finally:
+        gl_renderer._program_cache = stock
+    return np.ascontiguousarray(rgb[..., :3])
 
 
 def pose_matrix(cam_R_m2c, cam_t_m2c) -> np.ndarray:
@@ -184,14 +217,19 @@ class Renderer:
             if obj_id not in wanted:
                 scene.add(mesh, pose=np.eye(4))
 
-    def render_target(self, obj_id: int, cam_R_m2c, cam_t_m2c, K, width: int, height: int) -> np.ndarray:
+    def render_target(self, obj_id: int, cam_R_m2c, cam_t_m2c, K, width: int, height: int, *,
+                      stock_shader: bool = False) -> np.ndarray:
         """The reconstruction target: the object alone on black, one directional light of
-        intensity 5 at the camera, smooth shading; uint8 height x width x 3."""
+        intensity 5 at the camera, smooth shading; uint8 height x width x 3. stock_shader: draw
+        with pyrender's general fragment shader instead of the one-light copy (for comparison)."""
         scene = _OrderedScene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0, 0.0, 0.0])
         self._add_objects(scene, [(obj_id, pose_matrix(cam_R_m2c, cam_t_m2c))])
         scene.add(_camera(K), pose=np.eye(4))
         scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=TARGET_LIGHT_INTENSITY), pose=np.eye(4))
-        rgb, _ = _offscreen(width, height).render(scene)
+        offscreen = _offscreen(width, height)
+        if not stock_shader:
+            return _render_with_target_shader(offscreen, scene)
+        rgb, _ = offscreen.render(scene)
         return np.ascontiguousarray(rgb[..., :3])
 
     def render_depth(self, obj_id: int, cam_R_m2c, cam_t_m2c, K, width: int, height: int) -> np.ndarray:

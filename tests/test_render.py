@@ -148,3 +148,36 @@ def test_models_dir_renderer_reads_bop_models(tmp_path):
     rgb = renderer.render_target(2, np.eye(3), np.array([0.0, 0.0, 600.0]), K, W, H)
     assert len(np.unique(rgb.reshape(-1, 3), axis=0)) > 20  # coloured and shaded
     assert info["2"]["diameter"] > 90
+
+
+def _sphere_with_colours():
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=50.0)
+    v = np.asarray(sphere.vertices)
+    sphere.visual.vertex_colors = np.c_[np.clip(127 + v / 50.0 * 120, 0, 255), np.full(len(v), 255)].astype(np.uint8)
+    return sphere
+
+
+
+def _assert_target_shader_matches_stock(mesh):
+    renderer = Renderer({1: mesh})
+    rng = np.random.default_rng(3)
+    from scipy.spatial.transform import Rotation
+
+    for R in Rotation.random(6, random_state=4).as_matrix():
+        t = np.array([rng.uniform(-40, 40), rng.uniform(-40, 40), rng.uniform(350, 900)])
+        f = 0.8 * t[2]  # a ~100 mm object spans ~80 of the 128 px
+        Kw = np.array([[f, 0.0, 63.5], [0.0, f, 63.5], [0.0, 0.0, 1.0]])
+        fast = renderer.render_target(1, R, t, Kw, 128, 128)
+        stock = renderer.render_target(1, R, t, Kw, 128, 128, stock_shader=True)
+        assert (stock > 0).any(axis=2).mean() > 0.05, "the object should fill part of the window"
+        assert np.abs(fast.astype(int) - stock.astype(int)).max() <= 1
+
+
+@pytest.mark.parametrize("make_mesh", [_cube, _sphere_with_colours], ids=["cube", "coloured sphere"])
+def test_target_shader_draws_what_pyrenders_stock_shader_draws(make_mesh):
+    """The one-light target shader is a speed-up only: the pixels of pyrender's general shader."""
+    _assert_target_shader_matches_stock(make_mesh())
+
+
+def test_target_shader_matches_stock_on_a_real_lmo_mesh(lmo_root):
+    _assert_target_shader_matches_stock(bop.load_ply(lmo_root / "models" / "obj_000009.ply"))
