@@ -11,8 +11,10 @@ ONE OffscreenRenderer (`_offscreen`) whose viewport is resized per call, and eac
 caches its pyrender meshes; all Renderers of a process share that context.
 
 Targets are drawn with shaders/target_mesh.frag, pyrender's own fragment shader cut down to the
-one directional light a target has: the same arithmetic (a target matches pyrender's stock
-render to within one grey level, tested), 2.5x the targets per second on Mesa's llvmpipe.
+one directional light a target has, and scenes lit by directional lights only with
+shaders/directional_mesh.frag, pyrender's without its point- and spot-light loops: the same
+arithmetic (the same pixels as pyrender's stock shader, tested), 2.6x the targets per second on
+Mesa's llvmpipe, which pays for a light loop even when it runs zero times.
 """
 from __future__ import annotations
 
@@ -36,20 +38,26 @@ VISIBLE_DEPTH_TOL_MM = 1.0  # same geometry, same z-buffer: a visible pixel matc
 CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 
 _OFFSCREEN: pyrender.OffscreenRenderer | None = None
-TARGET_FRAGMENT_SHADER = Path(__file__).resolve().parent / "shaders" / "target_mesh.frag"
+SHADER_DIR = Path(__file__).resolve().parent / "shaders"
 
 
-class _TargetShaderCache(ShaderProgramCache):
-    """pyrender's program cache with the mesh fragment shader swapped for the target one (an
+class _FragmentShaderCache(ShaderProgramCache):
+    """pyrender's program cache with its mesh fragment shader swapped for one of ours (an
     absolute path: ShaderProgramCache joins it onto its own shader folder, which leaves it as is)."""
+
+    def __init__(self, fragment_shader: Path):
+        super().__init__()
+        self.fragment_shader = str(fragment_shader)
 
     def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
         if fragment_shader == "mesh.frag":
-            fragment_shader = str(TARGET_FRAGMENT_SHADER)
+            fragment_shader = self.fragment_shader
         return super().get_program(vertex_shader, fragment_shader, geometry_shader, defines)
 
 
-_TARGET_SHADERS: _TargetShaderCache | None = None
+# One directional light and nothing else (targets); directional lights only (synthetic scenes).
+_SHADER_FILES = {"target": SHADER_DIR / "target_mesh.frag", "directional": SHADER_DIR / "directional_mesh.frag"}
+_SHADER_CACHES: dict[str, _FragmentShaderCache] = {}
 
 
 class _OrderedScene(pyrender.Scene):
@@ -83,18 +91,16 @@ def _offscreen(width: int, height: int) -> pyrender.OffscreenRenderer:
     return _OFFSCREEN
 
 
-def _render_with_target_shader(offscreen: pyrender.OffscreenRenderer, scene: pyrender.Scene) -> np.ndarray:
-    """offscreen.render(scene)'s colour, drawn with the one-light target shader."""
-    global _TARGET_SHADERS
-    if _TARGET_SHADERS is None:
-        _TARGET_SHADERS = _TargetShaderCache()
+def _render_with_shader(offscreen: pyrender.OffscreenRenderer, scene: pyrender.Scene, shader: str):
+    """offscreen.render(scene), drawn with our fragment shader `shader` (a key of _SHADER_FILES)."""
+    if shader not in _SHADER_CACHES:
+        _SHADER_CACHES[shader] = _FragmentShaderCache(_SHADER_FILES[shader])
     gl_renderer = offscreen._renderer  # pyrender has no public hook for shaders
-    stock, gl_renderer._program_cache = gl_renderer._program_cache, _TARGET_SHADERS
+    stock, gl_renderer._program_cache = gl_renderer._program_cache, _SHADER_CACHES[shader]
     try:
-        rgb, _ = offscreen.render(scene)
+        return offscreen.render(scene)
     finally:
         gl_renderer._program_cache = stock
-    return np.ascontiguousarray(rgb[..., :3])
 
 
 def pose_matrix(cam_R_m2c, cam_t_m2c) -> np.ndarray:
@@ -227,9 +233,7 @@ class Renderer:
         scene.add(_camera(K), pose=np.eye(4))
         scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=TARGET_LIGHT_INTENSITY), pose=np.eye(4))
         offscreen = _offscreen(width, height)
-        if not stock_shader:
-            return _render_with_target_shader(offscreen, scene)
-        rgb, _ = offscreen.render(scene)
+        rgb, _ = offscreen.render(scene) if stock_shader else _render_with_shader(offscreen, scene, "target")
         return np.ascontiguousarray(rgb[..., :3])
 
     def render_depth(self, obj_id: int, cam_R_m2c, cam_t_m2c, K, width: int, height: int) -> np.ndarray:
@@ -282,11 +286,14 @@ class Renderer:
         lights: Sequence[Light],
         ambient: Sequence[float] = (0.2, 0.2, 0.2),
         extras: Sequence[Extra] = (),
+        stock_shader: bool = False,
     ) -> SceneRender:
         """A scene of annotated objects [(obj_id, cam_R_m2c, cam_t_m2c mm)] and unannotated extras.
 
         rgb and depth see everything; each object also gets its alone-render (mask, bbox_obj,
-        px_count_all) and its visible mask (alone depth == scene depth within 1 mm).
+        px_count_all) and its visible mask (alone depth == scene depth within 1 mm). Scenes lit by
+        directional lights only are drawn with the directional-only shader (same pixels as
+        pyrender's, stock_shader=True draws with pyrender's).
         """
         scene = _OrderedScene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=np.asarray(ambient, np.float64))
         self._add_objects(scene, [(obj_id, pose_matrix(R, t)) for obj_id, R, t in objects])
@@ -302,7 +309,11 @@ class Renderer:
             # A light shines along its local -z in OpenGL; CV_TO_GL @ pose makes that the pose's +z.
             scene.add(node, pose=CV_TO_GL @ np.asarray(light.pose_c, np.float64) @ CV_TO_GL)
         scene.add(_camera(K), pose=np.eye(4))
-        rgb, depth = _offscreen(width, height).render(scene)
+        offscreen = _offscreen(width, height)
+        if stock_shader or any(light.kind != "directional" for light in lights):
+            rgb, depth = offscreen.render(scene)
+        else:
+            rgb, depth = _render_with_shader(offscreen, scene, "directional")
         depth = np.asarray(depth, np.float32)
         alone = tuple(self.object_mask(obj_id, R, t, K, width, height) for obj_id, R, t in objects)
         visib = np.stack(

@@ -77,6 +77,7 @@ class SynthPreset:
     objects_per_image: tuple[int, int]  # train_pbr: annotated objects per image, inclusive range
     test_images_per_object: int  # LineMod-like test images per object (one scene each)
     test_lmo_scenes: int  # LM-O-like scenes, every object in each image
+    instances_per_object: int = 1  # train_pbr: copies of each chosen object per image (BOP allows several)
 
 
 PRESETS = {
@@ -88,6 +89,10 @@ PRESETS = {
                           test_images_per_object=20, test_lmo_scenes=1),
     "full": SynthPreset("full", train_scenes=60, images_per_scene=100, objects_per_image=(3, 6),
                         test_images_per_object=200, test_lmo_scenes=2),
+    # The demo's bench preset: 10,000+ crops for each of two objects from 3,700 images (three
+    # copies of each object per image), 200 LineMod-like and 100 LM-O-like test images per object.
+    "bench": SynthPreset("bench", train_scenes=74, images_per_scene=50, objects_per_image=(2, 2),
+                         test_images_per_object=200, test_lmo_scenes=2, instances_per_object=3),
 }
 
 
@@ -103,6 +108,7 @@ class SceneJob:
     pose_distribution: str
     objects_per_image: tuple[int, int]
     obj_ids: tuple[int, ...]
+    instances_per_object: int = 1
 
 
 # ------------------------------------------------------------------------------ geometry helpers
@@ -423,7 +429,8 @@ def _draw_layout(rng, job: SceneJob, geo: dict, K: np.ndarray) -> tuple[_Layout,
     if job.split == "train_pbr":
         lo, hi = job.objects_per_image
         n = int(rng.integers(min(lo, len(ids)), min(hi, len(ids)) + 1))
-        chosen = [int(i) for i in rng.choice(ids, n, replace=False)]
+        chosen = [int(i) for i in rng.choice(ids, n, replace=False) for _ in range(job.instances_per_object)]
+        n = len(chosen)
         n_distractors = int(rng.integers(0, 5))
         if job.pose_distribution == "uniform":
             return _uniform_layout(rng, geo, chosen, K, distance=(400, 1500), n_distractors=n_distractors,
@@ -596,7 +603,8 @@ def _resolve_objects(objects: Sequence[str] | None, models_dir: Path | None) -> 
 def plan_jobs(root: Path, preset: SynthPreset, seed: int, pose_distribution: str, obj_ids: tuple) -> list[SceneJob]:
     """Every scene of the dataset, in a fixed order."""
     common = dict(root=str(root), seed=seed, pose_distribution=pose_distribution,
-                  objects_per_image=preset.objects_per_image, obj_ids=obj_ids)
+                  objects_per_image=preset.objects_per_image, obj_ids=obj_ids,
+                  instances_per_object=preset.instances_per_object)
     jobs = [SceneJob(split="train_pbr", scene_id=s, n_images=preset.images_per_scene, **common)
             for s in range(preset.train_scenes)]
     jobs += [SceneJob(split="test", scene_id=o, n_images=preset.test_images_per_object, **common) for o in obj_ids]
@@ -658,8 +666,11 @@ def generate(
     root = Path(out_root)
     spec = PRESETS[preset]
     built, obj_ids = _resolve_objects(objects, None if models_dir is None else Path(models_dir))
+    preset_fields = asdict(spec)
+    if spec.instances_per_object == 1:  # as before the field existed: earlier datasets still match
+        del preset_fields["instances_per_object"]
     config = {
-        "generator_version": GENERATOR_VERSION, "preset": asdict(spec), "seed": int(seed),
+        "generator_version": GENERATOR_VERSION, "preset": preset_fields, "seed": int(seed),
         "pose_distribution": pose_distribution, "obj_ids": list(obj_ids),
         "models": "built-in" if models_dir is None else str(Path(models_dir).resolve()),
     }

@@ -181,3 +181,35 @@ def test_target_shader_draws_what_pyrenders_stock_shader_draws(make_mesh):
 
 def test_target_shader_matches_stock_on_a_real_lmo_mesh(lmo_root):
     _assert_target_shader_matches_stock(bop.load_ply(lmo_root / "models" / "obj_000009.ply"))
+
+
+def test_directional_scene_shader_draws_what_pyrenders_stock_shader_draws():
+    """Synthetic scenes (vertex-coloured objects, a textured support, coloured directional lights,
+    ambient) come out as pyrender's general shader draws them."""
+    from PIL import Image
+
+    renderer = Renderer({1: _cube(), 2: _sphere_with_colours()})
+    rng = np.random.default_rng(5)
+    plane = trimesh.Trimesh([[-300, -300, 0], [300, -300, 0], [300, 300, 0], [-300, 300, 0]], [[0, 1, 2], [0, 2, 3]],
+                            visual=trimesh.visual.TextureVisuals(
+                                uv=[[0, 0], [1, 0], [1, 1], [0, 1]],
+                                image=Image.fromarray(rng.integers(0, 256, (64, 64, 3), dtype=np.uint8))),
+                            process=False)
+    plane_pose = np.eye(4)
+    plane_pose[:3, :3] = _rot_x(150.0)
+    plane_pose[2, 3] = 900.0
+    tilt = np.eye(4)
+    tilt[:3, :3] = _rot_x(200.0)
+    lights = [Light("directional", (1.0, 0.8, 0.7), 4.0, tilt), Light("directional", (0.9, 0.9, 1.0), 1.5, np.eye(4))]
+    objects = [(1, _rot_x(30.0), np.array([-60.0, 10.0, 700.0])), (2, _rot_x(-20.0), np.array([70.0, 0.0, 650.0]))]
+    kwargs = dict(lights=lights, ambient=(0.2, 0.2, 0.2), extras=[Extra(plane, plane_pose)])
+    fast = renderer.render_scene(objects, K, W, H, **kwargs)
+    stock = renderer.render_scene(objects, K, W, H, stock_shader=True, **kwargs)
+    assert (stock.rgb > 0).any(axis=2).mean() > 0.3, "the support should fill much of the frame"
+    assert np.abs(fast.rgb.astype(int) - stock.rgb.astype(int)).max() <= 1
+    np.testing.assert_array_equal(fast.masks_visib, stock.masks_visib)
+
+
+def _rot_x(degrees: float) -> np.ndarray:
+    a = np.deg2rad(degrees)
+    return np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
