@@ -147,6 +147,31 @@ def test_pose_distributions(tiny_dataset, tmp_path):
     assert _largest_up_spread_deg(uniform) > 10.0
 
 
+def test_several_instances_of_an_object_per_image(tmp_path):
+    """instances_per_object (the bench preset's 3): each chosen object appears that many times, as
+    separate GT instances with their own masks, and prep cuts one crop per visible instance."""
+    from data_prep import objects, prep
+
+    objects.write_models(tmp_path, objects.builtin_objects(["mug", "plate"]))
+    (tmp_path / "train_pbr").mkdir()
+    job = synth.SceneJob(str(tmp_path), "train_pbr", 0, 2, 0, "upright", (2, 2), (2, 3), instances_per_object=3)
+    counts = synth.render_scene_job(job)
+    gt = bop.load_scene_gt(tmp_path / "train_pbr" / "000000" / "scene_gt.json")
+    # Six objects per image placed; those that land out of view are dropped, as for one copy.
+    per_image = [np.bincount([p.obj_id for p in poses], minlength=4)[2:] for poses in gt.values()]
+    assert all((c <= 3).all() for c in per_image) and max(c.max() for c in per_image) >= 2
+    for poses in gt.values():
+        assert len({tuple(np.round(p.cam_t_m2c)) for p in poses}) == len(poses)  # own places, not copies
+    placed = sum(len(p) for p in gt.values())
+    assert placed >= 8
+    mask_files = sorted((tmp_path / "train_pbr" / "000000" / "mask_visib").glob("*.png"))
+    assert len(mask_files) == placed
+    report = prep.prep_dataset(tmp_path, "train_pbr", [2], tmp_path / "shards",
+                               prep.PrepOptions(image_size=32), workers=1, progress=False)
+    visible = counts["visible"].get(2, counts["visible"].get("2"))
+    assert report.complete and report.objects[0]["samples"] == visible
+
+
 def test_settings_mismatch_and_bad_inputs(tiny_dataset, tmp_path):
     with pytest.raises(synth.SynthError, match="other settings"):
         synth.generate(tiny_dataset, preset="tiny", seed=1, progress=False)
