@@ -412,37 +412,41 @@ def _heads_curves(path: Path, rot_hist: dict, cen_hist: dict, knn_errors: np.nda
 HEADS_FILES = ("heads_config.json", "rotation.npz", "centre.npz", "knn.npz", "codebook.npz", "history.npz")
 
 
-def train_heads(run_dir, obj_id: int, heads_cfg, *, train_split: str | None = None, seed: int = 0,
-                progress: bool = False, force: bool = False) -> Path:
-    """Fit the rotation MLP, centre MLP, depth KNN and AAE codebook on the training latents.
+@dataclass(frozen=True)
+class FittedHeads:
+    """What fit_heads learnt, with its training histories."""
 
-    Train/validation rows are the autoencoder's own split (`is_val` of the latents file).
-    heads_cfg: cvmljax.heads.HeadsConfig (symmetry_aware takes the object's symmetries from
-    models_info.json). K of the KNN: 1..min(19, N_train), by the validation translation MAE
-    (SPEC section 5). Writes RUN_DIR/obj/heads/; skipped when it is current. Returns the folder.
-    """
+    rotation: object  # cvmljax.heads.MLPHead
+    centre: object  # cvmljax.heads.MLPHead
+    depth: object  # cvmljax.knn.KnnDepthModel
+    codebook: object  # cvmljax.codebook codebook
+    K_train: np.ndarray  # (3, 3)
+    mean_rotation: np.ndarray  # (3, 3)
+    rotation_history: dict
+    centre_history: dict
+    knn_errors: np.ndarray  # validation translation MAE (mm) for K = 1..k_max
+    symmetries: np.ndarray | None  # the symmetry-aware loss's rotations, None for the plain loss
+
+    def as_heads(self, config: dict | None = None) -> "Heads":
+        return Heads(rotation=self.rotation, centre=self.centre, depth=self.depth, codebook=self.codebook,
+                     K_train=self.K_train, mean_rotation=self.mean_rotation, config=config or {})
+
+
+def fit_heads(lat: Latents, train_rows, val_rows, heads_cfg, *, obj_id: int, seed: int = 0,
+              progress: bool = False) -> FittedHeads:
+    """Fit the rotation MLP, centre MLP, depth KNN and codebook on lat's train_rows (boolean or
+    index arrays), selecting by val_rows: arrays in, arrays out (train_heads writes them)."""
     import jax
 
     from cvmljax import codebook, heads, knn
 
-    split = _train_latents_split(run_dir, obj_id, train_split)
-    lat_path = latents_path(run_dir, obj_id, split)
-    if not lat_path.is_file():
-        raise PipelineError(f"{lat_path}: no training latents; run cvml encode for split {split!r} first")
-    folder = heads_dir(run_dir, obj_id)
-    record = {"stage": "train_heads", "version": _HEADS_VERSION, "obj_id": int(obj_id), "split": split,
-              "latents": sha256_file(lat_path), "heads": heads.config_dict(heads_cfg), "seed": int(seed)}
-    marker = folder / "heads_config.json"
-    if not force and stage_is_current(marker, record) and all((folder / f).is_file() for f in HEADS_FILES):
-        return folder
-    lat = load_latents(run_dir, obj_id, split)
-    if lat.is_val is None:
-        raise PipelineError(f"{lat_path}: has no validation split (is_val); encode a training split "
-                            f"(shards with targets) to train heads on")
-    tr, va = ~lat.is_val, lat.is_val
-    if tr.sum() < 1 or va.sum() < 1:
-        raise PipelineError(f"{lat_path}: {int(tr.sum())} training and {int(va.sum())} validation "
-                            f"latents; both need at least one")
+    tr = np.zeros(len(lat), bool)
+    tr[np.asarray(train_rows)] = True
+    va = np.zeros(len(lat), bool)
+    va[np.asarray(val_rows)] = True
+    if tr.sum() < 1 or va.sum() < 1 or (tr & va).any():
+        raise PipelineError(f"fit_heads: {int(tr.sum())} training and {int(va.sum())} validation rows "
+                            f"({int((tr & va).sum())} in both); need disjoint, non-empty sets")
     m, S = lat.meta, int(lat.info["image_size"])
     symmetries, rot_cfg = None, heads_cfg
     if heads_cfg.symmetry_aware:
@@ -470,26 +474,64 @@ def train_heads(run_dir, obj_id: int, heads_cfg, *, train_split: str | None = No
     depth_model, knn_errors = knn.fit_depth_knn(kf[tr], depth_ref[tr], kf[va],
                                                 lambda t_z: mae(t_z * ratio[va]), k_max=k_max)
     book = codebook.build_codebook(lat.mu[tr], m["cam_R_m2c"][tr])
+    return FittedHeads(rotation=rot_head, centre=cen_head, depth=depth_model, codebook=book, K_train=K_train,
+                       mean_rotation=_mean_rotation(m["cam_R_m2c"][tr]), rotation_history=rot_hist,
+                       centre_history=cen_hist, knn_errors=knn_errors, symmetries=symmetries)
+
+
+def train_heads(run_dir, obj_id: int, heads_cfg, *, train_split: str | None = None, seed: int = 0,
+                progress: bool = False, force: bool = False) -> Path:
+    """Fit the rotation MLP, centre MLP, depth KNN and AAE codebook on the training latents.
+
+    Train/validation rows are the autoencoder's own split (`is_val` of the latents file).
+    heads_cfg: cvmljax.heads.HeadsConfig (symmetry_aware takes the object's symmetries from
+    models_info.json). K of the KNN: 1..min(19, N_train), by the validation translation MAE
+    (SPEC section 5). Writes RUN_DIR/obj/heads/; skipped when it is current. Returns the folder.
+    """
+    from cvmljax import codebook, heads
+
+    split = _train_latents_split(run_dir, obj_id, train_split)
+    lat_path = latents_path(run_dir, obj_id, split)
+    if not lat_path.is_file():
+        raise PipelineError(f"{lat_path}: no training latents; run cvml encode for split {split!r} first")
+    folder = heads_dir(run_dir, obj_id)
+    record = {"stage": "train_heads", "version": _HEADS_VERSION, "obj_id": int(obj_id), "split": split,
+              "latents": sha256_file(lat_path), "heads": heads.config_dict(heads_cfg), "seed": int(seed)}
+    marker = folder / "heads_config.json"
+    if not force and stage_is_current(marker, record) and all((folder / f).is_file() for f in HEADS_FILES):
+        return folder
+    lat = load_latents(run_dir, obj_id, split)
+    if lat.is_val is None:
+        raise PipelineError(f"{lat_path}: has no validation split (is_val); encode a training split "
+                            f"(shards with targets) to train heads on")
+    tr, va = ~lat.is_val, lat.is_val
+    if tr.sum() < 1 or va.sum() < 1:
+        raise PipelineError(f"{lat_path}: {int(tr.sum())} training and {int(va.sum())} validation "
+                            f"latents; both need at least one")
+    fitted = fit_heads(lat, tr, va, heads_cfg, obj_id=obj_id, seed=seed, progress=progress)
+    rot_hist, cen_hist, knn_errors = fitted.rotation_history, fitted.centre_history, fitted.knn_errors
+    m, depth_model = lat.meta, fitted.depth
 
     folder.mkdir(parents=True, exist_ok=True)
     meta = {"obj_id": int(obj_id), "train_split": split, "heads": heads.config_dict(heads_cfg)}
-    heads.save_head(folder / "rotation.npz", rot_head, {**meta, "best_val_loss": rot_hist["best_val_loss"]})
-    heads.save_head(folder / "centre.npz", cen_head, {**meta, "best_val_loss": cen_hist["best_val_loss"]})
+    heads.save_head(folder / "rotation.npz", fitted.rotation, {**meta, "best_val_loss": rot_hist["best_val_loss"]})
+    heads.save_head(folder / "centre.npz", fitted.centre, {**meta, "best_val_loss": cen_hist["best_val_loss"]})
     depth_model.save(folder / "knn.npz")
-    codebook.save_codebook(folder / "codebook.npz", book)
+    codebook.save_codebook(folder / "codebook.npz", fitted.codebook)
     save_npz_atomic(folder / "history.npz", {
         **{f"rotation_{k}": np.asarray(rot_hist[k]) for k in ("train_loss", "val_loss", "lr")},
         **{f"centre_{k}": np.asarray(cen_hist[k]) for k in ("train_loss", "val_loss", "lr")},
-        "knn_val_mae_mm": knn_errors, "mean_rotation": _mean_rotation(m["cam_R_m2c"][tr])})
+        "knn_val_mae_mm": knn_errors, "mean_rotation": fitted.mean_rotation})
     _heads_curves(folder / "curves.png", rot_hist, cen_hist, knn_errors, depth_model.k)
     summary = {
-        **meta, "seed": int(seed), "n_train": int(tr.sum()), "n_val": int(va.sum()), "image_size": S,
-        "latent_dim": int(lat.mu.shape[1]), "K_train": K_train.tolist(),
+        **meta, "seed": int(seed), "n_train": int(tr.sum()), "n_val": int(va.sum()),
+        "image_size": int(lat.info["image_size"]), "latent_dim": int(lat.mu.shape[1]),
+        "K_train": fitted.K_train.tolist(),
         "cameras_in_training": int(len(np.unique(m["K"][tr].reshape(-1, 9), axis=0))),
-        "symmetry_rotations": 0 if symmetries is None else int(len(symmetries)),
+        "symmetry_rotations": 0 if fitted.symmetries is None else int(len(fitted.symmetries)),
         "rotation": {k: rot_hist[k] for k in ("best_epoch", "best_val_loss", "epochs", "stopped_early")},
         "centre": {k: cen_hist[k] for k in ("best_epoch", "best_val_loss", "epochs", "stopped_early")},
-        "knn": {"k": depth_model.k, "k_max": k_max, "val_translation_mae_mm": knn_errors.tolist()},
+        "knn": {"k": depth_model.k, "k_max": len(knn_errors), "val_translation_mae_mm": knn_errors.tolist()},
     }
     write_json_atomic(marker, summary)
     write_stage(marker, record)
