@@ -95,6 +95,14 @@ def demo(arch: str = "base") -> AEConfig:
     )
 
 
+def bench(arch: str = "base") -> AEConfig:
+    """The demo's net on 10,000+ crops per object (the demo's bench preset): with ~140 steps per
+    epoch instead of ~5, 16 epochs at most, plateau and early stop sooner."""
+    cfg = demo(arch)
+    return dataclasses.replace(cfg, train=dataclasses.replace(
+        cfg.train, max_epochs=16, plateau_patience=2, early_stop_patience=4, recon_grid_every=2))
+
+
 def tiny(arch: str = "base") -> AEConfig:
     """The smallest config that runs every code path: 32x32, width 1/16, n = 8 (tests)."""
     return AEConfig(
@@ -104,7 +112,7 @@ def tiny(arch: str = "base") -> AEConfig:
     )
 
 
-PRESETS = {"paper": paper, "demo": demo, "tiny": tiny}
+PRESETS = {"paper": paper, "demo": demo, "bench": bench, "tiny": tiny}
 
 
 def _parse_value(text: str, kind, where: str):

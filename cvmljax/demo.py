@@ -59,6 +59,7 @@ class DemoPreset:
     synth_objects: tuple[str, ...] | None = None  # built-in objects (None: all)
     overlays: bool = True
     notes: tuple[str, ...] = field(default=())
+    learning_curve: tuple[int, ...] = ()  # heads refitted on this many crops per object (cvmljax.learning_curve)
 
 
 def _tiny_ae() -> ae_config.AEConfig:
@@ -74,12 +75,15 @@ PRESETS = {
     # Three times the data of "demo" on every object: 41 minutes for the 8 LM-O objects on 2 cores.
     "medium": DemoPreset("medium", synth_preset="medium", ae=ae_config.demo, heads=heads_lib.demo,
                          multi_max_epochs=3, tsne_per_object=150),
-    "bench": DemoPreset("bench", synth_preset="full", ae=ae_config.paper, heads=heads_lib.paper,
-                        multi_max_epochs=100, tsne_per_object=500,
-                        notes=("the paper's nets and schedules on the full synthetic preset: "
-                               "hours on an accelerator",)),
+    # 10,000+ crops for each of two objects (figure and mug), the demo's net trained 16 epochs at
+    # most: the data the paper's read-out comparison needs, within 90 minutes on 2 CPU cores.
+    "bench": DemoPreset("bench", synth_preset="bench", ae=ae_config.bench, heads=heads_lib.demo,
+                        multi_max_epochs=1, tsne_per_object=200, synth_objects=("figure", "mug"),
+                        learning_curve=(100, 300, 1000, 3000),
+                        notes=("10,000+ crops per object for two objects; the learning curve refits the "
+                               "heads on subsets of one autoencoder's training latents.",)),
     "tiny": DemoPreset("tiny", synth_preset="tiny", ae=_tiny_ae, heads=heads_lib.tiny,
-                       multi_max_epochs=1, tsne_per_object=20, overlays=False),
+                       multi_max_epochs=1, tsne_per_object=20, overlays=False, learning_curve=(3,)),
 }
 
 
@@ -386,6 +390,18 @@ def run_demo(out="runs/demo", *, preset: str = "demo", seed: int = 0, workers: i
         log.done(f"evaluate {split}", time.perf_counter() - start, False,
                  f"report {pipeline.eval_dir(out, split) / 'report.md'}")
 
+    curve = None
+    if p.learning_curve:
+        from cvmljax import learning_curve
+
+        before = _mtime(out / learning_curve.CURVE_JSON)
+        start = time.perf_counter()
+        curve = learning_curve.heads_learning_curve(out, obj_ids, p.learning_curve, list(test_dirs), heads_cfg,
+                                                    seed=seed, echo=echo)
+        log.done("learning curve", time.perf_counter() - start,
+                 before is not None and before == _mtime(out / learning_curve.CURVE_JSON),
+                 f"heads on {', '.join(map(str, curve['sizes']))} crops per object -> {out / learning_curve.CURVE_PNG}")
+
     # 4. the trained predictor as users call it: export, reload, poses in one full test image
     predicted = _export_and_predict(log, out, obj_ids, test_sets, seed)
 
@@ -411,12 +427,18 @@ def run_demo(out="runs/demo", *, preset: str = "demo", seed: int = 0, workers: i
     minutes = (time.perf_counter() - t0) / 60.0
     result = _summary(preset, reports, study, log, minutes, real_lmo)
     result["predict"] = predicted
+    result["learning_curve"] = curve
     pipeline.write_json_atomic(out / "summary.json", result)
     pipeline.write_bytes_atomic(out / "report.md", _report_md(out, p, result, reports, names, study, summary,
                                                               log).encode())
     for split, report in reports.items():
         echo(f"\n{split}: ADD(S) accuracy at 10 % of the diameter, % (GT boxes; all read-outs share one "
              f"translation)\n" + table(report, names))
+    if curve is not None:
+        from cvmljax import learning_curve
+
+        echo("\nlearning curve: AP(ADD(S)) and median rotation error (deg) against the crops per object the "
+             "heads were fitted on (one autoencoder)\n" + learning_curve.table(curve))
     echo(f"\nt-SNE of the multi-object autoencoder's test latents: {study['png']} (5-NN object agreement "
          f"in the latent space {study['neighbour_agreement_k5']['object_latent']:.2f})")
     echo(f"report: {out / 'report.md'}")
@@ -460,6 +482,15 @@ def _report_md(out: Path, p: DemoPreset, result: dict, reports: dict, names: dic
                   f"Full report: [eval/{split}/report.md](eval/{split}/report.md)", ""]
         if report.get("overlays"):
             lines += [f"![{split} overlay](eval/{split}/{report['overlays'][0]})", ""]
+    if result.get("learning_curve"):
+        from cvmljax import learning_curve
+
+        lines += ["## Learning curve", "",
+                  "The heads refitted on nested random subsets of each object's training latents (n crops to "
+                  "train, n / 9 to validate), the autoencoder fixed; the last row is the run's own heads. "
+                  "AP(ADD(S)) %, then the median rotation error in degrees (CVML / codebook).", "",
+                  "```", learning_curve.table(result["learning_curve"]), "```", "",
+                  f"![learning curve]({learning_curve.CURVE_PNG})", ""]
     agree = study["neighbour_agreement_k5"]
     lines += ["## Latent study", "",
               f"One autoencoder over objects {sorted(int(o) for o in study['per_object'])}; "

@@ -44,10 +44,17 @@ def test_demo_writes_reports_and_a_summary_line(demo_runs):
     assert values[0] == pytest.approx(summary["ap_adds"]["test"]["cvml"], abs=1e-4)
     for name in ("report.md", "tsne.png", "predict_overlay.png", "predictor/predictor.json",
                  "eval/test/report.md", "eval/test_lmo/report.md", "obj_000001/ae/curves.png",
-                 "obj_000001/heads/curves.png"):
+                 "obj_000001/heads/curves.png", "learning_curve.png"):
         assert (out / name).is_file(), name
     report = (out / "report.md").read_text()
-    assert "AP(ADD(S))" in report and "BOP19 AR_MSSD" in report
+    assert "AP(ADD(S))" in report and "BOP19 AR_MSSD" in report and "## Learning curve" in report
+    # the tiny preset's curve: heads on 3 crops per object, then the run's own heads on all of them
+    curve = summary["learning_curve"]
+    assert curve["sizes"][0] == 3 and curve["sizes"][-1] > 3
+    assert set(curve["splits"]) == {"test", "test_lmo"}
+    assert all(0.0 <= a <= 1.0 for a in curve["splits"]["test"]["ap_adds"]["cvml"])
+    # its last point is the run's own heads: the same figure as the evaluation
+    assert curve["splits"]["test"]["ap_adds"]["cvml"][-1] == pytest.approx(summary["ap_adds"]["test"]["cvml"])
     assert first[-1].rsplit(" minutes=", 1)[0] in report  # (report.md is the second run's)
     # the test split's per-object rows and the paper-style table were printed
     assert any(line.lstrip().startswith("test: ADD(S)") for line in first)
