@@ -1,0 +1,110 @@
+"""How far the depth KNN alone lets ADD(S) go, against training crops per object.
+
+    .venv/bin/python benchmarks/depth_ceiling.py runs/bench [--sizes 300,1000,3000] [--splits test,test_lmo]
+
+For each object of a pose run (its encoded latents) and each training-set size n (nested random
+subsets of the training latents), the depth KNN of SPEC section 5 (distance-weighted, K picked
+on validation rows from 1..19) predicts t_z of the test crops, and t_x, t_y follow from the GT
+2D centre (Eq. 5-6). With the GT rotation as well, ADD is then just the translation error, so
+the share of test instances under 10 % of the diameter is the ceiling of ADD(S) accuracy that
+the depth read-out leaves any rotation read-out (cvml or codebook) with. Three feature sets:
+
+  latent   [mu, w, h, s]: the method's own features (SPEC: unscaled, as the reference);
+  box      [w, h, s]: the box alone;
+  oracle   [c R_gt, w, h, s]: a perfect orientation code in place of mu (c makes its distances
+           the size of mu's), what the best possible autoencoder would give the KNN.
+
+Prints a table per split, then `depth_ceiling SPLIT latent=A box=B oracle=C` for the largest n
+(mean over objects, 0..1).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from cvmljax import bop, evaluate, geometry, knn, pipeline  # noqa: E402
+
+
+def _features(kind: str, lat: pipeline.Latents, rot_scale: float) -> np.ndarray:
+    m = lat.meta
+    full = pipeline.knn_features(lat.mu, m["crop_box"], m["crop_scale"])
+    box = full[:, -3:]
+    if kind == "latent":
+        return full
+    if kind == "box":
+        return box
+    return np.concatenate([rot_scale * m["cam_R_m2c"].reshape(len(lat), 9), box], axis=1)
+
+
+def _typical_distance(x: np.ndarray, rng, pairs: int = 2000) -> float:
+    i, j = rng.integers(0, len(x), (2, pairs))
+    return float(np.median(np.linalg.norm(x[i] - x[j], axis=1)))
+
+
+def ceiling(run_dir: Path, obj_id: int, sizes, splits, seed: int = 0) -> dict:
+    """{split: {kind: [accuracy per size]}}, plus the sizes used, for one object."""
+    rng = np.random.default_rng([seed, obj_id])
+    train_lat = pipeline.load_latents(run_dir, obj_id, "train_pbr")
+    tests = {s: pipeline.load_latents(run_dir, obj_id, s) for s in splits}
+    root = Path(train_lat.info["source_root"])
+    info = bop.load_models_info(evaluate.models_dir_for(root) / "models_info.json")[obj_id]
+    train = rng.permutation(np.flatnonzero(~train_lat.is_val))
+    val = rng.permutation(np.flatnonzero(train_lat.is_val))
+    # A rotation code as far apart as the latents are: mu's typical pair distance over R's.
+    mu_d = _typical_distance(train_lat.mu, rng)
+    R_d = _typical_distance(train_lat.meta["cam_R_m2c"].reshape(len(train_lat), 9), rng)
+    rot_scale = mu_d / R_d
+    m = train_lat.meta
+    K_train = np.asarray(m["K"][train[0]], np.float64)
+    depth_ref = m["cam_t_m2c"][:, 2] / geometry.depth_camera_ratio(m["K"], K_train)
+    centres = geometry.centre_from_translation(m["cam_t_m2c"], m["K"])
+    used = [n for n in sizes if n <= len(train)] + ([len(train)] if len(train) not in sizes else [])
+    out = {"sizes": used, "splits": {}}
+    for kind in ("latent", "box", "oracle"):
+        f_train = _features(kind, train_lat, rot_scale)
+        f_tests = {s: _features(kind, t, rot_scale) for s, t in tests.items()}
+        for n in used:
+            tr, va = train[:n], val[:max(5, -(-n // 9))]
+            mae = knn.translation_mae_fn(centres[va], m["K"][va], m["cam_t_m2c"][va])
+            model, _ = knn.fit_depth_knn(f_train[tr], depth_ref[tr], f_train[va], mae, k_max=min(knn.K_MAX, n))
+            for s, t in tests.items():
+                tm = t.meta
+                t_z = model.predict(f_tests[s]) * geometry.depth_camera_ratio(tm["K"], K_train)
+                c_gt = geometry.centre_from_translation(tm["cam_t_m2c"], tm["K"])
+                t_est = geometry.translation_from_centre_depth(c_gt, t_z, tm["K"])
+                err = np.linalg.norm(t_est - tm["cam_t_m2c"], axis=1)
+                out["splits"].setdefault(s, {}).setdefault(kind, []).append(float(np.mean(err < 0.1 * info.diameter)))
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("--sizes", default="100,300,1000,3000")
+    parser.add_argument("--splits", default="test,test_lmo")
+    args = parser.parse_args(argv)
+    sizes = sorted(int(s) for s in args.sizes.split(","))
+    splits = [s for s in args.splits.split(",") if s]
+    results = {o: ceiling(args.run_dir, o, sizes, splits) for o in pipeline.run_objects(args.run_dir)}
+    for s in splits:
+        print(f"\n{s}: share of test instances with the translation error under 10 % of the diameter "
+              f"(GT rotation and centre, KNN depth)")
+        print(f"{'object':>7}{'crops':>8}{'latent':>9}{'box':>9}{'oracle':>9}")
+        for o, r in results.items():
+            for i, n in enumerate(r["sizes"]):
+                row = r["splits"][s]
+                print(f"{o:>7}{n:>8}{row['latent'][i]:>9.3f}{row['box'][i]:>9.3f}{row['oracle'][i]:>9.3f}")
+    for s in splits:
+        last = {k: np.mean([r["splits"][s][k][-1] for r in results.values()]) for k in ("latent", "box", "oracle")}
+        print(f"depth_ceiling {s} latent={last['latent']:.3f} box={last['box']:.3f} oracle={last['oracle']:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
