@@ -58,7 +58,7 @@ def heads_learning_curve(run_dir, obj_ids, sizes, test_splits, heads_cfg, *, tra
             raise pipeline.PipelineError(f"{pipeline.latents_path(run_dir, o, train_split)}: no validation split")
         tests = {s: pipeline.load_latents(run_dir, o, s) for s in test_splits}
         n_full[o] = int((~lat.is_val).sum())
-        fits = [(n, pipeline.fit_heads(lat, tr, va, heads_cfg, obj_id=o, seed=seed).as_heads())
+        fits = [(n, pipeline.fit_heads(lat, tr, va, heads_cfg, obj_id=o, seed=seed).heads)
                 for n, tr, va in _subsets(lat, sizes, seed, o)]
         fits.append(("all", pipeline.load_heads(run_dir, o)))
         for n, fitted in fits:
@@ -123,7 +123,8 @@ def table(result: dict) -> str:
     lines = [head, "-" * len(head)]
     for i, n in enumerate(result["sizes"]):
         row = f"{n:>12}"
-        row += "".join(f"{100 * result['splits'][s]['ap_adds'][r][i]:>21.1f}%" for s in splits for r in ("cvml", "codebook"))
+        row += "".join(f"{100 * result['splits'][s]['ap_adds'][r][i]:>21.1f}%"
+                       for s in splits for r in ("cvml", "codebook"))
         row += "".join(f"{result['splits'][s]['rotation_error_deg_median']['cvml'][i]:>16.1f} / "
                        f"{result['splits'][s]['rotation_error_deg_median']['codebook'][i]:<5.1f}" for s in splits)
         lines.append(row)

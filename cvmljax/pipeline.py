@@ -414,22 +414,13 @@ HEADS_FILES = ("heads_config.json", "rotation.npz", "centre.npz", "knn.npz", "co
 
 @dataclass(frozen=True)
 class FittedHeads:
-    """What fit_heads learnt, with its training histories."""
+    """What fit_heads learnt (the read-outs, config empty) and how: training histories."""
 
-    rotation: object  # cvmljax.heads.MLPHead
-    centre: object  # cvmljax.heads.MLPHead
-    depth: object  # cvmljax.knn.KnnDepthModel
-    codebook: object  # cvmljax.codebook codebook
-    K_train: np.ndarray  # (3, 3)
-    mean_rotation: np.ndarray  # (3, 3)
+    heads: Heads
     rotation_history: dict
     centre_history: dict
     knn_errors: np.ndarray  # validation translation MAE (mm) for K = 1..k_max
     symmetries: np.ndarray | None  # the symmetry-aware loss's rotations, None for the plain loss
-
-    def as_heads(self, config: dict | None = None) -> "Heads":
-        return Heads(rotation=self.rotation, centre=self.centre, depth=self.depth, codebook=self.codebook,
-                     K_train=self.K_train, mean_rotation=self.mean_rotation, config=config or {})
 
 
 def fit_heads(lat: Latents, train_rows, val_rows, heads_cfg, *, obj_id: int, seed: int = 0,
@@ -474,9 +465,10 @@ def fit_heads(lat: Latents, train_rows, val_rows, heads_cfg, *, obj_id: int, see
     depth_model, knn_errors = knn.fit_depth_knn(kf[tr], depth_ref[tr], kf[va],
                                                 lambda t_z: mae(t_z * ratio[va]), k_max=k_max)
     book = codebook.build_codebook(lat.mu[tr], m["cam_R_m2c"][tr])
-    return FittedHeads(rotation=rot_head, centre=cen_head, depth=depth_model, codebook=book, K_train=K_train,
-                       mean_rotation=_mean_rotation(m["cam_R_m2c"][tr]), rotation_history=rot_hist,
-                       centre_history=cen_hist, knn_errors=knn_errors, symmetries=symmetries)
+    fitted = Heads(rotation=rot_head, centre=cen_head, depth=depth_model, codebook=book, K_train=K_train,
+                   mean_rotation=_mean_rotation(m["cam_R_m2c"][tr]), config={})
+    return FittedHeads(heads=fitted, rotation_history=rot_hist, centre_history=cen_hist, knn_errors=knn_errors,
+                       symmetries=symmetries)
 
 
 def train_heads(run_dir, obj_id: int, heads_cfg, *, train_split: str | None = None, seed: int = 0,
@@ -510,24 +502,25 @@ def train_heads(run_dir, obj_id: int, heads_cfg, *, train_split: str | None = No
                             f"latents; both need at least one")
     fitted = fit_heads(lat, tr, va, heads_cfg, obj_id=obj_id, seed=seed, progress=progress)
     rot_hist, cen_hist, knn_errors = fitted.rotation_history, fitted.centre_history, fitted.knn_errors
-    m, depth_model = lat.meta, fitted.depth
+    depth_model = fitted.heads.depth
 
     folder.mkdir(parents=True, exist_ok=True)
     meta = {"obj_id": int(obj_id), "train_split": split, "heads": heads.config_dict(heads_cfg)}
-    heads.save_head(folder / "rotation.npz", fitted.rotation, {**meta, "best_val_loss": rot_hist["best_val_loss"]})
-    heads.save_head(folder / "centre.npz", fitted.centre, {**meta, "best_val_loss": cen_hist["best_val_loss"]})
+    fit = fitted.heads
+    heads.save_head(folder / "rotation.npz", fit.rotation, {**meta, "best_val_loss": rot_hist["best_val_loss"]})
+    heads.save_head(folder / "centre.npz", fit.centre, {**meta, "best_val_loss": cen_hist["best_val_loss"]})
     depth_model.save(folder / "knn.npz")
-    codebook.save_codebook(folder / "codebook.npz", fitted.codebook)
+    codebook.save_codebook(folder / "codebook.npz", fit.codebook)
     save_npz_atomic(folder / "history.npz", {
         **{f"rotation_{k}": np.asarray(rot_hist[k]) for k in ("train_loss", "val_loss", "lr")},
         **{f"centre_{k}": np.asarray(cen_hist[k]) for k in ("train_loss", "val_loss", "lr")},
-        "knn_val_mae_mm": knn_errors, "mean_rotation": fitted.mean_rotation})
+        "knn_val_mae_mm": knn_errors, "mean_rotation": fit.mean_rotation})
     _heads_curves(folder / "curves.png", rot_hist, cen_hist, knn_errors, depth_model.k)
     summary = {
         **meta, "seed": int(seed), "n_train": int(tr.sum()), "n_val": int(va.sum()),
         "image_size": int(lat.info["image_size"]), "latent_dim": int(lat.mu.shape[1]),
-        "K_train": fitted.K_train.tolist(),
-        "cameras_in_training": int(len(np.unique(m["K"][tr].reshape(-1, 9), axis=0))),
+        "K_train": fit.K_train.tolist(),
+        "cameras_in_training": int(len(np.unique(lat.meta["K"][tr].reshape(-1, 9), axis=0))),
         "symmetry_rotations": 0 if fitted.symmetries is None else int(len(fitted.symmetries)),
         "rotation": {k: rot_hist[k] for k in ("best_epoch", "best_val_loss", "epochs", "stopped_early")},
         "centre": {k: cen_hist[k] for k in ("best_epoch", "best_val_loss", "epochs", "stopped_early")},
