@@ -103,3 +103,14 @@ def test_present_targets_keeps_images_on_disk(lmo_root, tmp_path):
     assert listed == 1445 and 0 < kept < listed
     assert int(t["inst_count"].sum()) == kept
     assert len(np.unique(t["im_id"])) <= 40  # 40 of the 200 images are on disk
+
+
+def test_cli_demo_presets_are_the_demo_presets():
+    import argparse
+
+    from cvmljax.commands import demo as demo_command
+
+    parser = argparse.ArgumentParser()
+    demo_command.add_arguments(parser)
+    preset = next(a for a in parser._actions if a.dest == "preset")
+    assert sorted(preset.choices) == sorted(demo.PRESETS)

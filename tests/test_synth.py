@@ -203,3 +203,15 @@ def test_cli_help_and_error(tmp_path):
 def test_cvmljax_command_does_not_import_pyrender():
     code = "import sys, cvmljax.commands.synth, cvmljax.bop; sys.exit('pyrender' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_cli_presets_are_the_generators():
+    """`cvml synth --preset` lists its choices without importing the renderer: they must match."""
+    import argparse
+
+    from cvmljax.commands import synth as synth_command
+
+    parser = argparse.ArgumentParser()
+    synth_command.add_arguments(parser)
+    preset = next(a for a in parser._actions if a.dest == "preset")
+    assert sorted(preset.choices) == sorted(synth.PRESETS)

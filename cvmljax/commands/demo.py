@@ -10,8 +10,8 @@ def add_arguments(parser) -> None:
                         help="where everything goes (default runs/demo, or runs/demo_lmo with --real-lmo)")
     parser.add_argument("--preset", choices=("demo", "medium", "bench", "tiny"), default="demo",
                         help="demo: 4 objects, ~10 minutes on a 2-core CPU; medium: 3x the training images, "
-                             "every object (41 minutes for LM-O's 8); bench: the paper's nets and schedules on the full synthetic set "
-                             "(an accelerator); tiny: seconds, smoke test")
+                             "every object (41 minutes for LM-O's 8); bench: 2 objects with 10,000+ crops each "
+                             "and a learning curve (70 minutes); tiny: seconds, smoke test")
     parser.add_argument("--real-lmo", metavar="LMO_ROOT", default=None,
                         help="train on renders of this LM-O root's meshes, evaluate on its real test images")
     parser.add_argument("--seed", type=int, default=0, help="seed of every stage (data, training, heads)")
