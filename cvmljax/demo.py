@@ -394,13 +394,12 @@ def run_demo(out="runs/demo", *, preset: str = "demo", seed: int = 0, workers: i
     if p.learning_curve:
         from cvmljax import learning_curve
 
-        before = _mtime(out / learning_curve.CURVE_JSON)
-        start = time.perf_counter()
-        curve = learning_curve.heads_learning_curve(out, obj_ids, p.learning_curve, list(test_dirs), heads_cfg,
-                                                    seed=seed, echo=echo)
-        log.done("learning curve", time.perf_counter() - start,
-                 before is not None and before == _mtime(out / learning_curve.CURVE_JSON),
-                 f"heads on {', '.join(map(str, curve['sizes']))} crops per object -> {out / learning_curve.CURVE_PNG}")
+        curve = _timed_stage(
+            log, "learning curve", [out / learning_curve.CURVE_JSON],
+            lambda: learning_curve.heads_learning_curve(out, obj_ids, p.learning_curve, list(test_dirs), heads_cfg,
+                                                        seed=seed, echo=echo),
+            f"heads on {', '.join(map(str, p.learning_curve))} and all training crops per object -> "
+            f"{out / learning_curve.CURVE_PNG}")
 
     # 4. the trained predictor as users call it: export, reload, poses in one full test image
     predicted = _export_and_predict(log, out, obj_ids, test_sets, seed)
