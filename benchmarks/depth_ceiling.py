@@ -2,8 +2,8 @@
 
     .venv/bin/python benchmarks/depth_ceiling.py runs/bench [--sizes 300,1000,3000] [--splits test,test_lmo]
 
-For each object of a pose run (its encoded latents) and each training-set size n (nested random
-subsets of the training latents), the depth KNN of SPEC section 5 (distance-weighted, K picked
+For each object of a pose run (its encoded latents) and each training-set size n (the learning
+curve's nested random subsets of the training latents, then all of them), the depth KNN of SPEC section 5 (distance-weighted, K picked
 on validation rows from 1..19) predicts t_z of the test crops, and t_x, t_y follow from the GT
 2D centre (Eq. 5-6). With the GT rotation as well, ADD is then just the translation error, so
 the share of test instances under 10 % of the diameter is the ceiling of ADD(S) accuracy that
@@ -28,7 +28,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from cvmljax import bop, evaluate, geometry, knn, pipeline  # noqa: E402
+from cvmljax import bop, evaluate, geometry, learning_curve, pipeline  # noqa: E402
 
 
 def _features(kind: str, lat: pipeline.Latents, rot_scale: float) -> np.ndarray:
@@ -48,31 +48,25 @@ def _typical_distance(x: np.ndarray, rng, pairs: int = 2000) -> float:
 
 
 def ceiling(run_dir: Path, obj_id: int, sizes, splits, seed: int = 0) -> dict:
-    """{split: {kind: [accuracy per size]}}, plus the sizes used, for one object."""
+    """{split: {kind: [accuracy per size]}}, plus the sizes used, for one object. The subsets are
+    the learning curve's (cvmljax.learning_curve.nested_subsets), then every training crop."""
     rng = np.random.default_rng([seed, obj_id])
     train_lat = pipeline.load_latents(run_dir, obj_id, "train_pbr")
     tests = {s: pipeline.load_latents(run_dir, obj_id, s) for s in splits}
     root = Path(train_lat.info["source_root"])
     info = bop.load_models_info(evaluate.models_dir_for(root) / "models_info.json")[obj_id]
-    train = rng.permutation(np.flatnonzero(~train_lat.is_val))
-    val = rng.permutation(np.flatnonzero(train_lat.is_val))
     # A rotation code as far apart as the latents are: mu's typical pair distance over R's.
     mu_d = _typical_distance(train_lat.mu, rng)
     R_d = _typical_distance(train_lat.meta["cam_R_m2c"].reshape(len(train_lat), 9), rng)
     rot_scale = mu_d / R_d
-    m = train_lat.meta
-    K_train = np.asarray(m["K"][train[0]], np.float64)
-    depth_ref = m["cam_t_m2c"][:, 2] / geometry.depth_camera_ratio(m["K"], K_train)
-    centres = geometry.centre_from_translation(m["cam_t_m2c"], m["K"])
-    used = [n for n in sizes if n <= len(train)] + ([len(train)] if len(train) not in sizes else [])
-    out = {"sizes": used, "splits": {}}
+    subsets = list(learning_curve.nested_subsets(train_lat, sizes, seed, obj_id))
+    subsets.append((int((~train_lat.is_val).sum()), ~train_lat.is_val, train_lat.is_val))
+    out = {"sizes": [n for n, _, _ in subsets], "splits": {}}
     for kind in ("latent", "box", "oracle"):
         f_train = _features(kind, train_lat, rot_scale)
         f_tests = {s: _features(kind, t, rot_scale) for s, t in tests.items()}
-        for n in used:
-            tr, va = train[:n], val[:max(5, -(-n // 9))]
-            mae = knn.translation_mae_fn(centres[va], m["K"][va], m["cam_t_m2c"][va])
-            model, _ = knn.fit_depth_knn(f_train[tr], depth_ref[tr], f_train[va], mae, k_max=min(knn.K_MAX, n))
+        for _, tr, va in subsets:
+            model, _, K_train = pipeline.fit_depth(f_train, train_lat.meta, tr, va)
             for s, t in tests.items():
                 tm = t.meta
                 t_z = model.predict(f_tests[s]) * geometry.depth_camera_ratio(tm["K"], K_train)

@@ -21,8 +21,9 @@ CURVE_PNG = "learning_curve.png"
 _VERSION = 1
 
 
-def _subsets(lat: pipeline.Latents, sizes, seed: int, obj_id: int):
-    """(n, train rows, validation rows) per size below the full set: nested random subsets."""
+def nested_subsets(lat: pipeline.Latents, sizes, seed: int, obj_id: int):
+    """(n, train rows, validation rows) per size below the full set: nested random subsets of
+    lat's training and validation rows, n and ceil(n / 9) (at least 5) of them, seeded per object."""
     rng = np.random.default_rng([int(seed), int(obj_id), 9973])
     train = rng.permutation(np.flatnonzero(~lat.is_val))
     val = rng.permutation(np.flatnonzero(lat.is_val))
@@ -59,7 +60,7 @@ def heads_learning_curve(run_dir, obj_ids, sizes, test_splits, heads_cfg, *, tra
         tests = {s: pipeline.load_latents(run_dir, o, s) for s in test_splits}
         n_full[o] = int((~lat.is_val).sum())
         fits = [(n, pipeline.fit_heads(lat, tr, va, heads_cfg, obj_id=o, seed=seed).heads)
-                for n, tr, va in _subsets(lat, sizes, seed, o)]
+                for n, tr, va in nested_subsets(lat, sizes, seed, o)]
         fits.append(("all", pipeline.load_heads(run_dir, o)))
         for n, fitted in fits:
             for s, test in tests.items():
@@ -67,7 +68,7 @@ def heads_learning_curve(run_dir, obj_ids, sizes, test_splits, heads_cfg, *, tra
             if echo:
                 echo(f"[learning curve] obj {o}: heads on {n_full[o] if n == 'all' else n} crops")
 
-    points = [n for n in sorted({n for n, _ in poses if n != "all"})] + ["all"]
+    points = sorted({n for n, _ in poses if n != "all"}) + ["all"]
     result = {"sizes": [n if n != "all" else int(np.median(list(n_full.values()))) for n in points],
               "n_train_full": {str(o): n for o, n in n_full.items()}, "splits": {}}
     for s in test_splits:

@@ -423,13 +423,31 @@ class FittedHeads:
     symmetries: np.ndarray | None  # the symmetry-aware loss's rotations, None for the plain loss
 
 
+def fit_depth(features_NxF, meta: dict, train_rows, val_rows):
+    """The depth KNN of SPEC section 5 on features (N, F) of samples with shard metadata `meta`:
+    depths rescaled to the first training camera, K from 1..19 by the validation translation MAE.
+    Returns (cvmljax.knn.KnnDepthModel, validation MAE (mm) per K, K_train 3x3)."""
+    from cvmljax import knn
+
+    features = np.asarray(features_NxF)
+    K_train = _reference_camera(meta["K"][train_rows])
+    ratio = geometry.depth_camera_ratio(meta["K"], K_train)
+    depth_ref = meta["cam_t_m2c"][:, 2] / ratio
+    centres = geometry.centre_from_translation(meta["cam_t_m2c"][val_rows], meta["K"][val_rows])
+    mae = knn.translation_mae_fn(centres, meta["K"][val_rows], meta["cam_t_m2c"][val_rows])
+    k_max = int(min(knn.K_MAX, len(features[train_rows])))
+    model, errors = knn.fit_depth_knn(features[train_rows], depth_ref[train_rows], features[val_rows],
+                                      lambda t_z: mae(t_z * ratio[val_rows]), k_max=k_max)
+    return model, errors, K_train
+
+
 def fit_heads(lat: Latents, train_rows, val_rows, heads_cfg, *, obj_id: int, seed: int = 0,
               progress: bool = False) -> FittedHeads:
     """Fit the rotation MLP, centre MLP, depth KNN and codebook on lat's train_rows (boolean or
     index arrays), selecting by val_rows: arrays in, arrays out (train_heads writes them)."""
     import jax
 
-    from cvmljax import codebook, heads, knn
+    from cvmljax import codebook, heads
 
     tr = np.zeros(len(lat), bool)
     tr[np.asarray(train_rows)] = True
@@ -456,14 +474,7 @@ def fit_heads(lat: Latents, train_rows, val_rows, heads_cfg, *, obj_id: int, see
     cen_head, cen_hist = heads.train_centre_head(feats[tr], centres[tr], feats[va], centres[va], heads_cfg,
                                                  key_cen, progress=progress)
 
-    K_train = _reference_camera(m["K"][tr])
-    ratio = geometry.depth_camera_ratio(m["K"], K_train)
-    depth_ref = m["cam_t_m2c"][:, 2] / ratio
-    kf = knn_features(lat.mu, m["crop_box"], m["crop_scale"])
-    mae = knn.translation_mae_fn(centres[va], m["K"][va], m["cam_t_m2c"][va])
-    k_max = int(min(knn.K_MAX, tr.sum()))
-    depth_model, knn_errors = knn.fit_depth_knn(kf[tr], depth_ref[tr], kf[va],
-                                                lambda t_z: mae(t_z * ratio[va]), k_max=k_max)
+    depth_model, knn_errors, K_train = fit_depth(knn_features(lat.mu, m["crop_box"], m["crop_scale"]), m, tr, va)
     book = codebook.build_codebook(lat.mu[tr], m["cam_R_m2c"][tr])
     fitted = Heads(rotation=rot_head, centre=cen_head, depth=depth_model, codebook=book, K_train=K_train,
                    mean_rotation=_mean_rotation(m["cam_R_m2c"][tr]), config={})
