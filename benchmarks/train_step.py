@@ -9,8 +9,10 @@ and prints `ratio_vs_torch ARCH SIZE BATCH X` (JAX images/s over PyTorch images/
 FLOPs are counted from the step's jaxpr: 2 x the multiply-adds of every convolution and
 matrix product (forward and backward; the zero taps of input-dilated convs, i.e. the input
 gradients of strided convs, not counted), elementwise work left out. "model" FLOPs are those of
-the plain decoder (upsample + 5x5 conv), the nominal function; "exec" FLOPs those the chosen
-form executes (the fast decoder does 36 instead of 100 MACs per low-res pixel).
+the nominal function: the plain decoder (upsample + 5x5 conv) and lax's own gradients; "exec"
+FLOPs those this device executes: the fast decoder (36 instead of 100 MACs per low-res pixel)
+and, on CPU, cvmljax.conv's gradient forms (the phase form of a strided conv's input gradient
+does 1.44x the real products of a 5x5 stride-2 conv).
 
 CPU peak (unless --peak-tflops): cores x clock x FLOPs per cycle, clock from /proc/cpuinfo,
 64 FLOP/cycle with AVX-512 (two 16-lane FMA units), 32 with AVX2 + FMA, 8 otherwise. An upper
@@ -58,8 +60,12 @@ def _sub_jaxprs(eqn):
                 yield v
 
 
-def count_macs(jaxpr) -> int:
-    """Multiply-adds of every conv_general_dilated and dot_general in a jaxpr (recursively)."""
+def count_macs(jaxpr, platform: str) -> int:
+    """Multiply-adds of every conv_general_dilated and dot_general in a jaxpr (recursively).
+
+    Of a per-platform cond (jax.lax.platform_dependent, as in cvmljax.conv's gradients) only the
+    branch that `platform` runs is counted; "default" selects the generic branch.
+    """
     total = 0
     for eqn in jaxpr.eqns:
         name = eqn.primitive.name
@@ -79,8 +85,16 @@ def count_macs(jaxpr) -> int:
             out = eqn.outvars[0].aval
             contracted = np.prod([lhs.shape[d] for d in lc]) if lc else 1
             total += int(np.prod(out.shape)) * int(contracted)
+        elif name == "cond":
+            branches = [b.jaxpr for b in eqn.params["branches"]]
+            platforms = eqn.params.get("branches_platforms")
+            if platforms:  # one branch per platform, None the default
+                chosen = [b for b, ps in zip(branches, platforms) if ps and platform in ps]
+                branches = chosen or [b for b, ps in zip(branches, platforms) if ps is None]
+            total += max(count_macs(b, platform) for b in branches)
+            continue
         for sub in _sub_jaxprs(eqn):
-            total += count_macs(sub)
+            total += count_macs(sub, platform)
     return total
 
 
@@ -104,14 +118,14 @@ def bench_config(cfg: config_lib.AEConfig, warmup: int, steps: int) -> dict:
     data = jax.device_put(host, train_lib.batch_sharded(mesh))
     key = jax.random.key(0)
 
-    def macs_per_image(model_cfg):
+    def macs_per_image(model_cfg, platform):
         c = dataclasses.replace(cfg, model=model_cfg)
         g, s = nnx.eval_shape(lambda: train_lib.init_state(c))  # shapes only, nothing allocated
         fn = train_lib.make_train_step(g, c, mesh)
-        return count_macs(jax.make_jaxpr(fn)(s, host, key).jaxpr) / batch
+        return count_macs(jax.make_jaxpr(fn)(s, host, key).jaxpr, platform) / batch
 
-    exec_macs = macs_per_image(cfg.model)
-    model_macs = macs_per_image(dataclasses.replace(cfg.model, fast_decoder=False))
+    exec_macs = macs_per_image(cfg.model, jax.devices()[0].platform)
+    model_macs = macs_per_image(dataclasses.replace(cfg.model, fast_decoder=False), "default")
 
     t0 = time.perf_counter()
     state, metrics = step(state, data, key)

@@ -20,6 +20,7 @@ import numpy as np
 from flax import nnx
 
 from cvmljax.config import ModelConfig
+from cvmljax.conv import conv2d
 
 ENCODER_WIDTHS = (128, 256, 256, 512, 512)  # CVML encoders, one per stride-2 stage
 DECODER_WIDTHS = (512, 256, 256, 128)  # CVML decoder convs before the last (-> 3 channels)
@@ -46,10 +47,22 @@ def _dtype(cfg: ModelConfig):
     return {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[cfg.dtype]
 
 
+class Conv(nnx.Conv):
+    """nnx.Conv (same parameters, initialisation and checkpoints) computed by cvmljax.conv.conv2d.
+
+    Only square kernels with equal strides and symmetric explicit padding, as built by _conv.
+    """
+
+    def __call__(self, x_BxHxWxC: jax.Array) -> jax.Array:
+        y = conv2d(x_BxHxWxC.astype(self.dtype), self.kernel[...].astype(self.dtype),
+                   self.strides[0], self.padding[0][0])
+        return y + self.bias[...].astype(self.dtype)[None, None, None, :]
+
+
 def _conv(cin, cout, kernel, stride, dtype, rngs):
     pad = kernel // 2  # explicit: "SAME" pads stride-2 layers (1, 2) and shifts the maps
-    return nnx.Conv(cin, cout, (kernel, kernel), (stride, stride), padding=((pad, pad), (pad, pad)),
-                    dtype=dtype, rngs=rngs)
+    return Conv(cin, cout, (kernel, kernel), (stride, stride), padding=((pad, pad), (pad, pad)),
+                dtype=dtype, rngs=rngs)
 
 
 def _bn(num_features, dtype, rngs):
@@ -98,10 +111,7 @@ class UpConv(nnx.Module):
         kernel = kernel.astype(self.dtype)
         cout = self.conv.out_features
         bias = jnp.tile(self.conv.bias[...], 4).astype(self.dtype)[None, None, None, :]
-        y = jax.lax.conv_general_dilated(
-            x_BxHxWxC.astype(self.dtype), kernel, (1, 1), ((1, 1), (1, 1)),
-            dimension_numbers=("NHWC", "HWIO", "NHWC"),
-        ) + bias
+        y = conv2d(x_BxHxWxC.astype(self.dtype), kernel, 1, 1) + bias
         b, h, w, _ = y.shape
         y = y.reshape(b, h, w, 2, 2, cout).transpose(0, 1, 3, 2, 4, 5)
         return y.reshape(b, 2 * h, 2 * w, cout)

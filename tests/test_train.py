@@ -347,9 +347,16 @@ def test_four_fake_devices_match_one_device(tmp_path, compilation_cache):
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     np.testing.assert_allclose(out["four"]["losses"], out["one"]["losses"], rtol=1e-5)
-    for a, b in zip(out["four"]["leaves"], out["one"]["leaves"]):
-        a, b = np.asarray(a), np.asarray(b)
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * np.max(np.abs(b)))
+    # Norm-wise, not per element: the two meshes sum the batch in different orders, and AdamW
+    # turns an element's near-zero gradient (rounding noise, e.g. a bias feeding a BatchNorm)
+    # into an lr-sized step of either sign, so single elements can differ by 1e-4 relative
+    # while every leaf agrees; a sharding mistake gives O(1) differences.
+    four = [np.asarray(a) for a in out["four"]["leaves"]]
+    one = [np.asarray(b) for b in out["one"]["leaves"]]
+    for a, b in zip(four, one):
+        assert np.linalg.norm(a - b) <= 1e-4 * np.linalg.norm(b)
+    everything = np.linalg.norm(np.concatenate(one))
+    assert np.linalg.norm(np.concatenate(four) - np.concatenate(one)) <= 1e-5 * everything
     assert out["four"]["devices"] == 4 and out["one"]["devices"] == 1
 
 
