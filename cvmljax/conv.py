@@ -136,18 +136,27 @@ def uses_patches_filter_grad(k: int, c_in: int, c_out: int) -> bool:
 def _conv2d_bwd(stride, pad, residuals, dy):
     x, kernel = residuals
 
+    def lax_input_grad(dy):
+        return jax.linear_transpose(lambda x: _lax_conv(x, kernel, stride, pad), x)(dy)[0]
+
+    def lax_filter_grad(dy):
+        return jax.linear_transpose(lambda kernel: _lax_conv(x, kernel, stride, pad), kernel)(dy)[0]
+
     def lax_grads(dy):
-        return jax.vjp(lambda x, kernel: _lax_conv(x, kernel, stride, pad), x, kernel)[1](dy)
+        return lax_input_grad(dy), lax_filter_grad(dy)
 
     def cpu_grads(dy):
-        dx, dkernel = lax_grads(dy)  # the form XLA does not use is dead code, removed
         k, _, c_in, c_out = kernel.shape
         if uses_matmul_input_grad(*dy.shape[1:3]):
             dx = input_grad_matmul(dy, kernel, stride, pad, *x.shape[1:3])
         elif stride > 1:
             dx = input_grad_phases(dy, kernel, stride, pad, *x.shape[1:3])
+        else:
+            dx = lax_input_grad(dy)
         if uses_patches_filter_grad(k, c_in, c_out):
             dkernel = filter_grad_patches(x, dy, k, stride, pad)
+        else:
+            dkernel = lax_filter_grad(dy)
         return dx.astype(x.dtype), dkernel.astype(kernel.dtype)
 
     return jax.lax.platform_dependent(dy, cpu=cpu_grads, default=lax_grads)

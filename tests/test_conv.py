@@ -1,0 +1,98 @@
+"""cvmljax.conv: the CPU gradient forms equal lax's convolution gradients."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cvmljax import conv
+
+
+def _lax_grads(x, kernel, stride, pad, dy):
+    return jax.vjp(lambda x, k: conv._lax_conv(x, k, stride, pad), x, kernel)[1](dy)
+
+
+def _problem(h, w, c, o, k, stride, pad, dtype, seed=0):
+    keys = jax.random.split(jax.random.key(seed), 3)
+    x = jax.random.normal(keys[0], (2, h, w, c), dtype)
+    kernel = jax.random.normal(keys[1], (k, k, c, o), dtype)
+    out = jax.eval_shape(lambda: conv._lax_conv(x, kernel, stride, pad)).shape
+    return x, kernel, jax.random.normal(keys[2], out, dtype)
+
+
+# (h, w, k, stride, pad): the nets' layers (5x5 s2 p2, 7x7 s2 p3, 1x1 s2, 3x3 s1 p1) and
+# the corners: odd and non-square maps, stride 3, no padding, padding beyond k // 2, 2x2 outputs
+EXACT_CASES = [(8, 9, 5, 2, 2), (7, 6, 5, 2, 2), (9, 10, 7, 2, 3), (8, 8, 1, 2, 0), (6, 7, 3, 1, 1),
+               (5, 5, 5, 1, 2), (7, 7, 3, 3, 1), (7, 8, 5, 3, 3), (6, 6, 3, 2, 0), (4, 4, 5, 2, 2),
+               (5, 6, 1, 1, 0), (8, 8, 3, 2, 1)]
+
+
+@pytest.mark.parametrize("h, w, k, stride, pad", EXACT_CASES)
+def test_gradient_forms_are_exact_in_float64(h, w, k, stride, pad):
+    """Every form is the same sum of products as lax's gradient: equal to float64 rounding."""
+    with jax.enable_x64(True):
+        x, kernel, dy = _problem(h, w, 3, 4, k, stride, pad, jnp.float64)
+        @jax.jit  # one compile per case instead of one per eager op
+        def forms(x, kernel, dy):
+            return ([conv.input_grad_matmul(dy, kernel, stride, pad, h, w),
+                     conv.input_grad_phases(dy, kernel, stride, pad, h, w),
+                     conv.filter_grad_patches(x, dy, k, stride, pad)],
+                    _lax_grads(x, kernel, stride, pad, dy))
+
+        got, (dx, dk) = forms(x, kernel, dy)
+        for a, b in zip(got, (dx, dx, dk)):
+            assert a.shape == b.shape and a.dtype == jnp.float64
+            assert float(jnp.max(jnp.abs(a - b))) < 1e-12
+
+
+# (h, c_in, c_out, k, stride): one case per rule, as in the nets (small widths)
+RULE_CASES = {
+    "matmul input grad, 4x4 output": (8, 16, 24, 5, 2),
+    "phase input grad, strided": (32, 8, 16, 5, 2),
+    "patches filter grad, 3x3": (16, 16, 64, 3, 1),
+    "patches filter grad, RGB stem": (32, 3, 64, 7, 2),
+    "lax filter grad, 5x5 wide": (16, 128, 16, 5, 1),
+}
+
+
+@pytest.mark.parametrize("case", sorted(RULE_CASES))
+def test_conv2d_value_and_gradients_match_lax(case):
+    h, c_in, c_out, k, stride = RULE_CASES[case]
+    x, kernel, dy = _problem(h, h, c_in, c_out, k, stride, k // 2, jnp.float32, seed=1)
+    y, vjp = jax.vjp(lambda x, kk: conv.conv2d(x, kk, stride, k // 2), x, kernel)
+    np.testing.assert_array_equal(y, conv._lax_conv(x, kernel, stride, k // 2))
+    got = jax.jit(vjp)(dy)
+    for a, b in zip(got, _lax_grads(x, kernel, stride, k // 2, dy)):
+        assert a.dtype == b.dtype
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * float(jnp.max(jnp.abs(b))))
+
+
+def test_rules_pick_the_forms_the_docstring_states():
+    assert conv.uses_matmul_input_grad(4, 4) and conv.uses_matmul_input_grad(8, 8)
+    assert not conv.uses_matmul_input_grad(16, 16)
+    assert conv.uses_patches_filter_grad(3, 256, 512)  # the fast decoder's 32 px layer
+    assert conv.uses_patches_filter_grad(7, 3, 128)  # CVML-18's stem
+    assert not conv.uses_patches_filter_grad(3, 128, 12)  # last layer: 12 phase outputs
+    assert not conv.uses_patches_filter_grad(5, 128, 256)  # 5x5 over 128 channels
+
+
+def test_cpu_gradient_of_a_strided_conv_has_no_input_dilated_convolution():
+    """The point of the module: XLA:CPU's input-dilated convolution (its transposed strided conv)
+    is not in the compiled gradient; on other platforms lax's own gradient is kept."""
+    x, kernel, dy = _problem(16, 16, 8, 8, 5, 2, 2, jnp.float32)
+    loss = jax.jit(jax.grad(lambda x, k: jnp.sum(conv.conv2d(x, k, 2, 2) ** 2), argnums=(0, 1)))
+    hlo = loss.lower(x, kernel).compile().as_text()
+    assert "lhs_dilate" not in hlo
+    reference = jax.jit(jax.grad(lambda x, k: jnp.sum(conv._lax_conv(x, k, 2, 2) ** 2), argnums=(0, 1)))
+    assert "lhs_dilate" in reference.lower(x, kernel).compile().as_text()  # the test can fail
+    jaxpr = jax.make_jaxpr(loss)(x, kernel)
+    conds = [e for e in jaxpr.jaxpr.eqns[0].params["jaxpr"].eqns if e.primitive.name == "cond"]
+    assert [e.params["branches_platforms"] for e in conds] == [(("cpu",), None)]
+
+
+def test_bfloat16_gradients_keep_the_dtype():
+    x, kernel, dy = _problem(8, 8, 4, 64, 3, 1, 1, jnp.bfloat16)
+    dx, dk = jax.vjp(lambda x, k: conv.conv2d(x, k, 1, 1), x, kernel)[1](dy)
+    assert dx.dtype == dk.dtype == jnp.bfloat16
+    ref = _lax_grads(x.astype(jnp.float32), kernel.astype(jnp.float32), 1, 1, dy.astype(jnp.float32))
+    for a, b in zip((dx, dk), ref):
+        np.testing.assert_allclose(np.asarray(a, np.float32), b, rtol=0.05, atol=0.05 * float(jnp.max(jnp.abs(b))))
