@@ -2,8 +2,9 @@
 
 For every distinct convolution of an architecture at the paper's 128 px (as the step runs it:
 the fast decoder's 3x3 phase convs), times the forward, the input gradient and the filter
-gradient with lax's transposition rules, and the alternatives cvmljax.conv can use (the
-matmul and phase input gradients, the patches filter gradient), and marks the form conv2d picks
+gradient with lax's own forms, and the alternatives cvmljax.conv can use (the matmul
+forward, the matmul and phase input gradients, the scanned and one-matmul patches filter
+gradients), and marks the form conv2d picks
 on CPU. This is the table behind cvmljax.conv's rules; run it to re-check them on a new CPU or
 jaxlib. Each figure is the median of --repeats calls of one jitted function.
 
@@ -68,8 +69,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     print(f"device: {jax.devices()[0].device_kind} ({jax.devices()[0].platform}), jax {jax.__version__}, "
           f"batch {a.batch}; ms per call, * = conv2d's form on CPU")
-    print(f"{'layer':<11}{'in':>5}{'C_in':>6}{'C_out':>6}{'k':>3}{'s':>3}{'fwd':>8}"
-          f"{'dx lax':>9}{'dx mm':>9}{'dx phase':>10}{'dk lax':>9}{'dk patch':>10}")
+    print(f"{'layer':<11}{'in':>5}{'C_in':>6}{'C_out':>6}{'k':>3}{'s':>3}{'fwd lax':>9}{'fwd mm':>8}"
+          f"{'dx lax':>9}{'dx mm':>9}{'dx phase':>10}{'dk lax':>9}{'dk scan':>9}{'dk patch':>10}")
     total = {"lax": 0.0, "conv2d": 0.0}
     for name, side, c_in, c_out, k, s in layers(a.arch, a.size):
         keys = jax.random.split(jax.random.key(0), 3)
@@ -77,26 +78,36 @@ def main(argv=None) -> int:
         kernel = jax.random.normal(keys[1], (k, k, c_in, c_out)) * 0.01
         pad = k // 2
         fwd = jax.jit(lambda x, kk: conv._lax_conv(x, kk, s, pad))
-        y, vjp = jax.vjp(lambda x, kk: conv._lax_conv(x, kk, s, pad), x, kernel)
-        dy = jax.random.normal(keys[2], y.shape)
-        t = {"fwd": median_ms(fwd, x, kernel, repeats=a.repeats),
-             "dx lax": median_ms(jax.jit(lambda d: vjp(d)[0]), dy, repeats=a.repeats),
+        # arrays as arguments, not closed over: XLA would constant-fold them at compile time
+        lax_dx = jax.jit(lambda d, x, kk: jax.vjp(lambda x: conv._lax_conv(x, kk, s, pad), x)[1](d)[0])
+        lax_dk = jax.jit(lambda d, x, kk: jax.vjp(lambda kk: conv._lax_conv(x, kk, s, pad), kk)[1](d)[0])
+        dy = jax.random.normal(keys[2], jax.eval_shape(fwd, x, kernel).shape)
+        out_h, out_w = dy.shape[1:3]
+        t = {"fwd lax": median_ms(fwd, x, kernel, repeats=a.repeats),
+             # the matmul forward's patches are K*K x the input: timed on small maps only
+             "fwd mm": (median_ms(jax.jit(lambda x, kk: conv.forward_matmul(x, kk, s, pad)), x, kernel,
+                                  repeats=a.repeats) if side <= 8 else float("nan")),
+             "dx lax": median_ms(lax_dx, dy, x, kernel, repeats=a.repeats),
              "dx mm": median_ms(jax.jit(lambda d, kk: conv.input_grad_matmul(d, kk, s, pad, side, side)),
                                 dy, kernel, repeats=a.repeats),
-             "dk lax": median_ms(jax.jit(lambda d: vjp(d)[1]), dy, repeats=a.repeats),
-             "dk patch": median_ms(jax.jit(lambda x, d: conv.filter_grad_patches(x, d, k, s, pad)),
-                                   x, dy, repeats=a.repeats)}
+             "dk lax": median_ms(lax_dk, dy, x, kernel, repeats=a.repeats),
+             "dk scan": median_ms(jax.jit(lambda x, d: conv.filter_grad_scan(x, d, k, s, pad)),
+                                  x, dy, repeats=a.repeats),
+             # the one-matmul patches are K*K x the input: timed where that stays small
+             "dk patch": (median_ms(jax.jit(lambda x, d: conv.filter_grad_patches(x, d, k, s, pad)),
+                                    x, dy, repeats=a.repeats) if k == 1 or side <= 32 else float("nan"))}
         t["dx phase"] = (median_ms(jax.jit(lambda d, kk: conv.input_grad_phases(d, kk, s, pad, side, side)),
                                    dy, kernel, repeats=a.repeats) if s > 1 else float("nan"))
-        dx_pick = ("dx mm" if conv.uses_matmul_input_grad(*y.shape[1:3])
+        fwd_pick = "fwd mm" if conv.uses_matmul_forward(k, side, side) else "fwd lax"
+        dx_pick = ("dx mm" if conv.uses_matmul_input_grad(k, out_h, out_w)
                    else "dx phase" if s > 1 else "dx lax")
-        dk_pick = "dk patch" if conv.uses_patches_filter_grad(k, c_in, c_out) else "dk lax"
-        cells = "".join(f"{t[c]:>{w - 1}.0f}{'*' if c in (dx_pick, dk_pick) else ' '}"
-                        for c, w in (("fwd", 8), ("dx lax", 9), ("dx mm", 9), ("dx phase", 10),
-                                     ("dk lax", 9), ("dk patch", 10)))
+        dk_pick = {"patches": "dk patch", "scan": "dk scan", "lax": "dk lax"}[conv.filter_grad_form(k, out_h, out_w)]
+        cells = "".join(f"{t[c]:>{w - 1}.0f}{'*' if c in (fwd_pick, dx_pick, dk_pick) else ' '}"
+                        for c, w in (("fwd lax", 9), ("fwd mm", 8), ("dx lax", 9), ("dx mm", 9), ("dx phase", 10),
+                                     ("dk lax", 9), ("dk scan", 9), ("dk patch", 10)))
         print(f"{name:<11}{side:>5}{c_in:>6}{c_out:>6}{k:>3}{s:>3}{cells}", flush=True)
-        total["lax"] += t["fwd"] + t["dx lax"] + t["dk lax"]
-        total["conv2d"] += t["fwd"] + t[dx_pick] + t[dk_pick]
+        total["lax"] += t["fwd lax"] + t["dx lax"] + t["dk lax"]
+        total["conv2d"] += t[fwd_pick] + t[dx_pick] + t[dk_pick]
     print(f"sum over layers (each once): lax {total['lax']:.0f} ms, conv2d {total['conv2d']:.0f} ms")
     return 0
 

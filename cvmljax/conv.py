@@ -1,19 +1,28 @@
-"""2D convolution (NHWC, HWIO) whose gradients avoid XLA:CPU's slow cases.
+"""2D convolution (NHWC, HWIO) that avoids XLA:CPU's slow convolution cases.
 
-The forward is lax's convolution on every device. On CPU the backward takes, per layer, the
-faster of two exact forms; elsewhere it is lax's own (cuDNN and the TPU are fast at all of
-these). Measured on this project's 2-core AVX-512 machine, jaxlib 0.10.2, batch 32 (see
-benchmarks/conv_grads.py):
+On CPU, conv2d computes some convolutions and gradients in another exact form; on other
+platforms (cuDNN, the TPU) it is lax's convolution with lax's gradients throughout. Measured
+on this project's 2-core AVX-512 machine, jaxlib 0.10.2, batch 32, ms per call, lax -> ours
+(benchmarks/conv_grads.py prints the whole table):
 
-- input gradient of a convolution whose output map has at most 64 pixels (the 8x8 and 4x4
-  stages): XLA lowers it to an input-dilated convolution that runs at ~1 GFLOP/s on 4x4 maps
-  (a 5x5, 512-channel layer: 5.0 s); as one matmul dy @ kernel^T to patches, then summing
-  each tap's patch back into place, the same gradient takes 60 ms;
-- filter gradient of a convolution with K*K*C_in <= 2304 and C_out >= 64 (the fast decoder's
-  3x3 layers, 1x1 shortcuts, stems on RGB): a single patches^T @ dy matmul is 1.3-2x faster
-  than XLA's "window as large as the map" convolution.
+- a kernel wider than the map (CVML-18's 5x5 convs on 4x4 maps): lax's forward takes 4,200
+  ms for 512 channels; as one matmul patches(x) @ kernel, 52 ms;
+- the input gradient of a conv whose output has at most 64 pixels, or of a 1x1 conv: lax
+  transposes it to an input-dilated convolution (5,000 ms for a 5x5 stride-2 conv from 8x8 to
+  4x4 maps, 512 channels); as the matmul dy @ kernel^T to patches, each tap's patch then
+  added back in place: 55 ms;
+- the input gradient of other strided convs: as a stride-1 conv of dy to stride^2 x C phases
+  and depth-to-space (the fast decoder's identity, transposed), never multiplying the zeros
+  that input dilation inserts; about lax's speed alone (450 against 595 ms at 64 px), but
+  inside the full CVML-base step lax's form of that layer took 4 s;
+- the filter gradient on maps of 16x16 and more: lax's "window as large as the map"
+  convolution runs at a third of the forward's speed (1,728 ms for CVML-18's 5x5 convs at 64
+  px, 128 channels, against 444 forward); as patches(x)^T @ dy accumulated over row tiles
+  small enough for the cache, 749 ms (the decoder's 32 px layer: 1,343 -> 435 ms);
+- the filter gradient of a 1x1 conv: one patches(x)^T @ dy matmul (249 -> 38 ms).
 
-Both are sums of the same products as lax's; they differ from it by float rounding only.
+Each form sums the same products as lax's (exact in float64, tests/test_conv.py); float32
+results differ by rounding only. The rules are static per layer shape.
 """
 from __future__ import annotations
 
@@ -25,8 +34,8 @@ import numpy as np
 
 DIMENSION_NUMBERS = ("NHWC", "HWIO", "NHWC")
 MATMUL_INPUT_GRAD_MAX_PIXELS = 64  # output maps of at most 8x8
-PATCHES_FILTER_GRAD_MAX_DEPTH = 2304  # K * K * C_in (a 3x3 conv over 256 channels)
-PATCHES_FILTER_GRAD_MIN_OUT = 64  # fewer outputs leave the matmul memory-bound
+SCAN_FILTER_GRAD_MIN_PIXELS = 256  # output maps of at least 16x16
+PATCHES_CHUNK_FLOATS = 1 << 22  # ~16 MB of patches per scan step: cache-sized matmuls
 
 
 def _lax_conv(x, kernel, stride: int, pad: int):
@@ -34,24 +43,49 @@ def _lax_conv(x, kernel, stride: int, pad: int):
                                         dimension_numbers=DIMENSION_NUMBERS)
 
 
+def _forward(x, kernel, stride: int, pad: int):
+    if not uses_matmul_forward(kernel.shape[0], *x.shape[1:3]):
+        return _lax_conv(x, kernel, stride, pad)
+    return jax.lax.platform_dependent(
+        x, kernel, cpu=lambda x, kernel: forward_matmul(x, kernel, stride, pad),
+        default=lambda x, kernel: _lax_conv(x, kernel, stride, pad))
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
 def conv2d(x_BxHxWxC: jax.Array, kernel_KxKxCxO: jax.Array, stride: int, pad: int) -> jax.Array:
     """Cross-correlation with a square kernel, equal stride and padding pad on every side.
 
-    Same values as lax.conv_general_dilated(x, kernel, (stride, stride), ((pad, pad),) * 2,
-    ("NHWC", "HWIO", "NHWC")); only the way the gradients are computed on CPU differs.
+    The values of lax.conv_general_dilated(x, kernel, (stride, stride), ((pad, pad),) * 2,
+    ("NHWC", "HWIO", "NHWC")), up to float rounding where the CPU uses a matmul form.
     """
-    return _lax_conv(x_BxHxWxC, kernel_KxKxCxO, stride, pad)
+    return _forward(x_BxHxWxC, kernel_KxKxCxO, stride, pad)
 
 
 def _conv2d_fwd(x, kernel, stride, pad):
-    return _lax_conv(x, kernel, stride, pad), (x, kernel)
+    return _forward(x, kernel, stride, pad), (x, kernel)
 
 
 def _tap_slices(xp, k: int, stride: int, out_h: int, out_w: int):
     """xp's pixels that tap (u, v) of the kernel meets, for every output pixel: [u][v] -> BxHoxWoxC."""
     return [[xp[:, u:u + stride * (out_h - 1) + 1:stride, v:v + stride * (out_w - 1) + 1:stride, :]
              for v in range(k)] for u in range(k)]
+
+
+def _output_size(size: int, k: int, stride: int, pad: int) -> int:
+    return (size + 2 * pad - k) // stride + 1
+
+
+def _patches(x_BxHxWxC, k: int, stride: int, pad: int):
+    """B x Ho x Wo x K x K x C: the input pixels under each output pixel's kernel window."""
+    out_h, out_w = (_output_size(n, k, stride, pad) for n in x_BxHxWxC.shape[1:3])
+    xp = jnp.pad(x_BxHxWxC, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+    taps = _tap_slices(xp, k, stride, out_h, out_w)
+    return jnp.stack([jnp.stack(row, axis=3) for row in taps], axis=3)
+
+
+def forward_matmul(x_BxHxWxC, kernel, stride: int, pad: int):
+    """The convolution as patches(x) @ kernel, one matmul."""
+    return jnp.einsum("bhwuvc,uvco->bhwo", _patches(x_BxHxWxC, kernel.shape[0], stride, pad), kernel)
 
 
 def input_grad_matmul(dy_BxHoxWoxO, kernel, stride: int, pad: int, in_h: int, in_w: int):
@@ -118,19 +152,51 @@ def input_grad_phases(dy_BxHoxWoxO, kernel, stride: int, pad: int, in_h: int, in
 
 def filter_grad_patches(x_BxHxWxC, dy_BxHoxWoxO, k: int, stride: int, pad: int):
     """d(conv)/dkernel as patches(x)^T @ dy, one matmul over batch and pixels."""
-    out_h, out_w = dy_BxHoxWoxO.shape[1:3]
+    return jnp.einsum("bhwuvc,bhwo->uvco", _patches(x_BxHxWxC, k, stride, pad), dy_BxHoxWoxO)
+
+
+def filter_grad_scan(x_BxHxWxC, dy_BxHoxWoxO, k: int, stride: int, pad: int):
+    """d(conv)/dkernel as patches(x)^T @ dy, accumulated over row tiles of one image at a time.
+
+    The whole patches matrix (K*K x the input) would not fit any cache; a tile of T output rows
+    (as many as fit PATCHES_CHUNK_FLOATS) makes each scan step a cache-sized matmul.
+    """
+    b, h, w, c = x_BxHxWxC.shape
+    out_h, out_w, c_out = dy_BxHoxWoxO.shape[1:]
+    per_row = out_w * k * k * c
+    rows = max([t for t in range(1, out_h + 1) if out_h % t == 0 and t * per_row <= PATCHES_CHUNK_FLOATS]
+               or [1])
+    tiles = out_h // rows
+    span = stride * (rows - 1) + k  # padded input rows under one tile of output rows
     xp = jnp.pad(x_BxHxWxC, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
-    taps = _tap_slices(xp, k, stride, out_h, out_w)
-    patches = jnp.stack([jnp.stack(row, axis=3) for row in taps], axis=3)  # B Ho Wo K K C
-    return jnp.einsum("bhwuvc,bhwo->uvco", patches, dy_BxHoxWoxO)
+    x_tiles = jnp.stack([xp[:, stride * rows * t:stride * rows * t + span] for t in range(tiles)], 1)
+    x_tiles = x_tiles.reshape(b * tiles, 1, span, w + 2 * pad, c)
+    dy_tiles = dy_BxHoxWoxO.reshape(b * tiles, 1, rows, out_w, c_out)
+
+    def add_tile(total, tile):
+        x_tile, dy_tile = tile
+        taps = _tap_slices(x_tile, k, stride, rows, out_w)
+        patches = jnp.stack([jnp.stack(row, axis=3) for row in taps], axis=3)
+        return total + jnp.einsum("bhwuvc,bhwo->uvco", patches, dy_tile), None
+
+    zero = jnp.zeros((k, k, c, c_out), jnp.promote_types(x_BxHxWxC.dtype, jnp.float32))
+    total, _ = jax.lax.scan(add_tile, zero, (x_tiles, dy_tiles))
+    return total
 
 
-def uses_matmul_input_grad(out_h: int, out_w: int) -> bool:
-    return out_h * out_w <= MATMUL_INPUT_GRAD_MAX_PIXELS
+def uses_matmul_forward(k: int, in_h: int, in_w: int) -> bool:
+    return k > min(in_h, in_w)
 
 
-def uses_patches_filter_grad(k: int, c_in: int, c_out: int) -> bool:
-    return k * k * c_in <= PATCHES_FILTER_GRAD_MAX_DEPTH and c_out >= PATCHES_FILTER_GRAD_MIN_OUT
+def uses_matmul_input_grad(k: int, out_h: int, out_w: int) -> bool:
+    return k == 1 or out_h * out_w <= MATMUL_INPUT_GRAD_MAX_PIXELS
+
+
+def filter_grad_form(k: int, out_h: int, out_w: int) -> str:
+    """"patches" (1x1 kernels: no K*K blow-up), "scan" (maps of 16x16 and more) or "lax"."""
+    if k == 1:
+        return "patches"
+    return "scan" if out_h * out_w >= SCAN_FILTER_GRAD_MIN_PIXELS else "lax"
 
 
 def _conv2d_bwd(stride, pad, residuals, dy):
@@ -146,15 +212,18 @@ def _conv2d_bwd(stride, pad, residuals, dy):
         return lax_input_grad(dy), lax_filter_grad(dy)
 
     def cpu_grads(dy):
-        k, _, c_in, c_out = kernel.shape
-        if uses_matmul_input_grad(*dy.shape[1:3]):
+        k = kernel.shape[0]
+        if uses_matmul_input_grad(k, *dy.shape[1:3]):
             dx = input_grad_matmul(dy, kernel, stride, pad, *x.shape[1:3])
         elif stride > 1:
             dx = input_grad_phases(dy, kernel, stride, pad, *x.shape[1:3])
         else:
             dx = lax_input_grad(dy)
-        if uses_patches_filter_grad(k, c_in, c_out):
+        form = filter_grad_form(k, *dy.shape[1:3])
+        if form == "patches":
             dkernel = filter_grad_patches(x, dy, k, stride, pad)
+        elif form == "scan":
+            dkernel = filter_grad_scan(x, dy, k, stride, pad)
         else:
             dkernel = lax_filter_grad(dy)
         return dx.astype(x.dtype), dkernel.astype(kernel.dtype)

@@ -33,24 +33,40 @@ def test_gradient_forms_are_exact_in_float64(h, w, k, stride, pad):
         x, kernel, dy = _problem(h, w, 3, 4, k, stride, pad, jnp.float64)
         @jax.jit  # one compile per case instead of one per eager op
         def forms(x, kernel, dy):
-            return ([conv.input_grad_matmul(dy, kernel, stride, pad, h, w),
+            return ([conv.forward_matmul(x, kernel, stride, pad),
+                     conv.input_grad_matmul(dy, kernel, stride, pad, h, w),
                      conv.input_grad_phases(dy, kernel, stride, pad, h, w),
-                     conv.filter_grad_patches(x, dy, k, stride, pad)],
-                    _lax_grads(x, kernel, stride, pad, dy))
+                     conv.filter_grad_patches(x, dy, k, stride, pad),
+                     conv.filter_grad_scan(x, dy, k, stride, pad)],
+                    (conv._lax_conv(x, kernel, stride, pad), *_lax_grads(x, kernel, stride, pad, dy)))
 
-        got, (dx, dk) = forms(x, kernel, dy)
-        for a, b in zip(got, (dx, dx, dk)):
+        got, (y, dx, dk) = forms(x, kernel, dy)
+        for a, b in zip(got, (y, dx, dx, dk, dk)):
             assert a.shape == b.shape and a.dtype == jnp.float64
             assert float(jnp.max(jnp.abs(a - b))) < 1e-12
 
 
+@pytest.mark.parametrize("chunk_floats", [1, 2 * 5 * 5 * 3 * 3, 1 << 22])
+def test_filter_grad_scan_tiles_rows_exactly(monkeypatch, chunk_floats):
+    """One output row per tile, a few rows (12 = 4 tiles of 3 here), or one tile per image."""
+    monkeypatch.setattr(conv, "PATCHES_CHUNK_FLOATS", chunk_floats)
+    with jax.enable_x64(True):
+        for h, w, k, stride, pad in [(12, 5, 3, 1, 1), (13, 6, 5, 2, 2), (7, 7, 3, 1, 1)]:
+            x, kernel, dy = _problem(h, w, 3, 2, k, stride, pad, jnp.float64)
+            got = jax.jit(lambda x, dy: conv.filter_grad_scan(x, dy, k, stride, pad))(x, dy)
+            want = _lax_grads(x, kernel, stride, pad, dy)[1]
+            assert float(jnp.max(jnp.abs(got - want))) < 1e-12
+
+
 # (h, c_in, c_out, k, stride): one case per rule, as in the nets (small widths)
 RULE_CASES = {
+    "matmul forward, 5x5 on a 4x4 map": (4, 16, 24, 5, 1),
+    "matmul input grad, 1x1 stride 2": (16, 8, 16, 1, 2),
     "matmul input grad, 4x4 output": (8, 16, 24, 5, 2),
     "phase input grad, strided": (32, 8, 16, 5, 2),
-    "patches filter grad, 3x3": (16, 16, 64, 3, 1),
-    "patches filter grad, RGB stem": (32, 3, 64, 7, 2),
-    "lax filter grad, 5x5 wide": (16, 128, 16, 5, 1),
+    "scan filter grad, 3x3": (16, 16, 64, 3, 1),
+    "scan filter grad, RGB stem": (64, 3, 16, 7, 2),
+    "lax filter grad, 8x8 output": (16, 32, 16, 5, 2),
 }
 
 
@@ -59,7 +75,8 @@ def test_conv2d_value_and_gradients_match_lax(case):
     h, c_in, c_out, k, stride = RULE_CASES[case]
     x, kernel, dy = _problem(h, h, c_in, c_out, k, stride, k // 2, jnp.float32, seed=1)
     y, vjp = jax.vjp(lambda x, kk: conv.conv2d(x, kk, stride, k // 2), x, kernel)
-    np.testing.assert_array_equal(y, conv._lax_conv(x, kernel, stride, k // 2))
+    want = conv._lax_conv(x, kernel, stride, k // 2)
+    np.testing.assert_allclose(y, want, rtol=1e-5, atol=1e-5 * float(jnp.max(jnp.abs(want))))
     got = jax.jit(vjp)(dy)
     for a, b in zip(got, _lax_grads(x, kernel, stride, k // 2, dy)):
         assert a.dtype == b.dtype
@@ -67,12 +84,13 @@ def test_conv2d_value_and_gradients_match_lax(case):
 
 
 def test_rules_pick_the_forms_the_docstring_states():
-    assert conv.uses_matmul_input_grad(4, 4) and conv.uses_matmul_input_grad(8, 8)
-    assert not conv.uses_matmul_input_grad(16, 16)
-    assert conv.uses_patches_filter_grad(3, 256, 512)  # the fast decoder's 32 px layer
-    assert conv.uses_patches_filter_grad(7, 3, 128)  # CVML-18's stem
-    assert not conv.uses_patches_filter_grad(3, 128, 12)  # last layer: 12 phase outputs
-    assert not conv.uses_patches_filter_grad(5, 128, 256)  # 5x5 over 128 channels
+    assert conv.uses_matmul_forward(5, 4, 4) and not conv.uses_matmul_forward(5, 8, 8)
+    assert not conv.uses_matmul_forward(3, 4, 4)
+    assert conv.uses_matmul_input_grad(5, 4, 4) and conv.uses_matmul_input_grad(5, 8, 8)
+    assert not conv.uses_matmul_input_grad(5, 16, 16) and conv.uses_matmul_input_grad(1, 32, 32)
+    assert conv.filter_grad_form(1, 8, 8) == "patches"
+    assert conv.filter_grad_form(5, 16, 16) == "scan" and conv.filter_grad_form(3, 64, 64) == "scan"
+    assert conv.filter_grad_form(5, 8, 8) == "lax"
 
 
 def test_cpu_gradient_of_a_strided_conv_has_no_input_dilated_convolution():
