@@ -93,8 +93,9 @@ def count_macs(jaxpr, platform: str) -> int:
                 branches = chosen or [b for b, ps in zip(branches, platforms) if ps is None]
             total += max(count_macs(b, platform) for b in branches)
             continue
+        repeats = eqn.params["length"] if name == "scan" else 1  # a scan runs its body length times
         for sub in _sub_jaxprs(eqn):
-            total += count_macs(sub, platform)
+            total += repeats * count_macs(sub, platform)
     return total
 
 
