@@ -161,7 +161,7 @@ def filter_grad_scan(x_BxHxWxC, dy_BxHoxWoxO, k: int, stride: int, pad: int):
     The whole patches matrix (K*K x the input) would not fit any cache; a tile of T output rows
     (as many as fit PATCHES_CHUNK_FLOATS) makes each scan step a cache-sized matmul.
     """
-    b, h, w, c = x_BxHxWxC.shape
+    b, _, w, c = x_BxHxWxC.shape
     out_h, out_w, c_out = dy_BxHoxWoxO.shape[1:]
     per_row = out_w * k * k * c
     rows = max([t for t in range(1, out_h + 1) if out_h % t == 0 and t * per_row <= PATCHES_CHUNK_FLOATS]
@@ -174,10 +174,8 @@ def filter_grad_scan(x_BxHxWxC, dy_BxHoxWoxO, k: int, stride: int, pad: int):
     dy_tiles = dy_BxHoxWoxO.reshape(b * tiles, 1, rows, out_w, c_out)
 
     def add_tile(total, tile):
-        x_tile, dy_tile = tile
-        taps = _tap_slices(x_tile, k, stride, rows, out_w)
-        patches = jnp.stack([jnp.stack(row, axis=3) for row in taps], axis=3)
-        return total + jnp.einsum("bhwuvc,bhwo->uvco", patches, dy_tile), None
+        x_tile, dy_tile = tile  # the tile is already padded
+        return total + jnp.einsum("bhwuvc,bhwo->uvco", _patches(x_tile, k, stride, 0), dy_tile), None
 
     zero = jnp.zeros((k, k, c, c_out), jnp.promote_types(x_BxHxWxC.dtype, jnp.float32))
     total, _ = jax.lax.scan(add_tile, zero, (x_tiles, dy_tiles))
@@ -185,6 +183,7 @@ def filter_grad_scan(x_BxHxWxC, dy_BxHoxWoxO, k: int, stride: int, pad: int):
 
 
 def uses_matmul_forward(k: int, in_h: int, in_w: int) -> bool:
+    """A kernel wider than the map (a 5x5 conv on 4x4): XLA:CPU's slowest convolution."""
     return k > min(in_h, in_w)
 
 
