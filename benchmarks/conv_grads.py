@@ -99,8 +99,7 @@ def main(argv=None) -> int:
         t["dx phase"] = (median_ms(jax.jit(lambda d, kk: conv.input_grad_phases(d, kk, s, pad, side, side)),
                                    dy, kernel, repeats=a.repeats) if s > 1 else float("nan"))
         fwd_pick = "fwd mm" if conv.uses_matmul_forward(k, side, side) else "fwd lax"
-        dx_pick = ("dx mm" if conv.uses_matmul_input_grad(k, out_h, out_w)
-                   else "dx phase" if s > 1 else "dx lax")
+        dx_pick = {"matmul": "dx mm", "phases": "dx phase", "lax": "dx lax"}[conv.input_grad_form(k, s, out_h, out_w)]
         dk_pick = {"patches": "dk patch", "scan": "dk scan", "lax": "dk lax"}[conv.filter_grad_form(k, out_h, out_w)]
         cells = "".join(f"{t[c]:>{w - 1}.0f}{'*' if c in (fwd_pick, dx_pick, dk_pick) else ' '}"
                         for c, w in (("fwd lax", 9), ("fwd mm", 8), ("dx lax", 9), ("dx mm", 9), ("dx phase", 10),

@@ -187,8 +187,11 @@ def uses_matmul_forward(k: int, in_h: int, in_w: int) -> bool:
     return k > min(in_h, in_w)
 
 
-def uses_matmul_input_grad(k: int, out_h: int, out_w: int) -> bool:
-    return k == 1 or out_h * out_w <= MATMUL_INPUT_GRAD_MAX_PIXELS
+def input_grad_form(k: int, stride: int, out_h: int, out_w: int) -> str:
+    """"matmul" (outputs of at most 8x8, 1x1 kernels), "phases" (other strided convs) or "lax"."""
+    if k == 1 or out_h * out_w <= MATMUL_INPUT_GRAD_MAX_PIXELS:
+        return "matmul"
+    return "phases" if stride > 1 else "lax"
 
 
 def filter_grad_form(k: int, out_h: int, out_w: int) -> str:
@@ -212,9 +215,10 @@ def _conv2d_bwd(stride, pad, residuals, dy):
 
     def cpu_grads(dy):
         k = kernel.shape[0]
-        if uses_matmul_input_grad(k, *dy.shape[1:3]):
+        form = input_grad_form(k, stride, *dy.shape[1:3])
+        if form == "matmul":
             dx = input_grad_matmul(dy, kernel, stride, pad, *x.shape[1:3])
-        elif stride > 1:
+        elif form == "phases":
             dx = input_grad_phases(dy, kernel, stride, pad, *x.shape[1:3])
         else:
             dx = lax_input_grad(dy)

@@ -513,20 +513,19 @@ def train_heads(run_dir, obj_id: int, heads_cfg, *, train_split: str | None = No
                             f"latents; both need at least one")
     fitted = fit_heads(lat, tr, va, heads_cfg, obj_id=obj_id, seed=seed, progress=progress)
     rot_hist, cen_hist, knn_errors = fitted.rotation_history, fitted.centre_history, fitted.knn_errors
-    depth_model = fitted.heads.depth
+    fit = fitted.heads
 
     folder.mkdir(parents=True, exist_ok=True)
     meta = {"obj_id": int(obj_id), "train_split": split, "heads": heads.config_dict(heads_cfg)}
-    fit = fitted.heads
     heads.save_head(folder / "rotation.npz", fit.rotation, {**meta, "best_val_loss": rot_hist["best_val_loss"]})
     heads.save_head(folder / "centre.npz", fit.centre, {**meta, "best_val_loss": cen_hist["best_val_loss"]})
-    depth_model.save(folder / "knn.npz")
+    fit.depth.save(folder / "knn.npz")
     codebook.save_codebook(folder / "codebook.npz", fit.codebook)
     save_npz_atomic(folder / "history.npz", {
         **{f"rotation_{k}": np.asarray(rot_hist[k]) for k in ("train_loss", "val_loss", "lr")},
         **{f"centre_{k}": np.asarray(cen_hist[k]) for k in ("train_loss", "val_loss", "lr")},
         "knn_val_mae_mm": knn_errors, "mean_rotation": fit.mean_rotation})
-    _heads_curves(folder / "curves.png", rot_hist, cen_hist, knn_errors, depth_model.k)
+    _heads_curves(folder / "curves.png", rot_hist, cen_hist, knn_errors, fit.depth.k)
     summary = {
         **meta, "seed": int(seed), "n_train": int(tr.sum()), "n_val": int(va.sum()),
         "image_size": int(lat.info["image_size"]), "latent_dim": int(lat.mu.shape[1]),
@@ -535,7 +534,7 @@ def train_heads(run_dir, obj_id: int, heads_cfg, *, train_split: str | None = No
         "symmetry_rotations": 0 if fitted.symmetries is None else int(len(fitted.symmetries)),
         "rotation": {k: rot_hist[k] for k in ("best_epoch", "best_val_loss", "epochs", "stopped_early")},
         "centre": {k: cen_hist[k] for k in ("best_epoch", "best_val_loss", "epochs", "stopped_early")},
-        "knn": {"k": depth_model.k, "k_max": len(knn_errors), "val_translation_mae_mm": knn_errors.tolist()},
+        "knn": {"k": fit.depth.k, "k_max": len(knn_errors), "val_translation_mae_mm": knn_errors.tolist()},
     }
     write_json_atomic(marker, summary)
     write_stage(marker, record)

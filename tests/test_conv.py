@@ -86,8 +86,9 @@ def test_conv2d_value_and_gradients_match_lax(case):
 def test_rules_pick_the_forms_the_docstring_states():
     assert conv.uses_matmul_forward(5, 4, 4) and not conv.uses_matmul_forward(5, 8, 8)
     assert not conv.uses_matmul_forward(3, 4, 4)
-    assert conv.uses_matmul_input_grad(5, 4, 4) and conv.uses_matmul_input_grad(5, 8, 8)
-    assert not conv.uses_matmul_input_grad(5, 16, 16) and conv.uses_matmul_input_grad(1, 32, 32)
+    assert conv.input_grad_form(5, 2, 4, 4) == conv.input_grad_form(5, 1, 8, 8) == "matmul"
+    assert conv.input_grad_form(1, 2, 32, 32) == "matmul"
+    assert conv.input_grad_form(5, 2, 16, 16) == "phases" and conv.input_grad_form(5, 1, 16, 16) == "lax"
     assert conv.filter_grad_form(1, 8, 8) == "patches"
     assert conv.filter_grad_form(5, 16, 16) == "scan" and conv.filter_grad_form(3, 64, 64) == "scan"
     assert conv.filter_grad_form(5, 8, 8) == "lax"
