@@ -32,10 +32,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cvmljax import winograd
+
 DIMENSION_NUMBERS = ("NHWC", "HWIO", "NHWC")
 MATMUL_INPUT_GRAD_MAX_PIXELS = 64  # output maps of at most 8x8
 SCAN_FILTER_GRAD_MIN_PIXELS = 256  # output maps of at least 16x16
 PATCHES_CHUNK_FLOATS = 1 << 22  # ~16 MB of patches per scan step: cache-sized matmuls
+WINOGRAD_MIN_PIXELS = 256  # output maps of at least 16x16
+WINOGRAD_MIN_CHANNELS = 32
+WINOGRAD_TILE = 4  # F(4x4, k x k): 6.25x (5x5) and 4x (3x3) fewer multiply-adds than direct
 
 
 def _lax_conv(x, kernel, stride: int, pad: int):
@@ -44,11 +49,15 @@ def _lax_conv(x, kernel, stride: int, pad: int):
 
 
 def _forward(x, kernel, stride: int, pad: int):
-    if not uses_matmul_forward(kernel.shape[0], *x.shape[1:3]):
+    k = kernel.shape[0]
+    out_h, out_w = (_output_size(n, k, stride, pad) for n in x.shape[1:3])
+    if uses_winograd(k, stride, *kernel.shape[2:], out_h, out_w, x.dtype):
+        cpu = lambda x, kernel: winograd_conv(x, kernel, stride, pad)  # noqa: E731
+    elif uses_matmul_forward(k, *x.shape[1:3]):
+        cpu = lambda x, kernel: forward_matmul(x, kernel, stride, pad)  # noqa: E731
+    else:
         return _lax_conv(x, kernel, stride, pad)
-    return jax.lax.platform_dependent(
-        x, kernel, cpu=lambda x, kernel: forward_matmul(x, kernel, stride, pad),
-        default=lambda x, kernel: _lax_conv(x, kernel, stride, pad))
+    return jax.lax.platform_dependent(x, kernel, cpu=cpu, default=lambda x, kernel: _lax_conv(x, kernel, stride, pad))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
@@ -182,6 +191,80 @@ def filter_grad_scan(x_BxHxWxC, dy_BxHoxWoxO, k: int, stride: int, pad: int):
     return total
 
 
+def _space_to_depth(x_BxHxWxC, k: int, stride: int, pad: int):
+    """x padded and cut into stride x stride phases: Z[j, l, (a, b, c)] = xp[stride j + a, stride l + b, c].
+
+    A stride-s k x k conv of x is the stride-1 ceil(k/s)-square valid conv of Z with the kernel
+    _phase_kernel rearranges; Z has as many rows as that conv needs.
+    """
+    b, h, w, c = x_BxHxWxC.shape
+    span = -(-k // stride)
+    out_h, out_w = (_output_size(n, k, stride, pad) for n in (h, w))
+    rows, cols = out_h + span - 1, out_w + span - 1
+    xp = jax.lax.pad(x_BxHxWxC, jnp.zeros((), x_BxHxWxC.dtype),
+                     ((0, 0, 0), (pad, stride * rows - h - pad, 0), (pad, stride * cols - w - pad, 0), (0, 0, 0)))
+    z = xp.reshape(b, rows, stride, cols, stride, c).transpose(0, 1, 3, 2, 4, 5)
+    return z.reshape(b, rows, cols, stride * stride * c)
+
+
+def _depth_to_space_grad(dz, x_shape, k: int, stride: int, pad: int):
+    """The transpose of _space_to_depth: dZ back to d/dx."""
+    b, h, w, c = x_shape
+    rows, cols = dz.shape[1:3]
+    dxp = dz.reshape(b, rows, cols, stride, stride, c).transpose(0, 1, 3, 2, 4, 5)
+    dxp = dxp.reshape(b, rows * stride, cols * stride, c)
+    return jax.lax.pad(dxp, jnp.zeros((), dz.dtype),
+                       ((0, 0, 0), (-pad, h + pad - stride * rows, 0), (-pad, w + pad - stride * cols, 0), (0, 0, 0)))
+
+
+def _phase_kernel(kernel_KxKxCxO, stride: int):
+    """K2[e, f, (a, b, c), o] = kernel[stride e + a, stride f + b, c, o], zero beyond the kernel."""
+    k, _, c, o = kernel_KxKxCxO.shape
+    span = -(-k // stride)
+    kp = jnp.pad(kernel_KxKxCxO, ((0, stride * span - k), (0, stride * span - k), (0, 0), (0, 0)))
+    k2 = kp.reshape(span, stride, span, stride, c, o).transpose(0, 2, 1, 3, 4, 5)
+    return k2.reshape(span, span, stride * stride * c, o)
+
+
+def _phase_kernel_grad(dk2, k: int, stride: int):
+    """The transpose of _phase_kernel."""
+    span, _, _, o = dk2.shape
+    c = dk2.shape[2] // (stride * stride)
+    dkp = dk2.reshape(span, span, stride, stride, c, o).transpose(0, 2, 1, 3, 4, 5)
+    return dkp.reshape(span * stride, span * stride, c, o)[:k, :k]
+
+
+def winograd_conv(x, kernel, stride: int, pad: int):
+    """conv2d by Winograd F(4, .); a strided conv as the stride-1 conv of its phases."""
+    if stride == 1:
+        return winograd.conv(x, kernel, pad, WINOGRAD_TILE)
+    k = kernel.shape[0]
+    return winograd.conv(_space_to_depth(x, k, stride, pad), _phase_kernel(kernel, stride), 0, WINOGRAD_TILE)
+
+
+def winograd_conv_grads(x, kernel, dy, stride: int, pad: int):
+    """(d/dx, d/dkernel) of winograd_conv."""
+    if stride == 1:
+        return winograd.conv_grads(x, kernel, dy, pad, WINOGRAD_TILE)
+    k = kernel.shape[0]
+    dz, dk2 = winograd.conv_grads(_space_to_depth(x, k, stride, pad), _phase_kernel(kernel, stride), dy, 0,
+                                  WINOGRAD_TILE)
+    return _depth_to_space_grad(dz, x.shape, k, stride, pad), _phase_kernel_grad(dk2, k, stride)
+
+
+def uses_winograd(k: int, stride: int, c_in: int, c_out: int, out_h: int, out_w: int, dtype) -> bool:
+    """3x3 and 5x5 convs (stride 1, or 5x5 stride 2 as 3x3 on phases) onto maps of 16x16 and more.
+
+    With fewer than WINOGRAD_MIN_CHANNELS channels in (phases counted) or out, the transforms cost
+    more than the matmuls save. float32 or float64 only: the transforms would cost bfloat16 its
+    few bits.
+    """
+    span = -(-k // stride)
+    return (span in (3, 5) and stride <= 2 and out_h * out_w >= WINOGRAD_MIN_PIXELS
+            and min(stride * stride * c_in, c_out) >= WINOGRAD_MIN_CHANNELS
+            and jnp.dtype(dtype) in (jnp.float32, jnp.float64))
+
+
 def uses_matmul_forward(k: int, in_h: int, in_w: int) -> bool:
     """A kernel wider than the map (a 5x5 conv on 4x4): XLA:CPU's slowest convolution."""
     return k > min(in_h, in_w)
@@ -215,6 +298,8 @@ def _conv2d_bwd(stride, pad, residuals, dy):
 
     def cpu_grads(dy):
         k = kernel.shape[0]
+        if uses_winograd(k, stride, *kernel.shape[2:], *dy.shape[1:3], x.dtype):
+            return winograd_conv_grads(x, kernel, dy, stride, pad)
         form = input_grad_form(k, stride, *dy.shape[1:3])
         if form == "matmul":
             dx = input_grad_matmul(dy, kernel, stride, pad, *x.shape[1:3])
