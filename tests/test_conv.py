@@ -67,6 +67,9 @@ RULE_CASES = {
     "scan filter grad, 3x3": (16, 16, 64, 3, 1),
     "scan filter grad, RGB stem": (64, 3, 16, 7, 2),
     "lax filter grad, 8x8 output": (16, 32, 16, 5, 2),
+    "winograd, 5x5": (16, 32, 32, 5, 1),
+    "winograd, 3x3": (16, 32, 64, 3, 1),
+    "winograd, 5x5 stride 2": (32, 8, 32, 5, 2),
 }
 
 
