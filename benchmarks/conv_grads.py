@@ -4,7 +4,7 @@ For every distinct convolution of an architecture at the paper's 128 px (as the 
 the fast decoder's 3x3 phase convs), times the forward, the input gradient and the filter
 gradient with lax's own forms, and the alternatives cvmljax.conv can use (the matmul
 forward, the matmul and phase input gradients, the scanned and one-matmul patches filter
-gradients), and marks the form conv2d picks
+gradients, Winograd's forward and joint gradients), and marks the form conv2d picks
 on CPU. This is the table behind cvmljax.conv's rules; run it to re-check them on a new CPU or
 jaxlib. Each figure is the median of --repeats calls of one jitted function.
 
@@ -69,8 +69,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     print(f"device: {jax.devices()[0].device_kind} ({jax.devices()[0].platform}), jax {jax.__version__}, "
           f"batch {a.batch}; ms per call, * = conv2d's form on CPU")
-    print(f"{'layer':<11}{'in':>5}{'C_in':>6}{'C_out':>6}{'k':>3}{'s':>3}{'fwd lax':>9}{'fwd mm':>8}"
-          f"{'dx lax':>9}{'dx mm':>9}{'dx phase':>10}{'dk lax':>9}{'dk scan':>9}{'dk patch':>10}")
+    print(f"{'layer':<11}{'in':>5}{'C_in':>6}{'C_out':>6}{'k':>3}{'s':>3}{'fwd lax':>9}{'fwd mm':>8}{'fwd wino':>10}"
+          f"{'dx lax':>9}{'dx mm':>9}{'dx phase':>10}{'dk lax':>9}{'dk scan':>9}{'dk patch':>10}{'dx+dk wino':>12}")
     total = {"lax": 0.0, "conv2d": 0.0}
     for name, side, c_in, c_out, k, s in layers(a.arch, a.size):
         keys = jax.random.split(jax.random.key(0), 3)
@@ -98,15 +98,25 @@ def main(argv=None) -> int:
                                     x, dy, repeats=a.repeats) if k == 1 or side <= 32 else float("nan"))}
         t["dx phase"] = (median_ms(jax.jit(lambda d, kk: conv.input_grad_phases(d, kk, s, pad, side, side)),
                                    dy, kernel, repeats=a.repeats) if s > 1 else float("nan"))
-        fwd_pick = "fwd mm" if conv.uses_matmul_forward(k, side, side) else "fwd lax"
-        dx_pick = {"matmul": "dx mm", "phases": "dx phase", "lax": "dx lax"}[conv.input_grad_form(k, s, out_h, out_w)]
-        dk_pick = {"patches": "dk patch", "scan": "dk scan", "lax": "dk lax"}[conv.filter_grad_form(k, out_h, out_w)]
-        cells = "".join(f"{t[c]:>{w - 1}.0f}{'*' if c in (fwd_pick, dx_pick, dk_pick) else ' '}"
-                        for c, w in (("fwd lax", 9), ("fwd mm", 8), ("dx lax", 9), ("dx mm", 9), ("dx phase", 10),
-                                     ("dk lax", 9), ("dk scan", 9), ("dk patch", 10)))
+        # Winograd: timed where its form exists (3x3 / 5x5, stride 1 or 2), dx and dk in one call
+        has_wino = -(-k // s) in (3, 5) and s <= 2 and out_h >= 4
+        t["fwd wino"] = (median_ms(jax.jit(lambda x, kk: conv.winograd_conv(x, kk, s, pad)), x, kernel,
+                                   repeats=a.repeats) if has_wino else float("nan"))
+        t["dx+dk wino"] = (median_ms(jax.jit(lambda x, kk, d: conv.winograd_conv_grads(x, kk, d, s, pad)),
+                                     x, kernel, dy, repeats=a.repeats) if has_wino else float("nan"))
+        if conv.uses_winograd(k, s, c_in, c_out, out_h, out_w, x.dtype):
+            picks = ("fwd wino", "dx+dk wino")
+        else:
+            picks = ("fwd mm" if conv.uses_matmul_forward(k, side, side) else "fwd lax",
+                     {"matmul": "dx mm", "phases": "dx phase", "lax": "dx lax"}[conv.input_grad_form(k, s, out_h, out_w)],
+                     {"patches": "dk patch", "scan": "dk scan", "lax": "dk lax"}[conv.filter_grad_form(k, out_h, out_w)])
+        cells = "".join(f"{t[c]:>{w - 1}.0f}{'*' if c in picks else ' '}"
+                        for c, w in (("fwd lax", 9), ("fwd mm", 8), ("fwd wino", 10), ("dx lax", 9), ("dx mm", 9),
+                                     ("dx phase", 10), ("dk lax", 9), ("dk scan", 9), ("dk patch", 10),
+                                     ("dx+dk wino", 12)))
         print(f"{name:<11}{side:>5}{c_in:>6}{c_out:>6}{k:>3}{s:>3}{cells}", flush=True)
         total["lax"] += t["fwd lax"] + t["dx lax"] + t["dk lax"]
-        total["conv2d"] += t[fwd_pick] + t[dx_pick] + t[dk_pick]
+        total["conv2d"] += sum(t[c] for c in picks)
     print(f"sum over layers (each once): lax {total['lax']:.0f} ms, conv2d {total['conv2d']:.0f} ms")
     return 0
 

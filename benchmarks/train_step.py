@@ -12,7 +12,8 @@ gradients of strided convs, not counted), elementwise work left out. "model" FLO
 the nominal function: the plain decoder (upsample + 5x5 conv) and lax's own gradients; "exec"
 FLOPs those this device executes: the fast decoder (36 instead of 100 MACs per low-res pixel)
 and, on CPU, cvmljax.conv's forms (their real products; the phase form of a strided conv's
-input gradient does 1.44x those of a 5x5 stride-2 conv).
+input gradient does 1.44x those of a 5x5 stride-2 conv; Winograd's batched matmuls 4-6.25x
+fewer than the direct conv, its transforms, elementwise, not counted).
 
 CPU peak (unless --peak-tflops): cores x clock x FLOPs per cycle, clock from /proc/cpuinfo,
 64 FLOP/cycle with AVX-512 (two 16-lane FMA units), 32 with AVX2 + FMA, 8 otherwise. An upper

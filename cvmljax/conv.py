@@ -19,10 +19,16 @@ on this project's 2-core AVX-512 machine, jaxlib 0.10.2, batch 32, ms per call, 
   convolution runs at a third of the forward's speed (1,728 ms for CVML-18's 5x5 convs at 64
   px, 128 channels, against 444 forward); as patches(x)^T @ dy accumulated over row tiles
   small enough for the cache, 749 ms (the decoder's 32 px layer: 1,343 -> 435 ms);
-- the filter gradient of a 1x1 conv: one patches(x)^T @ dy matmul (249 -> 38 ms).
+- the filter gradient of a 1x1 conv: one patches(x)^T @ dy matmul (249 -> 38 ms);
+- 3x3 and 5x5 convs onto maps of 16x16 and more with at least 32 channels each side: forward
+  and both gradients by Winograd F(4x4, k x k) (cvmljax.winograd: batched matmuls with 4x /
+  6.25x fewer multiply-adds); a 5x5 stride-2 conv first becomes the 3x3 stride-1 conv of its
+  4 input phases (space-to-depth). CVML-18's 32 px residual conv, forward + both gradients:
+  about 2.7 s -> 0.9 s; the fast decoder's 32 px 3x3 layer: 1,660 -> 880 ms.
 
 Each form sums the same products as lax's (exact in float64, tests/test_conv.py); float32
-results differ by rounding only. The rules are static per layer shape.
+results differ by rounding only (Winograd's transforms: a few 1e-6 of the output's scale,
+tests/test_winograd.py). The rules are static per layer shape.
 """
 from __future__ import annotations
 
