@@ -104,7 +104,7 @@ def main(argv=None) -> int:
                                    repeats=a.repeats) if has_wino else float("nan"))
         t["dx+dk wino"] = (median_ms(jax.jit(lambda x, kk, d: conv.winograd_conv_grads(x, kk, d, s, pad)),
                                      x, kernel, dy, repeats=a.repeats) if has_wino else float("nan"))
-        if conv.uses_winograd(k, s, c_in, c_out, out_h, out_w, x.dtype):
+        if conv.uses_winograd(k, s, a.batch, c_in, c_out, out_h, out_w, x.dtype):
             picks = ("fwd wino", "dx+dk wino")
         else:
             picks = ("fwd mm" if conv.uses_matmul_forward(k, side, side) else "fwd lax",

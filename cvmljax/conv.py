@@ -20,15 +20,17 @@ on this project's 2-core AVX-512 machine, jaxlib 0.10.2, batch 32, ms per call, 
   px, 128 channels, against 444 forward); as patches(x)^T @ dy accumulated over row tiles
   small enough for the cache, 749 ms (the decoder's 32 px layer: 1,343 -> 435 ms);
 - the filter gradient of a 1x1 conv: one patches(x)^T @ dy matmul (249 -> 38 ms);
-- 3x3 and 5x5 convs onto maps of 16x16 and more with at least 32 channels each side: forward
+- 3x3 and 5x5 convs onto maps of 16x16 and more with at least 32 channels each side, in
+  batches of 16 and more: forward
   and both gradients by Winograd F(4x4, k x k) (cvmljax.winograd: batched matmuls with 4x /
   6.25x fewer multiply-adds); a 5x5 stride-2 conv first becomes the 3x3 stride-1 conv of its
   4 input phases (space-to-depth). CVML-18's 32 px residual conv, forward + both gradients:
   about 2.7 s -> 0.9 s; the fast decoder's 32 px 3x3 layer: 1,660 -> 880 ms.
 
 Each form sums the same products as lax's (exact in float64, tests/test_conv.py); float32
-results differ by rounding only (Winograd's transforms: a few 1e-6 of the output's scale,
-tests/test_winograd.py). The rules are static per layer shape.
+results differ by rounding only (Winograd's transforms: a few 1e-6 of the output's scale, up
+to ~1e-5 for a filter gradient summed over a whole batch; tests/test_winograd.py). The rules
+are static per layer shape.
 """
 from __future__ import annotations
 
@@ -46,6 +48,7 @@ SCAN_FILTER_GRAD_MIN_PIXELS = 256  # output maps of at least 16x16
 PATCHES_CHUNK_FLOATS = 1 << 22  # ~16 MB of patches per scan step: cache-sized matmuls
 WINOGRAD_MIN_PIXELS = 256  # output maps of at least 16x16
 WINOGRAD_MIN_CHANNELS = 32
+WINOGRAD_MIN_BATCH = 16
 WINOGRAD_TILE = 4  # F(4x4, k x k): 6.25x (5x5) and 4x (3x3) fewer multiply-adds than direct
 
 
@@ -57,7 +60,7 @@ def _lax_conv(x, kernel, stride: int, pad: int):
 def _forward(x, kernel, stride: int, pad: int):
     k = kernel.shape[0]
     out_h, out_w = (_output_size(n, k, stride, pad) for n in x.shape[1:3])
-    if uses_winograd(k, stride, *kernel.shape[2:], out_h, out_w, x.dtype):
+    if uses_winograd(k, stride, x.shape[0], *kernel.shape[2:], out_h, out_w, x.dtype):
         cpu = lambda x, kernel: winograd_conv(x, kernel, stride, pad)  # noqa: E731
     elif uses_matmul_forward(k, *x.shape[1:3]):
         cpu = lambda x, kernel: forward_matmul(x, kernel, stride, pad)  # noqa: E731
@@ -258,16 +261,18 @@ def winograd_conv_grads(x, kernel, dy, stride: int, pad: int):
     return _depth_to_space_grad(dz, x.shape, k, stride, pad), _phase_kernel_grad(dk2, k, stride)
 
 
-def uses_winograd(k: int, stride: int, c_in: int, c_out: int, out_h: int, out_w: int, dtype) -> bool:
+def uses_winograd(k: int, stride: int, batch: int, c_in: int, c_out: int, out_h: int, out_w: int,
+                  dtype) -> bool:
     """3x3 and 5x5 convs (stride 1, or 5x5 stride 2 as 3x3 on phases) onto maps of 16x16 and more.
 
-    With fewer than WINOGRAD_MIN_CHANNELS channels in (phases counted) or out, the transforms cost
+    With fewer than WINOGRAD_MIN_CHANNELS channels in (phases counted) or out, or batches below
+    WINOGRAD_MIN_BATCH (the predictor's single crop: 4-10x slower there), the transforms cost
     more than the matmuls save. float32 or float64 only: the transforms would cost bfloat16 its
     few bits.
     """
     span = -(-k // stride)
     return (span in (3, 5) and stride <= 2 and out_h * out_w >= WINOGRAD_MIN_PIXELS
-            and min(stride * stride * c_in, c_out) >= WINOGRAD_MIN_CHANNELS
+            and batch >= WINOGRAD_MIN_BATCH and min(stride * stride * c_in, c_out) >= WINOGRAD_MIN_CHANNELS
             and jnp.dtype(dtype) in (jnp.float32, jnp.float64))
 
 
@@ -304,7 +309,7 @@ def _conv2d_bwd(stride, pad, residuals, dy):
 
     def cpu_grads(dy):
         k = kernel.shape[0]
-        if uses_winograd(k, stride, *kernel.shape[2:], *dy.shape[1:3], x.dtype):
+        if uses_winograd(k, stride, x.shape[0], *kernel.shape[2:], *dy.shape[1:3], x.dtype):
             return winograd_conv_grads(x, kernel, dy, stride, pad)
         form = input_grad_form(k, stride, *dy.shape[1:3])
         if form == "matmul":

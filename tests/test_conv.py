@@ -11,9 +11,9 @@ def _lax_grads(x, kernel, stride, pad, dy):
     return jax.vjp(lambda x, k: conv._lax_conv(x, k, stride, pad), x, kernel)[1](dy)
 
 
-def _problem(h, w, c, o, k, stride, pad, dtype, seed=0):
+def _problem(h, w, c, o, k, stride, pad, dtype, seed=0, batch=2):
     keys = jax.random.split(jax.random.key(seed), 3)
-    x = jax.random.normal(keys[0], (2, h, w, c), dtype)
+    x = jax.random.normal(keys[0], (batch, h, w, c), dtype)
     kernel = jax.random.normal(keys[1], (k, k, c, o), dtype)
     out = jax.eval_shape(lambda: conv._lax_conv(x, kernel, stride, pad)).shape
     return x, kernel, jax.random.normal(keys[2], out, dtype)
@@ -76,14 +76,19 @@ RULE_CASES = {
 @pytest.mark.parametrize("case", sorted(RULE_CASES))
 def test_conv2d_value_and_gradients_match_lax(case):
     h, c_in, c_out, k, stride = RULE_CASES[case]
-    x, kernel, dy = _problem(h, h, c_in, c_out, k, stride, k // 2, jnp.float32, seed=1)
+    batch = conv.WINOGRAD_MIN_BATCH if case.startswith("winograd") else 2
+    x, kernel, dy = _problem(h, h, c_in, c_out, k, stride, k // 2, jnp.float32, seed=1, batch=batch)
+    assert conv.uses_winograd(k, stride, batch, c_in, c_out, *dy.shape[1:3], x.dtype) == case.startswith("winograd")
     y, vjp = jax.vjp(lambda x, kk: conv.conv2d(x, kk, stride, k // 2), x, kernel)
     want = conv._lax_conv(x, kernel, stride, k // 2)
     np.testing.assert_allclose(y, want, rtol=1e-5, atol=1e-5 * float(jnp.max(jnp.abs(want))))
     got = jax.jit(vjp)(dy)
+    # Winograd's transforms (points +-2, +-1/2) round more: its filter gradient, a sum over
+    # B x H x W products, differs by up to ~1e-5 of the gradient's scale
+    tol = 5e-5 if case.startswith("winograd") else 1e-5
     for a, b in zip(got, _lax_grads(x, kernel, stride, k // 2, dy)):
         assert a.dtype == b.dtype
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * float(jnp.max(jnp.abs(b))))
+        np.testing.assert_allclose(a, b, rtol=tol, atol=tol * float(jnp.max(jnp.abs(b))))
 
 
 def test_rules_pick_the_forms_the_docstring_states():

@@ -84,18 +84,19 @@ def test_float32_error_is_a_few_ulps_of_the_output_scale():
 
 def test_rule_picks_winograd_only_where_it_pays():
     f32 = jnp.float32
-    assert conv.uses_winograd(5, 1, 128, 128, 64, 64, f32) and conv.uses_winograd(3, 1, 256, 512, 32, 32, f32)
-    assert conv.uses_winograd(5, 2, 128, 256, 32, 32, f32)  # 3x3 on 4 x 128 phases
-    assert not conv.uses_winograd(5, 2, 3, 128, 64, 64, f32)  # RGB input: 12 phase channels
-    assert not conv.uses_winograd(3, 1, 128, 12, 64, 64, f32)  # the decoder's RGB output layer
-    assert not conv.uses_winograd(5, 1, 512, 512, 8, 8, f32)  # maps below 16x16
-    assert not conv.uses_winograd(7, 2, 64, 64, 64, 64, f32) and not conv.uses_winograd(1, 1, 64, 64, 64, 64, f32)
-    assert not conv.uses_winograd(5, 1, 128, 128, 64, 64, jnp.bfloat16)
+    assert conv.uses_winograd(5, 1, 32, 128, 128, 64, 64, f32) and conv.uses_winograd(3, 1, 32, 256, 512, 32, 32, f32)
+    assert conv.uses_winograd(5, 2, 32, 128, 256, 32, 32, f32)  # 3x3 on 4 x 128 phases
+    assert not conv.uses_winograd(5, 2, 32, 3, 128, 64, 64, f32)  # RGB input: 12 phase channels
+    assert not conv.uses_winograd(3, 1, 32, 128, 12, 64, 64, f32)  # the decoder's RGB output layer
+    assert not conv.uses_winograd(5, 1, 32, 512, 512, 8, 8, f32)  # maps below 16x16
+    assert not conv.uses_winograd(7, 2, 32, 64, 64, 64, 64, f32) and not conv.uses_winograd(1, 1, 32, 64, 64, 64, 64, f32)
+    assert not conv.uses_winograd(5, 1, 32, 128, 128, 64, 64, jnp.bfloat16)
+    assert not conv.uses_winograd(5, 1, 1, 128, 128, 64, 64, f32)  # the predictor's single crop
 
 
 def test_cpu_step_of_a_winograd_layer_has_no_convolution():
     """Forward and both gradients run as batched matmuls: no convolution is left to XLA:CPU."""
-    x, kernel, _ = _problem(2, 16, 16, 32, 32, 5, 1, 2, jnp.float32)
+    x, kernel, _ = _problem(16, 16, 16, 32, 32, 5, 1, 2, jnp.float32)
     grad = jax.jit(jax.grad(lambda x, k: jnp.sum(conv.conv2d(x, k, 1, 2) ** 2), argnums=(0, 1)))
     assert "convolution(" not in grad.lower(x, kernel).compile().as_text()
     reference = jax.jit(jax.grad(lambda x, k: jnp.sum(_lax(x, k, 1, 2) ** 2), argnums=(0, 1)))
