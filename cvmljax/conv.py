@@ -107,22 +107,31 @@ def forward_matmul(x_BxHxWxC, kernel, stride: int, pad: int):
 
 
 def input_grad_matmul(dy_BxHoxWoxO, kernel, stride: int, pad: int, in_h: int, in_w: int):
-    """d(conv)/dx as dy @ kernel^T to per-pixel patches, each tap then added back in place."""
+    """d(conv)/dx as dy @ kernel^T to per-pixel patches, each tap then added back in place.
+
+    Tap (u, v) = (stride e + a, stride f + b) of output pixel (q, r) lands on padded input pixel
+    (stride (q + e) + a, stride (r + f) + b): in phase (a, b) of the input, shifted by (e, f).
+    Each phase sums its taps' shifted patches; one depth-to-space interleaves the phases (no
+    interior padding: fewer, denser ops than placing every tap on the full grid).
+    """
     k = kernel.shape[0]
-    out_h, out_w = dy_BxHoxWoxO.shape[1:3]
+    b, out_h, out_w, _ = dy_BxHoxWoxO.shape
+    c = kernel.shape[2]
     patches = jnp.einsum("bhwo,uvco->bhwuvc", dy_BxHoxWoxO, kernel)
-    padded_h, padded_w = in_h + 2 * pad, in_w + 2 * pad
-    span_h, span_w = stride * (out_h - 1) + 1, stride * (out_w - 1) + 1
+    rows, cols = -(-(in_h + 2 * pad) // stride), -(-(in_w + 2 * pad) // stride)
     zero = jnp.zeros((), patches.dtype)
-    total = None
-    for u in range(k):
-        for v in range(k):
-            # interior padding puts the output grid's pixels stride apart, offset (u, v)
-            placed = jax.lax.pad(patches[:, :, :, u, v, :], zero,
-                                 ((0, 0, 0), (u, padded_h - u - span_h, stride - 1),
-                                  (v, padded_w - v - span_w, stride - 1), (0, 0, 0)))
-            total = placed if total is None else total + placed
-    return total[:, pad:pad + in_h, pad:pad + in_w, :]
+    phases = []
+    for a in range(stride):
+        for b_ in range(stride):
+            total = None
+            for e in range(-(-(k - a) // stride)):
+                for f in range(-(-(k - b_) // stride)):
+                    shifted = jax.lax.pad(patches[:, :, :, a + stride * e, b_ + stride * f, :], zero,
+                                          ((0, 0, 0), (e, rows - out_h - e, 0), (f, cols - out_w - f, 0), (0, 0, 0)))
+                    total = shifted if total is None else total + shifted
+            phases.append(total if total is not None else jnp.zeros((b, rows, cols, c), patches.dtype))
+    dxp = jnp.stack(phases, 3).reshape(b, rows, cols, stride, stride, c).transpose(0, 1, 3, 2, 4, 5)
+    return dxp.reshape(b, rows * stride, cols * stride, c)[:, pad:pad + in_h, pad:pad + in_w, :]
 
 
 def _phase_taps(k: int, stride: int, pad: int):
@@ -270,6 +279,8 @@ def uses_winograd(k: int, stride: int, batch: int, c_in: int, c_out: int, out_h:
     more than the matmuls save. float32 or float64 only: the transforms would cost bfloat16 its
     few bits.
     """
+    if not isinstance(batch, (int, np.integer)):  # a symbolic batch (jax.export): any size
+        return False
     span = -(-k // stride)
     return (span in (3, 5) and stride <= 2 and out_h * out_w >= WINOGRAD_MIN_PIXELS
             and batch >= WINOGRAD_MIN_BATCH and min(stride * stride * c_in, c_out) >= WINOGRAD_MIN_CHANNELS

@@ -92,6 +92,8 @@ def test_rule_picks_winograd_only_where_it_pays():
     assert not conv.uses_winograd(7, 2, 32, 64, 64, 64, 64, f32) and not conv.uses_winograd(1, 1, 32, 64, 64, 64, 64, f32)
     assert not conv.uses_winograd(5, 1, 32, 128, 128, 64, 64, jnp.bfloat16)
     assert not conv.uses_winograd(5, 1, 1, 128, 128, 64, 64, f32)  # the predictor's single crop
+    batch, = jax.export.symbolic_shape("b")  # an exported network's batch: any size, no Winograd
+    assert not conv.uses_winograd(5, 1, batch, 128, 128, 64, 64, f32)
 
 
 def test_cpu_step_of_a_winograd_layer_has_no_convolution():
