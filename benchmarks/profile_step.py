@@ -24,12 +24,12 @@ import time
 from pathlib import Path
 
 import jax
-import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import train_step  # noqa: E402  (benchmarks/train_step.py)
 from cvmljax import config as config_lib  # noqa: E402
-from cvmljax import train as train_lib  # noqa: E402
 
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT )?(%?[\w.\-]+) = (\S+) (\w[\w\-]*)\(")
 _OP_NAME = re.compile(r'op_name="([^"]*)"')
@@ -70,20 +70,13 @@ def main(argv=None) -> int:
     p.add_argument("--top", type=int, default=25, help="ops to list (default 25)")
     a = p.parse_args(argv)
 
-    if a.demo:
-        cfg = config_lib.demo()
-    else:
-        cfg = config_lib.paper(a.arch)
+    cfg = config_lib.demo() if a.demo else config_lib.paper(a.arch)
+    if not a.demo:
         cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, image_size=a.size),
-                                  train=dataclasses.replace(cfg.train, batch_size=a.batch, augment=False))
-    mesh = train_lib.make_mesh()
-    graphdef, state = train_lib.init_state(cfg, mesh)
-    step = train_lib.make_train_step(graphdef, cfg, mesh)
+                                  train=dataclasses.replace(cfg.train, batch_size=a.batch))
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, augment=False))  # as train_step.py
+    step, state, data, _, key, _ = train_step.step_on_random_batch(cfg)
     size, batch = cfg.model.image_size, cfg.train.batch_size
-    rng = np.random.default_rng(0)
-    host = {k: rng.integers(0, 256, (batch, size, size, 3), dtype=np.uint8) for k in ("crops", "targets")}
-    data = jax.device_put(host, train_lib.batch_sharded(mesh))
-    key = jax.random.key(0)
     compiled = step.lower(state, data, key).compile()
     index = hlo_index(compiled.as_text())
 

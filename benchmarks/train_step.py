@@ -109,16 +109,21 @@ def cpu_peak_tflops() -> float:
     return os.cpu_count() * mhz * 1e6 * per_cycle / 1e12
 
 
-def bench_config(cfg: config_lib.AEConfig, warmup: int, steps: int) -> dict:
-    """Times cvmljax.train's step on random uint8 crops and targets; returns the figures."""
+def step_on_random_batch(cfg: config_lib.AEConfig):
+    """(jitted step, state, batch on the devices, host batch, key, mesh): random uint8 crops and targets."""
     mesh = train_lib.make_mesh()
     graphdef, state = train_lib.init_state(cfg, mesh)
     step = train_lib.make_train_step(graphdef, cfg, mesh)
     size, batch = cfg.model.image_size, cfg.train.batch_size
     rng = np.random.default_rng(0)
     host = {k: rng.integers(0, 256, (batch, size, size, 3), dtype=np.uint8) for k in ("crops", "targets")}
-    data = jax.device_put(host, train_lib.batch_sharded(mesh))
-    key = jax.random.key(0)
+    return step, state, jax.device_put(host, train_lib.batch_sharded(mesh)), host, jax.random.key(0), mesh
+
+
+def bench_config(cfg: config_lib.AEConfig, warmup: int, steps: int) -> dict:
+    """Times cvmljax.train's step on random uint8 crops and targets; returns the figures."""
+    step, state, data, host, key, mesh = step_on_random_batch(cfg)
+    batch = cfg.train.batch_size
 
     def macs_per_image(model_cfg, platform):
         c = dataclasses.replace(cfg, model=model_cfg)
