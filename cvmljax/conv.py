@@ -21,10 +21,9 @@ on this project's 2-core AVX-512 machine, jaxlib 0.10.2, batch 32, ms per call, 
   small enough for the cache, 749 ms (the decoder's 32 px layer: 1,343 -> 435 ms);
 - the filter gradient of a 1x1 conv: one patches(x)^T @ dy matmul (249 -> 38 ms);
 - 3x3 and 5x5 convs onto maps of 16x16 and more with at least 32 channels each side, in
-  batches of 16 and more: forward
-  and both gradients by Winograd F(4x4, k x k) (cvmljax.winograd: batched matmuls with 4x /
-  6.25x fewer multiply-adds); a 5x5 stride-2 conv first becomes the 3x3 stride-1 conv of its
-  4 input phases (space-to-depth). CVML-18's 32 px residual conv, forward + both gradients:
+  batches of 16 and more: forward and both gradients by Winograd F(4x4, k x k)
+  (cvmljax.winograd: batched matmuls with 4x / 6.25x fewer multiply-adds); a 5x5 stride-2
+  conv first becomes the 3x3 stride-1 conv of its 4 input phases (space-to-depth). CVML-18's 32 px residual conv, forward + both gradients:
   about 2.7 s -> 0.9 s; the fast decoder's 32 px 3x3 layer: 1,660 -> 880 ms.
 
 Each form sums the same products as lax's (exact in float64, tests/test_conv.py); float32
