@@ -10,8 +10,8 @@ V^T @ dM with dM = A dY A^T, so the backward runs in the Winograd domain too.
 
 A, B, G are the Toom-Cook matrices for the interpolation points POINTS, solved exactly in
 rationals: in float64 every form equals lax's convolution to rounding (tests/test_winograd.py);
-in float32 the error is a few 1e-6 of the output's scale, as for cuDNN's and oneDNN's Winograd
-kernels. The work runs over chunks of the batch (lax.map / scan) so that the Winograd-domain
+in float32 the error is a few 1e-6 of the output's scale (up to ~1e-5 of a filter gradient's,
+a sum over the whole batch). The work runs over chunks of the batch (lax.map / scan) so that the Winograd-domain
 arrays, n^2 / m^2 times the input, stay small and reuse one buffer.
 """
 from __future__ import annotations
