@@ -92,6 +92,21 @@ def _output_size(size: int, k: int, stride: int, pad: int) -> int:
     return (size + 2 * pad - k) // stride + 1
 
 
+def depth_to_space(x_BxHxWxSSC, stride: int):
+    """B x H x W x (a, b, c) phases -> B x stride H x stride W x C: pixel (stride i + a, stride j + b)."""
+    b, h, w, ssc = x_BxHxWxSSC.shape
+    c = ssc // (stride * stride)
+    x = x_BxHxWxSSC.reshape(b, h, w, stride, stride, c).transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(b, h * stride, w * stride, c)
+
+
+def space_to_depth(x_BxHxWxC, stride: int):
+    """The inverse of depth_to_space (H and W multiples of stride)."""
+    b, h, w, c = x_BxHxWxC.shape
+    x = x_BxHxWxC.reshape(b, h // stride, stride, w // stride, stride, c).transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(b, h // stride, w // stride, stride * stride * c)
+
+
 def _patches(x_BxHxWxC, k: int, stride: int, pad: int):
     """B x Ho x Wo x K x K x C: the input pixels under each output pixel's kernel window."""
     out_h, out_w = (_output_size(n, k, stride, pad) for n in x_BxHxWxC.shape[1:3])
@@ -129,8 +144,8 @@ def input_grad_matmul(dy_BxHoxWoxO, kernel, stride: int, pad: int, in_h: int, in
                                           ((0, 0, 0), (e, rows - out_h - e, 0), (f, cols - out_w - f, 0), (0, 0, 0)))
                     total = shifted if total is None else total + shifted
             phases.append(total if total is not None else jnp.zeros((b, rows, cols, c), patches.dtype))
-    dxp = jnp.stack(phases, 3).reshape(b, rows, cols, stride, stride, c).transpose(0, 1, 3, 2, 4, 5)
-    return dxp.reshape(b, rows * stride, cols * stride, c)[:, pad:pad + in_h, pad:pad + in_w, :]
+    dxp = depth_to_space(jnp.concatenate(phases, axis=3), stride)
+    return dxp[:, pad:pad + in_h, pad:pad + in_w, :]
 
 
 def _phase_taps(k: int, stride: int, pad: int):
@@ -171,9 +186,7 @@ def input_grad_phases(dy_BxHoxWoxO, kernel, stride: int, pad: int, in_h: int, in
             (-e0, cols - 1 + e0 + span - 1 - (out_w - 1), 0), (0, 0, 0))
     dyp = jax.lax.pad(dy_BxHoxWoxO, jnp.zeros((), dy_BxHoxWoxO.dtype), pads)
     phases = _lax_conv(dyp, w, 1, 0)  # B rows cols (a b c)
-    b = phases.shape[0]
-    dx = phases.reshape(b, rows, cols, stride, stride, c_in).transpose(0, 1, 3, 2, 4, 5)
-    return dx.reshape(b, rows * stride, cols * stride, c_in)[:, :in_h, :in_w, :]
+    return depth_to_space(phases, stride)[:, :in_h, :in_w, :]
 
 
 def filter_grad_patches(x_BxHxWxC, dy_BxHoxWoxO, k: int, stride: int, pad: int):
@@ -214,22 +227,20 @@ def _space_to_depth(x_BxHxWxC, k: int, stride: int, pad: int):
     A stride-s k x k conv of x is the stride-1 ceil(k/s)-square valid conv of Z with the kernel
     _phase_kernel rearranges; Z has as many rows as that conv needs.
     """
-    b, h, w, c = x_BxHxWxC.shape
+    _, h, w, _ = x_BxHxWxC.shape
     span = -(-k // stride)
     out_h, out_w = (_output_size(n, k, stride, pad) for n in (h, w))
     rows, cols = out_h + span - 1, out_w + span - 1
     xp = jax.lax.pad(x_BxHxWxC, jnp.zeros((), x_BxHxWxC.dtype),
                      ((0, 0, 0), (pad, stride * rows - h - pad, 0), (pad, stride * cols - w - pad, 0), (0, 0, 0)))
-    z = xp.reshape(b, rows, stride, cols, stride, c).transpose(0, 1, 3, 2, 4, 5)
-    return z.reshape(b, rows, cols, stride * stride * c)
+    return space_to_depth(xp, stride)
 
 
 def _depth_to_space_grad(dz, x_shape, k: int, stride: int, pad: int):
     """The transpose of _space_to_depth: dZ back to d/dx."""
-    b, h, w, c = x_shape
+    _, h, w, _ = x_shape
     rows, cols = dz.shape[1:3]
-    dxp = dz.reshape(b, rows, cols, stride, stride, c).transpose(0, 1, 3, 2, 4, 5)
-    dxp = dxp.reshape(b, rows * stride, cols * stride, c)
+    dxp = depth_to_space(dz, stride)
     return jax.lax.pad(dxp, jnp.zeros((), dz.dtype),
                        ((0, 0, 0), (-pad, h + pad - stride * rows, 0), (-pad, w + pad - stride * cols, 0), (0, 0, 0)))
 

@@ -20,7 +20,7 @@ import numpy as np
 from flax import nnx
 
 from cvmljax.config import ModelConfig
-from cvmljax.conv import conv2d
+from cvmljax.conv import conv2d, depth_to_space
 
 ENCODER_WIDTHS = (128, 256, 256, 512, 512)  # CVML encoders, one per stride-2 stage
 DECODER_WIDTHS = (512, 256, 256, 128)  # CVML decoder convs before the last (-> 3 channels)
@@ -109,12 +109,9 @@ class UpConv(nnx.Module):
         # sum the taps in the wider of param and compute dtype, then round once
         kernel = phase_kernels(kernel.astype(jnp.promote_types(kernel.dtype, self.dtype)))
         kernel = kernel.astype(self.dtype)
-        cout = self.conv.out_features
         bias = jnp.tile(self.conv.bias[...], 4).astype(self.dtype)[None, None, None, :]
         y = conv2d(x_BxHxWxC.astype(self.dtype), kernel, 1, 1) + bias
-        b, h, w, _ = y.shape
-        y = y.reshape(b, h, w, 2, 2, cout).transpose(0, 1, 3, 2, 4, 5)
-        return y.reshape(b, 2 * h, 2 * w, cout)
+        return depth_to_space(y, 2)
 
 
 class BaseEncoder(nnx.Module):
