@@ -1,11 +1,11 @@
 """Where one autoencoder training step spends its time: the HLO ops of the compiled step, by time.
 
-Traces cvmljax.train's jitted step with jax.profiler (one step after a warm-up), reads the
-perfetto trace's op events, and prints the ops with the most time, each with its kind
-(the jax primitive it came from: conv_general_dilated, dot_general, exp, ...), its output shape and the source line XLA kept in its
-metadata, and the time per kind. On this 2-core CPU two ops can run at once, so the summed op
-time may exceed the step's wall time. Used to find the slow convolution cases cvmljax.conv
-handles; run it again after a jaxlib upgrade.
+Traces cvmljax.train's jitted step with jax.profiler (one step after two warm-up steps), reads
+the perfetto trace's op events, and prints the time per kind (the jax primitive an op came
+from: conv_general_dilated, dot_general, expm1, ...) and the ops with the most time, each with
+its output shape and the source path XLA kept in its metadata. On this 2-core CPU two ops can
+run at once, so the summed op time may exceed the step's wall time. Used to find the slow
+convolution cases cvmljax.conv handles; run it again after a jaxlib upgrade.
 
     .venv/bin/python benchmarks/profile_step.py --arch resnet18 --batch 32 --top 25
     .venv/bin/python benchmarks/profile_step.py --demo
@@ -47,10 +47,12 @@ def hlo_index(hlo_text: str) -> dict[str, tuple[str, str, str]]:
     return index
 
 
-def op_kind(opcode: str, shape: str, source: str) -> str:
-    """The jax primitive an op came from (XLA:CPU wraps convolutions and dots in fusions)."""
-    primitive = source.rsplit("/", 1)[-1] if source else ""
-    return primitive or opcode
+def op_kind(opcode: str, source: str) -> str:
+    """The jax primitive an op came from (XLA:CPU wraps convolutions and dots in fusions).
+
+    Ops without a jax call path (parameter copies named after the parameter) keep their opcode.
+    """
+    return source.rsplit("/", 1)[-1] if "/" in source else opcode
 
 
 def op_events(trace_dir: Path) -> list[tuple[str, float]]:
@@ -98,7 +100,8 @@ def main(argv=None) -> int:
             per_op[name] += ms
     per_kind = collections.defaultdict(float)
     for name, ms in per_op.items():
-        per_kind[op_kind(*index[name])] += ms
+        opcode, _, source = index[name]
+        per_kind[op_kind(opcode, source)] += ms
     total = sum(per_op.values())
     label = "demo preset" if a.demo else f"{a.arch} {size} px"
     print(f"{label}, batch {batch}: step {1e3 * wall:.0f} ms wall, {total:.0f} ms summed over {len(per_op)} ops")
