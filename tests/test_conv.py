@@ -4,19 +4,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conv_problems import conv_problem as _problem
 from cvmljax import conv
 
 
 def _lax_grads(x, kernel, stride, pad, dy):
     return jax.vjp(lambda x, k: conv._lax_conv(x, k, stride, pad), x, kernel)[1](dy)
-
-
-def _problem(h, w, c, o, k, stride, pad, dtype, seed=0, batch=2):
-    keys = jax.random.split(jax.random.key(seed), 3)
-    x = jax.random.normal(keys[0], (batch, h, w, c), dtype)
-    kernel = jax.random.normal(keys[1], (k, k, c, o), dtype)
-    out = jax.eval_shape(lambda: conv._lax_conv(x, kernel, stride, pad)).shape
-    return x, kernel, jax.random.normal(keys[2], out, dtype)
 
 
 # (h, w, k, stride, pad): the nets' layers (5x5 s2 p2, 7x7 s2 p3, 1x1 s2, 3x3 s1 p1) and

@@ -4,6 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conv_problems import conv_problem
 from cvmljax import conv, winograd
 
 
@@ -16,18 +17,6 @@ def test_toom_cook_matrices_satisfy_the_identity(m, r):
     identity = np.einsum("ij,jk,jl->ikl", at, g, bt)
     want = np.array([[[float(l == i + k) for l in range(n)] for k in range(r)] for i in range(m)])
     np.testing.assert_allclose(identity, want, atol=1e-13)
-
-
-def _lax(x, kernel, stride, pad):
-    return conv._lax_conv(x, kernel, stride, pad)
-
-
-def _problem(b, h, w, c, o, k, stride, pad, dtype, seed=0):
-    keys = jax.random.split(jax.random.key(seed), 3)
-    x = jax.random.normal(keys[0], (b, h, w, c), dtype)
-    kernel = jax.random.normal(keys[1], (k, k, c, o), dtype)
-    out = jax.eval_shape(lambda: _lax(x, kernel, stride, pad)).shape
-    return x, kernel, jax.random.normal(keys[2], out, dtype)
 
 
 def _max_rel(a, b):
@@ -46,11 +35,11 @@ def test_forward_and_gradients_are_exact_in_float64(h, w, k, stride, pad, m, mon
     """F(4x4) as conv2d uses it, and F(2x2) on a few cases: every tile size is exact."""
     monkeypatch.setattr(conv, "WINOGRAD_TILE", m)
     with jax.enable_x64(True):
-        x, kernel, dy = _problem(3, h, w, 4, 5, k, stride, pad, jnp.float64)
+        x, kernel, dy = conv_problem(h, w, 4, 5, k, stride, pad, jnp.float64, batch=3)
 
         @jax.jit
         def both(x, kernel, dy):
-            y, vjp = jax.vjp(lambda x, kk: _lax(x, kk, stride, pad), x, kernel)
+            y, vjp = jax.vjp(lambda x, kk: conv._lax_conv(x, kk, stride, pad), x, kernel)
             return ((conv.winograd_conv(x, kernel, stride, pad), *conv.winograd_conv_grads(x, kernel, dy, stride, pad)),
                     (y, *vjp(dy)))
 
@@ -65,19 +54,19 @@ def test_batch_chunks_give_the_same_result(monkeypatch, chunk_floats):
     """One image per chunk, two (of six), or the whole batch in one."""
     monkeypatch.setattr(winograd, "CHUNK_FLOATS", chunk_floats)
     with jax.enable_x64(True):
-        x, kernel, dy = _problem(6, 13, 14, 5, 3, 5, 1, 2, jnp.float64)
+        x, kernel, dy = conv_problem(13, 14, 5, 3, 5, 1, 2, jnp.float64, batch=6)
         got = jax.jit(lambda x, kk, dy: (winograd.conv(x, kk, 2, 4), *winograd.conv_grads(x, kk, dy, 2, 4)))(x, kernel, dy)
-        y, vjp = jax.vjp(lambda x, kk: _lax(x, kk, 1, 2), x, kernel)
+        y, vjp = jax.vjp(lambda x, kk: conv._lax_conv(x, kk, 1, 2), x, kernel)
         for a, b in zip(got, (y, *vjp(dy))):
             assert _max_rel(a, b) < 1e-13
 
 
 def test_float32_error_is_a_few_ulps_of_the_output_scale():
     """F(4x4, 5x5) in float32: the rounding the transforms add stays near 1e-6 relative."""
-    x, kernel, _ = _problem(2, 32, 32, 64, 64, 5, 1, 2, jnp.float32)
+    x, kernel, _ = conv_problem(32, 32, 64, 64, 5, 1, 2, jnp.float32)
     got = np.asarray(winograd.conv(x, kernel, 2, 4), np.float64)
     with jax.enable_x64(True):
-        ref = np.asarray(_lax(jnp.asarray(x, jnp.float64), jnp.asarray(kernel, jnp.float64), 1, 2))
+        ref = np.asarray(conv._lax_conv(jnp.asarray(x, jnp.float64), jnp.asarray(kernel, jnp.float64), 1, 2))
     error = np.abs(got - ref).max() / np.abs(ref).max()
     assert 1e-8 < error < 1e-5  # float32 rounding, and nothing worse
 
@@ -98,8 +87,8 @@ def test_rule_picks_winograd_only_where_it_pays():
 
 def test_cpu_step_of_a_winograd_layer_has_no_convolution():
     """Forward and both gradients run as batched matmuls: no convolution is left to XLA:CPU."""
-    x, kernel, _ = _problem(16, 16, 16, 32, 32, 5, 1, 2, jnp.float32)
+    x, kernel, _ = conv_problem(16, 16, 32, 32, 5, 1, 2, jnp.float32, batch=16)
     grad = jax.jit(jax.grad(lambda x, k: jnp.sum(conv.conv2d(x, k, 1, 2) ** 2), argnums=(0, 1)))
     assert "convolution(" not in grad.lower(x, kernel).compile().as_text()
-    reference = jax.jit(jax.grad(lambda x, k: jnp.sum(_lax(x, k, 1, 2) ** 2), argnums=(0, 1)))
+    reference = jax.jit(jax.grad(lambda x, k: jnp.sum(conv._lax_conv(x, k, 1, 2) ** 2), argnums=(0, 1)))
     assert "convolution(" in reference.lower(x, kernel).compile().as_text()  # the test can fail
