@@ -99,7 +99,7 @@ def main(argv=None) -> int:
         t["dx phase"] = (median_ms(jax.jit(lambda d, kk: conv.input_grad_phases(d, kk, s, pad, side, side)),
                                    dy, kernel, repeats=a.repeats) if s > 1 else float("nan"))
         # Winograd: timed where its form exists (3x3 / 5x5, stride 1 or 2), dx and dk in one call
-        has_wino = -(-k // s) in (3, 5) and s <= 2 and out_h >= 4
+        has_wino = conv.has_winograd_form(k, s) and out_h >= 4
         t["fwd wino"] = (median_ms(jax.jit(lambda x, kk: conv.winograd_conv(x, kk, s, pad)), x, kernel,
                                    repeats=a.repeats) if has_wino else float("nan"))
         t["dx+dk wino"] = (median_ms(jax.jit(lambda x, kk, d: conv.winograd_conv_grads(x, kk, d, s, pad)),

@@ -280,6 +280,11 @@ def winograd_conv_grads(x, kernel, dy, stride: int, pad: int):
     return _depth_to_space_grad(dz, x.shape, k, stride, pad), _phase_kernel_grad(dk2, k, stride)
 
 
+def has_winograd_form(k: int, stride: int) -> bool:
+    """winograd_conv exists for this layer: 3x3 or 5x5 stride 1, or 5x5 stride 2 (3x3 on phases)."""
+    return stride <= 2 and -(-k // stride) in (3, 5)
+
+
 def uses_winograd(k: int, stride: int, batch: int, c_in: int, c_out: int, out_h: int, out_w: int,
                   dtype) -> bool:
     """3x3 and 5x5 convs (stride 1, or 5x5 stride 2 as 3x3 on phases) onto maps of 16x16 and more.
@@ -291,8 +296,7 @@ def uses_winograd(k: int, stride: int, batch: int, c_in: int, c_out: int, out_h:
     """
     if not isinstance(batch, (int, np.integer)):  # a symbolic batch (jax.export): any size
         return False
-    span = -(-k // stride)
-    return (span in (3, 5) and stride <= 2 and out_h * out_w >= WINOGRAD_MIN_PIXELS
+    return (has_winograd_form(k, stride) and out_h * out_w >= WINOGRAD_MIN_PIXELS
             and batch >= WINOGRAD_MIN_BATCH and min(stride * stride * c_in, c_out) >= WINOGRAD_MIN_CHANNELS
             and jnp.dtype(dtype) in (jnp.float32, jnp.float64))
 
