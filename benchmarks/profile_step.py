@@ -69,6 +69,7 @@ def main(argv=None) -> int:
     p.add_argument("--size", type=int, default=128)
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--demo", action="store_true", help="the demo preset instead of a paper net")
+    p.add_argument("--dtype", default="float32", choices=config_lib.DTYPES, help="compute dtype")
     p.add_argument("--top", type=int, default=25, help="ops to list (default 25)")
     a = p.parse_args(argv)
 
@@ -76,7 +77,8 @@ def main(argv=None) -> int:
     if not a.demo:
         cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, image_size=a.size),
                                   train=dataclasses.replace(cfg.train, batch_size=a.batch))
-    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, augment=False))  # as train_step.py
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, dtype=a.dtype),
+                              train=dataclasses.replace(cfg.train, augment=False))  # as train_step.py
     step, state, data, _, key, _ = train_step.step_on_random_batch(cfg)
     size, batch = cfg.model.image_size, cfg.train.batch_size
     compiled = step.lower(state, data, key).compile()

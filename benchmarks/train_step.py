@@ -17,13 +17,17 @@ fewer than the direct conv, its transforms, elementwise, not counted).
 
 CPU peak (unless --peak-tflops): cores x clock x FLOPs per cycle, clock from /proc/cpuinfo,
 64 FLOP/cycle with AVX-512 (two 16-lane FMA units), 32 with AVX2 + FMA, 8 otherwise. An upper
-bound: turbo and AVX-512 frequency licences move the real figure by +-20 %.
+bound: turbo and AVX-512 frequency licences move the real figure by +-20 %. GPU peak (unless
+--peak-tflops): the datasheet's dense tensor-core figure for the compute dtype, for the GPUs in
+GPU_PEAK_TFLOPS (float32 as TF32, which XLA's default precision uses for convs and matmuls on
+these GPUs); others print n/a.
 
 Examples:
     .venv/bin/python benchmarks/train_step.py --archs base --batch 32        # CPU
     .venv/bin/python benchmarks/train_step.py --demo-only --batch 64
     TORCH_REFERENCE_PYTHON=.torchref/bin/python .venv/bin/python benchmarks/train_step.py --archs base --batch 32
-    .venv/bin/python benchmarks/train_step.py --dtype bfloat16 --peak-tflops 989   # H100
+    python3 benchmarks/train_step.py --dtype bfloat16 --archs resnet18 --no-demo     # H100: 989 TFLOP/s peak
+    bash benchmarks/device_check.sh        # all accelerator figures in one run (see that script)
 """
 from __future__ import annotations
 
@@ -37,8 +41,8 @@ import sys
 import time
 from pathlib import Path
 
+import flax
 import jax
-import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
@@ -98,6 +102,31 @@ def count_macs(jaxpr, platform: str) -> int:
         for sub in _sub_jaxprs(eqn):
             total += repeats * count_macs(sub, platform)
     return total
+
+
+# Dense (no sparsity) tensor-core TFLOP/s from NVIDIA's datasheets; the first matching name wins.
+GPU_PEAK_TFLOPS = (
+    ("H100 PCIe", {"bfloat16": 756.0, "float32": 378.0}),
+    ("H100", {"bfloat16": 989.4, "float32": 494.7}),  # SXM, e.g. "NVIDIA H100 80GB HBM3"
+    ("H200", {"bfloat16": 989.4, "float32": 494.7}),
+    ("A100", {"bfloat16": 312.0, "float32": 156.0}),
+)
+
+
+def gpu_peak_tflops(device_kind: str, dtype: str) -> float | None:
+    """The datasheet peak of a known GPU for this compute dtype, else None."""
+    for name, peaks in GPU_PEAK_TFLOPS:
+        if name in device_kind:
+            return peaks.get(dtype)
+    return None
+
+
+def device_peak_tflops(device, dtype: str) -> tuple[float | None, str]:
+    """(peak TFLOP/s or None, where it came from) for the %-of-peak column."""
+    if device.platform == "cpu":
+        return cpu_peak_tflops(), "estimated"
+    peak = gpu_peak_tflops(device.device_kind, dtype)
+    return peak, "datasheet" if peak else "unknown"
 
 
 def cpu_peak_tflops() -> float:
@@ -176,7 +205,8 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=2, help="untimed steps, the first compiles (default 2)")
     p.add_argument("--steps", type=int, default=5, help="timed steps; the median is reported (default 5)")
     p.add_argument("--peak-tflops", type=float, default=None,
-                   help="device peak for the %%-of-peak column (default: estimated on CPU, none elsewhere)")
+                   help="device peak for the %%-of-peak column (default: estimated on CPU, the datasheet's "
+                        "for known GPUs, none elsewhere)")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
     a = p.parse_args(argv)
 
@@ -197,10 +227,10 @@ def main(argv=None) -> int:
         runs.append(("demo", with_common(demo, a.batch if a.demo_only else demo.train.batch_size)))
 
     device = jax.devices()[0]
-    peak = a.peak_tflops if a.peak_tflops else (cpu_peak_tflops() if device.platform == "cpu" else None)
+    peak, source = (a.peak_tflops, "--peak-tflops") if a.peak_tflops else device_peak_tflops(device, a.dtype)
     print(f"device: {device.device_kind} x{jax.device_count()} ({device.platform}), jax {jax.__version__}, "
-          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, peak {peak if peak else 'n/a'} TFLOP/s"
-          f"{' (estimated)' if peak and not a.peak_tflops else ''}")
+          f"flax {flax.__version__}, dtype {a.dtype}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, "
+          f"peak {peak if peak else 'n/a'} TFLOP/s ({source})", flush=True)
     header = (f"{'config':<9}{'arch':<9}{'size':>5}{'width':>7}{'batch':>6}{'img/s':>9}{'step s':>8}"
               f"{'compile s':>10}{'model GF/img':>13}{'exec GF/img':>12}{'TFLOP/s':>9}{'% peak':>8}")
     print(header)
