@@ -23,8 +23,10 @@ image (as bop_toolkit's calc_gt_info).
 
 Poses (default "upright", like the LineMod test images): objects stand on a support plane with
 model +z up, at random positions and yaw; the camera looks at them from elevation -15..89 deg
-(mostly above 0), any azimuth, a small roll, 400-1500 mm away. "uniform": uniform SO(3)
-rotations floating in front of the camera, no support.
+(mostly above 0), any azimuth, a small roll, from 400-1500 mm away; every training object's
+own depth t_z lies in 400-1500 mm (objects of a cluster that land nearer or farther are left out,
+as are those out of view). "uniform": uniform SO(3) rotations floating in front of the camera,
+no support, t_z in the same range.
 
 Determinism and resumability: scene (split, scene_id) draws everything from
 SeedSequence([seed, split_index, scene_id]), so a scene is the same whoever renders it and
@@ -59,6 +61,7 @@ JPEG_QUALITY = 95
 VISIB_MIN = 0.1  # BOP19: a target instance is at least 10 % visible
 SPLITS = ("train_pbr", "test", "test_lmo")
 LMO_SCENE_ID = 2  # as the real LM-O test scene
+TRAIN_DEPTH_MM = (400.0, 1500.0)  # camera distance of the training objects (their t_z)
 TARGETS_FILES = {"test_lmo": "test_targets_bop19.json", "test": "test_targets_lm.json"}
 POSE_DISTRIBUTIONS = ("upright", "uniform")
 
@@ -304,16 +307,19 @@ def _scatter(rng, radii: Sequence[float], spread: float, gap: float) -> list:
     return [p for p, _ in placed]
 
 
-def _in_view(K: np.ndarray, p_c: np.ndarray, margin_px: float) -> bool:
-    if p_c[2] < 150.0:
+def _in_view(K: np.ndarray, p_c: np.ndarray, margin_px: float, depth_mm) -> bool:
+    """The centre projects inside the image (margin kept) and its depth t_z lies in depth_mm."""
+    if not depth_mm[0] <= p_c[2] <= depth_mm[1]:
         return False
     u, v = _project(K, p_c)
     return margin_px <= u <= WIDTH - margin_px and margin_px <= v <= HEIGHT - margin_px
 
 
 def _upright_layout(rng, geo: dict, obj_ids, K, *, distance, elevation_deg, n_distractors, spread_factor,
-                    gap_mm, occluders_in_front: bool, distractors_behind: bool, margin_px) -> _Layout:
-    """Objects standing on a support plane (model z up), seen by a look-at camera."""
+                    gap_mm, occluders_in_front: bool, distractors_behind: bool, margin_px,
+                    object_depth=TRAIN_DEPTH_MM) -> _Layout:
+    """Objects standing on a support plane (model z up), seen by a look-at camera `distance` mm
+    from the cluster's centre; objects out of view or with t_z outside object_depth are left out."""
     d = rng.uniform(*distance)
     spread = spread_factor * d * HEIGHT / (2 * K[1, 1])
     radii = [geo[o].radius_xy for o in obj_ids]
@@ -337,7 +343,7 @@ def _upright_layout(rng, geo: dict, obj_ids, K, *, distance, elevation_deg, n_di
         T_m2w[:3, 3] = [spot[0], spot[1], -geo[obj_id].min_z + 0.5]
         T_m2c = T_w2c @ T_m2w
         centre_c = T_m2c[:3, 3]
-        if _in_view(K, centre_c, margin_px):
+        if _in_view(K, centre_c, margin_px, object_depth):
             objects.append((obj_id, T_m2c[:3, :3].copy(), T_m2c[:3, 3].copy()))
 
     extras = [Extra(_support_plane(rng, 1200.0), T_w2c)]
@@ -433,10 +439,10 @@ def _draw_layout(rng, job: SceneJob, geo: dict, K: np.ndarray) -> tuple[_Layout,
         n = len(chosen)
         n_distractors = int(rng.integers(0, 5))
         if job.pose_distribution == "uniform":
-            return _uniform_layout(rng, geo, chosen, K, distance=(400, 1500), n_distractors=n_distractors,
+            return _uniform_layout(rng, geo, chosen, K, distance=TRAIN_DEPTH_MM, n_distractors=n_distractors,
                                    margin_px=20), n
         return _upright_layout(
-            rng, geo, chosen, K, distance=(400, 1500), elevation_deg=(0, 89), n_distractors=n_distractors,
+            rng, geo, chosen, K, distance=TRAIN_DEPTH_MM, elevation_deg=(0, 89), n_distractors=n_distractors,
             spread_factor=0.15, gap_mm=2.0, occluders_in_front=rng.random() < 0.6, distractors_behind=False,
             margin_px=20,
         ), n
