@@ -823,7 +823,7 @@ def write_results_csv(path: str | os.PathLike, results: Mapping[str, Any]) -> No
             _fmt(res["score"][i]), " ".join(map(_fmt, res["R"][i].ravel())),
             " ".join(map(_fmt, res["t"][i])), _fmt(res["time"][i]),
         )))
-    _write_text_atomic(path, "\n".join(lines) + "\n")
+    atomic.write_text(path, "\n".join(lines) + "\n")
 
 
 def load_results_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -918,9 +918,6 @@ def _bop_json_text(obj: Any) -> str:
     return _json_line(obj) + "\n"
 
 
-_write_text_atomic = atomic.write_text
-
-
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
     """Write obj as JSON in bop_toolkit's layout (numpy values allowed), atomically."""
     path = Path(path)
@@ -928,7 +925,7 @@ def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
         text = _bop_json_text(obj)
     except (TypeError, ValueError) as err:
         raise BopFormatError(f"{path}: cannot write as JSON ({err})") from None
-    _write_text_atomic(path, text)
+    atomic.write_text(path, text)
 
 
 def _flat(values: Any) -> list:

@@ -52,9 +52,6 @@ def config_from_dict(obj: dict, where: str = "config") -> AEConfig:
         raise RunDirError(f"{where}: not an AEConfig ({err})") from None
 
 
-write_text_atomic = atomic.write_text
-
-
 def read_config(run_dir) -> AEConfig:
     path = Path(run_dir) / CONFIG_NAME
     if not path.is_file():
@@ -116,7 +113,7 @@ class RunDir:
             raise RunDirError(f"{run_dir}: already holds a training run; pass --resume to continue "
                               f"it or --overwrite to replace it")
         if jax.process_index() == 0:
-            write_text_atomic(config_path, json.dumps(config_to_dict(cfg), indent=2) + "\n")
+            atomic.write_text(config_path, json.dumps(config_to_dict(cfg), indent=2) + "\n")
         return cls(run_dir)
 
     @property
@@ -191,7 +188,7 @@ class RunDir:
             if line.get("epoch", before_epoch) < before_epoch:
                 kept.append(line)
         if jax.process_index() == 0:
-            write_text_atomic(path, "".join(json.dumps(x) + "\n" for x in kept))
+            atomic.write_text(path, "".join(json.dumps(x) + "\n" for x in kept))
         return kept
 
     def append_metrics(self, line: dict) -> None:

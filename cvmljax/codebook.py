@@ -7,14 +7,14 @@ codebook size; ties go to the lowest entry index, as a full argmax would.
 """
 from __future__ import annotations
 
-import io
-import os
 from pathlib import Path
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from cvmljax import atomic
 
 _EPS = 1e-12  # a zero latent stays zero instead of becoming NaN
 
@@ -106,14 +106,7 @@ def query_codebook(codebook: Codebook, mu_QxL, query_block: int = 1024,
 
 def save_codebook(path, codebook: Codebook) -> Path:
     """Write the codebook as .npz arrays (latents, rotations), atomically; no pickle."""
-    path = Path(path)
-    buffer = io.BytesIO()
-    np.savez(buffer, latents=np.asarray(codebook.latents_NxL), rotations=np.asarray(codebook.rotations_Nx3x3))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".tmp-{path.name}")
-    tmp.write_bytes(buffer.getvalue())
-    os.replace(tmp, path)
-    return path
+    return atomic.write_npz(path, {"latents": codebook.latents_NxL, "rotations": codebook.rotations_Nx3x3})
 
 
 def load_codebook(path) -> Codebook:

@@ -8,7 +8,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from cvmljax import bop
+from cvmljax import atomic, bop
 from cvmljax.geometry import GeometryError, box_corners, project_points
 
 # SPEC section 2: instances below this visible fraction are not used for training.
@@ -178,13 +178,5 @@ def write_preview(dataset: bop.BopDataset, out_path: str | os.PathLike, count: i
     for i, tile in enumerate(tiles):
         r, c = divmod(i, columns)
         grid[r * h: r * h + tile.shape[0], c * w: c * w + tile.shape[1]] = tile
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_path.with_name(f".{out_path.stem}.tmp{os.getpid()}.png")
-    try:
-        if not cv2.imwrite(str(tmp), grid):
-            raise bop.BopFormatError(f"{out_path}: cannot write PNG")
-        os.replace(tmp, out_path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    atomic.write_png(out_path, grid[:, :, ::-1])  # tiles are OpenCV's BGR
     return chosen

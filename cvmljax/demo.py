@@ -34,7 +34,7 @@ import numpy as np
 
 from cvmljax import config as ae_config
 from cvmljax import heads as heads_lib
-from cvmljax import pipeline, shards
+from cvmljax import atomic, pipeline, shards
 
 SYNTH_DATASET = "dataset"
 SHARDS = "shards"
@@ -167,7 +167,7 @@ def _train_ae(log: StageLog, stage: str, run_dir: Path, cfg, shard_dirs, progres
     epochs_before = _epochs_logged(run_dir)
     start = time.perf_counter()
     result = train_fn()
-    pipeline.write_json_atomic(marker, {"fingerprint": pipeline.fingerprint(record), "inputs": record})
+    atomic.write_json(marker, {"fingerprint": pipeline.fingerprint(record), "inputs": record})
     reused = epochs_before == _epochs_logged(run_dir) and result.stop_reason in ("early_stop", "max_epochs")
     log.done(stage, time.perf_counter() - start, reused,
              f"{result.stop_reason} after {result.epochs_completed} epochs, best val loss "
@@ -427,8 +427,8 @@ def run_demo(out="runs/demo", *, preset: str = "demo", seed: int = 0, workers: i
     result = _summary(preset, reports, study, log, minutes, real_lmo)
     result["predict"] = predicted
     result["learning_curve"] = curve
-    pipeline.write_json_atomic(out / "summary.json", result)
-    pipeline.write_bytes_atomic(out / "report.md", _report_md(out, p, result, reports, names, study, summary,
+    atomic.write_json(out / "summary.json", result)
+    atomic.write_bytes(out / "report.md", _report_md(out, p, result, reports, names, study, summary,
                                                               log).encode())
     for split, report in reports.items():
         echo(f"\n{split}: ADD(S) accuracy at 10 % of the diameter, % (GT boxes; all read-outs share one "

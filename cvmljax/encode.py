@@ -7,14 +7,14 @@ on the device (as torchvision's ToTensor in the reference, and as cvmljax.train 
 from __future__ import annotations
 
 import functools
-import io
-import os
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+
+from cvmljax import atomic
 
 
 class EncodeError(ValueError):
@@ -97,13 +97,7 @@ def save_latents(path, mu_NxL, meta: dict | None = None) -> Path:
             raise EncodeError(
                 f"save_latents {path}: meta field {name!r} has shape {value.shape}, expected {len(mu)} rows")
         arrays[name] = value
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".tmp-{path.name}")
-    tmp.write_bytes(buffer.getvalue())
-    os.replace(tmp, path)
-    return path
+    return atomic.write_npz(path, arrays)
 
 
 def load_latents(path) -> tuple[np.ndarray, dict[str, np.ndarray]]:

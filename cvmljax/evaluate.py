@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cvmljax import bop, metrics, pipeline
+from cvmljax import atomic, bop, metrics, pipeline
 from cvmljax.pipeline import READOUTS, SplitPoses
 
 # Read-outs written as BOP results files (the baselines are scored in the report only).
@@ -247,6 +247,6 @@ def evaluate_run(run_dir, split: str, *, obj_ids=None, method: str = "cvml", ove
         paths = overlays_lib.write_split_overlays(out_dir / "overlays", poses_list, models_info,
                                                   crops_per_object=crops_per_object, images=images, seed=seed)
         report["overlays"] = [str(p.relative_to(out_dir)) for p in paths]
-    pipeline.write_json_atomic(out_dir / "report.json", report)
-    pipeline.write_bytes_atomic(out_dir / "report.md", markdown(report).encode())
+    atomic.write_json(out_dir / "report.json", report)
+    atomic.write_bytes(out_dir / "report.md", markdown(report).encode())
     return report

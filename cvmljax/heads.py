@@ -20,10 +20,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import io
 import json
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -33,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from cvmljax import atomic
 from cvmljax.geometry import centre_from_translation, rot6d_to_matrix
 
 ROTATION_SIZES = (128, 64, 32, 16, 6)
@@ -472,12 +471,7 @@ def save_head(path, head: MLPHead, meta: dict | None = None) -> Path:
     for i, layer in enumerate(head.layers):
         arrays[f"layer{i}_kernel"] = np.asarray(layer["kernel"])
         arrays[f"layer{i}_bias"] = np.asarray(layer["bias"])
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(buffer.getvalue())
-    os.replace(tmp, path)
-    return path
+    return atomic.write_npz(path, arrays)
 
 
 def load_head(path) -> tuple[MLPHead, dict]:

@@ -19,7 +19,6 @@ exact search of the whole training set, so the result never depends on that roun
 from __future__ import annotations
 
 import os
-import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +26,8 @@ from typing import Callable
 
 import numpy as np
 from threadpoolctl import threadpool_limits
+
+from cvmljax import atomic
 
 # The reference's search range for K (mlp_t.py: range(1, 20)).
 K_MAX = 19
@@ -308,16 +309,8 @@ class KnnDepthModel:
 
     def save(self, path) -> None:
         """Write the model to `path` (.npz) atomically (a temporary name, then a rename)."""
-        path = Path(path)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.npz")
-        os.close(fd)
-        try:
-            np.savez(tmp, features=self.features, targets=self.targets, k=np.int64(self.k),
-                     format_version=np.int64(_FORMAT_VERSION))
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
+        atomic.write_npz(path, {"features": self.features, "targets": self.targets, "k": np.int64(self.k),
+                                "format_version": np.int64(_FORMAT_VERSION)})
 
     @classmethod
     def load(cls, path) -> "KnnDepthModel":

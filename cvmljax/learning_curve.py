@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cvmljax import bop, evaluate, pipeline
+from cvmljax import atomic, bop, evaluate, pipeline
 
 CURVE_JSON = "learning_curve.json"
 CURVE_PNG = "learning_curve.png"
@@ -88,7 +88,7 @@ def heads_learning_curve(run_dir, obj_ids, sizes, test_splits, heads_cfg, *, tra
             "translation_error_mm_median": [rep["mean"]["translation_error_mm_median"] for rep in reports],
         }
     plot(run_dir / CURVE_PNG, result)
-    pipeline.write_json_atomic(out, result)
+    atomic.write_json(out, result)
     pipeline.write_stage(out, record)
     return result
 

@@ -100,15 +100,6 @@ def legend(readouts, width: int) -> np.ndarray:
     return bar
 
 
-def write_png(path, image_rgb: np.ndarray) -> Path:
-    """Write an RGB uint8 image as PNG, atomically."""
-    path = Path(path)
-    ok, data = cv2.imencode(".png", cv2.cvtColor(np.asarray(image_rgb, np.uint8), cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise OverlayError(f"{path}: PNG encoding failed")
-    return atomic.write_bytes(path, data.tobytes())
-
-
 def sample_rows(n: int, count: int, seed: int = 0) -> np.ndarray:
     """A seeded sorted sample of min(count, n) row indices."""
     return np.sort(np.random.default_rng(seed).permutation(n)[:min(count, n)])
@@ -167,7 +158,7 @@ def write_split_overlays(out_dir, poses_list, models_info: dict, *, crops_per_ob
             raise OverlayError(f"{poses.info['shard_dir']}: {len(crops)} crops, {len(poses)} poses")
         rows = sample_rows(len(poses), crops_per_object, seed)
         sheet = crop_sheet(poses, crops, info, rows, readouts)
-        written.append(write_png(out_dir / f"crops_obj{poses.obj_id:06d}.png", sheet))
+        written.append(atomic.write_png(out_dir / f"crops_obj{poses.obj_id:06d}.png", sheet))
 
     if not poses_list or images <= 0:
         return written
@@ -195,5 +186,5 @@ def write_split_overlays(out_dir, poses_list, models_info: dict, *, crops_per_ob
                 est = {r: (p.R[r][i], p.t[i]) for r in readouts}
                 entries.append((models_info[p.obj_id], m["K"][i], (m["cam_R_m2c"][i], m["cam_t_m2c"][i]), est))
         image = image_overlay(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), entries, readouts)
-        written.append(write_png(out_dir / f"image_{scene_id:06d}_{im_id:06d}.png", image))
+        written.append(atomic.write_png(out_dir / f"image_{scene_id:06d}_{im_id:06d}.png", image))
     return written

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import io
 import json
 import zlib
 from dataclasses import dataclass
@@ -127,22 +126,11 @@ def update_run(run_dir, **fields) -> dict:
         info["objects"] = sorted({int(o) for o in info["objects"]})
     info["versions"] = _versions()
     run_dir.mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(run_dir / RUN_JSON, (json.dumps(info, indent=1, sort_keys=True) + "\n").encode())
+    atomic.write_json(run_dir / RUN_JSON, info)
     return info
 
 
 # ------------------------------------------------------------------------ files and records
-
-
-write_bytes_atomic = atomic.write_bytes
-
-
-def save_npz_atomic(path, arrays: dict) -> Path:
-    """np.savez of plain arrays (no pickled objects) under a temporary name, then a rename."""
-    buffer = io.BytesIO()
-    np.savez(buffer, **{k: np.asarray(v) for k, v in arrays.items()})
-    write_bytes_atomic(Path(path), buffer.getvalue())
-    return Path(path)
 
 
 def load_npz(path, what: str) -> dict[str, np.ndarray]:
@@ -154,10 +142,6 @@ def load_npz(path, what: str) -> dict[str, np.ndarray]:
             return {k: z[k] for k in z.files}
     except (OSError, ValueError) as err:
         raise PipelineError(f"{path}: cannot read {what} ({err})") from None
-
-
-def write_json_atomic(path, obj) -> None:
-    write_bytes_atomic(Path(path), (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
 
 
 def sha256_file(path) -> str:
@@ -199,7 +183,7 @@ def stage_is_current(output, record: dict) -> bool:
 
 def write_stage(output: Path, record: dict) -> None:
     """Record `record`'s fingerprint beside output (read by stage_is_current); write it last."""
-    write_json_atomic(_stage_path(Path(output)), {"fingerprint": fingerprint(record), "inputs": record})
+    atomic.write_json(_stage_path(Path(output)), {"fingerprint": fingerprint(record), "inputs": record})
 
 
 # ---------------------------------------------------------------------------- autoencoder
@@ -288,7 +272,7 @@ def encode_split(run_dir, obj_id: int, shard_dir, split_name: str, *, which: str
             "targets_file": (manifest.get("arguments") or {}).get("targets_file"),
             "has_targets": data.targets is not None, "image_size": data.image_size,
             "latent_dim": int(mu.shape[1]), "obj_id": int(obj_id), "ae_which": which}
-    write_json_atomic(_info_path(out), info)
+    atomic.write_json(_info_path(out), info)
     encode.save_latents(out, mu, arrays)
     write_stage(out, record)
     update_run(run_dir, objects=sorted(set(read_run(run_dir).get("objects", [])) | {int(obj_id)}),
@@ -521,7 +505,7 @@ def train_heads(run_dir, obj_id: int, heads_cfg, *, train_split: str | None = No
     heads.save_head(folder / "centre.npz", fit.centre, {**meta, "best_val_loss": cen_hist["best_val_loss"]})
     fit.depth.save(folder / "knn.npz")
     codebook.save_codebook(folder / "codebook.npz", fit.codebook)
-    save_npz_atomic(folder / "history.npz", {
+    atomic.write_npz(folder / "history.npz", {
         **{f"rotation_{k}": np.asarray(rot_hist[k]) for k in ("train_loss", "val_loss", "lr")},
         **{f"centre_{k}": np.asarray(cen_hist[k]) for k in ("train_loss", "val_loss", "lr")},
         "knn_val_mae_mm": knn_errors, "mean_rotation": fit.mean_rotation})
@@ -536,7 +520,7 @@ def train_heads(run_dir, obj_id: int, heads_cfg, *, train_split: str | None = No
         "centre": {k: cen_hist[k] for k in ("best_epoch", "best_val_loss", "epochs", "stopped_early")},
         "knn": {"k": fit.depth.k, "k_max": len(knn_errors), "val_translation_mae_mm": knn_errors.tolist()},
     }
-    write_json_atomic(marker, summary)
+    atomic.write_json(marker, summary)
     write_stage(marker, record)
     return folder
 
@@ -654,7 +638,7 @@ def predict_split(run_dir, obj_id: int, split: str, *, seed: int = 0, force: boo
         R = {name: z[f"R_{name}"] for name in READOUTS}
         return SplitPoses(obj_id=int(obj_id), split=split, R=R, t=z["t"], meta=latents.meta, info=latents.info)
     poses = estimate_poses(latents, load_heads(run_dir, obj_id), obj_id, split, seed)
-    save_npz_atomic(out, {**{f"R_{name}": poses.R[name] for name in READOUTS}, "t": poses.t,
+    atomic.write_npz(out, {**{f"R_{name}": poses.R[name] for name in READOUTS}, "t": poses.t,
                           "scene_id": latents.meta["scene_id"], "im_id": latents.meta["im_id"],
                           "inst_idx": latents.meta["inst_idx"]})
     write_stage(out, record)

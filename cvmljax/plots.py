@@ -5,8 +5,6 @@ Every figure is written under a temporary name in the target folder and renamed,
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import matplotlib
@@ -17,22 +15,15 @@ import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 import numpy as np  # noqa: E402
 
+from cvmljax import atomic  # noqa: E402
+
 
 def save_figure_atomic(fig, path) -> Path:
     """Saves fig as a PNG at path via a temporary file and a rename; closes the figure."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
-    os.close(fd)
     try:
-        fig.savefig(tmp, format="png", dpi=100)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        return atomic.write_figure(path, fig)
     finally:
         plt.close(fig)
-    return path
 
 
 def training_curves(history: list[dict], path) -> Path:

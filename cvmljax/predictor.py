@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cvmljax import crop, geometry
+from cvmljax import atomic, crop, geometry
 from cvmljax.config import ModelConfig
 
 # Padded batch sizes of the jitted network; larger inputs run in chunks of the last one.
@@ -588,12 +588,4 @@ def draw_overlay(predictor: Predictor, image_HxWx3, R_Nx3x3, t_Nx3, K_3x3, obj_i
 
 def write_png(path, image_HxWx3) -> Path:
     """An RGB uint8 image as PNG, written under a temporary name and renamed."""
-    import cv2
-
-    from cvmljax import atomic
-
-    path = Path(path)
-    ok, data = cv2.imencode(".png", np.ascontiguousarray(image_HxWx3[:, :, ::-1]))
-    if not ok:
-        raise PredictorError(f"{path}: PNG encoding failed")
-    return atomic.write_bytes(path, data.tobytes())
+    return atomic.write_png(path, image_HxWx3)

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cvmljax import atomic
+
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 PLAN = "plan.json"
@@ -73,23 +75,17 @@ def shard_stem(index: int) -> str:
     return f"shard_{int(index):05d}"
 
 
-def _tmp_path(path: Path) -> Path:
-    # Host and pid in the name: pieces of one job on several machines may share a folder.
+def tmp_name(path) -> str:
+    """The temporary name a write into a shard folder goes through: TMP_PREFIX first, so that
+    remove_temporaries finds leftovers; host and pid in it, as pieces of one job on several machines
+    may share a folder."""
     host = socket.gethostname().replace("-", "_")
-    return path.with_name(f"{TMP_PREFIX}{host}-{os.getpid()}-{path.name}")
+    return f"{TMP_PREFIX}{host}-{os.getpid()}-{Path(path).name}"
 
 
 def write_json_atomic(path, obj) -> None:
     """Write JSON under a temporary name in the same folder, then rename over `path`."""
-    path = Path(path)
-    tmp = _tmp_path(path)
-    try:
-        with open(tmp, "w") as f:
-            json.dump(obj, f, indent=1, sort_keys=True)
-            f.write("\n")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    atomic.write_json(path, obj, tmp_name=tmp_name(path))
 
 
 def read_json(path) -> dict:
@@ -102,13 +98,7 @@ def read_json(path) -> dict:
 
 
 def _write_atomic(path: Path, write) -> None:
-    tmp = _tmp_path(path)
-    try:
-        with open(tmp, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    atomic.write_with(path, write, tmp_name=tmp_name(path))
 
 
 def write_shard(folder, index: int, crops, targets, meta: dict, record: dict) -> None:

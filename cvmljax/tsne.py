@@ -115,7 +115,7 @@ def latent_study(ae_run_dir, shard_dirs, out_png, *, which: str = "best", genus_
     source dataset, when it exists. max_per_object: a seeded subsample per object (t-SNE is
     quadratic in N).
     """
-    from cvmljax import checkpoint, encode, pipeline, shards
+    from cvmljax import atomic, checkpoint, encode, shards
 
     if not shard_dirs:
         raise TsneError("no shard folders given")
@@ -144,7 +144,7 @@ def latent_study(ae_run_dir, shard_dirs, out_png, *, which: str = "best", genus_
     out_png = Path(out_png)
     title = f"t-SNE of {len(mu)} latents, {len(objects)} object(s) ({Path(ae_run_dir).name})"
     plot(out_png, emb, obj_ids, genus, title)
-    pipeline.save_npz_atomic(out_png.with_suffix(".npz"), {"embedding": emb, "obj_id": obj_ids, "mu": mu})
+    atomic.write_npz(out_png.with_suffix(".npz"), {"embedding": emb, "obj_id": obj_ids, "mu": mu})
     agreement = {"object_latent": neighbour_agreement(mu, obj_ids), "object_tsne": neighbour_agreement(emb, obj_ids)}
     if known:
         g = np.array([genus[o]["genus"] for o in obj_ids.tolist()])

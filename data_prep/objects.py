@@ -328,9 +328,6 @@ def genus_from_euler(mesh: trimesh.Trimesh) -> int:
     return (2 - chi) // 2
 
 
-_write_bytes_atomic = atomic.write_bytes
-
-
 def ply_bytes(mesh: trimesh.Trimesh) -> bytes:
     """Binary little-endian PLY with x y z nx ny nz red green blue alpha, as BOP's models."""
     return trimesh.exchange.ply.export_ply(mesh, encoding="binary", vertex_normal=True, include_attributes=False)
@@ -377,7 +374,7 @@ def write_models(root: str | Path, objects: Sequence[ProceduralObject]) -> dict[
         folder.mkdir(parents=True, exist_ok=True)
         for o in objects:
             mesh = o.mesh if sub == "models" else eval_mesh(o.mesh)
-            _write_bytes_atomic(folder / f"obj_{o.obj_id:06d}.ply", ply_bytes(mesh))
+            atomic.write_bytes(folder / f"obj_{o.obj_id:06d}.ply", ply_bytes(mesh))
         bop.write_models_info(folder / "models_info.json", info)
     bop.write_json_atomic(
         root / "models" / "objects_genus.json", {str(o.obj_id): {"name": o.name, "genus": o.genus} for o in objects}
@@ -411,7 +408,7 @@ def copy_models(src: str | Path, root: str | Path, obj_ids: Sequence[int] | None
             ply = source / f"obj_{obj_id:06d}.ply"
             if not ply.is_file():
                 raise ModelsError(f"{ply}: not found; models_info.json lists object {obj_id}")
-            _write_bytes_atomic(folder / ply.name, ply.read_bytes())
+            atomic.write_bytes(folder / ply.name, ply.read_bytes())
         bop.write_models_info(folder / "models_info.json", info)
         infos[sub] = info
     return infos["models"]

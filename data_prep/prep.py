@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cvmljax import bop, crop, shards
+from cvmljax import atomic, bop, crop, shards
 
 IMAGE_SIZES = (32, 64, 128, 256)
 TARGET_WINDOWS = ("points", "bbox_obj")
@@ -688,12 +688,4 @@ def contact_sheet(sets, per_object: int = 8, pairs_per_row: int = 4) -> np.ndarr
 
 def write_preview(path, sets) -> None:
     """Write the contact sheet of `sets` to a PNG, atomically."""
-    path = Path(path)
-    sheet = contact_sheet(sets)
-    tmp = path.with_name(f"{shards.TMP_PREFIX}{os.getpid()}-{path.stem}.png")
-    try:
-        if not cv2.imwrite(str(tmp), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR)):
-            raise PrepError(f"cannot write the preview {path}")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    atomic.write_png(path, contact_sheet(sets), tmp_name=shards.tmp_name(path))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from pose_run_fixture import tiny_pose_run  # noqa: F401  (session fixture)
 
-from cvmljax import bop, geometry, pipeline, shards
+from cvmljax import atomic, bop, geometry, pipeline, shards
 
 
 def _is_rotation(R):
@@ -134,7 +134,7 @@ def test_symmetry_aware_heads_on_a_symmetric_object(tiny_pose_run, tmp_path):
     meta["obj_id"] = np.full(len(mu), 4)
     encode.save_latents(lat_path, mu, meta)
     info = json.loads(lat_path.with_suffix(".json").read_text())
-    pipeline.write_json_atomic(lat_path.with_suffix(".json"), {**info, "obj_id": 4})
+    atomic.write_json(lat_path.with_suffix(".json"), {**info, "obj_id": 4})
     cfg = dataclasses.replace(tiny_pose_run.heads_cfg, symmetry_aware=True, max_epochs=20)
     folder = pipeline.train_heads(other, 4, cfg, train_split="train_pbr")
     summary = json.loads((folder / "heads_config.json").read_text())

@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from cvmljax import bop, codebook, config, crop, geometry, heads, knn
+from cvmljax import atomic, bop, codebook, config, crop, geometry, heads, knn
 from cvmljax import predictor as pred
 
 K_TRAIN = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
@@ -68,8 +68,8 @@ def build_run(root: Path) -> Path:
         knn.KnnDepthModel(features, rng.uniform(400.0, 1200.0, 60), k=3).save(folder / "knn.npz")
         codebook.save_codebook(folder / "codebook.npz",
                                codebook.build_codebook(rng.normal(size=(50, L)), pipeline.random_rotations(50, seed)))
-        pipeline.save_npz_atomic(folder / "history.npz", {"mean_rotation": np.eye(3)})
-        pipeline.write_json_atomic(folder / "heads_config.json", {
+        atomic.write_npz(folder / "history.npz", {"mean_rotation": np.eye(3)})
+        atomic.write_json(folder / "heads_config.json", {
             "obj_id": obj_id, "image_size": S, "latent_dim": L, "K_train": K_TRAIN.tolist()})
     pipeline.update_run(root, objects=sorted(RUN_OBJECTS), dataset_root=str(models_root))
     return root

@@ -19,15 +19,14 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    import json
     from pathlib import Path
 
-    from cvmljax import pipeline, tsne
+    from cvmljax import atomic, tsne
 
     summary = tsne.latent_study(args.ae_run_dir, args.shard_dirs, args.out, which=args.which,
                                 genus_file=args.genus, perplexity=args.perplexity, seed=args.seed,
                                 max_per_object=args.max_per_object)
-    pipeline.write_json_atomic(Path(args.out).with_suffix(".json"), summary)
+    atomic.write_json(Path(args.out).with_suffix(".json"), summary)
     genus = "by genus" if summary["genus_known"] else "genus unknown: markers by object"
     agree = ", ".join(f"{k} {v:.2f}" for k, v in summary["neighbour_agreement_k5"].items())
     print(f"tsne: {summary['points']} latents of objects {list(summary['per_object'])} ({genus}) -> "
