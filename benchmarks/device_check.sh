@@ -45,12 +45,17 @@ step smoke 120 "$PY" benchmarks/train_step.py --archs resnet18 --size 64 --width
     --no-demo --warmup 1 --steps 2
 step "CVML-18 bf16 b128 (the target)" 240 "$PY" benchmarks/train_step.py --dtype bfloat16 \
     --archs resnet18 --batch 128 --no-demo --warmup 3 --steps 10 --json "$OUT/train_bf16_resnet18.json"
+step "where the CVML-18 bf16 step spends its time" 120 "$PY" benchmarks/profile_step.py --dtype bfloat16 \
+    --arch resnet18 --batch 128 --top 30
 step "other nets bf16 b128 and the demo preset" 200 "$PY" benchmarks/train_step.py --dtype bfloat16 \
     --archs base,aae,resnet34 --batch 128 --warmup 3 --steps 10 --json "$OUT/train_bf16_others.json"
 step "CVML-18 float32 b128" 120 "$PY" benchmarks/train_step.py --archs resnet18 --batch 128 --no-demo \
     --warmup 3 --steps 10 --json "$OUT/train_f32_resnet18.json"
-step "where the CVML-18 bf16 step spends its time" 120 "$PY" benchmarks/profile_step.py --dtype bfloat16 \
-    --arch resnet18 --batch 128 --top 30
 step "predictor latency" 90 "$PY" benchmarks/predict.py --archs base,resnet18 --repeats 30 \
     --json "$OUT/predict.json"
+# lax's convolutions (the GPU path) against the tests' tolerances: full float32 precision, as
+# XLA's default uses TF32 on these GPUs (tests/conftest.py pins JAX_PLATFORMS only if unset)
+step "model, loss and training tests on the GPU" 150 env JAX_PLATFORMS=cuda JAX_DEFAULT_MATMUL_PRECISION=highest \
+    "$PY" -m pytest -q -x -p no:cacheprovider tests/test_models.py tests/test_losses.py tests/test_augment.py \
+    tests/test_train.py
 echo "== done in ${SECONDS}s"

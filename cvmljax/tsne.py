@@ -142,7 +142,10 @@ def latent_study(ae_run_dir, shard_dirs, out_png, *, which: str = "best", genus_
     known = genus is not None and all(o in genus for o in objects)
     emb = embed(mu, seed=seed, perplexity=perplexity)
     out_png = Path(out_png)
-    title = f"t-SNE of {len(mu)} latents, {len(objects)} object(s) ({Path(ae_run_dir).name})"
+    m = cfg.model
+    title = (f"t-SNE of {len(mu)} latents, {len(objects)} object(s); {m.arch} {m.image_size} px "
+             f"width {m.width:g}, {which} checkpoint of {Path(ae_run_dir).resolve().parent.name}/"
+             f"{Path(ae_run_dir).name}")
     plot(out_png, emb, obj_ids, genus, title)
     atomic.write_npz(out_png.with_suffix(".npz"), {"embedding": emb, "obj_id": obj_ids, "mu": mu})
     agreement = {"object_latent": neighbour_agreement(mu, obj_ids), "object_tsne": neighbour_agreement(emb, obj_ids)}
