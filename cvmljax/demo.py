@@ -429,7 +429,7 @@ def run_demo(out="runs/demo", *, preset: str = "demo", seed: int = 0, workers: i
     result["learning_curve"] = curve
     atomic.write_json(out / "summary.json", result)
     atomic.write_bytes(out / "report.md", _report_md(out, p, result, reports, names, study, summary,
-                                                              log).encode())
+                                                     log).encode())
     for split, report in reports.items():
         echo(f"\n{split}: ADD(S) accuracy at 10 % of the diameter, % (GT boxes; all read-outs share one "
              f"translation)\n" + table(report, names))

@@ -639,8 +639,8 @@ def predict_split(run_dir, obj_id: int, split: str, *, seed: int = 0, force: boo
         return SplitPoses(obj_id=int(obj_id), split=split, R=R, t=z["t"], meta=latents.meta, info=latents.info)
     poses = estimate_poses(latents, load_heads(run_dir, obj_id), obj_id, split, seed)
     atomic.write_npz(out, {**{f"R_{name}": poses.R[name] for name in READOUTS}, "t": poses.t,
-                          "scene_id": latents.meta["scene_id"], "im_id": latents.meta["im_id"],
-                          "inst_idx": latents.meta["inst_idx"]})
+                           "scene_id": latents.meta["scene_id"], "im_id": latents.meta["im_id"],
+                           "inst_idx": latents.meta["inst_idx"]})
     write_stage(out, record)
     return poses
 
