@@ -177,10 +177,16 @@ def _short(value: Any, limit: int = 60) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def _read_json(path: Path) -> Any:
+def _require_file(path) -> Path:
+    """path as a Path, or a BopFormatError saying whether it is missing or not a regular file."""
     path = Path(path)
     if not path.is_file():
-        raise BopFormatError(f"{path}: file not found")
+        raise BopFormatError(f"{path}: {'not a regular file' if path.exists() else 'file not found'}")
+    return path
+
+
+def _read_json(path: Path) -> Any:
+    path = _require_file(path)
     try:
         with open(path, encoding="utf-8") as f:
             return json.load(f)
@@ -512,9 +518,7 @@ def load_ply(path: str | os.PathLike) -> PlyMesh:
     """A .ply mesh (BOP models: mm, per-vertex normals and colours) -> PlyMesh."""
     import trimesh  # heavy; only needed here
 
-    path = Path(path)
-    if not path.is_file():
-        raise BopFormatError(f"{path}: file not found")
+    path = _require_file(path)
     props = _ply_vertex_properties(path)
     try:
         # process=False keeps the file's vertex order, count and normals; force="mesh" would
@@ -829,9 +833,7 @@ def write_results_csv(path: str | os.PathLike, results: Mapping[str, Any]) -> No
 def load_results_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """BOP19 results CSV -> arrays scene_id, im_id, obj_id (int64), score, R (N,3,3),
     t (N,3) mm, time (s per image), in file order."""
-    path = Path(path)
-    if not path.is_file():
-        raise BopFormatError(f"{path}: file not found")
+    path = _require_file(path)
     with open(path, encoding="utf-8-sig") as f:
         lines = f.read().splitlines()
     if not lines or lines[0].strip().replace(" ", "") != RESULTS_HEADER:

@@ -372,6 +372,13 @@ def test_results_csv_round_trip_is_exact(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == [path.name]
 
 
+def test_results_csv_missing_or_not_a_file(tmp_path):
+    with pytest.raises(bop.BopFormatError, match=r"x\.csv: file not found"):
+        bop.load_results_csv(tmp_path / "x.csv")
+    with pytest.raises(bop.BopFormatError, match=f"{tmp_path}: not a regular file"):
+        bop.load_results_csv(tmp_path)
+
+
 def test_results_filename_rejects_underscore():
     with pytest.raises(bop.BopFormatError, match="method name 'cvml_pose'"):
         bop.results_filename("cvml_pose", "lmo")
