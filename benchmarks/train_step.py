@@ -57,12 +57,13 @@ TORCH_ARCH = {"base": "base", "resnet18": "18", "resnet34": "34"}  # the referen
 
 
 def _sub_jaxprs(eqn):
+    # by shape, not by class: where jax keeps its Jaxpr classes has moved between releases
     for value in eqn.params.values():
         for v in value if isinstance(value, (list, tuple)) else (value,):
-            if isinstance(v, jax.extend.core.ClosedJaxpr):
-                yield v.jaxpr
-            elif isinstance(v, jax.extend.core.Jaxpr):
+            if hasattr(v, "eqns"):  # a Jaxpr
                 yield v
+            elif hasattr(getattr(v, "jaxpr", None), "eqns"):  # a ClosedJaxpr
+                yield v.jaxpr
 
 
 def count_macs(jaxpr, platform: str) -> int:
@@ -160,8 +161,12 @@ def bench_config(cfg: config_lib.AEConfig, warmup: int, steps: int) -> dict:
         fn = train_lib.make_train_step(g, c, mesh)
         return count_macs(jax.make_jaxpr(fn)(s, host, key).jaxpr, platform) / batch
 
-    exec_macs = macs_per_image(cfg.model, jax.devices()[0].platform)
-    model_macs = macs_per_image(dataclasses.replace(cfg.model, fast_decoder=False), "default")
+    try:
+        exec_macs = macs_per_image(cfg.model, jax.devices()[0].platform)
+        model_macs = macs_per_image(dataclasses.replace(cfg.model, fast_decoder=False), "default")
+    except Exception as err:  # noqa: BLE001  (the timing below still counts; say why FLOPs are missing)
+        print(f"FLOPs not counted for {cfg.model.arch}: {type(err).__name__}: {err}", flush=True)
+        exec_macs = model_macs = float("nan")
 
     t0 = time.perf_counter()
     state, metrics = step(state, data, key)
