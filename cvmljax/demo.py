@@ -72,7 +72,7 @@ PRESETS = {
     "demo": DemoPreset("demo", synth_preset="demo", ae=ae_config.demo, heads=heads_lib.demo,
                        multi_max_epochs=5, tsne_per_object=150,
                        synth_objects=("figure", "mug", "plate", "crate")),
-    # Three times the data of "demo" on every object: 41 minutes for the 8 LM-O objects on 2 cores.
+    # Three times the data of "demo" on every object: 22 minutes for the 8 LM-O objects on 2 cores.
     "medium": DemoPreset("medium", synth_preset="medium", ae=ae_config.demo, heads=heads_lib.demo,
                          multi_max_epochs=3, tsne_per_object=150),
     # 10,000+ crops for each of two objects (figure and mug), the demo's net trained 16 epochs at

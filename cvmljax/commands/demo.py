@@ -9,9 +9,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", default=None, metavar="DIR",
                         help="where everything goes (default runs/demo, or runs/demo_lmo with --real-lmo)")
     parser.add_argument("--preset", choices=("demo", "medium", "bench", "tiny"), default="demo",
-                        help="demo: 4 objects, ~10 minutes on a 2-core CPU; medium: 3x the training images, "
-                             "every object (41 minutes for LM-O's 8); bench: 2 objects with 10,000+ crops each "
-                             "and a learning curve (70 minutes); tiny: seconds, smoke test")
+                        help="demo: 4 objects, ~7 minutes on a 2-core CPU; medium: 3x the training images, "
+                             "every object (22 minutes for LM-O's 8); bench: 2 objects with 10,000+ crops each "
+                             "and a learning curve (47 minutes); tiny: seconds, smoke test")
     parser.add_argument("--real-lmo", metavar="LMO_ROOT", default=None,
                         help="train on renders of this LM-O root's meshes, evaluate on its real test images")
     parser.add_argument("--seed", type=int, default=0, help="seed of every stage (data, training, heads)")
