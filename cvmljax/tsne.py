@@ -143,7 +143,7 @@ def latent_study(ae_run_dir, shard_dirs, out_png, *, which: str = "best", genus_
     emb = embed(mu, seed=seed, perplexity=perplexity)
     out_png = Path(out_png)
     m = cfg.model
-    title = (f"t-SNE of {len(mu)} latents, {len(objects)} object(s); {m.arch} {m.image_size} px "
+    title = (f"t-SNE of {len(mu)} latents, {len(objects)} object(s)\n{m.arch} {m.image_size} px "
              f"width {m.width:g}, {which} checkpoint of {Path(ae_run_dir).resolve().parent.name}/"
              f"{Path(ae_run_dir).name}")
     plot(out_png, emb, obj_ids, genus, title)
