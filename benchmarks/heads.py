@@ -32,7 +32,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
-from cvmljax import geometry, heads  # noqa: E402
+from cvmljax import atomic, geometry, heads  # noqa: E402
 
 MIN_PAPER_EPOCHS = 14 * 1001 + 1000  # 14 halvings of the lr, then the stop patience
 
@@ -144,7 +144,7 @@ def main(argv=None) -> int:
     result["load_avg_at_end"] = os.getloadavg()
     print(json.dumps(result, indent=2))
     if args.json:
-        args.json.write_text(json.dumps(result, indent=2))
+        atomic.write_json(args.json, result)
     return 0
 
 

@@ -15,7 +15,6 @@ share of LineMod's ~40k PBR crops per object). Timings are wall-clock medians af
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -28,7 +27,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
 
-from cvmljax import heads, knn, models  # noqa: E402
+from cvmljax import atomic, heads, knn, models  # noqa: E402
 from cvmljax import predictor as pred  # noqa: E402
 from cvmljax.config import ModelConfig  # noqa: E402
 
@@ -110,7 +109,7 @@ def main(argv=None) -> int:
               f"{r['network_ms']:8.1f} {r['knn_ms']:6.1f} {r['batch']:6d} {r['batched_crops_per_s']:8.1f}", flush=True)
     print(f"# load average after: {os.getloadavg()[0]:.1f}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows, "load_average": os.getloadavg()}, indent=1))
+        atomic.write_json(args.json, {"rows": rows, "load_average": os.getloadavg()})
     return 0
 
 

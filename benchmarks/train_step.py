@@ -49,6 +49,7 @@ from flax import nnx
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from cvmljax import atomic  # noqa: E402
 from cvmljax import config as config_lib  # noqa: E402
 from cvmljax import train as train_lib  # noqa: E402
 
@@ -267,9 +268,7 @@ def main(argv=None) -> int:
                   f"{ref['params']} params)")
             print(f"ratio_vs_torch {row['arch']} {row['size']} {row['batch']} {row['ratio_vs_torch']:.2f}", flush=True)
     if a.json:
-        tmp = Path(a.json).with_suffix(".tmp")
-        tmp.write_text(json.dumps(rows, indent=1))
-        tmp.replace(a.json)
+        atomic.write_json(a.json, rows)
     return 0
 
 
