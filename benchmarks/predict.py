@@ -27,7 +27,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
 
-from cvmljax import atomic, heads, knn, models  # noqa: E402
+from cvmljax import atomic, heads, knn, models, network, readout  # noqa: E402
 from cvmljax import predictor as pred  # noqa: E402
 from cvmljax.config import ModelConfig  # noqa: E402
 
@@ -44,9 +44,9 @@ def build_object(arch: str, image_size: int, knn_points: int, seed: int = 0) -> 
                                rng.uniform(0.5, 5.0, (knn_points, 1))], axis=1)
     depth = knn.KnnDepthModel(features, rng.uniform(400, 1500, knn_points), k=5)
     return pred.ObjectPredictor(
-        obj_id=1, model_config=cfg, weights=pred.weights_from_model(model, cfg, heads.init_rotation_head(k_rot),
+        obj_id=1, model_config=cfg, weights=network.weights_from_model(model, cfg, heads.init_rotation_head(k_rot),
                                                                     heads.init_centre_head(k_cen)),
-        network=pred.jitted_network(cfg), depth=depth, codebook=None, K_train=K, heads_config={})
+        network=network.jitted_network(cfg), depth=depth, codebook=None, K_train=K, heads_config={})
 
 
 def median_seconds(fn, repeats: int, warmup: int = 2) -> float:
@@ -76,7 +76,7 @@ def bench_arch(arch: str, image_size: int, knn_points: int, repeats: int, batch:
     single = median_seconds(lambda: pred.estimate_poses(predictor, image, box, K, [1]), repeats)
     part_crop = median_seconds(lambda: pred.cut_crops(image, box, image_size), repeats)
     part_net = median_seconds(lambda: pred.run_network(obj, crop1, box), repeats)
-    part_knn = median_seconds(lambda: obj.depth.predict(pred.knn_features(mu1, box, image_size)), repeats)
+    part_knn = median_seconds(lambda: obj.depth.predict(readout.knn_features(mu1, box, readout.crop_scale(box, image_size))), repeats)
     batched = median_seconds(lambda: pred.estimate_poses(predictor, image, boxes, K, np.ones(batch, np.int64)),
                              batch_repeats, warmup=1)
     return {"arch": arch, "image_size": image_size, "params": models.count_params(

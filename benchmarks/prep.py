@@ -86,7 +86,7 @@ def _crop_worker(job, barrier, queue):
     import cv2
 
     from cvmljax import crop
-    from data_prep.prep import read_rgb
+    from cvmljax.images import read_rgb
 
     if job["pool"]:
         cv2.setNumThreads(1)

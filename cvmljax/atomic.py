@@ -52,9 +52,56 @@ def write_text(path, text: str, **kwargs) -> Path:
     return write_bytes(path, text.encode("utf-8"), **kwargs)
 
 
-def write_json(path, obj, **kwargs) -> Path:
-    """obj as JSON (indent 1, sorted keys, a final newline)."""
-    return write_text(path, json.dumps(obj, indent=1, sort_keys=True) + "\n", **kwargs)
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot write {type(value).__name__} as JSON")
+
+
+def _json_line(value: Any) -> str:
+    return json.dumps(value, default=_json_default, allow_nan=False)
+
+
+def _numeric_key(key: Any) -> tuple:
+    text = str(key)
+    return (0, int(text), text) if text.isascii() and text.isdigit() else (1, 0, text)
+
+
+def bop_json_text(obj: Any) -> str:
+    """bop_toolkit's layout: one top-level entry per line (diff-friendly, still plain JSON), keys
+    in numeric order; numpy values and Paths allowed, NaN refused."""
+    if isinstance(obj, dict):
+        if not obj:
+            return "{}\n"
+        items = sorted(obj.items(), key=lambda kv: _numeric_key(kv[0]))
+        body = ",\n".join(
+            f"  {json.dumps(str(k.item() if isinstance(k, np.generic) else k))}: {_json_line(v)}" for k, v in items
+        )
+        return "{\n" + body + "\n}\n"
+    if isinstance(obj, (list, tuple)):
+        if not obj:
+            return "[]\n"
+        return "[\n" + ",\n".join(f"  {_json_line(v)}" for v in obj) + "\n]\n"
+    return _json_line(obj) + "\n"
+
+
+def write_json(path, obj, *, layout: str = "indent", **kwargs) -> Path:
+    """obj as JSON: layout "indent" (indent 1, sorted keys, a final newline) or "bop"
+    (`bop_json_text`: BOP files, and any JSON holding numpy values)."""
+    if layout == "bop":
+        try:
+            text = bop_json_text(obj)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{path}: cannot write as JSON ({err})") from None
+    elif layout == "indent":
+        text = json.dumps(obj, indent=1, sort_keys=True) + "\n"
+    else:
+        raise ValueError(f"write_json: layout {layout!r}, expected 'indent' or 'bop'")
+    return write_text(path, text, **kwargs)
 
 
 def write_npz(path, arrays: dict, **kwargs) -> Path:

@@ -31,7 +31,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from cvmljax import bop, metrics
+from cvmljax import bop, bop_results, images, metrics
 
 MSSD_THRESHOLDS = np.arange(0.05, 0.51, 0.05)  # fractions of the diameter
 MSPD_THRESHOLDS = np.arange(5, 51, 5)  # px at an image width of 640
@@ -267,7 +267,7 @@ def evaluate_bop19(dataset: bop.BopDataset, results: Mapping[str, np.ndarray],
                    targets: Mapping[str, np.ndarray], model_points: Mapping[int, np.ndarray],
                    models_info: Mapping[int, bop.ModelInfo], image_width: int, *,
                    vsd_error_fn: VsdErrorFn | None = None) -> Bop19Scores:
-    """Score BOP19 `results` (bop.load_results_csv arrays) on `dataset` (bop.load_dataset)
+    """Score BOP19 `results` (bop_results.load_results_csv arrays) on `dataset` (bop.load_dataset)
     with `targets` (bop.load_test_targets), models_eval points and models_info (diameters,
     symmetries), and the image width (px) that scales MSPD. See the module docstring."""
     groups, gt_count = _build_groups(dataset, targets, results)
@@ -348,8 +348,6 @@ def image_width_of(root: Path, dataset: bop.BopDataset) -> int:
         if isinstance(width, (int, float)) and width > 0 and math.isfinite(width):
             return int(width)
         raise Bop19Error(f"{camera}: expected a positive 'width' (px), got {width!r}")
-    import cv2  # only when camera.json is missing
-
     for scene_id, scene in sorted(dataset.scenes.items()):
         for im_id in sorted(scene.camera):
             for kind in ("rgb", "gray"):
@@ -357,9 +355,10 @@ def image_width_of(root: Path, dataset: bop.BopDataset) -> int:
                     path = dataset.image_path(scene_id, im_id, kind)
                 except bop.BopFormatError:
                     continue
-                image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-                if image is not None:
-                    return int(image.shape[1])
+                try:
+                    return int(images.read_rgb(path, allow_gray=True).shape[1])
+                except images.ImageError:
+                    continue
     raise Bop19Error(f"{camera}: not found, and no image of {dataset.root / dataset.split} to "
                      "read the width from; MSPD needs the image width")
 
@@ -370,7 +369,7 @@ def evaluate_results_file(bop_root, results_csv, split: str = "test",
     """Score a BOP19 results CSV against the GT of BOP dataset `bop_root`/`split`, with the
     models_eval meshes (models/ where there is no models_eval/, as for synthetic data)."""
     root = Path(bop_root)
-    results = bop.load_results_csv(results_csv)
+    results = bop_results.load_results_csv(results_csv)
     targets_path = Path(targets_filename)
     if not targets_path.is_absolute() and not targets_path.is_file():
         targets_path = root / targets_filename

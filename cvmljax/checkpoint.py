@@ -1,4 +1,4 @@
-"""A training run's directory: config, checkpoints (orbax v1), metrics.jsonl; loading a trained AE.
+"""A training run's directory: config, checkpoints (orbax v1), metrics.jsonl (train.load_autoencoder reads it).
 
 Layout of RUN_DIR:
   config.json               the AEConfig of the run (written once, atomically)
@@ -202,31 +202,3 @@ class RunDir:
     def close(self) -> None:
         self._latest.close()
         self._best.close()
-
-
-def load_autoencoder(run_dir, which: str = "best"):
-    """(model, cfg): the trained autoencoder of a run directory, BatchNorm statistics included.
-
-    which: "best" (the best validation epoch) or "latest". The model is an nnx.Module ready
-    for model.encode(images, train=False); restored onto the default device.
-    """
-    from flax import nnx
-
-    from cvmljax import train
-
-    if which not in ("best", "latest"):
-        raise ValueError(f"which: expected 'best' or 'latest', got {which!r}")
-    cfg = read_config(run_dir)
-    mesh = jax.sharding.Mesh(jax.devices()[:1], (train.DATA_AXIS,))
-    graphdef, shapes = train.abstract_state(cfg, mesh)
-    run = RunDir(run_dir)
-    try:
-        if which == "best":
-            state, _ = run.restore_best(shapes)
-        else:
-            if run.resume_step() is None:
-                raise FileNotFoundError(f"{run.path / 'checkpoints' / 'latest'}: no checkpoint yet")
-            state, _ = run.restore_latest(shapes)
-    finally:
-        run.close()
-    return nnx.merge(graphdef, state.params, state.batch_stats), cfg

@@ -8,15 +8,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from cvmljax import atomic, bop
-from cvmljax.geometry import GeometryError, box_corners, project_points
+from cvmljax import atomic, bop, images
+from cvmljax.geometry import BOX_EDGES, GeometryError, box_corners, project_points
 
 # SPEC section 2: instances below this visible fraction are not used for training.
 MIN_VISIB_FRACT = 0.1
 # The distance reported per object: the camera-frame depth of the model origin.
 DISTANCE = "t_z (cam_t_m2c z, mm)"
-# Edges of geometry.box_corners: corner i has bit k set when it takes max along axis k.
-BOX_EDGES = tuple((i, i | (1 << k)) for i in range(8) for k in range(3) if not i & (1 << k))
 TABLE_COLUMNS = ("split", "obj_id", "instances", f"visib>={MIN_VISIB_FRACT:g}", "t_z min",
                  "t_z max", "visib min", "visib max")
 
@@ -140,12 +138,11 @@ def draw_ground_truth(image_bgr: np.ndarray, dataset: bop.BopDataset, scene_id: 
 
 
 def _read_image(path: Path) -> np.ndarray:
-    import cv2
-
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise bop.BopFormatError(f"{path}: cannot decode image")
-    return image
+    """The image as OpenCV's BGR (the drawing is in BGR); grey datasets become three channels."""
+    try:
+        return np.ascontiguousarray(images.read_rgb(path, allow_gray=True)[:, :, ::-1])
+    except images.ImageError as err:
+        raise bop.BopFormatError(str(err)) from None
 
 
 def write_preview(dataset: bop.BopDataset, out_path: str | os.PathLike, count: int = 6,

@@ -22,13 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from cvmljax import atomic, bop, metrics, pipeline
-from cvmljax.pipeline import READOUTS, SplitPoses
+from cvmljax import atomic, bop, bop19, bop_results, metrics, pipeline
+from cvmljax import overlays as overlays_lib
+from cvmljax.readout import METHOD_READOUTS, READOUT_TITLES, READOUTS, SplitPoses
 
-# Read-outs written as BOP results files (the baselines are scored in the report only).
-CSV_READOUTS = ("cvml", "codebook")
-READOUT_TITLES = {"cvml": "CVML (MLP)", "codebook": "codebook (AAE)", "chance": "chance",
-                  "mean_rotation": "mean rotation"}
 ADD_THRESHOLD = 0.1  # fraction of the diameter (LineMod protocol)
 
 
@@ -112,7 +109,7 @@ def results_csv_name(method: str, readout: str, dataset: str) -> str:
     """METHOD_DATASET-test.csv, METHOD = method + read-out ('cvml' + 'codebook'; just 'cvml' for the
     CVML read-out); characters other than letters and digits are dropped from each part."""
     method, readout = _filename_part(method, "method"), _filename_part(readout, "read-out")
-    return bop.results_filename(method if readout == method else f"{method}{readout}",
+    return bop_results.results_filename(method if readout == method else f"{method}{readout}",
                                 _filename_part(dataset, "dataset").lower(), "test")
 
 
@@ -122,8 +119,6 @@ def bop19_report(poses_list: list[SplitPoses], readouts=READOUTS) -> dict | None
     The targets are restricted to the run's objects (a run on a subset of the dataset's objects
     is scored on those); `targets_all_objects` says how many targets the full file lists.
     """
-    from cvmljax import bop19
-
     info = poses_list[0].info
     targets_file = info.get("targets_file")
     root, split = info.get("source_root"), info.get("source_split")
@@ -213,8 +208,6 @@ def evaluate_run(run_dir, split: str, *, obj_ids=None, method: str = "cvml", ove
     Returns the report dict (also report.json). Raises EvaluateError when no object of the run
     has latents and heads for the split.
     """
-    from cvmljax import overlays as overlays_lib
-
     run_dir = Path(run_dir)
     objects = [int(o) for o in obj_ids] if obj_ids else pipeline.run_objects(run_dir)
     ready = [o for o in objects if pipeline.latents_path(run_dir, o, split).is_file()]
@@ -238,9 +231,9 @@ def evaluate_run(run_dir, split: str, *, obj_ids=None, method: str = "cvml", ove
               "linemod_names": dataset_name.lower() in ("lm", "lmo", "linemod"),
               "linemod": linemod_report(poses_list, models_info, points),
               "bop19": bop19_report(poses_list), "results_csv": {}}
-    for r in CSV_READOUTS:
+    for r in METHOD_READOUTS:
         name = results_csv_name(method, r, dataset_name)
-        bop.write_results_csv(out_dir / name, pipeline.pose_results(poses_list, r))
+        bop_results.write_results_csv(out_dir / name, pipeline.pose_results(poses_list, r))
         report["results_csv"][r] = name
     report["overlays"] = []
     if overlays:

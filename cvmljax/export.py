@@ -1,4 +1,5 @@
-"""A self-contained predictor folder: write it from a pose run, load it back, refuse bad ones.
+"""Predictor I/O: a Predictor from a pose run directory (`from_run`), written as a self-contained
+predictor folder (`write_predictor`, `export_predictor`), loaded back (`load_exported`), bad ones refused.
 
 Layout of OUT_DIR (format "cvmljax-predictor", FORMAT_VERSION):
     predictor.json                 format name and version, per-object configs (ModelConfig,
@@ -21,11 +22,9 @@ from predictor.json's record (truncated, modified), each with a one-line message
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import shutil
-import sys
 import time
 from pathlib import Path
 
@@ -33,8 +32,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cvmljax import predictor as pred
+from cvmljax import bop, codebook, knn, network, pipeline, stages, train
 from cvmljax.config import ModelConfig
+from cvmljax.network import ModelBox, ObjectPredictor, Predictor, PredictorError
 
 FORMAT_NAME = "cvmljax-predictor"
 FORMAT_VERSION = 1
@@ -47,38 +47,12 @@ CODEBOOK_FILE = "codebook.npz"
 EXPORT_PLATFORMS = ("cpu", "cuda")
 
 
-class PredictorFormatError(pred.PredictorError):
+class PredictorFormatError(PredictorError):
     """A predictor folder that cannot be loaded (other format or version, missing or broken file)."""
 
 
 def _obj_key(obj_id: int) -> str:
     return f"obj_{int(obj_id):06d}"
-
-
-def software_versions() -> dict:
-    """Versions of the packages a predictor folder depends on (recorded, not enforced)."""
-    from importlib import metadata
-
-    out = {"python": sys.version.split()[0]}
-    for name in ("cvmljax", "jax", "jaxlib", "flax", "orbax-checkpoint", "numpy", "flatbuffers"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    return out
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _file_records(folder: Path) -> dict:
-    return {str(p.relative_to(folder)): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
-            for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 def serialize_network(model_cfg: ModelConfig, weights: dict, platforms=EXPORT_PLATFORMS) -> bytes:
@@ -95,12 +69,12 @@ def serialize_network(model_cfg: ModelConfig, weights: dict, platforms=EXPORT_PL
     (b,) = jax.export.symbolic_shape("b")
     S = model_cfg.image_size
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), jnp.asarray(x).dtype), weights)
-    exported = jax.export.export(jax.jit(pred.make_network(model_cfg)), platforms=tuple(platforms))(
+    exported = jax.export.export(jax.jit(network.make_network(model_cfg)), platforms=tuple(platforms))(
         abstract, jax.ShapeDtypeStruct((b, S, S, 3), jnp.uint8), jax.ShapeDtypeStruct((b, 4), jnp.float32))
     return bytes(exported.serialize())
 
 
-def _object_record(obj: pred.ObjectPredictor) -> dict:
+def _object_record(obj: ObjectPredictor) -> dict:
     box = obj.model_box
     return {
         "obj_id": obj.obj_id,
@@ -110,24 +84,21 @@ def _object_record(obj: pred.ObjectPredictor) -> dict:
         "K_train": np.asarray(obj.K_train, np.float64).tolist(),
         "knn_k": int(obj.depth.k),
         "knn_train_points": int(len(obj.depth.targets)),
-        "rotation_sizes": list(pred.head_sizes(obj.weights["rotation"])),
-        "centre_sizes": list(pred.head_sizes(obj.weights["centre"])),
+        "rotation_sizes": list(network.head_sizes(obj.weights["rotation"])),
+        "centre_sizes": list(network.head_sizes(obj.weights["centre"])),
         "has_codebook": obj.codebook is not None,
         "heads_config": obj.heads_config,
-        "model_box": None if box is None else {"diameter": box.diameter, "min_xyz": box.min_xyz.tolist(),
-                                               "size_xyz": box.size_xyz.tolist()},
+        "model_box": None if box is None else box.to_record(),
         "files": {"knn": f"{_obj_key(obj.obj_id)}/{KNN_FILE}",
                   "codebook": f"{_obj_key(obj.obj_id)}/{CODEBOOK_FILE}" if obj.codebook is not None else None,
                   "network": f"{_obj_key(obj.obj_id)}/{NETWORK_FILE}"},
     }
 
 
-def write_predictor(predictor: pred.Predictor, out_dir, *, overwrite: bool = False,
+def write_predictor(predictor: Predictor, out_dir, *, overwrite: bool = False,
                     source: str | None = None) -> Path:
     """Write a Predictor as a predictor folder (module docstring), atomically; returns out_dir."""
     from orbax.checkpoint import v1 as ocp
-
-    from cvmljax import codebook as codebook_lib
 
     out_dir = Path(out_dir).resolve()
     if out_dir.exists() and not overwrite:
@@ -144,14 +115,14 @@ def write_predictor(predictor: pred.Predictor, out_dir, *, overwrite: bool = Fal
             folder.mkdir()
             obj.depth.save(folder / KNN_FILE)
             if obj.codebook is not None:
-                codebook_lib.save_codebook(folder / CODEBOOK_FILE, obj.codebook)
+                codebook.save_codebook(folder / CODEBOOK_FILE, obj.codebook)
             (folder / NETWORK_FILE).write_bytes(serialize_network(obj.model_config, obj.weights))
             objects[str(obj_id)] = _object_record(obj)
         ocp.save((tmp / PARAMS_DIR).absolute(), {_obj_key(o): predictor.objects[o].weights for o in predictor.obj_ids})
         record = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION,
                   "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                  "source": source or predictor.source, "software": software_versions(),
-                  "params": PARAMS_DIR, "objects": objects, "files": _file_records(tmp)}
+                  "source": source or predictor.source, "software": stages.software_versions(),
+                  "params": PARAMS_DIR, "objects": objects, "files": stages.file_records(tmp)}
         (tmp / PREDICTOR_JSON).write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
         if out_dir.exists():
             old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
@@ -166,6 +137,50 @@ def write_predictor(predictor: pred.Predictor, out_dir, *, overwrite: bool = Fal
     return out_dir
 
 
+def from_run(run_dir, which: str = "best") -> Predictor:
+    """The predictor of a pose run directory (RUN_DIR/obj_%06d/{ae,heads}), in memory.
+
+    which: the autoencoder checkpoint ("best" or "latest"). Models come from
+    cvmljax.train.load_autoencoder, heads from cvmljax.pipeline.load_heads.
+    """
+    run_dir = Path(run_dir)
+    obj_ids = pipeline.run_objects(run_dir)
+    if not obj_ids:
+        raise PredictorError(f"{run_dir}: no objects (no run.json objects and no obj_%06d folders)")
+    objects = {}
+    for obj_id in obj_ids:
+        model, cfg = train.load_autoencoder(pipeline.ae_dir(run_dir, obj_id), which=which)
+        fitted = pipeline.load_heads(run_dir, obj_id)
+        size = fitted.config.get("image_size", cfg.model.image_size)
+        if int(size) != cfg.model.image_size:
+            raise PredictorError(f"{pipeline.heads_dir(run_dir, obj_id)}: heads trained on {size} px crops, "
+                                 f"the autoencoder takes {cfg.model.image_size} px")
+        objects[int(obj_id)] = ObjectPredictor(
+            obj_id=int(obj_id), model_config=cfg.model,
+            weights=network.weights_from_model(model, cfg.model, fitted.rotation, fitted.centre),
+            network=network.jitted_network(cfg.model), depth=fitted.depth, codebook=fitted.codebook,
+            K_train=network.check_K(fitted.K_train, f"{pipeline.heads_dir(run_dir, obj_id)} K_train"),
+            heads_config=dict(fitted.config), model_box=_run_model_box(run_dir, obj_id))
+    return Predictor(objects=objects, backend="model", source=str(run_dir))
+
+
+def _run_model_box(run_dir, obj_id: int) -> ModelBox | None:
+    """The object's box from the run's dataset models_info.json, where the run names one."""
+    root = pipeline.read_run(run_dir).get("dataset_root")
+    path = Path(root) / "models" / "models_info.json" if root else None
+    if path is None or not path.is_file():
+        return None
+    info = bop.load_models_info(path).get(int(obj_id))
+    if info is None:
+        return None
+    return ModelBox.from_info(info)
+
+
+def is_run_dir(path) -> bool:
+    path = Path(path)
+    return (path / "run.json").is_file() or any(p.is_dir() for p in path.glob("obj_*/heads"))
+
+
 def export_predictor(run_dir, out_dir, *, which: str = "best", models_info=None,
                      overwrite: bool = False) -> Path:
     """`cvml export`: the predictor of a pose run directory -> a predictor folder.
@@ -173,15 +188,11 @@ def export_predictor(run_dir, out_dir, *, which: str = "best", models_info=None,
     which: the autoencoder checkpoint ("best" or "latest"); models_info: a models_info.json
     whose boxes go into the folder for overlays (default: the run's dataset, where known).
     """
-    predictor = pred.from_run(run_dir, which=which)
+    predictor = from_run(run_dir, which=which)
     if models_info is not None:
-        from cvmljax import bop
-
         infos = bop.load_models_info(models_info)
         predictor = dataclasses.replace(predictor, objects={
-            o: pred.replace(obj, model_box=pred.ModelBox(float(infos[o].diameter),
-                                                         np.asarray(infos[o].min_xyz, np.float64),
-                                                         np.asarray(infos[o].size_xyz, np.float64)))
+            o: dataclasses.replace(obj, model_box=ModelBox.from_info(infos[o]))
             if o in infos else obj for o, obj in predictor.objects.items()})
     return write_predictor(predictor, out_dir, overwrite=overwrite, source=str(Path(run_dir).resolve()))
 
@@ -218,7 +229,7 @@ def read_record(folder) -> dict:
         if size != want["bytes"]:
             raise PredictorFormatError(f"{file}: {size} bytes, {PREDICTOR_JSON} records {want['bytes']} "
                                        f"(truncated or modified)")
-        if _sha256(file) != want["sha256"]:
+        if stages.sha256_file(file) != want["sha256"]:
             raise PredictorFormatError(f"{file}: contents differ from the sha256 in {PREDICTOR_JSON} (corrupted)")
     return record
 
@@ -238,13 +249,10 @@ def _abstract_from_exported(exported) -> dict:
     return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sharding), args[0])
 
 
-def load_exported(folder, backend: str = "model") -> pred.Predictor:
+def load_exported(folder, backend: str = "model") -> Predictor:
     """The Predictor of a predictor folder. backend "model": networks from cvmljax.models and
     the orbax weights; "exported": the serialized jax.export artifacts (no model code)."""
     from orbax.checkpoint import v1 as ocp
-
-    from cvmljax import codebook as codebook_lib
-    from cvmljax import knn
 
     folder = Path(folder).resolve()
     record = read_record(folder)
@@ -265,8 +273,8 @@ def load_exported(folder, backend: str = "model") -> pred.Predictor:
             networks[obj_id] = jax.jit(exported.call)
             abstract[_obj_key(obj_id)] = _abstract_from_exported(exported)
         else:
-            networks[obj_id] = pred.jitted_network(model_cfg)
-            abstract[_obj_key(obj_id)] = pred.abstract_weights(model_cfg, rot_sizes, cen_sizes)
+            networks[obj_id] = network.jitted_network(model_cfg)
+            abstract[_obj_key(obj_id)] = network.abstract_weights(model_cfg, rot_sizes, cen_sizes)
         entries[obj_id] = (model_cfg, entry)
     try:
         weights = ocp.load((folder / record["params"]).absolute(), abstract)
@@ -277,7 +285,7 @@ def load_exported(folder, backend: str = "model") -> pred.Predictor:
     objects = {}
     for obj_id, (model_cfg, entry) in entries.items():
         w = weights[_obj_key(obj_id)]
-        pred.check_weights(w, model_cfg, f"{where} object {obj_id}")
+        network.check_weights(w, model_cfg, f"{where} object {obj_id}")
         depth = knn.KnnDepthModel.load(folder / entry["files"]["knn"])
         if depth.k != entry["knn_k"] or depth.features.shape[1] != model_cfg.latent_dim + 3:
             raise PredictorFormatError(f"{folder / entry['files']['knn']}: k {depth.k} / {depth.features.shape[1]} "
@@ -285,12 +293,11 @@ def load_exported(folder, backend: str = "model") -> pred.Predictor:
                                        f"{model_cfg.latent_dim + 3}")
         book = None
         if entry["files"].get("codebook"):
-            book = codebook_lib.load_codebook(folder / entry["files"]["codebook"])
+            book = codebook.load_codebook(folder / entry["files"]["codebook"])
         box = entry.get("model_box")
-        objects[obj_id] = pred.ObjectPredictor(
+        objects[obj_id] = ObjectPredictor(
             obj_id=obj_id, model_config=model_cfg, weights=w, network=networks[obj_id], depth=depth,
-            codebook=book, K_train=pred.check_K(entry["K_train"], f"{where} object {obj_id} K_train"),
+            codebook=book, K_train=network.check_K(entry["K_train"], f"{where} object {obj_id} K_train"),
             heads_config=entry.get("heads_config") or {},
-            model_box=None if box is None else pred.ModelBox(float(box["diameter"]), np.asarray(box["min_xyz"], np.float64),
-                                                             np.asarray(box["size_xyz"], np.float64)))
-    return pred.Predictor(objects=objects, backend=backend, source=str(folder))
+            model_box=None if box is None else ModelBox.from_record(box))
+    return Predictor(objects=objects, backend=backend, source=str(folder))

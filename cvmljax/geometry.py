@@ -135,6 +135,10 @@ def depth_camera_ratio(K_test, K_train) -> np.ndarray:
     return f_test / f_train
 
 
+# Corners i and i | (1 << k) of box_corners differ along axis k only: the box's 12 edges.
+BOX_EDGES = tuple((i, i | (1 << k)) for k in range(3) for i in range(8) if not i & (1 << k))
+
+
 def box_corners(min_xyz, size_xyz) -> np.ndarray:
     """The 8 corners (8x3 mm) of the model's axis-aligned box (models_info min_xyz, size_xyz).
 

@@ -32,7 +32,7 @@ import numpy as np
 import optax
 
 from cvmljax import atomic
-from cvmljax.geometry import centre_from_translation, rot6d_to_matrix
+from cvmljax.geometry import rot6d_to_matrix
 
 ROTATION_SIZES = (128, 64, 32, 16, 6)
 CENTRE_SIZES = (133, 64, 32, 16, 8, 2)
@@ -148,22 +148,6 @@ def mlp_apply(head: MLPHead, x_NxD: jax.Array) -> jax.Array:
         if i < len(head.layers) - 1:
             x = jax.nn.elu(x)
     return x
-
-
-def centre_features(mu_NxL, boxes_Nx4, crop_size: int = 128) -> np.ndarray:
-    """The centre head's input [mu, x, y, w, h, s] (N, L + 5) float32; s = crop_size / max(w, h).
-
-    boxes are the crop boxes [x, y, w, h] in px (bbox_visib or a detector's), as the reference.
-    """
-    mu = np.asarray(mu_NxL, dtype=np.float32)
-    boxes = np.asarray(boxes_Nx4, dtype=np.float32)
-    if mu.ndim != 2 or boxes.shape != (mu.shape[0], 4):
-        raise HeadsError(f"centre_features: expected mu (N, L) and boxes (N, 4), got {mu.shape} and {boxes.shape}")
-    side = np.maximum(boxes[:, 2], boxes[:, 3])
-    if np.any(side <= 0):
-        raise HeadsError(f"centre_features: {int(np.sum(side <= 0))} box(es) with max(w, h) <= 0 px")
-    scale = (np.float32(crop_size) / side)[:, None]
-    return np.concatenate([mu, boxes, scale], axis=1)
 
 
 def rotation_from_latent(head: MLPHead, mu_NxL: jax.Array) -> jax.Array:
@@ -389,7 +373,7 @@ def train_rotation_head(mu_train, R_train, mu_val, R_val, cfg: HeadsConfig, key:
 
 def train_centre_head(features_train, centre_train, features_val, centre_val, cfg: HeadsConfig,
                       key: jax.Array, progress: bool = False, callback=None) -> tuple[MLPHead, dict]:
-    """Train the centre MLP: features [mu, x, y, w, h, s] (N, 133) (see `centre_features`) against
+    """Train the centre MLP: features [mu, x, y, w, h, s] (N, 133) (cvmljax.readout.centre_features) against
     the projected object centre (N, 2) px (`geometry.centre_from_translation`). Returns as
     `train_rotation_head`."""
     in_dim = np.shape(features_train)[-1] if np.ndim(features_train) == 2 else CENTRE_SIZES[0]
@@ -411,44 +395,6 @@ def _check_rows(fn, x_tr, y_tr, x_va, y_va):
             f"val {x_va.shape[0]} vs {y_va.shape[0]})")
 
 
-def head_data_from_meta(mu_NxL, meta: dict) -> dict[str, np.ndarray]:
-    """Inputs and targets of both heads from latents and shard metadata (cvmljax.shards META_FIELDS).
-
-    -> {"mu": (N, L), "R": cam_R_m2c (N, 3, 3), "features": [mu, crop_box x, y, w, h, crop_scale]
-    (N, L + 5), "centre": the projected object centre (N, 2) px with each row's own K}.
-    """
-    mu = np.asarray(mu_NxL, dtype=np.float32)
-    for name in ("cam_R_m2c", "cam_t_m2c", "K", "crop_box", "crop_scale"):
-        if name not in meta:
-            raise HeadsError(f"head_data_from_meta: metadata lacks field {name!r}")
-        if len(meta[name]) != len(mu):
-            raise HeadsError(f"head_data_from_meta: field {name!r} has {len(meta[name])} rows, mu has {len(mu)}")
-    if "inst_idx" in meta and np.any(np.asarray(meta["inst_idx"]) < 0):
-        raise HeadsError("head_data_from_meta: rows without a GT pose (inst_idx -1) cannot train heads")
-    scale = np.asarray(meta["crop_scale"], dtype=np.float32).reshape(-1, 1)
-    features = np.concatenate([mu, np.asarray(meta["crop_box"], dtype=np.float32), scale], axis=1)
-    centre = centre_from_translation(meta["cam_t_m2c"], meta["K"]).astype(np.float32)
-    return {"mu": mu, "R": np.asarray(meta["cam_R_m2c"], dtype=np.float32), "features": features, "centre": centre}
-
-
-def train_heads(mu_NxL, meta: dict, train_idx, val_idx, cfg: HeadsConfig, key: jax.Array,
-                symmetries=None, progress: bool = False) -> dict[str, tuple[MLPHead, dict]]:
-    """Both heads from latents, shard metadata and a train/validation split (row indices).
-
-    -> {"rotation": (head, history), "centre": (head, history)}; keys are split from `key`.
-    """
-    data = head_data_from_meta(mu_NxL, meta)
-    tr, va = np.asarray(train_idx), np.asarray(val_idx)
-    if len(tr) == 0 or len(va) == 0:
-        raise HeadsError(f"train_heads: need training and validation rows, got {len(tr)} and {len(va)}")
-    key_r, key_c = jax.random.split(key)
-    rotation = train_rotation_head(data["mu"][tr], data["R"][tr], data["mu"][va], data["R"][va], cfg, key_r,
-                                   symmetries=symmetries, progress=progress)
-    centre = train_centre_head(data["features"][tr], data["centre"][tr], data["features"][va],
-                               data["centre"][va], cfg, key_c, progress=progress)
-    return {"rotation": rotation, "centre": centre}
-
-
 _apply_jit = jax.jit(mlp_apply)
 _rotation_jit = jax.jit(rotation_from_latent)
 
@@ -459,7 +405,7 @@ def predict_rotation(head: MLPHead, mu_NxL) -> np.ndarray:
 
 
 def predict_centre(head: MLPHead, features_NxD) -> np.ndarray:
-    """Projected object centres (N, 2) px from `centre_features` rows (N, L + 5); jitted."""
+    """Projected object centres (N, 2) px from cvmljax.readout.centre_features rows (N, L + 5); jitted."""
     return np.asarray(_apply_jit(head, _as_f32("predict_centre features", features_NxD, (input_dim(head),))))
 
 

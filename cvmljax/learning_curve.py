@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cvmljax import atomic, bop, evaluate, pipeline
+from cvmljax import atomic, bop, evaluate, pipeline, readout, stages
 
 CURVE_JSON = "learning_curve.json"
 CURVE_PNG = "learning_curve.png"
@@ -41,14 +41,14 @@ def heads_learning_curve(run_dir, obj_ids, sizes, test_splits, heads_cfg, *, tra
     """
     run_dir = Path(run_dir)
     obj_ids = [int(o) for o in obj_ids]
-    inputs = {f"{o}/{s}": pipeline.sha256_file(pipeline.latents_path(run_dir, o, s))
+    inputs = {f"{o}/{s}": stages.sha256_file(pipeline.latents_path(run_dir, o, s))
               for o in obj_ids for s in (train_split, *test_splits)}
-    inputs.update({f"{o}/heads": pipeline.sha256_file(pipeline.heads_dir(run_dir, o) / "heads_config.json")
+    inputs.update({f"{o}/heads": stages.sha256_file(pipeline.heads_dir(run_dir, o) / "heads_config.json")
                    for o in obj_ids})
     record = {"stage": "learning_curve", "version": _VERSION, "sizes": sorted(int(s) for s in sizes),
               "splits": list(test_splits), "seed": int(seed), "inputs": inputs}
     out = run_dir / CURVE_JSON
-    if pipeline.stage_is_current(out, record) and (run_dir / CURVE_PNG).is_file():
+    if stages.stage_is_current(out, record) and (run_dir / CURVE_PNG).is_file():
         return json.loads(out.read_text())
 
     poses = {}  # (n or "all", split) -> [SplitPoses per object]
@@ -59,12 +59,12 @@ def heads_learning_curve(run_dir, obj_ids, sizes, test_splits, heads_cfg, *, tra
             raise pipeline.PipelineError(f"{pipeline.latents_path(run_dir, o, train_split)}: no validation split")
         tests = {s: pipeline.load_latents(run_dir, o, s) for s in test_splits}
         n_full[o] = int((~lat.is_val).sum())
-        fits = [(n, pipeline.fit_heads(lat, tr, va, heads_cfg, obj_id=o, seed=seed).heads)
+        fits = [(n, readout.fit_heads(lat, tr, va, heads_cfg, obj_id=o, seed=seed).heads)
                 for n, tr, va in nested_subsets(lat, sizes, seed, o)]
         fits.append(("all", pipeline.load_heads(run_dir, o)))
         for n, fitted in fits:
             for s, test in tests.items():
-                poses.setdefault((n, s), []).append(pipeline.estimate_poses(test, fitted, o, s, seed))
+                poses.setdefault((n, s), []).append(readout.estimate_poses(test, fitted, o, s, seed))
             if echo:
                 echo(f"[learning curve] obj {o}: heads on {n_full[o] if n == 'all' else n} crops")
 
@@ -89,7 +89,7 @@ def heads_learning_curve(run_dir, obj_ids, sizes, test_splits, heads_cfg, *, tra
         }
     plot(run_dir / CURVE_PNG, result)
     atomic.write_json(out, result)
-    pipeline.write_stage(out, record)
+    stages.write_stage(out, record)
     return result
 
 

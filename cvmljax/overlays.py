@@ -14,12 +14,12 @@ import cv2
 import numpy as np
 
 from cvmljax import atomic, bop, crop, geometry
+from cvmljax.geometry import BOX_EDGES
+from cvmljax.images import ImageError, read_rgb
 
 GT_COLOUR = (0, 200, 0)  # RGB
 READOUT_COLOURS = {"cvml": (230, 30, 30), "codebook": (40, 110, 255), "chance": (200, 0, 200),
                    "mean_rotation": (230, 160, 0)}
-# Corner i and i | (1 << k) differ along axis k only: the box's 12 edges.
-BOX_EDGES = tuple((i, i | (1 << k)) for k in range(3) for i in range(8) if not i & (1 << k))
 
 
 class OverlayError(ValueError):
@@ -176,8 +176,9 @@ def write_split_overlays(out_dir, poses_list, models_info: dict, *, crops_per_ob
             path = dataset.image_path(scene_id, im_id, "rgb")
         except (bop.BopFormatError, FileNotFoundError, KeyError):
             continue
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
+        try:
+            rgb = read_rgb(path)
+        except ImageError:
             continue
         entries = []
         for p in poses_list:
@@ -185,6 +186,6 @@ def write_split_overlays(out_dir, poses_list, models_info: dict, *, crops_per_ob
             for i in np.flatnonzero((m["scene_id"] == scene_id) & (m["im_id"] == im_id)):
                 est = {r: (p.R[r][i], p.t[i]) for r in readouts}
                 entries.append((models_info[p.obj_id], m["K"][i], (m["cam_R_m2c"][i], m["cam_t_m2c"][i]), est))
-        image = image_overlay(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), entries, readouts)
+        image = image_overlay(rgb, entries, readouts)
         written.append(atomic.write_png(out_dir / f"image_{scene_id:06d}_{im_id:06d}.png", image))
     return written

@@ -17,21 +17,21 @@ skipped; a changed input or config redoes it. Same inputs and seeds -> the same 
 """
 from __future__ import annotations
 
-import dataclasses
-import hashlib
 import json
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from cvmljax import atomic, bop, geometry, shards
+from cvmljax import atomic, batches, checkpoint, codebook, encode, heads, knn, readout, shards, stages, train
+from cvmljax.readout import READOUTS, Heads, SplitPoses
+from cvmljax.stages import sha256_file, sha256_tree, stage_is_current, write_stage
+
+# TEMP: cvmljax/demo.py (being rewritten on main) reaches these (and the stages imported above)
+# as pipeline.*; after the merge it imports cvmljax.stages and this line goes.
+from cvmljax.stages import STAGE_SUFFIX, fingerprint  # noqa: F401, E402
 
 RUN_JSON = "run.json"
-STAGE_SUFFIX = ".stage.json"
-# The rotation read-outs compared in every report; all share one translation estimate.
-READOUTS = ("cvml", "codebook", "chance", "mean_rotation")
 _LATENTS_VERSION = 1
 _HEADS_VERSION = 1
 _POSES_VERSION = 1
@@ -93,18 +93,6 @@ def read_run(run_dir) -> dict:
         raise PipelineError(f"{path}: not valid JSON ({err})") from None
 
 
-def _versions() -> dict:
-    from importlib import metadata
-
-    out = {}
-    for name in ("jax", "flax", "optax", "orbax-checkpoint", "numpy", "scikit-learn"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    return out
-
-
 def update_run(run_dir, **fields) -> dict:
     """Merge fields into RUN_DIR/run.json (dicts merged one level deep), atomically; returns it.
 
@@ -124,7 +112,7 @@ def update_run(run_dir, **fields) -> dict:
             info[key] = value
     if "objects" in info:
         info["objects"] = sorted({int(o) for o in info["objects"]})
-    info["versions"] = _versions()
+    info["versions"] = stages.software_versions()
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic.write_json(run_dir / RUN_JSON, info)
     return info
@@ -144,48 +132,6 @@ def load_npz(path, what: str) -> dict[str, np.ndarray]:
         raise PipelineError(f"{path}: cannot read {what} ({err})") from None
 
 
-def sha256_file(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def sha256_tree(folder) -> str:
-    """Digest of every file under a folder: relative paths and contents, in sorted order."""
-    folder = Path(folder)
-    h = hashlib.sha256()
-    for p in sorted(q for q in folder.rglob("*") if q.is_file()):
-        h.update(str(p.relative_to(folder)).encode() + b"\0" + sha256_file(p).encode())
-    return h.hexdigest()
-
-
-def fingerprint(record: dict) -> str:
-    return hashlib.sha256(json.dumps(record, sort_keys=True, default=str).encode()).hexdigest()
-
-
-def _stage_path(output: Path) -> Path:
-    return output.with_name(output.name + STAGE_SUFFIX)
-
-
-def stage_is_current(output, record: dict) -> bool:
-    """True when `output` exists and its stage record holds the fingerprint of `record`."""
-    output = Path(output)
-    stage = _stage_path(output)
-    if not output.exists() or not stage.is_file():
-        return False
-    try:
-        return json.loads(stage.read_text()).get("fingerprint") == fingerprint(record)
-    except json.JSONDecodeError:
-        return False
-
-
-def write_stage(output: Path, record: dict) -> None:
-    """Record `record`'s fingerprint beside output (read by stage_is_current); write it last."""
-    atomic.write_json(_stage_path(Path(output)), {"fingerprint": fingerprint(record), "inputs": record})
-
-
 # ---------------------------------------------------------------------------- autoencoder
 
 
@@ -200,8 +146,6 @@ def _ae_fingerprint(run_dir, obj_id: int, which: str) -> dict:
 
 def ae_config_of(run_dir, obj_id: int):
     """The AEConfig of the object's autoencoder (RUN_DIR/obj/ae/config.json)."""
-    from cvmljax import checkpoint
-
     return checkpoint.read_config(ae_dir(run_dir, obj_id))
 
 
@@ -212,17 +156,15 @@ def train_ae(run_dir, obj_id: int, shard_dir, ae_cfg, *, progress: bool = False,
     and val_fraction), so the heads later see the very crops the AE did not train on as
     validation. Returns cvmljax.train.TrainResult.
     """
-    from cvmljax import train
-
     data = shards.open_shards(shard_dir)
     if data.image_size != ae_cfg.model.image_size:
         raise PipelineError(f"{shard_dir}: crops are {data.image_size} px, the AE config has "
                             f"model.image_size={ae_cfg.model.image_size}")
-    train_idx, val_idx = data.split(seed=ae_cfg.train.seed, val_fraction=ae_cfg.train.val_fraction)
+    train_idx, val_idx = batches.ae_split(data, ae_cfg.train)
     update_run(run_dir, objects=sorted(set(read_run(run_dir).get("objects", [])) | {int(obj_id)}),
                ae={str(int(obj_id)): {"shard_dir": str(Path(shard_dir).resolve()), "arch": ae_cfg.model.arch,
                                       "image_size": ae_cfg.model.image_size}})
-    return train.train_autoencoder(ae_cfg, train.Subset(data, train_idx), train.Subset(data, val_idx),
+    return train.train_autoencoder(ae_cfg, batches.Subset(data, train_idx), batches.Subset(data, val_idx),
                                    ae_dir(run_dir, obj_id), resume=True, progress=progress,
                                    max_steps=max_steps)
 
@@ -248,12 +190,10 @@ def encode_split(run_dir, obj_id: int, shard_dir, split_name: str, *, which: str
               "shards": manifest_digest, "ae": _ae_fingerprint(run_dir, obj_id, which)}
     if not force and stage_is_current(out, record):
         return out
-    from cvmljax import checkpoint, encode
-
     objs = np.unique(data.meta["obj_id"])
     if objs.tolist() != [int(obj_id)]:
         raise PipelineError(f"{shard_dir}: holds object(s) {objs.tolist()}, expected only {int(obj_id)}")
-    model, cfg = checkpoint.load_autoencoder(ae_dir(run_dir, obj_id), which=which)
+    model, cfg = train.load_autoencoder(ae_dir(run_dir, obj_id), which=which)
     if data.image_size != cfg.model.image_size:
         raise PipelineError(f"{shard_dir}: crops are {data.image_size} px, the autoencoder in "
                             f"{ae_dir(run_dir, obj_id)} takes {cfg.model.image_size} px")
@@ -261,7 +201,7 @@ def encode_split(run_dir, obj_id: int, shard_dir, split_name: str, *, which: str
     arrays = {"row": np.arange(len(data), dtype=np.int64)}
     arrays.update({k: np.asarray(v) for k, v in data.meta.items()})
     if data.targets is not None:
-        _, val_idx = data.split(seed=cfg.train.seed, val_fraction=cfg.train.val_fraction)
+        _, val_idx = batches.ae_split(data, cfg.train)
         is_val = np.zeros(len(data), bool)
         is_val[val_idx] = True
         arrays["is_val"] = is_val
@@ -298,8 +238,6 @@ def _info_path(latents_npz: Path) -> Path:
 
 
 def load_latents(run_dir, obj_id: int, split: str) -> Latents:
-    from cvmljax import encode
-
     path = latents_path(run_dir, obj_id, split)
     if not path.is_file() or not _info_path(path).is_file():
         raise PipelineError(f"{path}: no latents of split {split!r} (run cvml encode first)")
@@ -313,32 +251,6 @@ def load_latents(run_dir, obj_id: int, split: str) -> Latents:
 
 
 # ----------------------------------------------------------------------------------- heads
-
-
-def knn_features(mu_NxL, crop_box_Nx4, crop_scale_N) -> np.ndarray:
-    """The depth KNN's features [mu, w, h, s] (N, L + 3): box size (px) and scale s = S / side."""
-    box = np.asarray(crop_box_Nx4, np.float64)
-    return np.concatenate([np.asarray(mu_NxL, np.float64), box[:, 2:4],
-                           np.asarray(crop_scale_N, np.float64)[:, None]], axis=1)
-
-
-def symmetry_rotations(info: bop.ModelInfo, max_sym_disc_step: float = 0.01) -> np.ndarray:
-    """The rotation parts (S, 3, 3) of the object's symmetry transformations, identity left out
-    (the symmetry-aware loss adds it): cvmljax.metrics.symmetry_transformations, bop_toolkit's
-    discretisation. Translations do not enter a rotation loss."""
-    from cvmljax import metrics
-
-    R_s, _ = metrics.symmetry_transformations(info, max_sym_disc_step)
-    keep = np.abs(R_s - np.eye(3)).max(axis=(1, 2)) > 1e-12
-    return R_s[keep]
-
-
-def _models_info_for(latents: Latents) -> dict:
-    root = latents.info.get("source_root")
-    path = Path(root or ".") / "models" / "models_info.json"
-    if not root or not path.is_file():
-        raise PipelineError(f"models_info.json not found at {path} (source root of the shards)")
-    return bop.load_models_info(path)
 
 
 def _train_latents_split(run_dir, obj_id: int, train_split: str | None) -> str:
@@ -356,19 +268,6 @@ def _train_latents_split(run_dir, obj_id: int, train_split: str | None) -> str:
         raise PipelineError(f"{folder}: expected exactly one training-split latents file (with a "
                             f"validation split), found {candidates or 'none'}; name the training split")
     return candidates[0]
-
-
-def _reference_camera(K_Nx3x3: np.ndarray) -> np.ndarray:
-    # The first training camera; depths of samples seen through another camera are rescaled to
-    # it (the same focal-length ratio the test-time correction uses), a no-op for one camera.
-    return np.asarray(K_Nx3x3[0], np.float64)
-
-
-def _mean_rotation(R_Nx3x3: np.ndarray) -> np.ndarray:
-    """The chordal L2 mean of rotations: the SO(3) projection of their arithmetic mean."""
-    U, _, Vt = np.linalg.svd(np.mean(np.asarray(R_Nx3x3, np.float64), axis=0))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
 
 
 def _heads_curves(path: Path, rot_hist: dict, cen_hist: dict, knn_errors: np.ndarray, k: int) -> None:
@@ -396,76 +295,6 @@ def _heads_curves(path: Path, rot_hist: dict, cen_hist: dict, knn_errors: np.nda
 HEADS_FILES = ("heads_config.json", "rotation.npz", "centre.npz", "knn.npz", "codebook.npz", "history.npz")
 
 
-@dataclass(frozen=True)
-class FittedHeads:
-    """What fit_heads learnt (the read-outs, config empty) and how: training histories."""
-
-    heads: Heads
-    rotation_history: dict
-    centre_history: dict
-    knn_errors: np.ndarray  # validation translation MAE (mm) for K = 1..k_max
-    symmetries: np.ndarray | None  # the symmetry-aware loss's rotations, None for the plain loss
-
-
-def fit_depth(features_NxF, meta: dict, train_rows, val_rows):
-    """The depth KNN of SPEC section 5 on features (N, F) of samples with shard metadata `meta`:
-    depths rescaled to the first training camera, K from 1..19 by the validation translation MAE.
-    Returns (cvmljax.knn.KnnDepthModel, validation MAE (mm) per K, K_train 3x3)."""
-    from cvmljax import knn
-
-    features = np.asarray(features_NxF)
-    K_train = _reference_camera(meta["K"][train_rows])
-    ratio = geometry.depth_camera_ratio(meta["K"], K_train)
-    depth_ref = meta["cam_t_m2c"][:, 2] / ratio
-    centres = geometry.centre_from_translation(meta["cam_t_m2c"][val_rows], meta["K"][val_rows])
-    mae = knn.translation_mae_fn(centres, meta["K"][val_rows], meta["cam_t_m2c"][val_rows])
-    k_max = int(min(knn.K_MAX, len(features[train_rows])))
-    model, errors = knn.fit_depth_knn(features[train_rows], depth_ref[train_rows], features[val_rows],
-                                      lambda t_z: mae(t_z * ratio[val_rows]), k_max=k_max)
-    return model, errors, K_train
-
-
-def fit_heads(lat: Latents, train_rows, val_rows, heads_cfg, *, obj_id: int, seed: int = 0,
-              progress: bool = False) -> FittedHeads:
-    """Fit the rotation MLP, centre MLP, depth KNN and codebook on lat's train_rows (boolean or
-    index arrays), selecting by val_rows: arrays in, arrays out (train_heads writes them)."""
-    import jax
-
-    from cvmljax import codebook, heads
-
-    tr = np.zeros(len(lat), bool)
-    tr[np.asarray(train_rows)] = True
-    va = np.zeros(len(lat), bool)
-    va[np.asarray(val_rows)] = True
-    if tr.sum() < 1 or va.sum() < 1 or (tr & va).any():
-        raise PipelineError(f"fit_heads: {int(tr.sum())} training and {int(va.sum())} validation rows "
-                            f"({int((tr & va).sum())} in both); need disjoint, non-empty sets")
-    m, S = lat.meta, int(lat.info["image_size"])
-    symmetries, rot_cfg = None, heads_cfg
-    if heads_cfg.symmetry_aware:
-        info = _models_info_for(lat).get(int(obj_id))
-        if info is None:
-            raise PipelineError(f"object {obj_id} is not in the models_info.json of {lat.info.get('source_root')}")
-        symmetries = symmetry_rotations(info)
-        if len(symmetries) == 0:  # nothing to be aware of: the plain loss is the same loss
-            symmetries, rot_cfg = None, dataclasses.replace(heads_cfg, symmetry_aware=False)
-    key_rot, key_cen = jax.random.split(jax.random.key(seed))
-    rot_head, rot_hist = heads.train_rotation_head(
-        lat.mu[tr], m["cam_R_m2c"][tr], lat.mu[va], m["cam_R_m2c"][va], rot_cfg, key_rot,
-        symmetries=symmetries, progress=progress)
-    feats = heads.centre_features(lat.mu, m["crop_box"], crop_size=S)
-    centres = geometry.centre_from_translation(m["cam_t_m2c"], m["K"])
-    cen_head, cen_hist = heads.train_centre_head(feats[tr], centres[tr], feats[va], centres[va], heads_cfg,
-                                                 key_cen, progress=progress)
-
-    depth_model, knn_errors, K_train = fit_depth(knn_features(lat.mu, m["crop_box"], m["crop_scale"]), m, tr, va)
-    book = codebook.build_codebook(lat.mu[tr], m["cam_R_m2c"][tr])
-    fitted = Heads(rotation=rot_head, centre=cen_head, depth=depth_model, codebook=book, K_train=K_train,
-                   mean_rotation=_mean_rotation(m["cam_R_m2c"][tr]), config={})
-    return FittedHeads(heads=fitted, rotation_history=rot_hist, centre_history=cen_hist, knn_errors=knn_errors,
-                       symmetries=symmetries)
-
-
 def train_heads(run_dir, obj_id: int, heads_cfg, *, train_split: str | None = None, seed: int = 0,
                 progress: bool = False, force: bool = False) -> Path:
     """Fit the rotation MLP, centre MLP, depth KNN and AAE codebook on the training latents.
@@ -475,8 +304,6 @@ def train_heads(run_dir, obj_id: int, heads_cfg, *, train_split: str | None = No
     models_info.json). K of the KNN: 1..min(19, N_train), by the validation translation MAE
     (SPEC section 5). Writes RUN_DIR/obj/heads/; skipped when it is current. Returns the folder.
     """
-    from cvmljax import codebook, heads
-
     split = _train_latents_split(run_dir, obj_id, train_split)
     lat_path = latents_path(run_dir, obj_id, split)
     if not lat_path.is_file():
@@ -495,7 +322,7 @@ def train_heads(run_dir, obj_id: int, heads_cfg, *, train_split: str | None = No
     if tr.sum() < 1 or va.sum() < 1:
         raise PipelineError(f"{lat_path}: {int(tr.sum())} training and {int(va.sum())} validation "
                             f"latents; both need at least one")
-    fitted = fit_heads(lat, tr, va, heads_cfg, obj_id=obj_id, seed=seed, progress=progress)
+    fitted = readout.fit_heads(lat, tr, va, heads_cfg, obj_id=obj_id, seed=seed, progress=progress)
     rot_hist, cen_hist, knn_errors = fitted.rotation_history, fitted.centre_history, fitted.knn_errors
     fit = fitted.heads
 
@@ -525,22 +352,7 @@ def train_heads(run_dir, obj_id: int, heads_cfg, *, train_split: str | None = No
     return folder
 
 
-@dataclass(frozen=True)
-class Heads:
-    """The fitted read-outs of one object, loaded from RUN_DIR/obj/heads/."""
-
-    rotation: object  # cvmljax.heads.MLPHead
-    centre: object  # cvmljax.heads.MLPHead
-    depth: object  # cvmljax.knn.KnnDepthModel
-    codebook: object  # cvmljax.codebook codebook
-    K_train: np.ndarray  # (3, 3) the camera the depths were learnt with
-    mean_rotation: np.ndarray  # (3, 3) chordal mean of the training rotations
-    config: dict  # heads_config.json
-
-
 def load_heads(run_dir, obj_id: int) -> Heads:
-    from cvmljax import codebook, heads, knn
-
     folder = heads_dir(run_dir, obj_id)
     missing = [f for f in HEADS_FILES if not (folder / f).is_file()]
     if missing:
@@ -556,63 +368,6 @@ def load_heads(run_dir, obj_id: int) -> Heads:
 
 
 # ----------------------------------------------------------------------------------- poses
-
-
-def random_rotations(n: int, seed) -> np.ndarray:
-    """n rotations uniform on SO(3) (normalised Gaussian quaternions), (n, 3, 3) float64."""
-    q = np.random.default_rng(seed).normal(size=(n, 4))
-    w, x, y, z = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], axis=1)
-
-
-def _orthonormal(R_Nx3x3) -> np.ndarray:
-    """Nearest rotations (SVD projection) in float64: float32 Gram-Schmidt output made exact."""
-    U, _, Vt = np.linalg.svd(np.asarray(R_Nx3x3, np.float64))
-    d = np.sign(np.linalg.det(U @ Vt))
-    U[:, :, 2] *= d[:, None]
-    return U @ Vt
-
-
-@dataclass(frozen=True)
-class SplitPoses:
-    """Estimated poses of one object on one split: a rotation per read-out, one translation.
-
-    R: read-out name (READOUTS) -> cam_R_m2c (N, 3, 3); t: cam_t_m2c (N, 3) mm (centre MLP +
-    KNN depth, Eq. 5-6 with each sample's camera); meta: the latents' shard metadata (GT pose,
-    K, ids, crop windows, det_score); info: the latents' info dict.
-    """
-
-    obj_id: int
-    split: str
-    R: dict
-    t: np.ndarray
-    meta: dict
-    info: dict
-
-    def __len__(self) -> int:
-        return len(self.t)
-
-
-def estimate_poses(latents: Latents, fitted: Heads, obj_id: int, split: str, seed: int = 0) -> SplitPoses:
-    """All read-outs of SPEC section 5 on a latents set (arrays in, arrays out)."""
-    from cvmljax import codebook, heads
-
-    m, S = latents.meta, int(latents.info["image_size"])
-    n = len(latents)
-    R_cvml = _orthonormal(heads.predict_rotation(fitted.rotation, latents.mu))
-    R_book = _orthonormal(codebook.query_codebook(fitted.codebook, latents.mu)[0])
-    centre = heads.predict_centre(fitted.centre, heads.centre_features(latents.mu, m["crop_box"], crop_size=S))
-    t_z = fitted.depth.predict(knn_features(latents.mu, m["crop_box"], m["crop_scale"]))
-    t_z = t_z * geometry.depth_camera_ratio(m["K"], fitted.K_train)
-    t = geometry.translation_from_centre_depth(np.asarray(centre, np.float64), t_z, m["K"])
-    chance_seed = [int(seed), int(obj_id), zlib.crc32(split.encode())]
-    R = {"cvml": R_cvml, "codebook": R_book, "chance": random_rotations(n, chance_seed),
-         "mean_rotation": np.broadcast_to(fitted.mean_rotation, (n, 3, 3)).copy()}
-    return SplitPoses(obj_id=int(obj_id), split=split, R=R, t=t, meta=dict(m), info=dict(latents.info))
 
 
 def predict_split(run_dir, obj_id: int, split: str, *, seed: int = 0, force: bool = False) -> SplitPoses:
@@ -631,13 +386,13 @@ def predict_split(run_dir, obj_id: int, split: str, *, seed: int = 0, force: boo
         raise PipelineError(f"{marker}: no heads; run cvml train-heads first")
     record = {"stage": "predict", "version": _POSES_VERSION, "obj_id": int(obj_id), "split": split,
               "latents": sha256_file(lat_path), "seed": int(seed),
-              "heads": sha256_file(_stage_path(marker)) if _stage_path(marker).is_file() else sha256_file(marker)}
+              "heads": sha256_file(stages.stage_path(marker)) if stages.stage_path(marker).is_file() else sha256_file(marker)}
     latents = load_latents(run_dir, obj_id, split)
     if not force and stage_is_current(out, record):
         z = load_npz(out, "poses")
         R = {name: z[f"R_{name}"] for name in READOUTS}
         return SplitPoses(obj_id=int(obj_id), split=split, R=R, t=z["t"], meta=latents.meta, info=latents.info)
-    poses = estimate_poses(latents, load_heads(run_dir, obj_id), obj_id, split, seed)
+    poses = readout.estimate_poses(latents, load_heads(run_dir, obj_id), obj_id, split, seed)
     atomic.write_npz(out, {**{f"R_{name}": poses.R[name] for name in READOUTS}, "t": poses.t,
                            "scene_id": latents.meta["scene_id"], "im_id": latents.meta["im_id"],
                            "inst_idx": latents.meta["inst_idx"]})
@@ -646,7 +401,7 @@ def predict_split(run_dir, obj_id: int, split: str, *, seed: int = 0, force: boo
 
 
 def pose_results(poses: list[SplitPoses], readout: str) -> dict:
-    """BOP results arrays (cvmljax.bop.write_results_csv) of one read-out over several objects.
+    """BOP results arrays (cvmljax.bop_results.write_results_csv) of one read-out over several objects.
 
     score: the detector's where the crops came from detections, else 1; time -1 (unknown).
     """

@@ -1,279 +1,38 @@
-"""The frozen pose predictor: image + boxes + camera -> cam_R_m2c, cam_t_m2c (SPEC section 5).
+"""The frozen pose predictor: image + boxes + camera -> cam_R_m2c, cam_t_m2c.
 
-A `Predictor` holds, per object (one model per object, as the paper), everything inference
-needs and nothing it does not: the autoencoder's encoder weights and BatchNorm statistics
-(not the decoder), the rotation and centre MLPs, the depth KNN's training features and K, the
-AAE codebook, the training camera K_train and the crop size S. It comes from a pose run
-directory (`from_run`, via the in-memory Flax model) or from an exported predictor folder
-(cvmljax.export: orbax weights + npz arrays, run either through the model code or through the
-serialized `jax.export` artifact, which needs no model code at all). `load_predictor` picks.
+`load_predictor` gives a cvmljax.network.Predictor from a pose run directory (`from_run`, via
+the in-memory Flax model) or from an exported predictor folder (cvmljax.export: orbax weights +
+npz arrays, run either through the model code or through the serialized `jax.export`
+artifact, which needs no model code at all); `estimate_poses` runs it on an image.
 
-Per object the network is one pure function `network(weights, crops_BxSxSx3 uint8,
-boxes_Bx4 px) -> (mu_BxL, R_Bx3x3, centre_Bx2 px)`, jitted; batches are padded to a few fixed
-sizes (BUCKETS) so that any number of detections compiles at most len(BUCKETS) times. The depth
-KNN and Eq. 5-6 run in float64 NumPy on the host:
+Batches are padded to a few fixed sizes (BUCKETS) so that any number of detections compiles the
+jitted network at most len(BUCKETS) times. The depth KNN and Eq. 5-6 run in float64 NumPy on
+the host (cvmljax.readout; docs/method.md, Heads and KNN):
     t_z = KNN([mu, w, h, s]) * sqrt(fx^2 + fy^2)_test / sqrt(fx^2 + fy^2)_train
     t_x = (x_c - cx) t_z / fx,  t_y = (y_c - cy) t_z / fy   (test camera).
 """
+
 from __future__ import annotations
 
-import dataclasses
-import functools
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Mapping
 
-import jax
+import cv2
 import jax.numpy as jnp
 import numpy as np
 
-from cvmljax import atomic, crop, geometry
-from cvmljax.config import ModelConfig
+from cvmljax import atomic, codebook, crop, export, geometry, images
+from cvmljax.network import ObjectPredictor, Predictor, PredictorError, check_K
+from cvmljax.overlays import draw_box
+from cvmljax.readout import METHOD_READOUTS, crop_scale, knn_features, nearest_rotation, translation
+
+# TEMP: cvmljax/demo.py (being rewritten on main) calls pred.read_image and pred.write_png;
+# after the merge it calls images.read_rgb and atomic.write_png and these two lines go.
+read_image = images.read_rgb
+write_png = atomic.write_png
 
 # Padded batch sizes of the jitted network; larger inputs run in chunks of the last one.
 BUCKETS = (1, 8, 32, 128)
-READOUTS = ("cvml", "codebook")
-# The attributes of each autoencoder class that its encode() reads (the decoder is left out).
-_ENCODE_ATTRS = {"aae": ("convs", "fc_latent")}
-_VAE_ENCODE_ATTRS = ("encoder", "fc_mu", "fc_logvar")
-
-
-class PredictorError(ValueError):
-    """Bad input to the predictor (image, box, camera, obj_id) or a bad predictor, in one line."""
-
-
-@dataclass(frozen=True)
-class ModelBox:
-    """The model's axis-aligned box from models_info.json (mm), for overlays; None if unknown."""
-
-    diameter: float  # mm
-    min_xyz: np.ndarray  # (3,) mm
-    size_xyz: np.ndarray  # (3,) mm
-
-
-@dataclass(frozen=True, eq=False)
-class ObjectPredictor:
-    """Everything needed to estimate the pose of one object from a crop."""
-
-    obj_id: int
-    model_config: ModelConfig  # the autoencoder's architecture (image_size = crop side S)
-    weights: dict  # {"encoder", "batch_stats", "rotation", "centre"}: nested dicts of arrays
-    network: Callable  # jitted network(weights, crops_u8, boxes) -> (mu, R, centre)
-    depth: Any  # cvmljax.knn.KnnDepthModel: features [mu, w, h, s], t_z in mm (K_train)
-    codebook: Any  # cvmljax.codebook.Codebook or None
-    K_train: np.ndarray  # (3, 3) the camera the KNN depths were learnt with
-    heads_config: dict  # the run's heads_config.json (provenance)
-    model_box: ModelBox | None = None
-
-    @property
-    def image_size(self) -> int:
-        """The crop side S in px the encoder takes."""
-        return int(self.model_config.image_size)
-
-
-@dataclass(frozen=True, eq=False)
-class Predictor:
-    """A frozen predictor: obj_id -> ObjectPredictor; `backend` says how the networks run."""
-
-    objects: Mapping[int, ObjectPredictor]
-    backend: str  # "model" (Flax model code) or "exported" (serialized jax.export artifacts)
-    source: str  # where it was loaded from
-
-    @property
-    def obj_ids(self) -> list[int]:
-        return sorted(self.objects)
-
-
-# ------------------------------------------------------------------------------ the network
-
-
-def _stringify(tree):
-    # jax.export serializes dicts with string keys only; nnx lists have int keys.
-    if isinstance(tree, Mapping):
-        return {str(k): _stringify(v) for k, v in tree.items()}
-    return tree
-
-
-def _unstringify(tree, like):
-    if isinstance(like, Mapping):
-        return {k: _unstringify(tree[str(k)], v) for k, v in like.items()}
-    return tree
-
-
-def head_to_tree(head) -> dict:
-    """A cvmljax.heads.MLPHead as a nested dict of arrays with string keys."""
-    return {"layers": {str(i): {"kernel": layer["kernel"], "bias": layer["bias"]}
-                       for i, layer in enumerate(head.layers)},
-            "in_shift": head.in_shift, "in_scale": head.in_scale}
-
-
-def head_from_tree(tree):
-    from cvmljax.heads import MLPHead
-
-    layers = tree["layers"]
-    return MLPHead(tuple(layers[str(i)] for i in range(len(layers))), tree["in_shift"], tree["in_scale"])
-
-
-def _encoder_part(model, arch: str):
-    """An nnx module holding only what `type(model).encode` reads (no decoder)."""
-    from flax import nnx
-
-    class EncoderPart(nnx.Module):
-        def __init__(self, attrs):
-            for name in attrs:
-                setattr(self, name, getattr(model, name))
-
-    return EncoderPart(_ENCODE_ATTRS.get(arch, _VAE_ENCODE_ATTRS))
-
-
-@functools.lru_cache(maxsize=None)
-def _network_parts(model_cfg: ModelConfig):
-    """(graphdef, abstract params, abstract stats, encode fn) of a config's encoder (no init)."""
-    from flax import nnx
-
-    from cvmljax import models
-
-    def build():
-        model = models.build_autoencoder(model_cfg, nnx.Rngs(0))
-        return nnx.split(_encoder_part(model, model_cfg.arch), nnx.Param, nnx.BatchStat)
-
-    graphdef, params, stats = nnx.eval_shape(build)
-    encode = (models.AAE if model_cfg.arch == "aae" else models.CvmlVAE).encode
-    return graphdef, nnx.to_pure_dict(params), nnx.to_pure_dict(stats), encode
-
-
-def make_network(model_cfg: ModelConfig) -> Callable:
-    """The pure network of a config: (weights, crops_BxSxSx3 uint8, boxes_Bx4 px) ->
-    (mu_BxL float32, R_Bx3x3 float32 (Gram-Schmidt of the 6D head), centre_Bx2 px float32).
-
-    Crops become float in [0, 1] as in training; BatchNorm uses its running statistics; the
-    centre MLP reads [mu, x, y, w, h, s] with s = S / max(w, h) (cvmljax.heads.centre_features).
-    """
-    from flax import nnx
-
-    from cvmljax.heads import mlp_apply
-
-    graphdef, like_params, like_stats, encode = _network_parts(model_cfg)
-    size = float(model_cfg.image_size)
-
-    def network(weights, crops_BxSxSx3, boxes_Bx4):
-        part = nnx.merge(graphdef, _unstringify(weights["encoder"], like_params),
-                         _unstringify(weights["batch_stats"], like_stats))
-        mu, _ = encode(part, crops_BxSxSx3.astype(jnp.float32) / 255.0, train=False)
-        R = geometry.rot6d_to_matrix(mlp_apply(head_from_tree(weights["rotation"]), mu))
-        boxes = boxes_Bx4.astype(jnp.float32)
-        scale = jnp.float32(size) / jnp.maximum(boxes[:, 2], boxes[:, 3])
-        features = jnp.concatenate([mu, boxes, scale[:, None]], axis=1)
-        centre = mlp_apply(head_from_tree(weights["centre"]), features)
-        return mu, R, centre
-
-    return network
-
-
-@functools.lru_cache(maxsize=None)
-def jitted_network(model_cfg: ModelConfig) -> Callable:
-    """make_network(model_cfg), jitted once per config (objects with one config share it)."""
-    return jax.jit(make_network(model_cfg))
-
-
-def abstract_weights(model_cfg: ModelConfig, rotation_sizes, centre_sizes) -> dict:
-    """Shapes (jax.ShapeDtypeStruct on the default device) of a network's weights tree."""
-    _, like_params, like_stats, _ = _network_parts(model_cfg)
-    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-
-    def leaf(shape, dtype=jnp.float32):
-        return jax.ShapeDtypeStruct(tuple(shape), dtype, sharding=sharding)
-
-    def head(sizes):
-        return {"layers": {str(i): {"kernel": leaf((a, b)), "bias": leaf((b,))}
-                           for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:]))},
-                "in_shift": leaf((sizes[0],)), "in_scale": leaf((sizes[0],))}
-
-    to_leaf = lambda x: leaf(x.shape, x.dtype)  # noqa: E731
-    return {"encoder": jax.tree.map(to_leaf, _stringify(like_params)),
-            "batch_stats": jax.tree.map(to_leaf, _stringify(like_stats)),
-            "rotation": head(rotation_sizes), "centre": head(centre_sizes)}
-
-
-def head_sizes(head_tree) -> tuple[int, ...]:
-    """The layer sizes (in, hidden..., out) of a head tree."""
-    layers = head_tree["layers"]
-    kernels = [np.shape(layers[str(i)]["kernel"]) for i in range(len(layers))]
-    return tuple([kernels[0][0]] + [k[1] for k in kernels])
-
-
-def weights_from_model(model, model_cfg: ModelConfig, rotation_head, centre_head) -> dict:
-    """The network weights tree of a trained autoencoder (nnx module) and its two MLP heads."""
-    from flax import nnx
-
-    _, params, stats = nnx.split(_encoder_part(model, model_cfg.arch), nnx.Param, nnx.BatchStat)
-    to_array = lambda x: jnp.asarray(x)  # noqa: E731
-    weights = {"encoder": _stringify(nnx.to_pure_dict(params)), "batch_stats": _stringify(nnx.to_pure_dict(stats)),
-               "rotation": head_to_tree(rotation_head), "centre": head_to_tree(centre_head)}
-    weights = jax.tree.map(to_array, weights)
-    check_weights(weights, model_cfg, f"object weights ({model_cfg.arch})")
-    return weights
-
-
-def check_weights(weights: dict, model_cfg: ModelConfig, where: str) -> None:
-    """Raises PredictorError unless the heads fit the encoder (latent size, centre input)."""
-    latent = model_cfg.latent_dim
-    rot, cen = head_sizes(weights["rotation"]), head_sizes(weights["centre"])
-    if rot[0] != latent or rot[-1] != 6:
-        raise PredictorError(f"{where}: rotation head {rot} does not map the latent ({latent}) to 6D")
-    if cen[0] != latent + 5 or cen[-1] != 2:
-        raise PredictorError(f"{where}: centre head {cen} does not map [mu ({latent}), box, s] to 2")
-
-
-# ------------------------------------------------------------------------------- loading
-
-
-def from_run(run_dir, which: str = "best") -> Predictor:
-    """The predictor of a pose run directory (RUN_DIR/obj_%06d/{ae,heads}), in memory.
-
-    which: the autoencoder checkpoint ("best" or "latest"). Models come from
-    cvmljax.checkpoint.load_autoencoder, heads from cvmljax.pipeline.load_heads.
-    """
-    from cvmljax import checkpoint, pipeline
-
-    run_dir = Path(run_dir)
-    obj_ids = pipeline.run_objects(run_dir)
-    if not obj_ids:
-        raise PredictorError(f"{run_dir}: no objects (no run.json objects and no obj_%06d folders)")
-    objects = {}
-    for obj_id in obj_ids:
-        model, cfg = checkpoint.load_autoencoder(pipeline.ae_dir(run_dir, obj_id), which=which)
-        fitted = pipeline.load_heads(run_dir, obj_id)
-        size = fitted.config.get("image_size", cfg.model.image_size)
-        if int(size) != cfg.model.image_size:
-            raise PredictorError(f"{pipeline.heads_dir(run_dir, obj_id)}: heads trained on {size} px crops, "
-                                 f"the autoencoder takes {cfg.model.image_size} px")
-        objects[int(obj_id)] = ObjectPredictor(
-            obj_id=int(obj_id), model_config=cfg.model,
-            weights=weights_from_model(model, cfg.model, fitted.rotation, fitted.centre),
-            network=jitted_network(cfg.model), depth=fitted.depth, codebook=fitted.codebook,
-            K_train=check_K(fitted.K_train, f"{pipeline.heads_dir(run_dir, obj_id)} K_train"),
-            heads_config=dict(fitted.config), model_box=_run_model_box(run_dir, obj_id))
-    return Predictor(objects=objects, backend="model", source=str(run_dir))
-
-
-def _run_model_box(run_dir, obj_id: int) -> ModelBox | None:
-    """The object's box from the run's dataset models_info.json, where the run names one."""
-    from cvmljax import bop, pipeline
-
-    root = pipeline.read_run(run_dir).get("dataset_root")
-    path = Path(root) / "models" / "models_info.json" if root else None
-    if path is None or not path.is_file():
-        return None
-    info = bop.load_models_info(path).get(int(obj_id))
-    if info is None:
-        return None
-    return ModelBox(float(info.diameter), np.asarray(info.min_xyz, np.float64), np.asarray(info.size_xyz, np.float64))
-
-
-def is_run_dir(path) -> bool:
-    path = Path(path)
-    return (path / "run.json").is_file() or any(p.is_dir() for p in path.glob("obj_*/heads"))
 
 
 def load_predictor(path, backend: str = "model") -> Predictor:
@@ -283,8 +42,6 @@ def load_predictor(path, backend: str = "model") -> Predictor:
     orbax weights; "exported" runs the serialized jax.export artifacts (no model code). A run
     directory always uses the model. Raises PredictorError (a ValueError) naming the problem.
     """
-    from cvmljax import export
-
     path = Path(path)
     if backend not in ("model", "exported"):
         raise PredictorError(f"backend: expected 'model' or 'exported', got {backend!r}")
@@ -292,31 +49,15 @@ def load_predictor(path, backend: str = "model") -> Predictor:
         return export.load_exported(path, backend=backend)
     if not path.is_dir():
         raise PredictorError(f"{path}: no such predictor folder or run directory")
-    if is_run_dir(path):
+    if export.is_run_dir(path):
         if backend != "model":
             raise PredictorError(f"{path}: a run directory has no exported networks; run cvml export first")
-        return from_run(path)
+        return export.from_run(path)
     raise PredictorError(f"{path}: neither a predictor folder ({export.PREDICTOR_JSON}) nor a pose run "
                          f"directory (run.json, obj_%06d/heads)")
 
 
 # ------------------------------------------------------------------------------ validation
-
-
-def check_K(K, name: str = "K") -> np.ndarray:
-    """K as float64 (3, 3); a PredictorError unless finite pinhole intrinsics (fx, fy > 0)."""
-    try:
-        K = np.asarray(K, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise PredictorError(f"{name}: expected a 3x3 camera matrix of numbers") from None
-    if K.shape != (3, 3):
-        raise PredictorError(f"{name}: expected a 3x3 camera matrix, got shape {K.shape}")
-    if not np.all(np.isfinite(K)):
-        raise PredictorError(f"{name}: not finite ({K.tolist()})")
-    if not (K[0, 0] > 0 and K[1, 1] > 0) or not np.allclose(K[2], [0.0, 0.0, 1.0]):
-        raise PredictorError(f"{name}: expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, "
-                             f"got {K.tolist()}")
-    return K
 
 
 def check_image(image) -> np.ndarray:
@@ -339,7 +80,8 @@ def check_boxes(boxes, n: int | None = None, image_shape=None) -> np.ndarray:
     if boxes.ndim != 2 or boxes.shape[1] != 4 or (n is not None and boxes.shape[0] != n):
         want = f"({n}, 4)" if n is not None else "(N, 4)"
         raise PredictorError(f"boxes: expected shape {want} [x, y, w, h] px, got {boxes.shape}")
-    for i, (x, y, w, h) in enumerate(boxes):
+    for i, row in enumerate(boxes):
+        x, y, w, h = (float(v) for v in row)  # Python floats: messages print [900.0, ...]
         if not np.all(np.isfinite([x, y, w, h])):
             raise PredictorError(f"box {i} {[x, y, w, h]}: not finite")
         if w <= 0 or h <= 0:
@@ -392,31 +134,6 @@ def run_network(obj: ObjectPredictor, crops_NxSxSx3: np.ndarray, boxes_Nx4: np.n
     return tuple(np.concatenate(a) for a in (mu, R, centre))
 
 
-def nearest_rotation(R_Nx3x3) -> np.ndarray:
-    """The nearest rotations (SVD projection, float64) of float32 Gram-Schmidt outputs."""
-    U, _, Vt = np.linalg.svd(np.asarray(R_Nx3x3, np.float64))
-    d = np.sign(np.linalg.det(U @ Vt))
-    U[:, :, 2] *= d[:, None]
-    return U @ Vt
-
-
-def knn_features(mu_NxL, boxes_Nx4, image_size: int) -> np.ndarray:
-    """The depth KNN's features [mu, w, h, s] (N, L + 3) float64, s = S / max(w, h)."""
-    boxes = np.asarray(boxes_Nx4, np.float64)
-    scale = image_size / np.maximum(boxes[:, 2], boxes[:, 3])
-    return np.concatenate([np.asarray(mu_NxL, np.float64), boxes[:, 2:4], scale[:, None]], axis=1)
-
-
-def translation(centre_Nx2, depth_train_N, K_test, K_train) -> np.ndarray:
-    """cam_t_m2c (N, 3) mm from the centre MLP (px) and the KNN depth (mm, training camera).
-
-    t_z = depth * sqrt(fx^2 + fy^2)_test / sqrt(fx^2 + fy^2)_train; t_x, t_y by Eq. 5-6 with
-    the test camera.
-    """
-    t_z = np.asarray(depth_train_N, np.float64) * geometry.depth_camera_ratio(K_test, K_train)
-    return geometry.translation_from_centre_depth(np.asarray(centre_Nx2, np.float64), t_z, K_test)
-
-
 def _estimate_object(obj: ObjectPredictor, crops, boxes, K, readout: str):
     mu, R_gs, centre = run_network(obj, crops, boxes)
     if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(R_gs)) and np.all(np.isfinite(centre))):
@@ -424,12 +141,10 @@ def _estimate_object(obj: ObjectPredictor, crops, boxes, K, readout: str):
     if readout == "codebook":
         if obj.codebook is None:
             raise PredictorError(f"obj_id {obj.obj_id}: read-out 'codebook' but the predictor has no codebook")
-        from cvmljax.codebook import query_codebook
-
-        R = nearest_rotation(query_codebook(obj.codebook, mu)[0])
+        R = nearest_rotation(codebook.query_codebook(obj.codebook, mu)[0])
     else:
         R = nearest_rotation(R_gs)
-    depth = obj.depth.predict(knn_features(mu, boxes, obj.image_size))
+    depth = obj.depth.predict(knn_features(mu, boxes, crop_scale(boxes, obj.image_size)))
     t = translation(centre, depth, K, obj.K_train)
     if not (np.all(np.isfinite(t)) and np.all(t[:, 2] > 0)):
         raise PredictorError(f"obj_id {obj.obj_id}: non-finite or non-positive depth estimate")
@@ -437,8 +152,8 @@ def _estimate_object(obj: ObjectPredictor, crops, boxes, K, readout: str):
 
 
 def _check_readout(readout: str) -> None:
-    if readout not in READOUTS:
-        raise PredictorError(f"readout: expected one of {READOUTS}, got {readout!r}")
+    if readout not in METHOD_READOUTS:
+        raise PredictorError(f"readout: expected one of {METHOD_READOUTS}, got {readout!r}")
 
 
 def _assemble(predictor: Predictor, obj_ids: np.ndarray, crops_for, boxes, K, readout):
@@ -503,30 +218,6 @@ def estimate_poses(predictor: Predictor, image_HxWx3, boxes_Nx4, K_3x3, obj_ids_
                      boxes, K, readout)
 
 
-def replace(obj: ObjectPredictor, **changes) -> ObjectPredictor:
-    """dataclasses.replace for ObjectPredictor (e.g. another network backend)."""
-    return dataclasses.replace(obj, **changes)
-
-
-# ------------------------------------------------------------------ files around a prediction
-
-
-def read_image(path) -> np.ndarray:
-    """An 8-bit 3-channel image file (PNG, JPEG, ...) as uint8 (H, W, 3) RGB."""
-    import cv2
-
-    path = Path(path)
-    if not path.is_file():
-        raise PredictorError(f"{path}: no such image file")
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise PredictorError(f"{path}: not a readable image (OpenCV could not decode it)")
-    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-        channels = 1 if image.ndim == 2 else image.shape[2]
-        raise PredictorError(f"{path}: expected an 8-bit RGB image, got {image.dtype} with {channels} channel(s)")
-    return np.ascontiguousarray(image[:, :, ::-1])
-
-
 def camera_from_json(obj, where: str, im_id: int | None = None) -> np.ndarray:
     """K (3, 3) from a camera JSON: {"cam_K": 9 numbers row-major} (a BOP scene_camera entry),
     {"K": 3x3 or 9}, {"fx", "fy", "cx", "cy"}, or a whole scene_camera.json with im_id."""
@@ -562,10 +253,6 @@ _AXIS_COLOURS = ((230, 30, 30), (30, 200, 30), (40, 110, 255))  # x red, y green
 def draw_overlay(predictor: Predictor, image_HxWx3, R_Nx3x3, t_Nx3, K_3x3, obj_ids_N) -> np.ndarray:
     """A copy of the image with each pose drawn: the model's 3D box (models_info) where the
     predictor knows it, else the model axes (x red, y green, z blue, about 60 px long)."""
-    import cv2
-
-    from cvmljax.overlays import draw_box
-
     out = np.ascontiguousarray(image_HxWx3, dtype=np.uint8).copy()
     K = check_K(K_3x3)
     for R, t, obj_id in zip(R_Nx3x3, t_Nx3, obj_ids_N):
@@ -584,8 +271,3 @@ def draw_overlay(predictor: Predictor, image_HxWx3, R_Nx3x3, t_Nx3, K_3x3, obj_i
             cv2.line(out, tuple(int(v) for v in uv[0]), tuple(int(v) for v in uv[axis + 1]),
                      _AXIS_COLOURS[axis], 2, cv2.LINE_AA)
     return out
-
-
-def write_png(path, image_HxWx3) -> Path:
-    """An RGB uint8 image as PNG, written under a temporary name and renamed."""
-    return atomic.write_png(path, image_HxWx3)

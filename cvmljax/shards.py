@@ -83,11 +83,6 @@ def tmp_name(path) -> str:
     return f"{TMP_PREFIX}{host}-{os.getpid()}-{Path(path).name}"
 
 
-def write_json_atomic(path, obj) -> None:
-    """Write JSON under a temporary name in the same folder, then rename over `path`."""
-    atomic.write_json(path, obj, tmp_name=tmp_name(path))
-
-
 def read_json(path) -> dict:
     path = Path(path)
     try:
@@ -123,7 +118,8 @@ def write_shard(folder, index: int, crops, targets, meta: dict, record: dict) ->
             folder / f"{stem}.targets.npy", lambda f: np.save(f, np.asarray(targets, np.uint8))
         )
     _write_atomic(folder / f"{stem}.meta.npz", lambda f: np.savez(f, **arrays))
-    write_json_atomic(folder / f"{stem}.json", {**record, "index": int(index), "count": int(n)})
+    path = folder / f"{stem}.json"
+    atomic.write_json(path, {**record, "index": int(index), "count": int(n)}, tmp_name=tmp_name(path))
 
 
 def shard_finished(folder, index: int, with_targets: bool) -> bool:

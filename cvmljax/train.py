@@ -1,49 +1,25 @@
-"""Autoencoder training: one jitted, donated, data-parallel step and the epoch loop (SPEC section 4).
+"""Autoencoder training: one jitted, donated, data-parallel step and the epoch loop.
 
-The pieces, low to high:
   TrainState                      params, BatchNorm statistics, AdamW state, step (one pytree)
   init_state(cfg)                 -> (graphdef, state) from cfg.train.seed
   make_train_step(...)            train_step(state, batch, key) -> (state, metrics), jitted once
   make_eval_step(...)             eval_step(state, batch, mask) -> summed squared error from mu
-  epoch_batches(n, B, seed, ep)   the shuffled, reproducible batch order of one epoch
   train_autoencoder(cfg, ...)     the loop: plateau lr, early stop, checkpoints, metrics, plots
+  load_autoencoder(run_dir)       the trained model of a run directory (cvmljax.checkpoint)
 
-Batches: the last partial training batch of an epoch is dropped, so every step has one fixed
-shape and compiles once (at most batch_size - 1 crops sit out an epoch, a different few each
-epoch since the order is reshuffled). Validation pads its last batch and masks the padding, so
-every validation crop counts exactly once.
-
-Schedule: PyTorch's ReduceLROnPlateau on the per-epoch validation loss (cvmljax.plateau), then
-early stopping once the lr is at its floor and train.early_stop_patience epochs pass without a
-new best, at most train.max_epochs epochs. The best checkpoint holds the weights of the epoch
-with the lowest validation loss.
-
-Reported losses are per crop: the reference's per-batch sums (SPEC section 4) summed over the
-epoch and divided by the number of crops seen. ReduceLROnPlateau's relative test is
-scale-invariant, so this does not change the schedule.
-
-Scale-out (data parallel, `jax.sharding`): a Mesh over all devices with one axis "data"; each
-batch is split along "data", the state is replicated, and XLA inserts the gradient and
-BatchNorm-statistics reductions, so BatchNorm sees the global batch exactly as on one device.
-The same code runs on one CPU, several GPUs of one host, or several hosts. Multi-host launch:
-run the same command on every host with the coordinator's address, e.g. on 2 hosts
-
-    # host 0                                            # host 1
-    CVML_COORDINATOR=10.0.0.1:1234 CVML_NUM_PROCESSES=2 \\
-    CVML_PROCESS_ID=0 cvml train-ae shards/obj_01 --out runs/o1 --preset paper
-                                                        # same, with CVML_PROCESS_ID=1
-
-(`jax.distributed.initialize` is called when CVML_COORDINATOR is set; on SLURM or Cloud TPU,
-CVML_DISTRIBUTED=1 lets JAX detect the cluster itself). Every host must see the same shard
-directory and the same run directory (a shared filesystem): each host reads its own slice of
-every global batch (train.batch_size must be a multiple of the device count), and orbax writes
-each checkpoint once, coordinated across hosts.
+Batches come from cvmljax.batches, the mesh from cvmljax.sharding. Schedule: PyTorch's
+ReduceLROnPlateau on the per-epoch validation loss (cvmljax.plateau), then early stopping once
+the lr is at its floor and train.early_stop_patience epochs pass without a new best, at most
+train.max_epochs epochs; the best checkpoint holds the weights of the epoch with the lowest
+validation loss. Reported losses are per crop: the reference's per-batch sums (docs/method.md,
+Training and augmentation) summed over the epoch and divided by the number of crops seen;
+ReduceLROnPlateau's relative test is scale-invariant, so this does not change the schedule.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,21 +30,21 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import nnx, struct
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh
 
-from cvmljax import augment, losses, models
+from cvmljax import augment, checkpoint, losses, models
+from cvmljax.batches import BatchFeeder, TrainDataError, check_data, epoch_batches, validation_loss
 from cvmljax.config import AEConfig, TrainConfig
 from cvmljax.plateau import PlateauConfig, PlateauState, at_floor, plateau_step
+from cvmljax.sharding import DATA_AXIS, batch_sharded, make_mesh, replicated
 
-DATA_AXIS = "data"
+# TEMP: cvmljax/demo.py (being rewritten on main) reaches Subset as train.Subset; after the
+# merge it imports cvmljax.batches and this line goes.
+from cvmljax.batches import Subset  # noqa: F401, E402
 
 
 class TrainingDivergedError(ValueError):
     """A training step produced a NaN or Inf loss; the message names the step."""
-
-
-class TrainDataError(ValueError):
-    """Training data that cannot be used as given (missing targets, wrong shape, too few crops)."""
 
 
 @struct.dataclass
@@ -79,42 +55,6 @@ class TrainState:
     batch_stats: Any  # nnx.State of nnx.BatchStat (running mean and variance)
     opt_state: Any  # optax.inject_hyperparams(adamw) state; hyperparams["learning_rate"] is live
     step: jax.Array  # int32 scalar, number of updates applied so far
-
-
-def maybe_initialize_distributed() -> bool:
-    """Calls jax.distributed.initialize when the environment asks for it (see module docstring).
-
-    CVML_COORDINATOR=host:port with CVML_NUM_PROCESSES and CVML_PROCESS_ID, or CVML_DISTRIBUTED=1
-    to let JAX detect the cluster (SLURM, Cloud TPU). Returns whether it initialised.
-    """
-    coordinator = os.environ.get("CVML_COORDINATOR")
-    if coordinator:
-        try:
-            num_processes = int(os.environ["CVML_NUM_PROCESSES"])
-            process_id = int(os.environ["CVML_PROCESS_ID"])
-        except (KeyError, ValueError):
-            raise ValueError(
-                "CVML_COORDINATOR is set: CVML_NUM_PROCESSES and CVML_PROCESS_ID must be integers"
-            ) from None
-        jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id)
-        return True
-    if os.environ.get("CVML_DISTRIBUTED", "") in ("1", "true", "yes"):
-        jax.distributed.initialize()
-        return True
-    return False
-
-
-def make_mesh() -> Mesh:
-    """A 1-D mesh over every device of every process, axis "data"."""
-    return Mesh(np.asarray(jax.devices()), (DATA_AXIS,))
-
-
-def replicated(mesh: Mesh) -> NamedSharding:
-    return NamedSharding(mesh, PartitionSpec())
-
-
-def batch_sharded(mesh: Mesh) -> NamedSharding:
-    return NamedSharding(mesh, PartitionSpec(DATA_AXIS))
 
 
 def make_optimizer(train: TrainConfig) -> optax.GradientTransformation:
@@ -235,117 +175,6 @@ def make_reconstruct(graphdef: nnx.GraphDef) -> Callable:
     return reconstruct
 
 
-def epoch_batches(n: int, batch_size: int, seed: int, epoch: int) -> np.ndarray:
-    """(n // batch_size, batch_size) int64 crop indices of one epoch, each row sorted.
-
-    The order depends only on (seed, epoch), so a resumed run sees the same batches. Rows are
-    sorted because memory-mapped and combined shard sets read fastest (and some only) in
-    increasing order; BatchNorm and the per-sample augmentation do not care about the order
-    inside a batch.
-    """
-    order = np.random.default_rng([seed, epoch]).permutation(n)
-    steps = n // batch_size
-    return np.sort(order[: steps * batch_size].reshape(steps, batch_size), axis=1)
-
-
-@dataclass(frozen=True)
-class Subset:
-    """A sorted index view of a data object with .crops and .targets (e.g. a ShardSet split)."""
-
-    data: Any
-    indices: np.ndarray  # sorted int64 indices into data
-
-    @property
-    def crops(self):
-        return _IndexedArray(self.data.crops, self.indices)
-
-    @property
-    def targets(self):
-        return None if self.data.targets is None else _IndexedArray(self.data.targets, self.indices)
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-
-@dataclass(frozen=True)
-class _IndexedArray:
-    array: Any
-    indices: np.ndarray
-
-    @property
-    def shape(self):
-        return (len(self.indices),) + tuple(self.array.shape[1:])
-
-    @property
-    def dtype(self):
-        return self.array.dtype
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def __getitem__(self, idx):
-        return self.array[self.indices[idx]]
-
-
-def check_data(data, name: str, image_size: int) -> int:
-    """Validates a data object's crops and targets; returns its number of crops."""
-    if getattr(data, "targets", None) is None:
-        raise TrainDataError(f"{name}: has no reconstruction targets (shards prepared without targets?)")
-    want = (image_size, image_size, 3)
-    for kind in ("crops", "targets"):
-        arr = getattr(data, kind)
-        if tuple(arr.shape[1:]) != want or np.dtype(arr.dtype) != np.uint8:
-            raise TrainDataError(
-                f"{name}.{kind}: expected uint8 (N, {image_size}, {image_size}, 3) to match "
-                f"model.image_size={image_size}, got {np.dtype(arr.dtype)} {tuple(arr.shape)}"
-            )
-    if data.crops.shape[0] != data.targets.shape[0]:
-        raise TrainDataError(f"{name}: {data.crops.shape[0]} crops but {data.targets.shape[0]} targets")
-    return int(data.crops.shape[0])
-
-
-class BatchFeeder:
-    """Host uint8 batches (gathered from memmaps) -> device arrays split along "data".
-
-    Each process reads only its own slice of a global batch; jax assembles the global array.
-    """
-
-    def __init__(self, data, mesh: Mesh, global_batch: int):
-        n_dev = mesh.devices.size
-        if global_batch % n_dev:
-            raise ValueError(f"train.batch_size={global_batch}: expected a multiple of the {n_dev} devices")
-        self.data, self.global_batch = data, global_batch
-        self.sharding = batch_sharded(mesh)
-        per_process = global_batch // jax.process_count()
-        self.local = slice(jax.process_index() * per_process, (jax.process_index() + 1) * per_process)
-
-    def _put(self, local_np: np.ndarray) -> jax.Array:
-        global_shape = (self.global_batch,) + local_np.shape[1:]
-        return jax.make_array_from_process_local_data(self.sharding, local_np, global_shape)
-
-    def batch(self, indices_B: np.ndarray) -> dict:
-        local = indices_B[self.local]
-        return {"crops": self._put(np.ascontiguousarray(self.data.crops[local])),
-                "targets": self._put(np.ascontiguousarray(self.data.targets[local]))}
-
-    def mask(self, mask_B: np.ndarray) -> jax.Array:
-        return self._put(np.ascontiguousarray(mask_B[self.local]))
-
-
-def validation_loss(eval_step, state, feeder: BatchFeeder, n_val: int) -> float:
-    """Summed squared error over the whole validation set divided by its size (per crop)."""
-    B = feeder.global_batch
-    sums = []
-    for start in range(0, n_val, B):
-        idx = np.arange(start, min(start + B, n_val))
-        mask = np.zeros(B, np.float32)
-        mask[: len(idx)] = 1.0
-        padded = np.concatenate([idx, np.full(B - len(idx), idx[-1], idx.dtype)])
-        sums.append(eval_step(state, feeder.batch(padded), feeder.mask(mask)))
-    total = float(np.sum(np.asarray(jax.device_get(sums), np.float64)))
-    return total / n_val
-
-
 @dataclass
 class TrainResult:
     """What a training run produced; the weights themselves are in run_dir/checkpoints."""
@@ -419,8 +248,6 @@ def train_autoencoder(cfg: AEConfig, train_data, val_data, run_dir, *, resume: b
     max_steps: stop (as if killed) after this many optimizer updates in total, right after
     the step's checkpoint -- for tests of resume and for time-boxed runs.
     """
-    from cvmljax import checkpoint  # orbax, only once training runs
-
     check_config(cfg)
     run_dir = Path(run_dir)
     S = cfg.model.image_size
@@ -590,3 +417,27 @@ def _epochs(cfg, run, state, host, history, train_step, eval_step, reconstruct, 
         if reason is not None:
             return finish(reason)
     return finish(host["stop_reason"] or "max_epochs")
+
+
+def load_autoencoder(run_dir, which: str = "best"):
+    """(model, cfg): the trained autoencoder of a run directory, BatchNorm statistics included.
+
+    which: "best" (the best validation epoch) or "latest". The model is an nnx.Module ready
+    for model.encode(images, train=False); restored onto the default device.
+    """
+    if which not in ("best", "latest"):
+        raise ValueError(f"which: expected 'best' or 'latest', got {which!r}")
+    cfg = checkpoint.read_config(run_dir)
+    mesh = jax.sharding.Mesh(jax.devices()[:1], (DATA_AXIS,))
+    graphdef, shapes = abstract_state(cfg, mesh)
+    run = checkpoint.RunDir(run_dir)
+    try:
+        if which == "best":
+            state, _ = run.restore_best(shapes)
+        else:
+            if run.resume_step() is None:
+                raise FileNotFoundError(f"{run.path / 'checkpoints' / 'latest'}: no checkpoint yet")
+            state, _ = run.restore_latest(shapes)
+    finally:
+        run.close()
+    return nnx.merge(graphdef, state.params, state.batch_stats), cfg

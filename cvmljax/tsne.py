@@ -115,11 +115,11 @@ def latent_study(ae_run_dir, shard_dirs, out_png, *, which: str = "best", genus_
     source dataset, when it exists. max_per_object: a seeded subsample per object (t-SNE is
     quadratic in N).
     """
-    from cvmljax import atomic, checkpoint, encode, shards
+    from cvmljax import atomic, encode, shards, train
 
     if not shard_dirs:
         raise TsneError("no shard folders given")
-    model, cfg = checkpoint.load_autoencoder(ae_run_dir, which=which)
+    model, cfg = train.load_autoencoder(ae_run_dir, which=which)
     mus, ids, roots = [], [], set()
     rng = np.random.default_rng(seed)
     for folder in shard_dirs:

@@ -376,8 +376,10 @@ def write_models(root: str | Path, objects: Sequence[ProceduralObject]) -> dict[
             mesh = o.mesh if sub == "models" else eval_mesh(o.mesh)
             atomic.write_bytes(folder / f"obj_{o.obj_id:06d}.ply", ply_bytes(mesh))
         bop.write_models_info(folder / "models_info.json", info)
-    bop.write_json_atomic(
-        root / "models" / "objects_genus.json", {str(o.obj_id): {"name": o.name, "genus": o.genus} for o in objects}
+    atomic.write_json(
+        root / "models" / "objects_genus.json",
+        {str(o.obj_id): {"name": o.name, "genus": o.genus} for o in objects},
+        layout="bop",
     )
     return info
 

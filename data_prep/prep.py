@@ -8,7 +8,6 @@ array job across machines; whichever piece finds every shard finished writes the
 """
 from __future__ import annotations
 
-import hashlib
 import os
 import sys
 from collections import Counter
@@ -21,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cvmljax import atomic, bop, crop, shards
+from cvmljax import atomic, bop, bop_results, crop, images, readout, shards, stages
 
 IMAGE_SIZES = (32, 64, 128, 256)
 TARGET_WINDOWS = ("points", "bbox_obj")
@@ -88,17 +87,6 @@ class PrepReport:
         skipped = ", ".join(f"{k} {v}" for k, v in sorted(skips.items())) or "none"
         lines.append(f"total: {total} samples in {len(self.objects)} objects; skipped: {skipped}")
         return "\n".join(lines)
-
-
-def _sha256_files(paths) -> str:
-    h = hashlib.sha256()
-    for p in paths:
-        p = Path(p)
-        h.update(p.name.encode() + b"\0")
-        with open(p, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-    return h.hexdigest()
 
 
 def _is_training_split(split: str) -> bool:
@@ -199,13 +187,6 @@ def _take(samples: dict[str, np.ndarray], keep: np.ndarray) -> dict[str, np.ndar
     return {k: v[keep] for k, v in samples.items()}
 
 
-def _sample_digest(samples) -> str:
-    h = hashlib.sha256()
-    for name in ("scene_id", "im_id", "inst_idx", "crop_box"):
-        h.update(np.ascontiguousarray(samples[name]).tobytes())
-    return h.hexdigest()
-
-
 def plan_dataset(root, split: str, obj_ids, out, options: PrepOptions, name: str | None = None):
     """Plan a prep run without touching the output: per object, its samples and shard sizes.
 
@@ -247,7 +228,7 @@ def plan_dataset(root, split: str, obj_ids, out, options: PrepOptions, name: str
         targets_file = _default_targets_file(root, table_all)
     if targets_file:
         targets = bop.load_test_targets(targets_file)
-    dets = bop.best_detections(bop.load_detections(options.detections)) if options.detections else None
+    dets = bop_results.best_detections(bop_results.load_detections(options.detections)) if options.detections else None
 
     gt_files = []
     for scene_id in sorted(dataset.scenes):
@@ -256,7 +237,7 @@ def plan_dataset(root, split: str, obj_ids, out, options: PrepOptions, name: str
     gt_files = [p for p in gt_files if p.is_file()]
     gt_files.append(models_dir / "models_info.json")
     extra = [p for p in (options.detections, targets_file) if p]
-    source_fingerprint = _sha256_files(gt_files + [Path(p) for p in extra])
+    source_fingerprint = stages.sha256_files(gt_files + [Path(p) for p in extra])
 
     dataset_name = name or root.resolve().name
     split_name = split if not options.detections else f"{split}_det_{Path(options.detections).stem}"
@@ -318,9 +299,9 @@ def plan_dataset(root, split: str, obj_ids, out, options: PrepOptions, name: str
     def plan_record(plan: ObjectPlan) -> dict:
         fingerprint = source_fingerprint
         if render:
-            fingerprint = hashlib.sha256(
-                (source_fingerprint + _sha256_files([_mesh_path(models_dir, plan.obj_id)])).encode()
-            ).hexdigest()
+            fingerprint = stages.sha256_bytes(
+                (source_fingerprint + stages.sha256_files([_mesh_path(models_dir, plan.obj_id)])).encode()
+            )
         return {
             "format_version": shards.FORMAT_VERSION,
             "dataset": dataset_name,
@@ -336,7 +317,7 @@ def plan_dataset(root, split: str, obj_ids, out, options: PrepOptions, name: str
                 "targets_file": targets_file,
                 "render_targets": render,
             },
-            "samples_digest": _sample_digest(plan.samples),
+            "samples_digest": stages.sha256_arrays([plan.samples[k] for k in ("scene_id", "im_id", "inst_idx", "crop_box")]),
             "planned_shards": [{"index": i, "count": c} for i, c in enumerate(plan.shard_counts)],
         }
 
@@ -393,7 +374,7 @@ def _prepare_folder(plan: ObjectPlan, record: dict, overwrite: bool) -> None:
     elif folder.is_dir() and any(folder.iterdir()) and not existing.is_file():
         raise PrepError(f"{folder} exists and is not a prep output folder: choose another --out")
     folder.mkdir(parents=True, exist_ok=True)
-    shards.write_json_atomic(existing, record)
+    atomic.write_json(existing, record, tmp_name=shards.tmp_name(existing))
 
 
 # ---- worker side: one Renderer per process, made on first use --------------------------------
@@ -421,10 +402,12 @@ def _renderer():
     return _WORKER["renderer"]
 
 
-def read_rgb(path) -> np.ndarray | None:
-    """An image file as uint8 (H, W, 3) RGB, or None where it cannot be read or decoded."""
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+def _read_rgb_or_none(path) -> np.ndarray | None:
+    """The image as uint8 (H, W, 3) RGB, or None where cvmljax.images refuses it (a skipped sample)."""
+    try:
+        return images.read_rgb(path)
+    except images.ImageError:
+        return None
 
 
 def target_window(points_Nx3, cam_R_m2c, cam_t_m2c, K) -> tuple[float, float, float]:
@@ -459,7 +442,7 @@ def _make_shard(task: dict) -> dict:
         where = f"scene {samples['scene_id'][j]} image {samples['im_id'][j]}"
         path = samples["image_path"][j]
         if path != cached_path:
-            cached_path, image = path, read_rgb(path)
+            cached_path, image = path, _read_rgb_or_none(path)
         try:
             if image is None:
                 raise crop.CropError(f"cannot read or decode image {path}")
@@ -469,7 +452,7 @@ def _make_shard(task: dict) -> dict:
                 raise crop.CropError(f"window {window} lies entirely outside the {w}x{h} image {path}")
             crops[j] = crop.crop_and_resize(image, window, S)
             samples["crop_window"][j] = window
-            samples["crop_scale"][j] = S / window[2]
+            samples["crop_scale"][j] = readout.crop_scale(samples["crop_box"][j], S)[0]
             if targets is not None:
                 renderer = _renderer()
                 R, t, K = samples["cam_R_m2c"][j], samples["cam_t_m2c"][j], samples["K"][j]
@@ -535,7 +518,7 @@ def _write_manifest_if_complete(plan: ObjectPlan, record: dict) -> dict:
             "skip_examples": examples,
             "shards": shard_list,
         }
-        shards.write_json_atomic(folder / shards.MANIFEST, manifest)
+        atomic.write_json(folder / shards.MANIFEST, manifest, tmp_name=shards.tmp_name(folder / shards.MANIFEST))
     return status
 
 

@@ -58,5 +58,5 @@ def test_named_temporary_overwrites_a_dead_writers_leftover(tmp_path):
     path = tmp_path / "shard_00000.json"
     leftover = tmp_path / shards.tmp_name(path)
     leftover.write_text("half")  # as left by a killed process with this pid
-    shards.write_json_atomic(path, {"count": 2})
+    atomic.write_json(path, {"count": 2}, tmp_name=shards.tmp_name(path))
     assert json.loads(path.read_text()) == {"count": 2} and not leftover.exists()

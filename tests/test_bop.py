@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cvmljax import bop
+from cvmljax import atomic, bop, bop_results
 
 K_LM = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 
@@ -86,7 +86,7 @@ def test_lmo_targets(lmo_root):
 
 
 def test_lmo_results_csv(lmo_root):
-    res = bop.load_results_csv(lmo_root / "results/megapose-cnosfast_lmo-test.csv")
+    res = bop_results.load_results_csv(lmo_root / "results/megapose-cnosfast_lmo-test.csv")
     lines = (lmo_root / "results/megapose-cnosfast_lmo-test.csv").read_text().splitlines()
     assert len(res["score"]) == len(lines) - 1
     assert res["R"].shape == (len(lines) - 1, 3, 3)
@@ -94,7 +94,7 @@ def test_lmo_results_csv(lmo_root):
     assert (res["scene_id"][0], res["im_id"][0], res["obj_id"][0]) == (2, 96, 6)
     np.testing.assert_array_equal(res["t"][0], [float(v) for v in first[5].split()])
     assert res["time"][0] == float(first[6])
-    gt = bop.load_results_csv(lmo_root / "results/gtposes_lmo-test.csv")
+    gt = bop_results.load_results_csv(lmo_root / "results/gtposes_lmo-test.csv")
     assert len(gt["score"]) == 1445
 
 
@@ -213,7 +213,7 @@ def test_single_file_readers_and_json_layout(tmp_path):
     # bop_toolkit's layout: one image per line, keys in numeric order.
     lines = (scene / "scene_gt.json").read_text().splitlines()
     assert lines[0] == "{" and lines[1].startswith('  "0": [') and lines[2].startswith('  "5": [')
-    bop.write_json_atomic(tmp_path / "x.json", {np.int64(10): np.arange(2), 2: np.float32(0.5)})
+    atomic.write_json(tmp_path / "x.json", {np.int64(10): np.arange(2), 2: np.float32(0.5)}, layout="bop")
     assert json.loads((tmp_path / "x.json").read_text()) == {"2": 0.5, "10": [0, 1]}
     assert list(json.loads((tmp_path / "x.json").read_text())) == ["2", "10"]
     assert written["gt"][5][0].obj_id == 2
@@ -362,11 +362,11 @@ def _results(n: int = 5, seed: int = 0) -> dict:
 
 def test_results_csv_round_trip_is_exact(tmp_path):
     res = _results()
-    path = tmp_path / bop.results_filename("cvmlpose", "lmo")
+    path = tmp_path / bop_results.results_filename("cvmlpose", "lmo")
     assert path.name == "cvmlpose_lmo-test.csv"
-    bop.write_results_csv(path, res)
+    bop_results.write_results_csv(path, res)
     assert path.read_text().splitlines()[0] == "scene_id,im_id,obj_id,score,R,t,time"
-    back = bop.load_results_csv(path)
+    back = bop_results.load_results_csv(path)
     for key, value in res.items():
         np.testing.assert_array_equal(back[key], value)
     assert [p.name for p in tmp_path.iterdir()] == [path.name]
@@ -374,46 +374,46 @@ def test_results_csv_round_trip_is_exact(tmp_path):
 
 def test_results_csv_missing_or_not_a_file(tmp_path):
     with pytest.raises(bop.BopFormatError, match=r"x\.csv: file not found"):
-        bop.load_results_csv(tmp_path / "x.csv")
+        bop_results.load_results_csv(tmp_path / "x.csv")
     with pytest.raises(bop.BopFormatError, match=f"{tmp_path}: not a regular file"):
-        bop.load_results_csv(tmp_path)
+        bop_results.load_results_csv(tmp_path)
 
 
 def test_results_filename_rejects_underscore():
     with pytest.raises(bop.BopFormatError, match="method name 'cvml_pose'"):
-        bop.results_filename("cvml_pose", "lmo")
+        bop_results.results_filename("cvml_pose", "lmo")
     with pytest.raises(bop.BopFormatError, match="dataset name"):
-        bop.results_filename("cvml", "lm-o")
+        bop_results.results_filename("cvml", "lm-o")
 
 
 def test_results_writer_refuses_bad_input(tmp_path):
     res = _results()
     res["time"] = np.array([0.25, 0.5, -1, -1, -1])
     with pytest.raises(bop.BopFormatError, match="row 1: time 0.5 differs .* scene 2, im_id 3"):
-        bop.write_results_csv(tmp_path / "a-test.csv", res)
+        bop_results.write_results_csv(tmp_path / "a-test.csv", res)
     res = _results()
     res["R"] = res["R"][:, :2]
     with pytest.raises(bop.BopFormatError, match=r"results R has shape \(5, 2, 3\), expected \(5, 3, 3\)"):
-        bop.write_results_csv(tmp_path / "a-test.csv", res)
+        bop_results.write_results_csv(tmp_path / "a-test.csv", res)
     assert not list(tmp_path.iterdir())
 
 
 GOOD_ROW = "2,3,1,0.5,1 0 0 0 1 0 0 0 1,0 0 1000,0.1"
 BAD_CSV = {
     "header": ("scene_id,im_id,obj_id,score,R,t\n" + GOOD_ROW, r"line 1: expected header"),
-    "columns": (f"{bop.RESULTS_HEADER}\n{GOOD_ROW}\n2,3,1,0.5,1 0 0 0 1 0 0 0 1,0 0 1000",
+    "columns": (f"{bop_results.RESULTS_HEADER}\n{GOOD_ROW}\n2,3,1,0.5,1 0 0 0 1 0 0 0 1,0 0 1000",
                 r"line 3: expected 7 comma-separated columns"),
-    "R count": (f"{bop.RESULTS_HEADER}\n2,3,1,0.5,1 0 0 0 1 0 0 0,0 0 1000,0.1",
+    "R count": (f"{bop_results.RESULTS_HEADER}\n2,3,1,0.5,1 0 0 0 1 0 0 0,0 0 1000,0.1",
                 r"line 2: column R: expected 9 space-separated numbers, got 8"),
-    "t count": (f"{bop.RESULTS_HEADER}\n{GOOD_ROW}\n{GOOD_ROW}\n2,4,1,0.5,1 0 0 0 1 0 0 0 1,0 0,0.1",
+    "t count": (f"{bop_results.RESULTS_HEADER}\n{GOOD_ROW}\n{GOOD_ROW}\n2,4,1,0.5,1 0 0 0 1 0 0 0 1,0 0,0.1",
                 r"line 4: column t: expected 3 space-separated numbers, got 2"),
-    "score text": (f"{bop.RESULTS_HEADER}\n2,3,1,high,1 0 0 0 1 0 0 0 1,0 0 1000,0.1",
+    "score text": (f"{bop_results.RESULTS_HEADER}\n2,3,1,high,1 0 0 0 1 0 0 0 1,0 0 1000,0.1",
                    r"line 2: column score: expected numbers, got 'high'"),
-    "id float": (f"{bop.RESULTS_HEADER}\n2,3.5,1,0.5,1 0 0 0 1 0 0 0 1,0 0 1000,0.1",
+    "id float": (f"{bop_results.RESULTS_HEADER}\n2,3.5,1,0.5,1 0 0 0 1 0 0 0 1,0 0 1000,0.1",
                  r"line 2: column im_id: expected an integer, got '3.5'"),
-    "R not rotation": (f"{bop.RESULTS_HEADER}\n{GOOD_ROW}\n2,3,2,0.5,1 0 0 0 1 0 0 0 3,0 0 1000,0.1",
+    "R not rotation": (f"{bop_results.RESULTS_HEADER}\n{GOOD_ROW}\n2,3,2,0.5,1 0 0 0 1 0 0 0 3,0 0 1000,0.1",
                        r"line 3: R is not a rotation"),
-    "time differs": (f"{bop.RESULTS_HEADER}\n{GOOD_ROW}\n2,3,2,0.5,1 0 0 0 1 0 0 0 1,0 0 1000,0.2",
+    "time differs": (f"{bop_results.RESULTS_HEADER}\n{GOOD_ROW}\n2,3,2,0.5,1 0 0 0 1 0 0 0 1,0 0 1000,0.2",
                      r"line 3: time 0.2 differs"),
     "empty": ("", r"line 1: expected header .* got 'an empty file'"),
 }
@@ -425,13 +425,13 @@ def test_bad_results_csv(tmp_path, case):
     path = tmp_path / "m_lmo-test.csv"
     path.write_text(text)
     with pytest.raises(bop.BopFormatError, match=pattern) as err:
-        bop.load_results_csv(path)
+        bop_results.load_results_csv(path)
     assert str(path) in str(err.value) and "\n" not in str(err.value)
 
 
 def test_results_csv_without_rows(tmp_path):
-    (tmp_path / "m_lmo-test.csv").write_text(bop.RESULTS_HEADER + "\n")
-    res = bop.load_results_csv(tmp_path / "m_lmo-test.csv")
+    (tmp_path / "m_lmo-test.csv").write_text(bop_results.RESULTS_HEADER + "\n")
+    res = bop_results.load_results_csv(tmp_path / "m_lmo-test.csv")
     assert res["R"].shape == (0, 3, 3) and res["t"].shape == (0, 3)
 
 
@@ -443,17 +443,17 @@ def test_detections_and_best_detections(tmp_path):
         {"scene_id": 1, "image_id": 9, "category_id": 1, "bbox": [0, 0, 1, 1], "score": 0.3, "time": 0.7},
     ]
     (tmp_path / "d.json").write_text(json.dumps(dets))
-    loaded = bop.load_detections(tmp_path / "d.json")
+    loaded = bop_results.load_detections(tmp_path / "d.json")
     assert loaded["bbox"].shape == (4, 4) and loaded["obj_id"].tolist() == [1, 1, 5, 1]
-    best = bop.best_detections(loaded)
+    best = bop_results.best_detections(loaded)
     assert best["scene_id"].tolist() == [1, 2, 2] and best["obj_id"].tolist() == [1, 1, 5]
     assert best["score"].tolist() == [0.3, 0.9, 0.2]
     np.testing.assert_array_equal(best["bbox"][1], [5, 6, 30, 40])
     dets[2]["bbox"] = [7, 8, 0, 10]
     (tmp_path / "d.json").write_text(json.dumps(dets))
     with pytest.raises(bop.BopFormatError, match=r"d.json: detection 2: bbox \[7.0, 8.0, 0.0, 10.0\]"):
-        bop.load_detections(tmp_path / "d.json")
+        bop_results.load_detections(tmp_path / "d.json")
     del dets[1]["score"]
     (tmp_path / "d.json").write_text(json.dumps(dets))
     with pytest.raises(bop.BopFormatError, match=r"detection 1: missing key\(s\) \['score'\]"):
-        bop.load_detections(tmp_path / "d.json")
+        bop_results.load_detections(tmp_path / "d.json")

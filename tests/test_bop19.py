@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from cvmljax import bop, bop19, cli
+from cvmljax import atomic, bop, bop19, cli
 
 FX = 572.4114
 K = np.array([[FX, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
@@ -29,7 +29,7 @@ def _write_dataset(root, gts, width=640):
     info = {o: bop.ModelInfo(obj_id=o, diameter=DIAMETER, min_xyz=np.full(3, -35.0),
                              size_xyz=np.array([70.0, 70.0, 0.0])) for o in (1, 2)}
     bop.write_models_info(root / "models" / "models_info.json", info)
-    bop.write_json_atomic(root / "camera.json", {"cx": K[0, 2], "cy": K[1, 2], "depth_scale": 1.0,
+    atomic.write_json(root / "camera.json", layout="bop", obj={"cx": K[0, 2], "cy": K[1, 2], "depth_scale": 1.0,
                                                  "fx": K[0, 0], "fy": K[1, 1], "height": 480,
                                                  "width": width})
     bop.write_scene_camera(scene / "scene_camera.json",

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cvmljax import cli, export
+from cvmljax import atomic, cli, export, images
 from cvmljax import predictor as pred
 from cvmljax.commands import export as export_cmd
 from cvmljax.commands import predict as predict_cmd
@@ -156,7 +156,7 @@ def test_export_command(run_dir, tmp_path, capsys):
 
 
 def test_predict_command_writes_poses_and_overlay(exported_dir, image, tmp_path):
-    image_path = pred.write_png(tmp_path / "image.png", image)
+    image_path = atomic.write_png(tmp_path / "image.png", image)
     camera = tmp_path / "camera.json"
     camera.write_text(json.dumps({"cam_K": K_TEST.reshape(-1).tolist()}))
     out, overlay = tmp_path / "poses.json", tmp_path / "overlay.png"
@@ -169,11 +169,11 @@ def test_predict_command_writes_poses_and_overlay(exported_dir, image, tmp_path)
     assert [p["obj_id"] for p in record["poses"]] == OBJ_IDS.tolist()
     np.testing.assert_array_equal([p["R"] for p in record["poses"]], R.reshape(-1, 9))
     np.testing.assert_array_equal([p["t"] for p in record["poses"]], t)
-    assert pred.read_image(overlay).shape == image.shape
+    assert images.read_rgb(overlay).shape == image.shape
 
 
 def test_predict_command_with_detections_and_manual_camera(exported_dir, image, tmp_path):
-    image_path = pred.write_png(tmp_path / "image.png", image)
+    image_path = atomic.write_png(tmp_path / "image.png", image)
     dets = tmp_path / "dets.json"
     dets.write_text(json.dumps([
         {"scene_id": 2, "image_id": 3, "category_id": 1, "bbox": BOXES[0].tolist(), "score": 0.8},
@@ -201,7 +201,7 @@ def test_predict_command_with_detections_and_manual_camera(exported_dir, image, 
 def test_predict_command_bad_input_exits_non_zero(exported_dir, image, tmp_path, extra, needs_valid_image):
     image_path = tmp_path / "image.png"
     if needs_valid_image:
-        pred.write_png(image_path, image)
+        atomic.write_png(image_path, image)
     else:
         image_path.write_bytes(b"garbage")
     out = tmp_path / "poses.json"
@@ -212,7 +212,7 @@ def test_predict_command_bad_input_exits_non_zero(exported_dir, image, tmp_path,
 
 
 def test_predict_command_bad_camera(exported_dir, image, tmp_path):
-    image_path = pred.write_png(tmp_path / "image.png", image)
+    image_path = atomic.write_png(tmp_path / "image.png", image)
     camera = tmp_path / "camera.json"
     camera.write_text(json.dumps({"cam_K": [600, 0, 320, 0, 610, 240, 0, 0]}))
     argv = [str(exported_dir), str(image_path), "--box", "20,30,40,30", "--obj-id", "1", "--out",
@@ -229,3 +229,18 @@ def test_cli_dispatch_when_registered(exported_dir, tmp_path):
                      "--obj-id", "1", "--fx", "1", "--fy", "1", "--cx", "0", "--cy", "0",
                      "--out", str(tmp_path / "p.json")])
     assert code == 2
+
+
+def test_predict_command_refuses_a_truncated_jpeg(exported_dir, image, tmp_path, capsys):
+    import cv2
+
+    whole = tmp_path / "whole.jpg"
+    cv2.imwrite(str(whole), np.ascontiguousarray(np.tile(image, (4, 4, 1))[:, :, ::-1]))
+    cut = tmp_path / "cut.jpg"
+    cut.write_bytes(whole.read_bytes()[:1000])  # OpenCV alone decodes this, grey below the cut
+    out = tmp_path / "poses.json"
+    code = cli.main(["predict", str(exported_dir), str(cut), "--box", "20,30,40,30", "--obj-id", "1",
+                     "--fx", "600", "--fy", "610", "--cx", "320", "--cy", "240", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and not out.exists()
+    assert err.startswith("cvml predict: error: ") and "cut.jpg: truncated or corrupt JPEG" in err

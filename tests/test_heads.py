@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cvmljax import geometry, heads
+from cvmljax import geometry, heads, readout
 
 
 # Every training test uses 800 training and 200 validation rows and max_epochs = EPOCHS, so the
@@ -68,7 +68,7 @@ def centre_problem(n, seed=0):
     # The centre sits inside the box, offset by a latent-dependent fraction of its size.
     offset = np.tanh(mu[:, :2]) * 0.2
     centre = (xy + wh * (0.5 + offset)).astype(np.float32)
-    return heads.centre_features(mu, boxes), centre
+    return readout.centre_features(mu, boxes), centre
 
 
 # The paper's lr: raw box pixels (~100s) make larger steps erratic.
@@ -215,7 +215,7 @@ def test_config_and_input_errors_are_clear():
     with pytest.raises(heads.HeadsError, match="non-finite"):
         heads.train_rotation_head(bad, R, mu, R, heads.tiny(), jax.random.key(0))
     with pytest.raises(heads.HeadsError, match="max\\(w, h\\) <= 0"):
-        heads.centre_features(mu[:1], np.zeros((1, 4)))
+        readout.centre_features(mu[:1], np.zeros((1, 4)))
     with pytest.raises(heads.HeadsError, match="plateau_factor"):
         heads.HeadsConfig(plateau_factor=1.5)
 
@@ -251,30 +251,44 @@ def fake_meta(n, seed=0):
             "crop_box": box, "crop_scale": 128.0 / box[:, 2:].max(axis=1), "inst_idx": np.arange(n)}
 
 
-def test_head_data_from_meta_builds_the_reference_inputs_and_targets():
+class _Latents:
+    """What readout.fit_heads reads of a pipeline.Latents: mu, the shard metadata, the info."""
+
+    def __init__(self, mu, meta, info):
+        self.mu, self.meta, self.info = mu, meta, info
+
+    def __len__(self):
+        return len(self.mu)
+
+
+def test_fit_heads_builds_the_reference_inputs_and_targets():
+    """The heads' inputs and targets as readout.fit_heads builds them (the one feature builder)."""
     meta = fake_meta(6)
     mu = np.random.default_rng(0).normal(size=(6, 128)).astype(np.float32)
-    data = heads.head_data_from_meta(mu, meta)
-    assert data["features"].shape == (6, 133)
-    np.testing.assert_allclose(data["features"][:, 128:132], meta["crop_box"], rtol=1e-6)
-    np.testing.assert_allclose(data["features"][:, 132], meta["crop_scale"], rtol=1e-6)
+    features = readout.centre_features(mu, meta["crop_box"], crop_size=128)
+    centre = geometry.centre_from_translation(meta["cam_t_m2c"], meta["K"])
+    assert features.shape == (6, 133)
+    np.testing.assert_allclose(features[:, 128:132], meta["crop_box"], rtol=1e-6)
+    np.testing.assert_allclose(features[:, 132], meta["crop_scale"], rtol=1e-6)
     # Row 1 has fx = 600: x_c = 600 t_x / t_z + 325.3.
     t = meta["cam_t_m2c"][1]
-    np.testing.assert_allclose(data["centre"][1], [600.0 * t[0] / t[2] + 325.3, 573.6 * t[1] / t[2] + 242.0], rtol=1e-6)
+    np.testing.assert_allclose(centre[1], [600.0 * t[0] / t[2] + 325.3, 573.6 * t[1] / t[2] + 242.0], rtol=1e-6)
+    cfg = heads.tiny()
     bad = dict(meta, inst_idx=np.array([0, 1, -1, 3, 4, 5]))
-    with pytest.raises(heads.HeadsError, match="inst_idx -1"):
-        heads.head_data_from_meta(mu, bad)
-    with pytest.raises(heads.HeadsError, match="lacks field 'K'"):
-        heads.head_data_from_meta(mu, {k: v for k, v in meta.items() if k != "K"})
+    with pytest.raises(readout.ReadoutError, match="inst_idx -1"):
+        readout.fit_heads(_Latents(mu, bad, {"image_size": 128}), np.arange(4), np.arange(4, 6), cfg, obj_id=1)
+    with pytest.raises(readout.ReadoutError, match="lacks field 'K'"):
+        no_K = {k: v for k, v in meta.items() if k != "K"}
+        readout.fit_heads(_Latents(mu, no_K, {"image_size": 128}), np.arange(4), np.arange(4, 6), cfg, obj_id=1)
 
 
-def test_train_heads_trains_both():
+def test_fit_heads_trains_both():
     n = N_TRAIN + N_VAL
     meta = fake_meta(n, seed=1)
     mu = np.random.default_rng(1).normal(size=(n, 128)).astype(np.float32)
     # Targets unrelated to random latents: both stop early, after a few dozen epochs.
     cfg = dataclasses.replace(heads.tiny(), max_epochs=EPOCHS)
-    out = heads.train_heads(mu, meta, np.arange(N_TRAIN), np.arange(N_TRAIN, n), cfg, jax.random.key(0))
-    assert set(out) == {"rotation", "centre"}
-    assert heads.count_params(out["rotation"][0]) == 10_966 and heads.count_params(out["centre"][0]) == 11_338
-    assert out["rotation"][1]["stopped_early"] and out["centre"][1]["stopped_early"]
+    out = readout.fit_heads(_Latents(mu, meta, {"image_size": 128}), np.arange(N_TRAIN), np.arange(N_TRAIN, n), cfg,
+                            obj_id=1, seed=0)
+    assert heads.count_params(out.heads.rotation) == 10_966 and heads.count_params(out.heads.centre) == 11_338
+    assert out.rotation_history["stopped_early"] and out.centre_history["stopped_early"]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from pose_run_fixture import tiny_pose_run  # noqa: F401  (session fixture)
 
-from cvmljax import atomic, bop, geometry, pipeline, shards
+from cvmljax import atomic, bop, geometry, pipeline, readout, shards
 
 
 def _is_rotation(R):
@@ -70,7 +70,7 @@ def test_rerun_skips_finished_stages_and_redoes_changed_ones(tiny_pose_run):
     assert poses.stat().st_mtime_ns != before[poses]
     pipeline.train_heads(run, o, tiny_pose_run.heads_cfg)
     again = pipeline.predict_split(run, o, "test")
-    for r in pipeline.READOUTS:  # same seeds, same inputs -> the same poses
+    for r in readout.READOUTS:  # same seeds, same inputs -> the same poses
         np.testing.assert_allclose(again.R[r], first.R[r], atol=1e-6)
     np.testing.assert_allclose(again.t, first.t, rtol=1e-6)
 
@@ -79,8 +79,8 @@ def test_predict_split_gives_every_readout_with_one_translation(tiny_pose_run):
     run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
     poses = pipeline.predict_split(run, o, "test_lmo")
     n = len(pipeline.load_latents(run, o, "test_lmo"))
-    assert set(poses.R) == set(pipeline.READOUTS)
-    for r in pipeline.READOUTS:
+    assert set(poses.R) == set(readout.READOUTS)
+    for r in readout.READOUTS:
         assert poses.R[r].shape == (n, 3, 3) and _is_rotation(poses.R[r])
     assert poses.t.shape == (n, 3) and np.all(np.isfinite(poses.t)) and np.all(poses.t[:, 2] > 0)
     assert np.allclose(poses.R["mean_rotation"], poses.R["mean_rotation"][0])
@@ -97,11 +97,11 @@ def test_translation_uses_the_test_camera(tiny_pose_run):
     run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
     lat = pipeline.load_latents(run, o, "test")
     fitted = pipeline.load_heads(run, o)
-    base = pipeline.estimate_poses(lat, fitted, o, "test")
+    base = readout.estimate_poses(lat, fitted, o, "test")
     K2 = lat.meta["K"].copy()
     K2[:, 0, 0] *= 2.0
     K2[:, 1, 1] *= 2.0
-    other = pipeline.estimate_poses(dataclasses.replace(lat, meta={**lat.meta, "K": K2}), fitted, o, "test")
+    other = readout.estimate_poses(dataclasses.replace(lat, meta={**lat.meta, "K": K2}), fitted, o, "test")
     ratio = geometry.depth_camera_ratio(K2, fitted.K_train) / geometry.depth_camera_ratio(lat.meta["K"], fitted.K_train)
     np.testing.assert_allclose(ratio, 2.0)
     np.testing.assert_allclose(other.t[:, 2], 2.0 * base.t[:, 2], rtol=1e-9)
@@ -112,10 +112,10 @@ def test_translation_uses_the_test_camera(tiny_pose_run):
 
 def test_symmetry_rotations_follow_models_info(tiny_pose_run):
     info = bop.load_models_info(tiny_pose_run.root / "models" / "models_info.json")
-    assert pipeline.symmetry_rotations(info[2]).shape == (0, 3, 3)  # mug: none
-    crate = pipeline.symmetry_rotations(info[4])  # 180 deg about z
+    assert readout.symmetry_rotations(info[2]).shape == (0, 3, 3)  # mug: none
+    crate = readout.symmetry_rotations(info[4])  # 180 deg about z
     np.testing.assert_allclose(crate, np.diag([-1.0, -1.0, 1.0])[None], atol=1e-12)
-    bottle = pipeline.symmetry_rotations(info[5])  # continuous about z: ceil(pi / 0.01) - identity
+    bottle = readout.symmetry_rotations(info[5])  # continuous about z: ceil(pi / 0.01) - identity
     assert bottle.shape == (314, 3, 3) and _is_rotation(bottle)
 
 
@@ -157,9 +157,9 @@ def test_stage_errors_name_the_missing_file(tiny_pose_run, tmp_path):
 
 
 def test_random_rotations_are_uniform_and_seeded():
-    R = pipeline.random_rotations(4000, 0)
+    R = readout.random_rotations(4000, 0)
     assert _is_rotation(R)
-    np.testing.assert_array_equal(R, pipeline.random_rotations(4000, 0))
+    np.testing.assert_array_equal(R, readout.random_rotations(4000, 0))
     # Uniform on SO(3): the mean matrix vanishes and the angle has density (1 - cos a) / pi.
     np.testing.assert_allclose(R.mean(axis=0), np.zeros((3, 3)), atol=0.05)
     angle = np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1))

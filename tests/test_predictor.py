@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from cvmljax import atomic, bop, codebook, config, crop, geometry, heads, knn
+from cvmljax import atomic, bop, checkpoint, codebook, config, crop, geometry, heads, knn, pipeline, readout, sharding, train
 from cvmljax import predictor as pred
 
 K_TRAIN = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
@@ -25,9 +25,7 @@ OBJ_IDS = np.array([1, 5, 1])
 def _save_autoencoder(ae_dir: Path, cfg: config.AEConfig, seed: int) -> None:
     """A real cvmljax.checkpoint run directory holding a freshly initialised autoencoder whose
     BatchNorm statistics are set to random values (so that they must travel with the weights)."""
-    from cvmljax import checkpoint, train
-
-    mesh = jax.sharding.Mesh(jax.devices()[:1], (train.DATA_AXIS,))
+    mesh = jax.sharding.Mesh(jax.devices()[:1], (sharding.DATA_AXIS,))
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=seed))
     _, state = train.init_state(cfg, mesh)
     rng = np.random.default_rng(seed)
@@ -46,8 +44,6 @@ def _save_autoencoder(ae_dir: Path, cfg: config.AEConfig, seed: int) -> None:
 def build_run(root: Path) -> Path:
     """A pose run in the layout of notes/interfaces.md (RUN_DIR/obj_%06d/{ae,heads}, run.json),
     with random weights: tiny autoencoders, heads, KNN and codebook as cvmljax.pipeline writes them."""
-    from cvmljax import pipeline
-
     rng = np.random.default_rng(0)
     models_root = root / "dataset"
     bop.write_models_info(models_root / "models" / "models_info.json", {
@@ -67,7 +63,7 @@ def build_run(root: Path) -> Path:
                                    rng.uniform(0.5, 1.5, (60, 1))], axis=1)
         knn.KnnDepthModel(features, rng.uniform(400.0, 1200.0, 60), k=3).save(folder / "knn.npz")
         codebook.save_codebook(folder / "codebook.npz",
-                               codebook.build_codebook(rng.normal(size=(50, L)), pipeline.random_rotations(50, seed)))
+                               codebook.build_codebook(rng.normal(size=(50, L)), readout.random_rotations(50, seed)))
         atomic.write_npz(folder / "history.npz", {"mean_rotation": np.eye(3)})
         atomic.write_json(folder / "heads_config.json", {
             "obj_id": obj_id, "image_size": S, "latent_dim": L, "K_train": K_TRAIN.tolist()})
@@ -103,12 +99,10 @@ def test_from_run_holds_every_object_without_decoder(predictor, run_dir):
 
 
 def test_network_mu_equals_the_autoencoders_own_encode(predictor, run_dir):
-    from cvmljax import checkpoint, pipeline
-
     crops = np.random.default_rng(2).integers(0, 256, (8, 32, 32, 3), dtype=np.uint8)
     boxes = np.tile(BOXES[:1], (8, 1))
     for obj_id in predictor.obj_ids:
-        model, _ = checkpoint.load_autoencoder(pipeline.ae_dir(run_dir, obj_id))
+        model, _ = train.load_autoencoder(pipeline.ae_dir(run_dir, obj_id))
         want = np.asarray(model.encode(crops.astype(np.float32) / 255.0, train=False)[0])
         mu, R, centre = pred.run_network(predictor.objects[obj_id], crops, boxes)
         np.testing.assert_allclose(mu, want, rtol=1e-5, atol=1e-5)
@@ -118,17 +112,15 @@ def test_network_mu_equals_the_autoencoders_own_encode(predictor, run_dir):
 
 def test_heads_and_knn_match_their_own_modules(predictor, run_dir):
     """The fused jitted network and the host KNN give what heads.py / knn.py give separately."""
-    from cvmljax import pipeline
-
     obj = predictor.objects[1]
     fitted = pipeline.load_heads(run_dir, 1)
     crops = np.random.default_rng(3).integers(0, 256, (3, 32, 32, 3), dtype=np.uint8)
     mu, R, centre = pred.run_network(obj, crops, BOXES)
     np.testing.assert_allclose(R, np.asarray(heads.rotation_from_latent(fitted.rotation, mu)), atol=1e-5)
-    feats = heads.centre_features(mu, BOXES, crop_size=32)
+    feats = readout.centre_features(mu, BOXES, crop_size=32)
     np.testing.assert_allclose(centre, np.asarray(heads.mlp_apply(fitted.centre, feats)), rtol=1e-5, atol=1e-3)
-    kf = pipeline.knn_features(mu, BOXES, 32 / np.maximum(BOXES[:, 2], BOXES[:, 3]))
-    np.testing.assert_array_equal(pred.knn_features(mu, BOXES, 32), kf)
+    kf = readout.knn_features(mu, BOXES, 32 / np.maximum(BOXES[:, 2], BOXES[:, 3]))
+    np.testing.assert_array_equal(readout.knn_features(mu, BOXES, readout.crop_scale(BOXES, 32)), kf)
 
 
 def test_translation_of_a_constructed_case():
@@ -137,7 +129,7 @@ def test_translation_of_a_constructed_case():
     # Train camera with half the focal lengths: the KNN depth learnt there is half the real one.
     K_half = K_TEST.copy()
     K_half[:2, :2] /= 2.0
-    t = pred.translation(centre, t_true[:, 2] / 2.0, K_TEST, K_half)
+    t = readout.translation(centre, t_true[:, 2] / 2.0, K_TEST, K_half)
     np.testing.assert_allclose(t, t_true, rtol=1e-12)
     # Hand-worked: x_c = 600 * 40 / 900 + 320 = 346.666..., t_x = (x_c - 320) * 900 / 600 = 40.
     assert centre[0, 0] == pytest.approx(320.0 + 600.0 * 40.0 / 900.0)
@@ -154,7 +146,7 @@ def test_estimate_poses_recovers_a_constructed_pose(predictor, image):
     layers[last] = {"kernel": np.zeros_like(layers[last]["kernel"]),
                     "bias": np.array([x_c, y_c], np.float32)}
     depth_train = t_true[2] / float(geometry.depth_camera_ratio(K_TEST, K_TRAIN))
-    forced = pred.replace(
+    forced = dataclasses.replace(
         obj, weights={**obj.weights, "centre": {**cen, "layers": layers}},
         depth=knn.KnnDepthModel(obj.depth.features, np.full(len(obj.depth.targets), depth_train), obj.depth.k))
     constructed = pred.Predictor(objects={1: forced}, backend="model", source="test")
@@ -230,6 +222,16 @@ def test_bad_inputs_raise_one_clear_error(predictor, image, kwargs, message):
                             readout=args["readout"])
 
 
+
+def test_box_errors_print_plain_numbers(predictor, image):
+    """Boxes come in as numpy arrays; messages show [900.0, ...], never [np.float64(900.0), ...]."""
+    boxes = np.array([[900.0, 30.0, 40.0, 30.0]])
+    with pytest.raises(pred.PredictorError) as err:
+        pred.estimate_poses(predictor, image, boxes, K_TEST, [1])
+    assert "box 0 [900.0, 30.0, 40.0, 30.0]: outside" in str(err.value) and "np." not in str(err.value)
+    with pytest.raises(pred.PredictorError, match=r"box 0 \[20.0, 30.0, 0.0, 30.0\]: w and h"):
+        pred.check_boxes(np.array([[20, 30, 0, 30]], np.float32))
+
 def test_bad_crops_raise(predictor):
     with pytest.raises(pred.PredictorError, match="takes 32x32"):
         pred.estimate_from_crops(predictor, np.zeros((1, 64, 64, 3), np.uint8), BOXES[:1], K_TEST, [1])
@@ -254,22 +256,6 @@ def test_camera_json_forms():
         pred.camera_from_json(scene, "scene_camera.json")
     with pytest.raises(pred.PredictorError, match="9 numbers"):
         pred.camera_from_json({"cam_K": [1, 2, 3]}, "c")
-
-
-def test_read_image_refuses_unreadable_and_non_rgb(tmp_path):
-    import cv2
-
-    bad = tmp_path / "bad.png"
-    bad.write_bytes(b"not a png")
-    with pytest.raises(pred.PredictorError, match="not a readable image"):
-        pred.read_image(bad)
-    gray = tmp_path / "gray.png"
-    cv2.imwrite(str(gray), np.zeros((8, 8), np.uint8))
-    with pytest.raises(pred.PredictorError, match="8-bit RGB"):
-        pred.read_image(gray)
-    rgb = np.random.default_rng(0).integers(0, 256, (8, 9, 3), dtype=np.uint8)
-    pred.write_png(tmp_path / "rgb.png", rgb)
-    np.testing.assert_array_equal(pred.read_image(tmp_path / "rgb.png"), rgb)
 
 
 def test_overlay_draws_box_or_axes(predictor, image):

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from cvmljax import shards
+from cvmljax import atomic, shards
 
 
 def _meta(n, obj_id, start=0):
@@ -38,7 +38,7 @@ def _write_folder(folder, obj_id, counts, size=8, with_targets=True, seed=0):
         "obj_id": obj_id,
         "shards": [{"index": i, "count": n} for i, n in enumerate(counts)],
     }
-    shards.write_json_atomic(folder / shards.MANIFEST, manifest)
+    atomic.write_json(folder / shards.MANIFEST, manifest, tmp_name=shards.tmp_name(folder / shards.MANIFEST))
     crops = np.concatenate(crops_all)
     targets = np.concatenate(targets_all) if with_targets else None
     return crops, targets
@@ -97,7 +97,7 @@ def test_refuses_unfinished_and_mismatched_folders(tmp_path):
     folder = tmp_path / "a"
     _write_folder(folder, 1, [3, 3])
     (folder / shards.MANIFEST).unlink()
-    shards.write_json_atomic(folder / shards.PLAN, {"format_version": 1})
+    atomic.write_json(folder / shards.PLAN, {"format_version": 1}, tmp_name=shards.tmp_name(folder / shards.PLAN))
     with pytest.raises(shards.ShardFormatError, match="not finished"):
         shards.open_shards(folder)
 

@@ -14,8 +14,9 @@ import jax
 import numpy as np
 import pytest
 
-from cvmljax import config, losses, shards, train
-from cvmljax.checkpoint import RunDir, RunDirError, load_autoencoder
+from cvmljax import atomic, batches, config, losses, sharding, shards, train
+from cvmljax.checkpoint import RunDir, RunDirError
+from cvmljax.train import load_autoencoder
 from cvmljax.plateau import PlateauConfig, PlateauState, at_floor, plateau_step
 
 REPO = Path(__file__).resolve().parents[1]
@@ -62,8 +63,8 @@ def blob_images(n: int, size: int = 32, seed: int = 0):
 def blob_data():
     crops, targets = blob_images(N_TRAIN + N_VAL)
     data = types.SimpleNamespace(crops=crops, targets=targets)
-    return (train.Subset(data, np.arange(N_TRAIN)),
-            train.Subset(data, np.arange(N_TRAIN, N_TRAIN + N_VAL)))
+    return (batches.Subset(data, np.arange(N_TRAIN)),
+            batches.Subset(data, np.arange(N_TRAIN, N_TRAIN + N_VAL)))
 
 
 # ---------------------------------------------------------------- plateau controller
@@ -132,15 +133,15 @@ def test_plateau_paper_numbers_reach_the_floor():
 # ---------------------------------------------------------------- batches, steps
 
 def test_epoch_batches_reproducible_sorted_and_dropping_the_rest():
-    a = train.epoch_batches(37, 8, seed=3, epoch=2)
-    assert a.shape == (4, 8) and np.array_equal(a, train.epoch_batches(37, 8, seed=3, epoch=2))
-    assert not np.array_equal(a, train.epoch_batches(37, 8, seed=3, epoch=3))
+    a = batches.epoch_batches(37, 8, seed=3, epoch=2)
+    assert a.shape == (4, 8) and np.array_equal(a, batches.epoch_batches(37, 8, seed=3, epoch=2))
+    assert not np.array_equal(a, batches.epoch_batches(37, 8, seed=3, epoch=3))
     assert np.all(np.diff(a, axis=1) > 0) and len(np.unique(a)) == 32
 
 
 def test_a_few_steps_reduce_the_loss():
     cfg = tiny_cfg(learning_rate=3e-3)
-    mesh = train.make_mesh()
+    mesh = sharding.make_mesh()
     graphdef, state = train.init_state(cfg, mesh)
     step = train.make_train_step(graphdef, cfg, mesh)
     crops, targets = blob_images(BATCH)
@@ -158,7 +159,7 @@ def test_a_few_steps_reduce_the_loss():
 
 def test_eval_step_masks_the_padding():
     cfg = tiny_cfg()
-    mesh = train.make_mesh()
+    mesh = sharding.make_mesh()
     graphdef, state = train.init_state(cfg, mesh)
     ev = train.make_eval_step(graphdef, mesh)
     crops, targets = blob_images(BATCH)
@@ -176,12 +177,12 @@ def test_eval_step_masks_the_padding():
 def test_check_data_refuses_missing_targets_and_wrong_size():
     cfg = tiny_cfg()
     crops, _ = blob_images(16)
-    with pytest.raises(train.TrainDataError, match="no reconstruction targets"):
-        train.check_data(types.SimpleNamespace(crops=crops, targets=None), "train data", 32)
-    with pytest.raises(train.TrainDataError, match="model.image_size=64"):
-        train.check_data(types.SimpleNamespace(crops=crops, targets=crops), "train data", 64)
-    few = train.Subset(types.SimpleNamespace(crops=crops, targets=crops), np.arange(4))
-    with pytest.raises(train.TrainDataError, match="fewer than train.batch_size"):
+    with pytest.raises(batches.TrainDataError, match="no reconstruction targets"):
+        batches.check_data(types.SimpleNamespace(crops=crops, targets=None), "train data", 32)
+    with pytest.raises(batches.TrainDataError, match="model.image_size=64"):
+        batches.check_data(types.SimpleNamespace(crops=crops, targets=crops), "train data", 64)
+    few = batches.Subset(types.SimpleNamespace(crops=crops, targets=crops), np.arange(4))
+    with pytest.raises(batches.TrainDataError, match="fewer than train.batch_size"):
         train.train_autoencoder(cfg, few, few, "/nonexistent/never-written")
 
 
@@ -280,8 +281,8 @@ def test_nan_guard_names_the_step_and_keeps_the_last_good_checkpoint(tmp_path, m
     poisoned = 5  # a training crop whose target is marked all-white
     targets[poisoned] = 255
     data = types.SimpleNamespace(crops=crops, targets=targets)
-    tr = train.Subset(data, np.arange(N_TRAIN))
-    va = train.Subset(data, np.arange(N_TRAIN, N_TRAIN + N_VAL))
+    tr = batches.Subset(data, np.arange(N_TRAIN))
+    va = batches.Subset(data, np.arange(N_TRAIN, N_TRAIN + N_VAL))
     real = losses.elbo_loss
 
     def elbo_nan_on_white_target(recon, target, mu, logvar, kl_weight):
@@ -290,7 +291,7 @@ def test_nan_guard_names_the_step_and_keeps_the_last_good_checkpoint(tmp_path, m
         return jax.numpy.where(white, jax.numpy.nan, loss), parts
 
     monkeypatch.setattr(losses, "elbo_loss", elbo_nan_on_white_target)
-    order = np.concatenate([train.epoch_batches(N_TRAIN, BATCH, cfg.train.seed, e) for e in range(2)])
+    order = np.concatenate([batches.epoch_batches(N_TRAIN, BATCH, cfg.train.seed, e) for e in range(2)])
     bad_step = int(np.nonzero((order == poisoned).any(axis=1))[0][0])
     assert bad_step > 0  # seed 0 puts it in step 2: there is a good checkpoint before it
     with pytest.raises(train.TrainingDivergedError, match=rf"training step {bad_step} \(epoch 0\)"):
@@ -369,7 +370,7 @@ def write_shard_folder(folder: Path, obj_id: int, n: int, seed: int) -> None:
     meta["obj_id"][:] = obj_id
     meta["im_id"][:] = np.arange(n)
     shards.write_shard(folder, 0, crops, targets, meta, {"skips": {}})
-    shards.write_json_atomic(folder / shards.MANIFEST, {
+    atomic.write_json(folder / shards.MANIFEST, tmp_name=shards.tmp_name(folder / shards.MANIFEST), obj={
         "format_version": shards.FORMAT_VERSION, "image_size": 32, "has_targets": True,
         "obj_id": obj_id, "shards": [{"index": 0, "count": n}]})
 

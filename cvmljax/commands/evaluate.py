@@ -30,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cvmljax import bop, bop19
+    from cvmljax import atomic, bop19
 
     if args.run is not None:
         return _run_pose_run(args)
@@ -43,8 +43,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"BOP19 scores of {label} on {args.bop_root} ({args.split})")
     print(scores.report())
     if args.json:
-        bop.write_json_atomic(args.json, {"results": str(label), "bop_root": str(args.bop_root),
-                                          "split": args.split, **scores.to_dict()})
+        atomic.write_json(args.json, {"results": str(label), "bop_root": str(args.bop_root),
+                                      "split": args.split, **scores.to_dict()}, layout="bop")
         print(f"\nscores -> {args.json}")
     return 0
 

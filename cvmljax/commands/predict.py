@@ -71,12 +71,12 @@ def _camera(args):
 def _detections(args, known):
     import numpy as np
 
-    from cvmljax import bop
+    from cvmljax import bop_results
 
     if args.detections and (args.box or args.obj_id):
         raise ValueError("give either --box/--obj-id or --detections, not both")
     if args.detections:
-        dets = bop.load_detections(args.detections)
+        dets = bop_results.load_detections(args.detections)
         keep = np.ones(len(dets["score"]), bool)
         if args.scene_id is not None:
             keep &= dets["scene_id"] == args.scene_id
@@ -104,19 +104,19 @@ def _detections(args, known):
 
 
 def run(args: argparse.Namespace) -> int:
-    from cvmljax import bop
+    from cvmljax import atomic, images
     from cvmljax import predictor as pred
 
     K = _camera(args)
-    image = pred.read_image(args.image)
+    image = images.read_rgb(args.image)
     predictor = pred.load_predictor(args.predictor, backend=args.backend)
     boxes, obj_ids, scores = _detections(args, predictor.objects)
     R, t = pred.estimate_poses(predictor, image, boxes, K, obj_ids, readout=args.readout)
     record = {"image": str(Path(args.image)), "predictor": str(Path(args.predictor)), "readout": args.readout,
               "K": K.tolist(), "units": {"t": "mm", "box": "px [x, y, w, h]", "R": "row-major cam_R_m2c"},
               "poses": pred.poses_record(R, t, obj_ids, boxes, scores)}
-    bop.write_json_atomic(args.out, record)
+    atomic.write_json(args.out, record, layout="bop")
     if args.overlay:
-        pred.write_png(args.overlay, pred.draw_overlay(predictor, image, R, t, K, obj_ids))
+        atomic.write_png(args.overlay, pred.draw_overlay(predictor, image, R, t, K, obj_ids))
     print(f"{len(R)} pose(s) -> {args.out}" + (f", overlay -> {args.overlay}" if args.overlay else ""))
     return 0

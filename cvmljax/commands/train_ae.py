@@ -4,6 +4,8 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+from cvmljax import config
+
 HELP = "train the autoencoder (VAE) on prepared shard folders; writes checkpoints, metrics, plots"
 EXAMPLE = ("cvml train-ae shards/lm/train_pbr/obj_000001/s128 --out runs/ae_obj1 --preset paper "
            "--set train.batch_size=64")
@@ -15,7 +17,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory to write")
     parser.add_argument("--preset", choices=("demo", "paper", "tiny"), default=None,
                         help="config preset (default: demo; with --resume: the run's own config)")
-    parser.add_argument("--arch", choices=("base", "resnet18", "resnet34", "aae"), default=None,
+    parser.add_argument("--arch", choices=config.ARCHS, default=None,
                         help="autoencoder architecture (default: the preset's, CVML-base)")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="SECTION.FIELD=VALUE", help="override a config field (repeatable)")
@@ -31,7 +33,7 @@ def add_arguments(parser) -> None:
 
 
 def build_config(args):
-    from cvmljax import checkpoint, config
+    from cvmljax import checkpoint
 
     run_dir = Path(args.out)
     if args.resume and (run_dir / checkpoint.CONFIG_NAME).is_file() and args.preset is None:
@@ -50,9 +52,9 @@ def build_config(args):
 
 
 def run(args) -> int:
-    from cvmljax import checkpoint, shards, train
+    from cvmljax import batches, checkpoint, sharding, shards, train
 
-    train.maybe_initialize_distributed()
+    sharding.maybe_initialize_distributed()
     cfg = build_config(args)
     run_dir = Path(args.out)
     if args.overwrite and run_dir.exists():
@@ -66,12 +68,12 @@ def run(args) -> int:
         raise ValueError(f"{args.shard_dirs[0]}: crops are {data.image_size} px but the config "
                          f"has model.image_size={cfg.model.image_size} (use --set "
                          f"model.image_size={data.image_size} or prep shards at that size)")
-    train_idx, val_idx = data.split(seed=cfg.train.seed, val_fraction=cfg.train.val_fraction)
+    train_idx, val_idx = batches.ae_split(data, cfg.train)
     objects = sorted(int(o) for o in set(data.meta["obj_id"].tolist()))
     print(f"train-ae: {len(train_idx)} train / {len(val_idx)} val crops of object(s) "
           f"{objects}, arch {cfg.model.arch}, {cfg.model.image_size} px, batch "
           f"{cfg.train.batch_size}, -> {run_dir}", flush=True)
-    result = train.train_autoencoder(cfg, train.Subset(data, train_idx), train.Subset(data, val_idx),
+    result = train.train_autoencoder(cfg, batches.Subset(data, train_idx), batches.Subset(data, val_idx),
                                      run_dir, resume=args.resume, progress=not args.no_progress)
     print(f"train-ae: {result.stop_reason} after {result.epochs_completed} epochs "
           f"({result.steps} steps); best val loss {result.best_val_loss:.4f} per crop at epoch "

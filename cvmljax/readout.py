@@ -1,0 +1,287 @@
+"""The read-out math shared by training, evaluation and serving: latents + boxes -> poses.
+
+One definition of each: the crop-scale feature s = S / max(w, h), the depth KNN's features
+[mu, w, h, s], the centre MLP's features [mu, x, y, w, h, s], the translation from centre and
+depth (Eq. 5-6 with the test/train camera ratio), the nearest rotation, the baselines' rotations,
+fitting the read-outs on latents (`fit_heads`) and applying them (`estimate_poses`), and the
+read-out names (docs/method.md, Heads and KNN).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cvmljax import bop, codebook, geometry, heads, knn, metrics
+
+# The rotation read-outs compared in every report; all share one translation estimate.
+READOUTS = ("cvml", "codebook", "chance", "mean_rotation")
+# The read-outs that are methods: a predictor serves them, BOP results files are written for
+# them; "chance" and "mean_rotation" are baselines, scored in the reports only.
+METHOD_READOUTS = ("cvml", "codebook")
+READOUT_TITLES = {"cvml": "CVML (MLP)", "codebook": "codebook (AAE)", "chance": "chance", "mean_rotation": "mean rotation"}
+
+
+class ReadoutError(ValueError):
+    """Read-outs that cannot be fitted on what was given, in one line."""
+
+
+# ------------------------------------------------------------------------------- features
+
+
+def crop_scale(boxes_Nx4, crop_size: int) -> np.ndarray:
+    """s = S / max(w, h) (N,) float64: crop side S px over the side of the box's square window."""
+    boxes = np.asarray(boxes_Nx4, np.float64).reshape(-1, 4)
+    return float(crop_size) / np.maximum(boxes[:, 2], boxes[:, 3])
+
+
+def knn_features(mu_NxL, boxes_Nx4, crop_scale_N) -> np.ndarray:
+    """The depth KNN's features [mu, w, h, s] (N, L + 3) float64: box size (px) and crop scale s."""
+    box = np.asarray(boxes_Nx4, np.float64)
+    return np.concatenate(
+        [np.asarray(mu_NxL, np.float64), box[:, 2:4], np.asarray(crop_scale_N, np.float64)[:, None]], axis=1
+    )
+
+
+def centre_features(mu_NxL, boxes_Nx4, crop_size: int = 128) -> np.ndarray:
+    """The centre head's input [mu, x, y, w, h, s] (N, L + 5) float32; s = crop_size / max(w, h).
+
+    boxes are the crop boxes [x, y, w, h] in px (bbox_visib or a detector's), as the reference.
+    """
+    mu = np.asarray(mu_NxL, dtype=np.float32)
+    boxes = np.asarray(boxes_Nx4, dtype=np.float32)
+    if mu.ndim != 2 or boxes.shape != (mu.shape[0], 4):
+        raise heads.HeadsError(
+            f"centre_features: expected mu (N, L) and boxes (N, 4), got {mu.shape} and {boxes.shape}"
+        )
+    side = np.maximum(boxes[:, 2], boxes[:, 3])
+    if np.any(side <= 0):
+        raise heads.HeadsError(f"centre_features: {int(np.sum(side <= 0))} box(es) with max(w, h) <= 0 px")
+    scale = (np.float32(crop_size) / side)[:, None]
+    return np.concatenate([mu, boxes, scale], axis=1)
+
+
+def centre_features_jax(mu_BxL: jax.Array, boxes_Bx4: jax.Array, crop_size: int) -> jax.Array:
+    """centre_features inside a jitted function (float32, no checks: the caller checked the boxes)."""
+    boxes = boxes_Bx4.astype(jnp.float32)
+    scale = jnp.float32(crop_size) / jnp.maximum(boxes[:, 2], boxes[:, 3])
+    return jnp.concatenate([mu_BxL, boxes, scale[:, None]], axis=1)
+
+
+# ------------------------------------------------------------------------------ rotations
+
+
+def nearest_rotation(R_Nx3x3) -> np.ndarray:
+    """The nearest rotations (SVD projection, float64): float32 Gram-Schmidt outputs made exact."""
+    U, _, Vt = np.linalg.svd(np.asarray(R_Nx3x3, np.float64))
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[:, :, 2] *= d[:, None]
+    return U @ Vt
+
+
+def mean_rotation(R_Nx3x3: np.ndarray) -> np.ndarray:
+    """The chordal L2 mean of rotations: the SO(3) projection of their arithmetic mean."""
+    U, _, Vt = np.linalg.svd(np.mean(np.asarray(R_Nx3x3, np.float64), axis=0))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def random_rotations(n: int, seed) -> np.ndarray:
+    """n rotations uniform on SO(3) (normalised Gaussian quaternions), (n, 3, 3) float64."""
+    q = np.random.default_rng(seed).normal(size=(n, 4))
+    w, x, y, z = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        axis=1,
+    )
+
+
+def symmetry_rotations(info: bop.ModelInfo, max_sym_disc_step: float = 0.01) -> np.ndarray:
+    """The rotation parts (S, 3, 3) of the object's symmetry transformations, identity left out
+    (the symmetry-aware loss adds it): cvmljax.metrics.symmetry_transformations, bop_toolkit's
+    discretisation. Translations do not enter a rotation loss."""
+    R_s, _ = metrics.symmetry_transformations(info, max_sym_disc_step)
+    keep = np.abs(R_s - np.eye(3)).max(axis=(1, 2)) > 1e-12
+    return R_s[keep]
+
+
+# ---------------------------------------------------------------------------- translation
+
+
+def translation(centre_Nx2, depth_train_N, K_test, K_train) -> np.ndarray:
+    """cam_t_m2c (N, 3) mm from the centre MLP (px) and the KNN depth (mm, training camera).
+
+    t_z = depth * sqrt(fx^2 + fy^2)_test / sqrt(fx^2 + fy^2)_train; t_x, t_y by Eq. 5-6 with
+    the test camera (K_test 3x3 or one per row).
+    """
+    t_z = np.asarray(depth_train_N, np.float64) * geometry.depth_camera_ratio(K_test, K_train)
+    return geometry.translation_from_centre_depth(np.asarray(centre_Nx2, np.float64), t_z, K_test)
+
+
+# ---------------------------------------------------------------------------- fit / apply
+
+
+@dataclass(frozen=True)
+class Heads:
+    """The fitted read-outs of one object (what RUN_DIR/obj/heads/ holds)."""
+
+    rotation: heads.MLPHead
+    centre: heads.MLPHead
+    depth: knn.KnnDepthModel
+    codebook: codebook.Codebook
+    K_train: np.ndarray  # (3, 3) the camera the depths were learnt with
+    mean_rotation: np.ndarray  # (3, 3) chordal mean of the training rotations
+    config: dict  # heads_config.json
+
+
+@dataclass(frozen=True)
+class FittedHeads:
+    """What fit_heads learnt (the read-outs, config empty) and how: training histories."""
+
+    heads: Heads
+    rotation_history: dict
+    centre_history: dict
+    knn_errors: np.ndarray  # validation translation MAE (mm) for K = 1..k_max
+    symmetries: np.ndarray | None  # the symmetry-aware loss's rotations, None for the plain loss
+
+
+def _reference_camera(K_Nx3x3: np.ndarray) -> np.ndarray:
+    # The first training camera; depths of samples seen through another camera are rescaled to
+    # it (the same focal-length ratio the test-time correction uses), a no-op for one camera.
+    return np.asarray(K_Nx3x3[0], np.float64)
+
+
+def fit_depth(features_NxF, meta: dict, train_rows, val_rows):
+    """The depth KNN (docs/method.md, Heads and KNN) on features (N, F) of samples with shard
+    metadata `meta`: depths rescaled to the first training camera, K from 1..19 by the
+    validation translation MAE. Returns (cvmljax.knn.KnnDepthModel, validation MAE (mm) per K,
+    K_train 3x3)."""
+    features = np.asarray(features_NxF)
+    K_train = _reference_camera(meta["K"][train_rows])
+    ratio = geometry.depth_camera_ratio(meta["K"], K_train)
+    depth_ref = meta["cam_t_m2c"][:, 2] / ratio
+    centres = geometry.centre_from_translation(meta["cam_t_m2c"][val_rows], meta["K"][val_rows])
+    mae = knn.translation_mae_fn(centres, meta["K"][val_rows], meta["cam_t_m2c"][val_rows])
+    k_max = int(min(knn.K_MAX, len(features[train_rows])))
+    model, errors = knn.fit_depth_knn(
+        features[train_rows], depth_ref[train_rows], features[val_rows], lambda t_z: mae(t_z * ratio[val_rows]), k_max=k_max
+    )
+    return model, errors, K_train
+
+
+_FIT_FIELDS = ("cam_R_m2c", "cam_t_m2c", "K", "crop_box", "crop_scale")
+
+
+def _check_fit_meta(meta: dict, used_N: np.ndarray) -> None:
+    n = len(used_N)
+    for name in _FIT_FIELDS:
+        if name not in meta:
+            raise ReadoutError(f"fit_heads: metadata lacks field {name!r}")
+        if len(meta[name]) != n:
+            raise ReadoutError(f"fit_heads: field {name!r} has {len(meta[name])} rows, mu has {n}")
+    if "inst_idx" in meta and np.any(np.asarray(meta["inst_idx"])[used_N] < 0):
+        raise ReadoutError("fit_heads: rows without a GT pose (inst_idx -1) cannot train heads")
+
+
+def _models_info_for(latents) -> dict:
+    root = latents.info.get("source_root")
+    path = Path(root or ".") / "models" / "models_info.json"
+    if not root or not path.is_file():
+        raise ReadoutError(f"models_info.json not found at {path} (source root of the shards)")
+    return bop.load_models_info(path)
+
+
+def fit_heads(lat, train_rows, val_rows, heads_cfg, *, obj_id: int, seed: int = 0, progress: bool = False) -> FittedHeads:
+    """Fit the rotation MLP, centre MLP, depth KNN and codebook on lat's train_rows (boolean or
+    index arrays), selecting by val_rows: arrays in, arrays out (pipeline.train_heads writes them).
+
+    lat: latents with .mu (N, L), .meta (shard metadata, cvmljax.shards.META_FIELDS) and .info
+    ("image_size"; "source_root" for the symmetries of a symmetry-aware config).
+    """
+    tr = np.zeros(len(lat), bool)
+    tr[np.asarray(train_rows)] = True
+    va = np.zeros(len(lat), bool)
+    va[np.asarray(val_rows)] = True
+    if tr.sum() < 1 or va.sum() < 1 or (tr & va).any():
+        raise ReadoutError(
+            f"fit_heads: {int(tr.sum())} training and {int(va.sum())} validation rows "
+            f"({int((tr & va).sum())} in both); need disjoint, non-empty sets"
+        )
+    m, S = lat.meta, int(lat.info["image_size"])
+    _check_fit_meta(m, tr | va)
+    symmetries, rot_cfg = None, heads_cfg
+    if heads_cfg.symmetry_aware:
+        info = _models_info_for(lat).get(int(obj_id))
+        if info is None:
+            raise ReadoutError(f"object {obj_id} is not in the models_info.json of {lat.info.get('source_root')}")
+        symmetries = symmetry_rotations(info)
+        if len(symmetries) == 0:  # nothing to be aware of: the plain loss is the same loss
+            symmetries, rot_cfg = None, dataclasses.replace(heads_cfg, symmetry_aware=False)
+    key_rot, key_cen = jax.random.split(jax.random.key(seed))
+    rot_head, rot_hist = heads.train_rotation_head(
+        lat.mu[tr], m["cam_R_m2c"][tr], lat.mu[va], m["cam_R_m2c"][va], rot_cfg, key_rot,
+        symmetries=symmetries, progress=progress,
+    )  # fmt: skip
+    feats = centre_features(lat.mu, m["crop_box"], crop_size=S)
+    centres = geometry.centre_from_translation(m["cam_t_m2c"], m["K"])
+    cen_head, cen_hist = heads.train_centre_head(
+        feats[tr], centres[tr], feats[va], centres[va], heads_cfg, key_cen, progress=progress
+    )
+    depth_model, knn_errors, K_train = fit_depth(knn_features(lat.mu, m["crop_box"], m["crop_scale"]), m, tr, va)
+    book = codebook.build_codebook(lat.mu[tr], m["cam_R_m2c"][tr])
+    fitted = Heads(
+        rotation=rot_head, centre=cen_head, depth=depth_model, codebook=book, K_train=K_train,
+        mean_rotation=mean_rotation(m["cam_R_m2c"][tr]), config={},
+    )  # fmt: skip
+    return FittedHeads(
+        heads=fitted, rotation_history=rot_hist, centre_history=cen_hist, knn_errors=knn_errors, symmetries=symmetries
+    )
+
+
+@dataclass(frozen=True)
+class SplitPoses:
+    """Estimated poses of one object on one split: a rotation per read-out, one translation.
+
+    R: read-out name (READOUTS) -> cam_R_m2c (N, 3, 3); t: cam_t_m2c (N, 3) mm (centre MLP +
+    KNN depth, Eq. 5-6 with each sample's camera); meta: the latents' shard metadata (GT pose,
+    K, ids, crop windows, det_score); info: the latents' info dict.
+    """
+
+    obj_id: int
+    split: str
+    R: dict
+    t: np.ndarray
+    meta: dict
+    info: dict
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+def estimate_poses(latents, fitted: Heads, obj_id: int, split: str, seed: int = 0) -> SplitPoses:
+    """Every read-out (READOUTS) on a latents set (arrays in, arrays out; docs/method.md, Heads and KNN)."""
+    m, S = latents.meta, int(latents.info["image_size"])
+    n = len(latents)
+    R_cvml = nearest_rotation(heads.predict_rotation(fitted.rotation, latents.mu))
+    R_book = nearest_rotation(codebook.query_codebook(fitted.codebook, latents.mu)[0])
+    centre = heads.predict_centre(fitted.centre, centre_features(latents.mu, m["crop_box"], crop_size=S))
+    depth = fitted.depth.predict(knn_features(latents.mu, m["crop_box"], m["crop_scale"]))
+    t = translation(centre, depth, m["K"], fitted.K_train)
+    chance_seed = [int(seed), int(obj_id), zlib.crc32(split.encode())]
+    R = {
+        "cvml": R_cvml,
+        "codebook": R_book,
+        "chance": random_rotations(n, chance_seed),
+        "mean_rotation": np.broadcast_to(fitted.mean_rotation, (n, 3, 3)).copy(),
+    }
+    return SplitPoses(obj_id=int(obj_id), split=split, R=R, t=t, meta=dict(m), info=dict(latents.info))
