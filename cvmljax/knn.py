@@ -28,6 +28,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from cvmljax import atomic
+from cvmljax.geometry import translation_from_centre_depth
 
 # The reference's search range for K (mlp_t.py: range(1, 20)).
 K_MAX = 19
@@ -249,8 +250,6 @@ def translation_mae_fn(centres_Vx2, K_3x3, cam_t_m2c_Vx3) -> Callable[[np.ndarra
     the error is the mean absolute difference to the GT translation over all V x 3 components
     (scikit-learn's mean_absolute_error on (V, 3) arrays, as mlp_t.py), in mm.
     """
-    from cvmljax.geometry import translation_from_centre_depth
-
     centres = np.asarray(centres_Vx2, dtype=np.float64)
     t_gt = np.asarray(cam_t_m2c_Vx3, dtype=np.float64)
     if centres.ndim != 2 or centres.shape[1] != 2 or t_gt.shape != (centres.shape[0], 3):

@@ -13,7 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cvmljax import atomic, bop, crop, geometry
+from cvmljax import atomic, bop, crop, geometry, shards
 from cvmljax.geometry import BOX_EDGES
 from cvmljax.images import ImageError, read_rgb
 
@@ -147,8 +147,6 @@ def write_split_overlays(out_dir, poses_list, models_info: dict, *, crops_per_ob
     shard folder (crops) and the dataset root and split (images, read with cv2).
     Returns the written paths. Images missing from the dataset are skipped.
     """
-    from cvmljax import shards
-
     out_dir = Path(out_dir)
     written = []
     for poses in poses_list:

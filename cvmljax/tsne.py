@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cvmljax import atomic, encode, knn, shards, train
+
 GENUS_FILE = "objects_genus.json"
 _MARKERS = ("o", "^", "s", "D", "v", "P", "X", "*", "<", ">")
 
@@ -60,8 +62,6 @@ def embed(mu_NxL, *, seed: int = 0, perplexity: float = 30.0) -> np.ndarray:
 def neighbour_agreement(x_NxD, labels_N, k: int = 5) -> float:
     """Fraction of each point's k nearest neighbours (Euclidean, itself excluded) sharing its
     label, averaged: 1 = perfectly clustered by the label; chance is about sum(p_label^2)."""
-    from cvmljax import knn
-
     x = np.asarray(x_NxD, np.float64)
     labels = np.asarray(labels_N)
     k = int(min(k, len(x) - 1))
@@ -115,8 +115,6 @@ def latent_study(ae_run_dir, shard_dirs, out_png, *, which: str = "best", genus_
     source dataset, when it exists. max_per_object: a seeded subsample per object (t-SNE is
     quadratic in N).
     """
-    from cvmljax import atomic, encode, shards, train
-
     if not shard_dirs:
         raise TsneError("no shard folders given")
     model, cfg = train.load_autoencoder(ae_run_dir, which=which)

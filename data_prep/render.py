@@ -31,6 +31,8 @@ import pyrender  # noqa: E402
 import trimesh  # noqa: E402
 from pyrender.shader_program import ShaderProgramCache  # noqa: E402
 
+from cvmljax import bop  # noqa: E402
+
 ZNEAR_MM = 10.0
 ZFAR_MM = 10000.0
 TARGET_LIGHT_INTENSITY = 5.0  # SPEC section 2: one directional light of intensity 5 at the camera
@@ -191,8 +193,6 @@ class Renderer:
     @classmethod
     def from_models_dir(cls, models_dir: str | Path, obj_ids: Sequence[int] | None = None) -> "Renderer":
         """Load obj_%06d.ply of a BOP models folder (all listed in models_info.json, or obj_ids)."""
-        from cvmljax import bop
-
         models_dir = Path(models_dir)
         if obj_ids is None:
             obj_ids = sorted(bop.load_models_info(models_dir / "models_info.json"))

@@ -37,7 +37,7 @@ def heads_config():
 @pytest.fixture(scope="session")
 def tiny_pose_run(tiny_dataset, tmp_path_factory) -> SimpleNamespace:
     from cvmljax import evaluate, pipeline, shards
-    from data_prep import prep
+    from data_prep import plan, prep
 
     root = Path(tiny_dataset)
     work = tmp_path_factory.mktemp("pose_run")
@@ -46,7 +46,7 @@ def tiny_pose_run(tiny_dataset, tmp_path_factory) -> SimpleNamespace:
     for split in SPLITS:
         objs = [OBJ] if split == "train_pbr" else [OBJ, OTHER_OBJ]
         prep.prep_dataset(root, split, objs, shard_root,
-                          prep.PrepOptions(image_size=SIZE, targets_file=targets.get(split)), workers=1)
+                          plan.PrepOptions(image_size=SIZE, targets_file=targets.get(split)), workers=1)
     shard = {(split, o): shards.shard_dir(shard_root, root.name, split, o, SIZE)
              for split in SPLITS for o in (OBJ, OTHER_OBJ) if (split, o) != ("train_pbr", OTHER_OBJ)}
     pipeline.train_ae(run_dir, OBJ, shard[("train_pbr", OBJ)], ae_config())

@@ -145,11 +145,11 @@ def test_target_alignment_synthetic(tiny_dataset):
 
 
 def _prep(root, split, obj_ids, out, **kw):
-    from data_prep import prep
+    from data_prep import plan, prep
 
-    opts = {k: kw.pop(k) for k in list(kw) if k in prep.PrepOptions.__dataclass_fields__}
+    opts = {k: kw.pop(k) for k in list(kw) if k in plan.PrepOptions.__dataclass_fields__}
     kw.setdefault("workers", 1)
-    return prep.prep_dataset(root, split, obj_ids, out, prep.PrepOptions(**opts), **kw)
+    return prep.prep_dataset(root, split, obj_ids, out, plan.PrepOptions(**opts), **kw)
 
 
 def _arrays(folder):
@@ -232,7 +232,7 @@ def test_resume_after_partial_and_interrupted_runs(tiny_dataset, tmp_path):
 
 
 def test_array_job_pieces_merge_into_one_manifest(tiny_dataset, tmp_path):
-    from data_prep import prep
+    from data_prep import plan
 
     whole = tmp_path / "whole"
     _prep(tiny_dataset, "train_pbr", [5, 6], whole, shard_size=2, render_targets=False)
@@ -246,7 +246,7 @@ def test_array_job_pieces_merge_into_one_manifest(tiny_dataset, tmp_path):
     for obj in (5, 6):
         a = _arrays(shards.shard_dir(whole, "synth", "train_pbr", obj, S))
         _assert_same(a, _arrays(shards.shard_dir(out, "synth", "train_pbr", obj, S)))
-    with pytest.raises(prep.PrepError, match="--overwrite with --num-shards"):
+    with pytest.raises(plan.PrepError, match="--overwrite with --num-shards"):
         _prep(tiny_dataset, "train_pbr", [5], out, num_shards=2, shard_index=0, overwrite=True)
 
 
@@ -288,11 +288,11 @@ def test_resume_after_a_real_interruption(tiny_dataset, tmp_path, how):
 
 
 def test_changed_arguments_or_source_are_refused(tiny_dataset, tmp_path):
-    from data_prep import prep
+    from data_prep import plan
 
     out = tmp_path / "out"
     _prep(tiny_dataset, "train_pbr", [4], out, shard_size=4, render_targets=False)
-    with pytest.raises(prep.PrepError, match="arguments.shard_size"):
+    with pytest.raises(plan.PrepError, match="arguments.shard_size"):
         _prep(tiny_dataset, "train_pbr", [4], out, shard_size=2, render_targets=False)
     # An identical re-run is a no-op; --overwrite replaces.
     assert _prep(tiny_dataset, "train_pbr", [4], out, shard_size=4, render_targets=False).complete
@@ -305,7 +305,7 @@ def test_changed_arguments_or_source_are_refused(tiny_dataset, tmp_path):
     _prep(copy, "train_pbr", [4], out, shard_size=2, render_targets=False)  # same bytes: fine
     info = copy / "train_pbr" / "000000" / "scene_gt_info.json"
     info.write_text(info.read_text() + "\n")
-    with pytest.raises(prep.PrepError, match="source_fingerprint"):
+    with pytest.raises(plan.PrepError, match="source_fingerprint"):
         _prep(copy, "train_pbr", [4], out, shard_size=2, render_targets=False)
 
 
@@ -344,18 +344,18 @@ def test_bad_images_and_boxes_are_skipped_and_counted(broken_copy, tmp_path):
 
 
 def test_bad_arguments_give_one_clear_error(tiny_dataset, tmp_path):
-    from data_prep import prep
+    from data_prep import plan
 
     copy = tmp_path / "synth"
     shutil.copytree(tiny_dataset, copy)
     (copy / "models" / "obj_000003.ply").unlink()
-    with pytest.raises(prep.PrepError, match=r"models folder .* has no obj_000003.ply"):
+    with pytest.raises(plan.PrepError, match=r"models folder .* has no obj_000003.ply"):
         _prep(copy, "train_pbr", [3], tmp_path / "out")
-    with pytest.raises(prep.PrepError, match="object 99 is not in"):
+    with pytest.raises(plan.PrepError, match="object 99 is not in"):
         _prep(copy, "train_pbr", [99], tmp_path / "out")
-    with pytest.raises(prep.PrepError, match="object 1 has no usable instance"):
+    with pytest.raises(plan.PrepError, match="object 1 has no usable instance"):
         _prep(copy, "train_pbr", [1], tmp_path / "out", min_visib_fract=1.01, render_targets=False)
-    with pytest.raises(prep.PrepError, match="image size 100"):
+    with pytest.raises(plan.PrepError, match="image size 100"):
         _prep(copy, "train_pbr", [1], tmp_path / "out", image_size=100)
     assert not (tmp_path / "out").exists() or not list((tmp_path / "out").rglob("shard_*"))
 

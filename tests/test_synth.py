@@ -150,7 +150,7 @@ def test_pose_distributions(tiny_dataset, tmp_path):
 def test_several_instances_of_an_object_per_image(tmp_path):
     """instances_per_object (the bench preset's 3): each chosen object appears that many times, as
     separate GT instances with their own masks, and prep cuts one crop per visible instance."""
-    from data_prep import objects, prep
+    from data_prep import objects, plan, prep
 
     objects.write_models(tmp_path, objects.builtin_objects(["mug", "plate"]))
     (tmp_path / "train_pbr").mkdir()
@@ -167,7 +167,7 @@ def test_several_instances_of_an_object_per_image(tmp_path):
     mask_files = sorted((tmp_path / "train_pbr" / "000000" / "mask_visib").glob("*.png"))
     assert len(mask_files) == placed
     report = prep.prep_dataset(tmp_path, "train_pbr", [2], tmp_path / "shards",
-                               prep.PrepOptions(image_size=32), workers=1, progress=False)
+                               plan.PrepOptions(image_size=32), workers=1, progress=False)
     visible = counts["visible"].get(2, counts["visible"].get("2"))
     assert report.complete and report.objects[0]["samples"] == visible
 

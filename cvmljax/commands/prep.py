@@ -50,7 +50,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from data_prep.prep import PrepOptions, prep_dataset
+    from data_prep.plan import PrepOptions
+    from data_prep.prep import prep_dataset
 
     options = PrepOptions(
         image_size=args.size,
