@@ -3,13 +3,13 @@
     .venv/bin/python benchmarks/depth_ceiling.py runs/bench [--sizes 300,1000,3000] [--splits test,test_lmo]
 
 For each object of a pose run (its encoded latents) and each training-set size n (the learning
-curve's nested random subsets of the training latents, then all of them), the depth KNN of SPEC section 5 (distance-weighted, K picked
+curve's nested random subsets of the training latents, then all of them), the depth KNN of docs/method.md, Heads and KNN (distance-weighted, K picked
 on validation rows from 1..19) predicts t_z of the test crops, and t_x, t_y follow from the GT
 2D centre (Eq. 5-6). With the GT rotation as well, ADD is then just the translation error, so
 the share of test instances under 10 % of the diameter is the ceiling of ADD(S) accuracy that
 the depth read-out leaves any rotation read-out (cvml or codebook) with. Three feature sets:
 
-  latent   [mu, w, h, s]: the method's own features (SPEC: unscaled, as the reference);
+  latent   [mu, w, h, s]: the method's own features (docs/method.md, Heads and KNN: unscaled, as the reference);
   box      [w, h, s]: the box alone;
   oracle   [c R_gt, w, h, s]: a perfect orientation code in place of mu (c makes its distances
            the size of mu's), what the best possible autoencoder would give the KNN.

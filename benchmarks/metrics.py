@@ -1,6 +1,6 @@
 """Benchmark: the depth KNN against scikit-learn, and BOP19 scoring of a published results file.
 
-KNN (SPEC section 5): 36,000 x 131 training features against 4,000 queries, every K in 1..19.
+KNN (docs/method.md, Heads and KNN): 36,000 x 131 training features against 4,000 queries, every K in 1..19.
   - cvmljax.knn.predict_all_k: one blocked 19-NN search, then every K from it;
   - scikit-learn KNeighborsRegressor(weights="distance"): one fit+predict (K = 19), and the
     reference's loop (refit and predict for each K in 1..19);

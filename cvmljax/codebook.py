@@ -1,4 +1,4 @@
-"""AAE's pose read-out, the latent baseline of the paper (SPEC section 3).
+"""AAE's pose read-out, the latent baseline of the paper (docs/method.md, Architectures).
 
 A codebook of (unit-normalised training latent, its GT rotation cam_R_m2c) pairs; a query's
 rotation is that of the entry with the highest cosine similarity. The search runs in jitted

@@ -1,7 +1,7 @@
 """Frozen dataclass configs for the autoencoder, presets, and "section.field=value" overrides.
 
 Presets are functions returning configs (big_vision's `get_config`): `paper()` is the paper's
-setting (SPEC sections 3-4), `demo()` a small net that trains on a laptop CPU in minutes,
+setting (docs/method.md, Architectures; Training and augmentation), `demo()` a small net that trains on a laptop CPU in minutes,
 `tiny()` the smallest thing that runs every code path (tests).
 """
 from __future__ import annotations
@@ -20,7 +20,7 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """The autoencoder's architecture (SPEC section 3)."""
+    """The autoencoder's architecture (docs/method.md, Architectures)."""
 
     arch: str = "base"  # "base" (CVML-base), "resnet18" (CVML-18), "resnet34" (CVML-34), "aae"
     image_size: int = 128  # input and output side in px; a multiple of 32 in [32, 256]
@@ -46,7 +46,7 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Autoencoder training (SPEC section 4)."""
+    """Autoencoder training (docs/method.md, Training and augmentation)."""
 
     batch_size: int = 128  # images per step (global, over all devices)
     learning_rate: float = 1e-4  # AdamW initial learning rate

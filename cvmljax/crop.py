@@ -1,4 +1,4 @@
-"""The square-crop rule shared by data preparation and inference (SPEC section 2).
+"""The square-crop rule shared by data preparation and inference (docs/method.md, Data and crops).
 
 Coordinates follow OpenCV: pixel (i, j) has its centre at (i, j). A window (x0, y0, side)
 covers the pixels x0 .. x0 + side - 1, the continuous span [x0 - 0.5, x0 + side - 0.5], exactly

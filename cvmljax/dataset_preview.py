@@ -11,7 +11,7 @@ import numpy as np
 from cvmljax import atomic, bop, images
 from cvmljax.geometry import BOX_EDGES, GeometryError, box_corners, project_points
 
-# SPEC section 2: instances below this visible fraction are not used for training.
+# docs/method.md, Data and crops: instances below this visible fraction are not used for training.
 MIN_VISIB_FRACT = 0.1
 # The distance reported per object: the camera-frame depth of the model origin.
 DISTANCE = "t_z (cam_t_m2c z, mm)"

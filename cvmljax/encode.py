@@ -1,6 +1,6 @@
 """The encode stage: frozen autoencoder, crops -> latent means mu, and the latents file.
 
-mu (not a sample) is the representation every head and the KNN read (SPEC section 3: "for
+mu (not a sample) is the representation every head and the KNN read (docs/method.md, Architectures: "for
 validation and encoding use mu"). Crops are uint8 RGB (N, S, S, 3), converted to float in [0, 1]
 on the device (as torchvision's ToTensor in the reference, and as cvmljax.train feeds them).
 """

@@ -34,7 +34,7 @@ class EvaluateError(ValueError):
 
 
 def models_dir_for(root) -> Path:
-    """models_eval/ (what BOP metrics use) where it exists, else models/ (SPEC section 6)."""
+    """models_eval/ (what BOP metrics use) where it exists, else models/ (docs/method.md, Metrics and BOP19)."""
     root = Path(root)
     return root / "models_eval" if (root / "models_eval" / "models_info.json").is_file() else root / "models"
 

@@ -1,6 +1,6 @@
 """Pose geometry: the 6D rotation representation, projection, Eq. 5-6 and the camera ratio.
 
-Conventions (SPEC sections 2 and 5): BOP / OpenCV camera frames (x right, y down, z forward),
+Conventions (docs/method.md, Data and crops; Heads and KNN): BOP / OpenCV camera frames (x right, y down, z forward),
 `cam_R_m2c` (3, 3) and `cam_t_m2c` (3,) in mm map model points into the camera frame,
 K is the 3x3 pinhole intrinsics (fx, fy, cx, cy in pixels, zero skew as in every BOP dataset).
 
@@ -85,7 +85,7 @@ def project_points(pts_Nx3, R_3x3, t_3, K_3x3) -> np.ndarray:
 def centre_from_translation(t_3, K) -> np.ndarray:
     """The object's projected 2D centre (...x2 px) from cam_t_m2c (...x3 mm): the heads' target.
 
-    x_c = fx t_x / t_z + cx, y_c = fy t_y / t_z + cy (SPEC section 5). K is 3x3 or ...x3x3.
+    x_c = fx t_x / t_z + cx, y_c = fy t_y / t_z + cy (docs/method.md, Heads and KNN). K is 3x3 or ...x3x3.
     """
     t = np.asarray(t_3, dtype=np.float64)
     K = _check_K(K, "centre_from_translation K")
@@ -119,7 +119,7 @@ def translation_from_centre_depth(c_2, t_z, K) -> np.ndarray:
 
 
 def depth_camera_ratio(K_test, K_train) -> np.ndarray:
-    """sqrt(fx^2 + fy^2) of the test camera over that of the training camera (SPEC section 5).
+    """sqrt(fx^2 + fy^2) of the test camera over that of the training camera (docs/method.md, Heads and KNN).
 
     The KNN depth learnt with the training camera is multiplied by this for a test camera.
     K_test may be ...x3x3 (one ratio per camera); K_train is one 3x3.

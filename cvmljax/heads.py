@@ -1,4 +1,4 @@
-"""The pose heads: the 6D rotation MLP and the 2D-centre MLP on frozen latents (SPEC section 5).
+"""The pose heads: the 6D rotation MLP and the 2D-centre MLP on frozen latents (docs/method.md, Heads and KNN).
 
 Heads are plain pytrees of arrays (`MLPHead`), not Flax modules: the whole training run is one
 `lax.while_loop` whose carry holds the weights, the AdamW state, the best weights, the plateau
@@ -44,7 +44,7 @@ class HeadsError(ValueError):
 
 @dataclass(frozen=True)
 class HeadsConfig:
-    """Training schedule of both MLP heads; `paper()` holds SPEC section 5's numbers."""
+    """Training schedule of both MLP heads; `paper()` holds the numbers of docs/method.md, Heads and KNN."""
 
     learning_rate: float = 1e-3  # AdamW initial learning rate (reference: 1e-3)
     b1: float = 0.9  # AdamW beta1 (PyTorch default)
@@ -73,7 +73,7 @@ class HeadsConfig:
 
 
 def paper() -> HeadsConfig:
-    """SPEC section 5: AdamW 1e-3, plateau 0.5 / 1000 / floor 1e-7, stop 1000, at most 100,000 epochs."""
+    """docs/method.md, Heads and KNN: AdamW 1e-3, plateau 0.5 / 1000 / floor 1e-7, stop 1000, at most 100,000 epochs."""
     return HeadsConfig()
 
 

@@ -1,4 +1,4 @@
-"""Distance-weighted KNN regression of the depth t_z, in NumPy (SPEC section 5).
+"""Distance-weighted KNN regression of the depth t_z, in NumPy (docs/method.md, Heads and KNN).
 
 The semantics are scikit-learn's `KNeighborsRegressor(weights="distance")` (what the reference
 fits): Euclidean distances, weights 1/d, and where a query has neighbours at distance exactly 0

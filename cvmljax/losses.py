@@ -1,4 +1,4 @@
-"""The autoencoder's losses, summed over the batch as the reference does (SPEC section 4)."""
+"""The autoencoder's losses, summed over the batch as the reference does (docs/method.md, Training and augmentation)."""
 from __future__ import annotations
 
 import jax

@@ -27,7 +27,7 @@ LINEMOD_NAMES = {
     1: "ape", 2: "benchvise", 3: "bowl", 4: "cam", 5: "can", 6: "cat", 7: "cup", 8: "driller",
     9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher", 13: "iron", 14: "lamp", 15: "phone",
 }
-# The LineMod protocol's objects (bowl 3 and cup 7 left out; SPEC section 6).
+# The LineMod protocol's objects (bowl 3 and cup 7 left out; docs/method.md, Metrics and BOP19).
 LINEMOD_OBJ_IDS = (1, 2, 4, 5, 6, 8, 9, 10, 11, 12, 13, 14, 15)
 
 

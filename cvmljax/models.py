@@ -1,4 +1,4 @@
-"""The autoencoders of CVML-Pose in Flax NNX, NHWC (SPEC section 3).
+"""The autoencoders of CVML-Pose in Flax NNX, NHWC (docs/method.md, Architectures).
 
 CVML-base, CVML-18 ("resnet18"), CVML-34 ("resnet34") are variational: the encoder gives
 (mu, logvar) of the latent, the shared decoder maps a latent back to an image in [0, 1].
@@ -31,7 +31,7 @@ BN_EPSILON = 1e-5
 
 # Nearest upsample x2 then a 5x5 conv (pad 2): output row 2i + a reads low-res row
 # i + floor((a + u) / 2) for tap u in -2..2, i.e. offsets -1, 0, 1. _PHASE_TAPS[a, o, k] is 1
-# where tap k = u + 2 of phase a lands on offset o - 1 (SPEC section 3).
+# where tap k = u + 2 of phase a lands on offset o - 1 (docs/method.md, Architectures).
 _PHASE_TAPS = np.zeros((2, 3, 5), np.float32)
 for _a in range(2):
     for _k in range(5):

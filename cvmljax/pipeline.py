@@ -1,6 +1,6 @@
 """Stage functions over a pose run: autoencoder -> latents -> heads -> poses (files to files).
 
-The pose-run layout (notes/interfaces.md, "the pose run layout"):
+The pose-run layout:
 
     RUN_DIR/run.json                      objects, dataset root, shard dirs, presets, versions
     RUN_DIR/obj_%06d/ae/                  cvmljax.train run directory of the object's autoencoder
@@ -302,7 +302,7 @@ def train_heads(run_dir, obj_id: int, heads_cfg, *, train_split: str | None = No
     Train/validation rows are the autoencoder's own split (`is_val` of the latents file).
     heads_cfg: cvmljax.heads.HeadsConfig (symmetry_aware takes the object's symmetries from
     models_info.json). K of the KNN: 1..min(19, N_train), by the validation translation MAE
-    (SPEC section 5). Writes RUN_DIR/obj/heads/; skipped when it is current. Returns the folder.
+    (docs/method.md, Heads and KNN). Writes RUN_DIR/obj/heads/; skipped when it is current. Returns the folder.
     """
     split = _train_latents_split(run_dir, obj_id, train_split)
     lat_path = latents_path(run_dir, obj_id, split)

@@ -1,4 +1,4 @@
-"""The latent-space study (SPEC section 8): t-SNE of a multi-object autoencoder's latents.
+"""The paper's latent-space study: t-SNE of a multi-object autoencoder's latents.
 
 One autoencoder trained on several objects (cvml train-ae A B C --out RUN) encodes their test
 crops; scikit-learn's t-SNE embeds mu in 2-D; the PNG colours points by object and marks them by

@@ -35,7 +35,7 @@ from cvmljax import bop  # noqa: E402
 
 ZNEAR_MM = 10.0
 ZFAR_MM = 10000.0
-TARGET_LIGHT_INTENSITY = 5.0  # SPEC section 2: one directional light of intensity 5 at the camera
+TARGET_LIGHT_INTENSITY = 5.0  # docs/method.md, Data and crops: one directional light of intensity 5 at the camera
 VISIBLE_DEPTH_TOL_MM = 1.0  # same geometry, same z-buffer: a visible pixel matches to ~0.01 mm
 CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 

@@ -93,7 +93,7 @@ def test_predict_split_gives_every_readout_with_one_translation(tiny_pose_run):
 
 
 def test_translation_uses_the_test_camera(tiny_pose_run):
-    """Eq. 5-6 with the sample's own K, and t_z scaled by the focal-length ratio (SPEC section 5)."""
+    """Eq. 5-6 with the sample's own K, and t_z scaled by the focal-length ratio (docs/method.md, Heads and KNN)."""
     run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
     lat = pipeline.load_latents(run, o, "test")
     fitted = pipeline.load_heads(run, o)

@@ -42,7 +42,7 @@ def _save_autoencoder(ae_dir: Path, cfg: config.AEConfig, seed: int) -> None:
 
 
 def build_run(root: Path) -> Path:
-    """A pose run in the layout of notes/interfaces.md (RUN_DIR/obj_%06d/{ae,heads}, run.json),
+    """A pose run in the layout of cvmljax.pipeline (RUN_DIR/obj_%06d/{ae,heads}, run.json),
     with random weights: tiny autoencoders, heads, KNN and codebook as cvmljax.pipeline writes them."""
     rng = np.random.default_rng(0)
     models_root = root / "dataset"

@@ -62,7 +62,7 @@ def _no_half_pixel_intrinsics(K, x0, y0, side, size):
 
 
 def _alignment_errors(renderer, points, cases):
-    """Worst centroid distance (px) and soft IoU over cases, SPEC formula and without its half
+    """Worst centroid distance (px) and soft IoU over cases, the formula of docs/method.md, Data and crops, and without its half
     pixels; cases: (obj_id, R, t, K)."""
     from data_prep import prep
 

@@ -13,7 +13,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--obj", dest="obj_ids", type=int, action="append", default=None,
                         help="object id (repeatable; default every object of the run)")
     parser.add_argument("--preset", choices=("paper", "demo", "tiny"), default="paper",
-                        help="heads schedule: paper (SPEC section 5), demo (patience and cap cut for a "
+                        help="heads schedule: paper (docs/method.md, Heads and KNN), demo (patience and cap cut for a "
                              "few hundred latents) or tiny (seconds, tests)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                         help="override a HeadsConfig field, e.g. max_epochs=20000 (repeatable)")
