@@ -130,7 +130,9 @@ def test_fast_decoder_equals_plain_in_outputs_and_gradients(arch):
     fast, cfg = _tiny_model(arch, fast_decoder=True)
     plain, _ = _tiny_model(arch, fast_decoder=False)
     # identical parameter trees: checkpoints load either way
-    shapes = lambda m: jax.tree.map(lambda x: x.shape, nnx.state(m, nnx.Param))
+    def shapes(m):
+        return jax.tree.map(lambda x: x.shape, nnx.state(m, nnx.Param))
+
     assert shapes(fast) == shapes(plain)
     images = _images(cfg)
     key = jax.random.key(2)
@@ -142,7 +144,9 @@ def test_fast_decoder_equals_plain_in_outputs_and_gradients(arch):
     np.testing.assert_allclose(lf, lp, rtol=1e-5)
     # relative to the whole gradient: biases just before a BatchNorm have a true gradient of
     # zero, so their float32 values are rounding noise on both sides
-    flat = lambda g: np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(g)])
+    def flat(g):
+        return np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(g)])
+
     assert np.linalg.norm(flat(gf) - flat(gp)) <= 1e-5 * np.linalg.norm(flat(gp))
     for a, b in zip(jax.tree.leaves(gf), jax.tree.leaves(gp)):
         assert a.shape == b.shape

@@ -15,7 +15,7 @@ def test_toom_cook_matrices_satisfy_the_identity(m, r):
     n = m + r - 1
     assert at.shape == (m, n) and g.shape == (n, r) and bt.shape == (n, n)
     identity = np.einsum("ij,jk,jl->ikl", at, g, bt)
-    want = np.array([[[float(l == i + k) for l in range(n)] for k in range(r)] for i in range(m)])
+    want = np.array([[[float(j == i + k) for j in range(n)] for k in range(r)] for i in range(m)])
     np.testing.assert_allclose(identity, want, atol=1e-13)
 
 
