@@ -3,9 +3,10 @@
     .venv/bin/python benchmarks/depth_ceiling.py runs/bench [--sizes 300,1000,3000] [--splits test,test_lmo]
 
 For each object of a pose run (its encoded latents) and each training-set size n (the learning
-curve's nested random subsets of the training latents, then all of them), the depth KNN of docs/method.md, Heads and KNN (distance-weighted, K picked
-on validation rows from 1..19) predicts t_z of the test crops, and t_x, t_y follow from the GT
-2D centre (Eq. 5-6). With the GT rotation as well, ADD is then just the translation error, so
+curve's nested random subsets of the training latents, then all of them), the depth KNN of
+docs/method.md, Heads and KNN (distance-weighted, K picked on validation rows from 1..19) predicts
+t_z of the test crops, and t_x, t_y follow from the GT 2D centre (Eq. 5-6). With the GT rotation
+as well, ADD is then just the translation error, so
 the share of test instances under 10 % of the diameter is the ceiling of ADD(S) accuracy that
 the depth read-out leaves any rotation read-out (cvml or codebook) with. Three feature sets:
 
@@ -17,6 +18,7 @@ the depth read-out leaves any rotation read-out (cvml or codebook) with. Three f
 Prints a table per split, then `depth_ceiling SPLIT latent=A box=B oracle=C` for the largest n
 (mean over objects, 0..1).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -87,8 +89,10 @@ def main(argv=None) -> int:
     splits = [s for s in args.splits.split(",") if s]
     results = {o: ceiling(args.run_dir, o, sizes, splits) for o in pipeline.run_objects(args.run_dir)}
     for s in splits:
-        print(f"\n{s}: share of test instances with the translation error under 10 % of the diameter "
-              f"(GT rotation and centre, KNN depth)")
+        print(
+            f"\n{s}: share of test instances with the translation error under 10 % of the diameter "
+            f"(GT rotation and centre, KNN depth)"
+        )
         print(f"{'object':>7}{'crops':>8}{'latent':>9}{'box':>9}{'oracle':>9}")
         for o, r in results.items():
             for i, n in enumerate(r["sizes"]):

@@ -14,6 +14,7 @@ object with a 2-fold symmetry (latents see only the canonical pose; GT is either
     .venv/bin/python benchmarks/heads.py --epochs 3000 --symmetry --json out.json
     .venv/bin/python benchmarks/heads.py --full                # to early stop (long on a CPU)
 """
+
 from __future__ import annotations
 
 import argparse
@@ -68,14 +69,22 @@ def timed_run(train_fn, args, cfg, key, **kwargs):
     total = time.perf_counter() - t0
     (t_first, cpu_first, e_first), (t_last, cpu_last, e_last) = marks[0], marks[-1]
     span = e_last - e_first
-    return head, hist, {
-        "epochs": hist["epochs"], "wall_s": round(total, 2),
-        "first_chunk_s_incl_compile": round(t_first, 2), "first_chunk_epochs": e_first,
-        "epochs_per_s": round(span / (t_last - t_first), 2) if span else float("nan"),
-        "cpu_s_per_epoch": round((cpu_last - cpu_first) / span, 4) if span else float("nan"),
-        "best_val_loss": hist["best_val_loss"], "best_epoch": hist["best_epoch"],
-        "stopped_early": hist["stopped_early"], "final_lr": float(hist["lr"][-1]),
-    }
+    return (
+        head,
+        hist,
+        {
+            "epochs": hist["epochs"],
+            "wall_s": round(total, 2),
+            "first_chunk_s_incl_compile": round(t_first, 2),
+            "first_chunk_epochs": e_first,
+            "epochs_per_s": round(span / (t_last - t_first), 2) if span else float("nan"),
+            "cpu_s_per_epoch": round((cpu_last - cpu_first) / span, 4) if span else float("nan"),
+            "best_val_loss": hist["best_val_loss"],
+            "best_epoch": hist["best_epoch"],
+            "stopped_early": hist["stopped_early"],
+            "final_lr": float(hist["lr"][-1]),
+        },
+    )
 
 
 def symmetry_study(epochs: int, n: int = 4000):
@@ -88,17 +97,26 @@ def symmetry_study(epochs: int, n: int = 4000):
     split = int(0.9 * n)
     out = {}
     for aware in (False, True):
-        cfg = dataclasses.replace(heads.paper(), max_epochs=epochs, epochs_per_chunk=min(epochs, 500),
-                                  symmetry_aware=aware)
-        head, _ = heads.train_rotation_head(mu[:split], R_gt[:split], mu[split:], R_gt[split:], cfg,
-                                            jax.random.key(0), symmetries=flip[None] if aware else None)
+        cfg = dataclasses.replace(
+            heads.paper(), max_epochs=epochs, epochs_per_chunk=min(epochs, 500), symmetry_aware=aware
+        )
+        head, _ = heads.train_rotation_head(
+            mu[:split],
+            R_gt[:split],
+            mu[split:],
+            R_gt[split:],
+            cfg,
+            jax.random.key(0),
+            symmetries=flip[None] if aware else None,
+        )
         R_pred = heads.predict_rotation(head, mu[split:])
         gt = R_gt[split:]
         cos = lambda a, b: np.clip((np.einsum("nij,nij->n", a, b) - 1) / 2, -1, 1)  # noqa: E731
         ang = np.degrees(np.minimum(np.arccos(cos(R_pred, gt)), np.arccos(cos(R_pred, gt @ flip))))
         out["symmetry_aware" if aware else "reference_loss"] = {
             "median_sym_angle_deg": round(float(np.median(ang)), 2),
-            "frac_within_15deg": round(float(np.mean(ang < 15.0)), 3)}
+            "frac_within_15deg": round(float(np.mean(ang < 15.0)), 3),
+        }
     return out
 
 
@@ -119,9 +137,13 @@ def main(argv=None) -> int:
     cfg = heads.paper() if args.full else dataclasses.replace(heads.paper(), max_epochs=args.epochs)
     cfg = dataclasses.replace(cfg, epochs_per_chunk=min(500, cfg.max_epochs // 4 or 1))
     result = {
-        "device": str(jax.devices()[0]), "platform": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(), "load_avg_at_start": os.getloadavg(), "n_train": args.n_train,
-        "n_val": args.n_val, "mode": "to early stop (paper schedule)" if args.full else f"capped at {cfg.max_epochs} epochs",
+        "device": str(jax.devices()[0]),
+        "platform": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "load_avg_at_start": os.getloadavg(),
+        "n_train": args.n_train,
+        "n_val": args.n_val,
+        "mode": "to early stop (paper schedule)" if args.full else f"capped at {cfg.max_epochs} epochs",
     }
     runs = {
         "rotation": (heads.train_rotation_head, (mu[tr], R[tr], mu[va], R[va])),

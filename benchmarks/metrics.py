@@ -14,6 +14,7 @@ BOP19: cvmljax.bop19.evaluate_results_file on ../shared/data/lmo/results/megapos
     .venv/bin/python benchmarks/metrics.py
     .venv/bin/python benchmarks/metrics.py --train 36000 --queries 4000 --lmo ../shared/data/lmo
 """
+
 from __future__ import annotations
 
 import argparse

@@ -12,6 +12,7 @@ share of LineMod's ~40k PBR crops per object). Timings are wall-clock medians af
     .venv/bin/python benchmarks/predict.py                      # base, resnet18
     .venv/bin/python benchmarks/predict.py --archs base --repeats 50 --json out.json
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,13 +41,25 @@ def build_object(arch: str, image_size: int, knn_points: int, seed: int = 0) -> 
     k_rot, k_cen = jax.random.split(jax.random.key(seed))
     rng = np.random.default_rng(seed)
     L = cfg.latent_dim
-    features = np.concatenate([rng.normal(size=(knn_points, L)), rng.uniform(20, 200, (knn_points, 2)),
-                               rng.uniform(0.5, 5.0, (knn_points, 1))], axis=1)
+    features = np.concatenate(
+        [
+            rng.normal(size=(knn_points, L)),
+            rng.uniform(20, 200, (knn_points, 2)),
+            rng.uniform(0.5, 5.0, (knn_points, 1)),
+        ],
+        axis=1,
+    )
     depth = knn.KnnDepthModel(features, rng.uniform(400, 1500, knn_points), k=5)
     return pred.ObjectPredictor(
-        obj_id=1, model_config=cfg, weights=network.weights_from_model(model, cfg, heads.init_rotation_head(k_rot),
-                                                                    heads.init_centre_head(k_cen)),
-        network=network.jitted_network(cfg), depth=depth, codebook=None, K_train=K, heads_config={})
+        obj_id=1,
+        model_config=cfg,
+        weights=network.weights_from_model(model, cfg, heads.init_rotation_head(k_rot), heads.init_centre_head(k_cen)),
+        network=network.jitted_network(cfg),
+        depth=depth,
+        codebook=None,
+        K_train=K,
+        heads_config={},
+    )
 
 
 def median_seconds(fn, repeats: int, warmup: int = 2) -> float:
@@ -76,13 +89,23 @@ def bench_arch(arch: str, image_size: int, knn_points: int, repeats: int, batch:
     single = median_seconds(lambda: pred.estimate_poses(predictor, image, box, K, [1]), repeats)
     part_crop = median_seconds(lambda: pred.cut_crops(image, box, image_size), repeats)
     part_net = median_seconds(lambda: pred.run_network(obj, crop1, box), repeats)
-    part_knn = median_seconds(lambda: obj.depth.predict(readout.knn_features(mu1, box, readout.crop_scale(box, image_size))), repeats)
-    batched = median_seconds(lambda: pred.estimate_poses(predictor, image, boxes, K, np.ones(batch, np.int64)),
-                             batch_repeats, warmup=1)
-    return {"arch": arch, "image_size": image_size, "params": models.count_params(
-                models.build_autoencoder(obj.model_config, nnx.Rngs(0))),
-            "single_ms": 1e3 * single, "crop_ms": 1e3 * part_crop, "network_ms": 1e3 * part_net,
-            "knn_ms": 1e3 * part_knn, "batch": batch, "batched_crops_per_s": batch / batched}
+    part_knn = median_seconds(
+        lambda: obj.depth.predict(readout.knn_features(mu1, box, readout.crop_scale(box, image_size))), repeats
+    )
+    batched = median_seconds(
+        lambda: pred.estimate_poses(predictor, image, boxes, K, np.ones(batch, np.int64)), batch_repeats, warmup=1
+    )
+    return {
+        "arch": arch,
+        "image_size": image_size,
+        "params": models.count_params(models.build_autoencoder(obj.model_config, nnx.Rngs(0))),
+        "single_ms": 1e3 * single,
+        "crop_ms": 1e3 * part_crop,
+        "network_ms": 1e3 * part_net,
+        "knn_ms": 1e3 * part_knn,
+        "batch": batch,
+        "batched_crops_per_s": batch / batched,
+    }
 
 
 def main(argv=None) -> int:
@@ -96,17 +119,24 @@ def main(argv=None) -> int:
     parser.add_argument("--json", help="also write the rows as JSON here")
     args = parser.parse_args(argv)
 
-    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} CPU(s), jax {jax.__version__} "
-          f"on {jax.devices()[0].platform}; load average {os.getloadavg()[0]:.1f} (shared machine)")
+    print(
+        f"# {platform.processor() or platform.machine()}, {os.cpu_count()} CPU(s), jax {jax.__version__} "
+        f"on {jax.devices()[0].platform}; load average {os.getloadavg()[0]:.1f} (shared machine)"
+    )
     rows = []
-    header = f"{'arch':9} {'px':>4} {'params':>11} {'single ms':>10} {'crop':>6} {'net':>8} {'knn':>6} " \
-             f"{'batch':>6} {'crops/s':>8}"
+    header = (
+        f"{'arch':9} {'px':>4} {'params':>11} {'single ms':>10} {'crop':>6} {'net':>8} {'knn':>6} "
+        f"{'batch':>6} {'crops/s':>8}"
+    )
     print(header)
     for arch in args.archs.split(","):
         r = bench_arch(arch.strip(), args.image_size, args.knn_points, args.repeats, args.batch, args.batch_repeats)
         rows.append(r)
-        print(f"{r['arch']:9} {r['image_size']:4d} {r['params']:11,d} {r['single_ms']:10.1f} {r['crop_ms']:6.2f} "
-              f"{r['network_ms']:8.1f} {r['knn_ms']:6.1f} {r['batch']:6d} {r['batched_crops_per_s']:8.1f}", flush=True)
+        print(
+            f"{r['arch']:9} {r['image_size']:4d} {r['params']:11,d} {r['single_ms']:10.1f} {r['crop_ms']:6.2f} "
+            f"{r['network_ms']:8.1f} {r['knn_ms']:6.1f} {r['batch']:6d} {r['batched_crops_per_s']:8.1f}",
+            flush=True,
+        )
     print(f"# load average after: {os.getloadavg()[0]:.1f}")
     if args.json:
         atomic.write_json(args.json, {"rows": rows, "load_average": os.getloadavg()})

@@ -10,6 +10,7 @@ Each figure is measured with one process and with `--workers` processes (default
 timed after a warm-up, all workers starting together. The last line reads
 `targets_per_s X crops_per_s Y` (10k-vertex mesh, all workers).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -167,8 +168,9 @@ def main(argv=None) -> int:
     parser.add_argument("--lmo", default=str(REPO.parent / "shared" / "data" / "lmo"))
     parser.add_argument("--seconds", type=float, default=4.0, help="timed seconds per measurement")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    parser.add_argument("--no-msaa-row", action="store_true",
-                        help="also time the 10k mesh with pyrender's 4x MSAA switched off")
+    parser.add_argument(
+        "--no-msaa-row", action="store_true", help="also time the 10k mesh with pyrender's 4x MSAA switched off"
+    )
     args = parser.parse_args(argv)
     lmo = Path(args.lmo)
     W = args.workers
@@ -210,12 +212,13 @@ def main(argv=None) -> int:
         print(f"(no LM-O data at {lmo}: crops and LM-O meshes not measured)")
 
     print(f"S = {S}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the end")
-    print(f"{'what':<40} {'vertices':>9} {'CPU ms/item':>12} {'per s, 1 proc':>14} "
-          f"{f'per s, {W} procs':>15}")
+    print(f"{'what':<40} {'vertices':>9} {'CPU ms/item':>12} {'per s, 1 proc':>14} {f'per s, {W} procs':>15}")
     for what, nv, ms, a, b in rows:
         print(f"{what:<40} {nv:>9} {ms:>12.1f} {a:>14.1f} {b:>15.1f}")
-    print(f"(CPU ms/item: all threads of one process; {os.cpu_count()} idle cores would give about "
-          f"{os.cpu_count()} x 1000 / that per second)")
+    print(
+        f"(CPU ms/item: all threads of one process; {os.cpu_count()} idle cores would give about "
+        f"{os.cpu_count()} x 1000 / that per second)"
+    )
     if args.no_msaa_row:
         print("* pyrender's multisampled framebuffer patched to 0 samples in this benchmark only")
     print(f"targets_per_s {ico[1]:.1f} crops_per_s {crops[1]:.1f}")

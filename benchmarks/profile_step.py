@@ -10,6 +10,7 @@ convolution cases cvmljax.conv handles; run it again after a jaxlib upgrade.
     .venv/bin/python benchmarks/profile_step.py --arch resnet18 --batch 32 --top 25
     .venv/bin/python benchmarks/profile_step.py --demo
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import train_step  # noqa: E402  (benchmarks/train_step.py)
+
 from cvmljax import config as config_lib  # noqa: E402
 
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT )?(%?[\w.\-]+) = (\S+) (\w[\w\-]*)\(")
@@ -75,10 +77,14 @@ def main(argv=None) -> int:
 
     cfg = config_lib.demo() if a.demo else config_lib.paper(a.arch)
     if not a.demo:
-        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, image_size=a.size),
-                                  train=dataclasses.replace(cfg.train, batch_size=a.batch))
-    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, dtype=a.dtype),
-                              train=dataclasses.replace(cfg.train, augment=False))  # as train_step.py
+        cfg = dataclasses.replace(
+            cfg,
+            model=dataclasses.replace(cfg.model, image_size=a.size),
+            train=dataclasses.replace(cfg.train, batch_size=a.batch),
+        )
+    cfg = dataclasses.replace(
+        cfg, model=dataclasses.replace(cfg.model, dtype=a.dtype), train=dataclasses.replace(cfg.train, augment=False)
+    )  # as train_step.py
     step, state, data, _, key, _ = train_step.step_on_random_batch(cfg)
     size, batch = cfg.model.image_size, cfg.train.batch_size
     compiled = step.lower(state, data, key).compile()
@@ -107,10 +113,14 @@ def main(argv=None) -> int:
     total = sum(per_op.values())
     label = "demo preset" if a.demo else f"{a.arch} {size} px"
     print(f"{label}, batch {batch}: step {1e3 * wall:.0f} ms wall, {total:.0f} ms summed over {len(per_op)} ops")
-    print("by kind:", ", ".join(f"{k} {ms:.0f} ms ({100 * ms / total:.0f} %)"
-                                for k, ms in sorted(per_kind.items(), key=lambda kv: -kv[1])))
+    print(
+        "by kind:",
+        ", ".join(
+            f"{k} {ms:.0f} ms ({100 * ms / total:.0f} %)" for k, ms in sorted(per_kind.items(), key=lambda kv: -kv[1])
+        ),
+    )
     print(f"{'ms':>8} {'%':>5}  {'op':<28} {'shape':<34} source")
-    for name, ms in sorted(per_op.items(), key=lambda kv: -kv[1])[:a.top]:
+    for name, ms in sorted(per_op.items(), key=lambda kv: -kv[1])[: a.top]:
         opcode, shape, source = index[name]
         print(f"{ms:8.1f} {100 * ms / total:5.1f}  {name[:28]:<28} {shape[:34]:<34} {source[-80:]}")
     return 0

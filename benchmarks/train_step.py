@@ -29,6 +29,7 @@ Examples:
     python3 benchmarks/train_step.py --dtype bfloat16 --archs resnet18 --no-demo     # H100: 989 TFLOP/s peak
     bash benchmarks/device_check.sh        # all accelerator figures in one run (see that script)
 """
+
 from __future__ import annotations
 
 import argparse
@@ -181,25 +182,48 @@ def bench_config(cfg: config_lib.AEConfig, warmup: int, steps: int) -> dict:
         if i >= warmup - 1:
             times.append(time.perf_counter() - t0)
     median = statistics.median(times)
-    return dict(images_per_s=batch / median, median_s=median, compile_s=compile_s,
-                model_gflop=2 * model_macs / 1e9, exec_gflop=2 * exec_macs / 1e9)
+    return dict(
+        images_per_s=batch / median,
+        median_s=median,
+        compile_s=compile_s,
+        model_gflop=2 * model_macs / 1e9,
+        exec_gflop=2 * exec_macs / 1e9,
+    )
 
 
-def torch_reference(python: str, arch: str, size: int, width: float, batch: int, warmup: int,
-                    steps: int) -> dict | None:
+def torch_reference(
+    python: str, arch: str, size: int, width: float, batch: int, warmup: int, steps: int
+) -> dict | None:
     """Runs the PyTorch reference on the same configuration; None where it has no such net."""
     if arch not in TORCH_ARCH:
         return None
-    cmd = [python, str(TORCH_REFERENCE), "--arch", TORCH_ARCH[arch], "--size", str(size),
-           "--width", str(width), "--batch", str(batch), "--warmup", str(warmup), "--steps", str(steps)]
+    cmd = [
+        python,
+        str(TORCH_REFERENCE),
+        "--arch",
+        TORCH_ARCH[arch],
+        "--size",
+        str(size),
+        "--width",
+        str(width),
+        "--batch",
+        str(batch),
+        "--warmup",
+        str(warmup),
+        "--steps",
+        str(steps),
+    ]
     done = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--archs", default="base,resnet18,resnet34,aae",
-                   help="comma-separated architectures at the paper config (default: all four)")
+    p.add_argument(
+        "--archs",
+        default="base,resnet18,resnet34,aae",
+        help="comma-separated architectures at the paper config (default: all four)",
+    )
     p.add_argument("--size", type=int, default=128, help="image side in px (default 128)")
     p.add_argument("--batch", type=int, default=128, help="batch size (default 128, the paper's)")
     p.add_argument("--width", type=float, default=1.0, help="channel multiplier (default 1)")
@@ -210,16 +234,24 @@ def main(argv=None) -> int:
     p.add_argument("--augment", action="store_true", help="include the input augmentation in the step")
     p.add_argument("--warmup", type=int, default=2, help="untimed steps, the first compiles (default 2)")
     p.add_argument("--steps", type=int, default=5, help="timed steps; the median is reported (default 5)")
-    p.add_argument("--peak-tflops", type=float, default=None,
-                   help="device peak for the %%-of-peak column (default: estimated on CPU, the datasheet's "
-                        "for known GPUs, none elsewhere)")
+    p.add_argument(
+        "--peak-tflops",
+        type=float,
+        default=None,
+        help="device peak for the %%-of-peak column (default: estimated on CPU, the datasheet's "
+        "for known GPUs, none elsewhere)",
+    )
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
     a = p.parse_args(argv)
 
     def with_common(cfg, batch):
         model = dataclasses.replace(cfg.model, fast_decoder=not a.plain_decoder, dtype=a.dtype)
-        train = dataclasses.replace(cfg.train, batch_size=batch, augment=a.augment,
-                                    kl_weight=0.0 if model.arch == "aae" else cfg.train.kl_weight)
+        train = dataclasses.replace(
+            cfg.train,
+            batch_size=batch,
+            augment=a.augment,
+            kl_weight=0.0 if model.arch == "aae" else cfg.train.kl_weight,
+        )
         return dataclasses.replace(cfg, model=model, train=train)
 
     runs = []
@@ -234,38 +266,56 @@ def main(argv=None) -> int:
 
     device = jax.devices()[0]
     peak, source = (a.peak_tflops, "--peak-tflops") if a.peak_tflops else device_peak_tflops(device, a.dtype)
-    print(f"device: {device.device_kind} x{jax.device_count()} ({device.platform}), jax {jax.__version__}, "
-          f"flax {flax.__version__}, dtype {a.dtype}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, "
-          f"peak {peak if peak else 'n/a'} TFLOP/s ({source})", flush=True)
-    header = (f"{'config':<9}{'arch':<9}{'size':>5}{'width':>7}{'batch':>6}{'img/s':>9}{'step s':>8}"
-              f"{'compile s':>10}{'model GF/img':>13}{'exec GF/img':>12}{'TFLOP/s':>9}{'% peak':>8}")
+    print(
+        f"device: {device.device_kind} x{jax.device_count()} ({device.platform}), jax {jax.__version__}, "
+        f"flax {flax.__version__}, dtype {a.dtype}, XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, "
+        f"peak {peak if peak else 'n/a'} TFLOP/s ({source})",
+        flush=True,
+    )
+    header = (
+        f"{'config':<9}{'arch':<9}{'size':>5}{'width':>7}{'batch':>6}{'img/s':>9}{'step s':>8}"
+        f"{'compile s':>10}{'model GF/img':>13}{'exec GF/img':>12}{'TFLOP/s':>9}{'% peak':>8}"
+    )
     print(header)
     rows = []
     for name, cfg in runs:
         r = bench_config(cfg, a.warmup, a.steps)
         tflops = r["exec_gflop"] * r["images_per_s"] / 1e3
-        row = dict(config=name, arch=cfg.model.arch, size=cfg.model.image_size, width=cfg.model.width,
-                   batch=cfg.train.batch_size, fast_decoder=cfg.model.fast_decoder, dtype=cfg.model.dtype,
-                   achieved_tflops=tflops, peak_tflops=peak, **r)
+        row = dict(
+            config=name,
+            arch=cfg.model.arch,
+            size=cfg.model.image_size,
+            width=cfg.model.width,
+            batch=cfg.train.batch_size,
+            fast_decoder=cfg.model.fast_decoder,
+            dtype=cfg.model.dtype,
+            achieved_tflops=tflops,
+            peak_tflops=peak,
+            **r,
+        )
         rows.append(row)
         pct = f"{100 * tflops / peak:7.1f}%" if peak else "    n/a"
-        print(f"{name:<9}{row['arch']:<9}{row['size']:>5}{row['width']:>7.3g}{row['batch']:>6}"
-              f"{r['images_per_s']:>9.2f}{r['median_s']:>8.3f}{r['compile_s']:>10.1f}"
-              f"{r['model_gflop']:>13.2f}{r['exec_gflop']:>12.2f}{tflops:>9.3f}{pct}", flush=True)
+        print(
+            f"{name:<9}{row['arch']:<9}{row['size']:>5}{row['width']:>7.3g}{row['batch']:>6}"
+            f"{r['images_per_s']:>9.2f}{r['median_s']:>8.3f}{r['compile_s']:>10.1f}"
+            f"{r['model_gflop']:>13.2f}{r['exec_gflop']:>12.2f}{tflops:>9.3f}{pct}",
+            flush=True,
+        )
 
     torch_python = os.environ.get("TORCH_REFERENCE_PYTHON")
     if torch_python:
         for row in rows:
-            ref = torch_reference(torch_python, row["arch"], row["size"], row["width"], row["batch"],
-                                  a.warmup, a.steps)
+            ref = torch_reference(torch_python, row["arch"], row["size"], row["width"], row["batch"], a.warmup, a.steps)
             if ref is None:
                 print(f"ratio_vs_torch {row['arch']} {row['size']} {row['batch']} n/a (no such net in the reference)")
                 continue
             row["torch_images_per_s"] = ref["images_per_s"]
             row["ratio_vs_torch"] = row["images_per_s"] / ref["images_per_s"]
-            print(f"torch {row['config']} {row['arch']} {row['size']} width {row['width']:g} batch {row['batch']}: "
-                  f"{ref['images_per_s']:.2f} img/s (torch {ref['version']}, {ref['threads']} threads, "
-                  f"{ref['params']} params)")
+            print(
+                f"torch {row['config']} {row['arch']} {row['size']} width {row['width']:g} batch {row['batch']}: "
+                f"{ref['images_per_s']:.2f} img/s (torch {ref['version']}, {ref['threads']} threads, "
+                f"{ref['params']} params)"
+            )
             print(f"ratio_vs_torch {row['arch']} {row['size']} {row['batch']} {row['ratio_vs_torch']:.2f}", flush=True)
     if a.json:
         atomic.write_json(a.json, rows)

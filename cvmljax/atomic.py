@@ -5,13 +5,15 @@ The one place the package writes files from: bytes, text, JSON, npz (plain array
 PNG and matplotlib figures. The temporary is created with mode 0o666 less the umask, as open()
 would (tempfile.mkstemp's 0o600 would leave outputs unreadable to the rest of a group).
 """
+
 from __future__ import annotations
 
 import json
 import os
 import secrets
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, BinaryIO, Callable
+from typing import Any, BinaryIO
 
 import numpy as np
 

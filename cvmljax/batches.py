@@ -121,8 +121,10 @@ class BatchFeeder:
 
     def batch(self, indices_B: np.ndarray) -> dict:
         local = indices_B[self.local]
-        return {"crops": self._put(np.ascontiguousarray(self.data.crops[local])),
-                "targets": self._put(np.ascontiguousarray(self.data.targets[local]))}
+        return {
+            "crops": self._put(np.ascontiguousarray(self.data.crops[local])),
+            "targets": self._put(np.ascontiguousarray(self.data.targets[local])),
+        }
 
     def mask(self, mask_B: np.ndarray) -> jax.Array:
         return self._put(np.ascontiguousarray(mask_B[self.local]))

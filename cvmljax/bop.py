@@ -6,14 +6,16 @@ the scene / image / instance and what was expected. Every writer runs the same c
 it is about to write and writes atomically (temporary name, then os.replace), so a file on disk
 is either complete and valid or absent.
 """
+
 from __future__ import annotations
 
 import json
 import math
 import os
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -119,10 +121,7 @@ class BopDataset:
 
     def _scene(self, scene_id: int) -> Scene:
         if scene_id not in self.scenes:
-            raise BopFormatError(
-                f"{self.root / self.split}: scene {scene_id} not loaded "
-                f"(have {sorted(self.scenes)})"
-            )
+            raise BopFormatError(f"{self.root / self.split}: scene {scene_id} not loaded (have {sorted(self.scenes)})")
         return self.scenes[scene_id]
 
     def image_path(self, scene_id: int, im_id: int, kind: str = "rgb") -> Path:
@@ -131,9 +130,7 @@ class BopDataset:
             raise BopFormatError(f"image kind {kind!r}: expected one of {IMAGE_KINDS}")
         scene = self._scene(scene_id)
         if im_id not in scene.camera:
-            raise BopFormatError(
-                f"{scene.path / 'scene_camera.json'}: scene {scene_id} has no im_id {im_id}"
-            )
+            raise BopFormatError(f"{scene.path / 'scene_camera.json'}: scene {scene_id} has no im_id {im_id}")
         folder = scene.path / kind
         for ext in IMAGE_EXTENSIONS:
             candidate = folder / f"{im_id:06d}{ext}"
@@ -157,9 +154,7 @@ class BopDataset:
             )
         path = scene.path / ("mask_visib" if visib else "mask") / f"{im_id:06d}_{inst:06d}.png"
         if not path.is_file():
-            raise BopFormatError(
-                f"{path}: mask of scene {scene_id}, im_id {im_id}, instance {inst} not found"
-            )
+            raise BopFormatError(f"{path}: mask of scene {scene_id}, im_id {im_id}, instance {inst} not found")
         return path
 
 
@@ -190,9 +185,7 @@ def _read_json(path: Path) -> Any:
         with open(path, encoding="utf-8") as f:
             return json.load(f)
     except json.JSONDecodeError as err:
-        raise BopFormatError(
-            f"{path}: malformed JSON at line {err.lineno} column {err.colno}: {err.msg}"
-        ) from None
+        raise BopFormatError(f"{path}: malformed JSON at line {err.lineno} column {err.colno}: {err.msg}") from None
     except UnicodeDecodeError:
         raise BopFormatError(f"{path}: not a UTF-8 JSON text file") from None
 
@@ -213,7 +206,11 @@ def _is_number(value: Any) -> bool:
 
 
 def _number_rows(
-    rows: list, width: int, source: Any, name: str, locate: Callable[[int], str],
+    rows: list,
+    width: int,
+    source: Any,
+    name: str,
+    locate: Callable[[int], str],
     integer: bool = False,
 ) -> np.ndarray:
     """rows (list of lists) -> (n, width) array; the slow per-row scan runs only on failure."""
@@ -234,14 +231,11 @@ def _number_rows(
     check = _is_int if integer else _is_number
     for i, row in enumerate(rows):
         if not (isinstance(row, list) and len(row) == width and all(check(v) for v in row)):
-            raise _fail(source, locate(i), f"{name} must be a list of {width} {kind}, "
-                        f"got {_short(row)}")
+            raise _fail(source, locate(i), f"{name} must be a list of {width} {kind}, got {_short(row)}")
     raise _fail(source, None, f"{name}: expected lists of {width} {kind}")
 
 
-def _scalar_column(
-    values: list, source: Any, name: str, locate: Callable[[int], str], integer: bool
-) -> np.ndarray:
+def _scalar_column(values: list, source: Any, name: str, locate: Callable[[int], str], integer: bool) -> np.ndarray:
     types = set(map(type, values))
     if types <= ({int} if integer else {int, float}):
         arr = np.asarray(values, dtype=np.int64 if integer else np.float64).reshape(len(values))
@@ -261,15 +255,14 @@ def _rotation_errors(R_Nx3x3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ortho, np.linalg.det(R_Nx3x3) if len(R_Nx3x3) else np.zeros(0)
 
 
-def _check_rotations(
-    R_Nx3x3: np.ndarray, source: Any, name: str, locate: Callable[[int], str]
-) -> None:
+def _check_rotations(R_Nx3x3: np.ndarray, source: Any, name: str, locate: Callable[[int], str]) -> None:
     ortho, det = _rotation_errors(R_Nx3x3)
     bad = np.flatnonzero((ortho > ROTATION_TOLERANCE) | (det <= 0))
     if bad.size:
         i = int(bad[0])
         raise _fail(
-            source, locate(i),
+            source,
+            locate(i),
             f"{name} is not a rotation (max |R R^T - I| = {ortho[i]:.2g}, det = {det[i]:.4g}); "
             f"expected orthonormal within {ROTATION_TOLERANCE:g} with det > 0",
         )
@@ -277,8 +270,7 @@ def _check_rotations(
 
 def _require_keys(record: Any, keys: Sequence[str], source: Any, where: str) -> None:
     if not isinstance(record, dict):
-        raise _fail(source, where, f"expected a JSON object with keys {list(keys)}, "
-                    f"got {_short(record)}")
+        raise _fail(source, where, f"expected a JSON object with keys {list(keys)}, got {_short(record)}")
     missing = [k for k in keys if k not in record]
     if missing:
         raise _fail(source, where, f"missing key(s) {missing}")
@@ -296,8 +288,7 @@ def _image_instances(
     lists = list(raw.values())
     for im_id, instances in zip(image_ids.tolist(), lists):
         if not isinstance(instances, list):
-            raise _fail(source, f"im_id {im_id}", f"expected a list of {what}, "
-                        f"got {_short(instances)}")
+            raise _fail(source, f"im_id {im_id}", f"expected a list of {what}, got {_short(instances)}")
     counts = np.array([len(v) for v in lists], np.int64)
     row_im = np.repeat(image_ids, counts)
     starts = np.cumsum(counts) - counts
@@ -348,30 +339,32 @@ def _parse_scene_camera(raw: Any, source: Any) -> dict[int, SceneCamera]:
     depth_scale = _scalar_column(scales, source, "depth_scale", locate, integer=False)
     bad = np.flatnonzero(
         (np.abs(K[:, 2] - (0.0, 0.0, 1.0)).max(axis=1, initial=0.0) > 1e-9)
-        | (K[:, 0, 0] <= 0) | (K[:, 1, 1] <= 0) | (depth_scale <= 0)
+        | (K[:, 0, 0] <= 0)
+        | (K[:, 1, 1] <= 0)
+        | (depth_scale <= 0)
     )
     if bad.size:
         i = int(bad[0])
-        raise _fail(source, locate(i), f"cam_K {K[i].ravel().tolist()} / depth_scale "
-                    f"{depth_scale[i]}: expected fx, fy > 0, last row [0, 0, 1], depth_scale > 0")
-    return {im: SceneCamera(K=K[i], depth_scale=float(depth_scale[i]))
-            for i, im in enumerate(im_ids)}
+        raise _fail(
+            source,
+            locate(i),
+            f"cam_K {K[i].ravel().tolist()} / depth_scale "
+            f"{depth_scale[i]}: expected fx, fy > 0, last row [0, 0, 1], depth_scale > 0",
+        )
+    return {im: SceneCamera(K=K[i], depth_scale=float(depth_scale[i])) for i, im in enumerate(im_ids)}
 
 
 def _parse_scene_gt(raw: Any, source: Any) -> dict:
-    image_ids, row_im, row_inst, cols, locate = _image_instances(
-        raw, source, ("cam_R_m2c", "cam_t_m2c", "obj_id"))
+    image_ids, row_im, row_inst, cols, locate = _image_instances(raw, source, ("cam_R_m2c", "cam_t_m2c", "obj_id"))
     obj_id = _scalar_column(cols["obj_id"], source, "obj_id", locate, True)
     R = _number_rows(cols["cam_R_m2c"], 9, source, "cam_R_m2c", locate).reshape(-1, 3, 3)
     t = _number_rows(cols["cam_t_m2c"], 3, source, "cam_t_m2c", locate)
     _check_rotations(R, source, "cam_R_m2c", locate)
-    table = {"im_id": row_im, "inst_idx": row_inst, "obj_id": obj_id, "cam_R_m2c": R,
-             "cam_t_m2c": t}
+    table = {"im_id": row_im, "inst_idx": row_inst, "obj_id": obj_id, "cam_R_m2c": R, "cam_t_m2c": t}
     return _sorted_by_image(table, image_ids)
 
 
-_GT_INFO_KEYS = ("bbox_obj", "bbox_visib", "px_count_all", "px_count_visib", "px_count_valid",
-                 "visib_fract")
+_GT_INFO_KEYS = ("bbox_obj", "bbox_visib", "px_count_all", "px_count_visib", "px_count_valid", "visib_fract")
 
 
 def _parse_scene_gt_info(raw: Any, source: Any) -> dict:
@@ -387,8 +380,7 @@ def _parse_scene_gt_info(raw: Any, source: Any) -> dict:
     fract = _scalar_column(cols["visib_fract"], source, "visib_fract", locate, False)
     bad = np.flatnonzero((fract < -FRACTION_TOLERANCE) | (fract > 1 + FRACTION_TOLERANCE))
     if bad.size:
-        raise _fail(source, locate(int(bad[0])),
-                    f"visib_fract {fract[bad[0]]} must lie in [0, 1]")
+        raise _fail(source, locate(int(bad[0])), f"visib_fract {fract[bad[0]]} must lie in [0, 1]")
     table["visib_fract"] = fract
     invisible_count = table["px_count_visib"] == 0
     for name in ("bbox_obj", "bbox_visib"):
@@ -397,13 +389,21 @@ def _parse_scene_gt_info(raw: Any, source: Any) -> dict:
         bad_marker = np.flatnonzero(marker & ~invisible_count)
         if bad_marker.size:
             i = int(bad_marker[0])
-            raise _fail(source, locate(i), f"{name} [-1, -1, -1, -1] marks an invisible "
-                        f"instance but px_count_visib is {table['px_count_visib'][i]}")
+            raise _fail(
+                source,
+                locate(i),
+                f"{name} [-1, -1, -1, -1] marks an invisible "
+                f"instance but px_count_visib is {table['px_count_visib'][i]}",
+            )
         bad = np.flatnonzero(~marker & ((box[:, 2] < 0) | (box[:, 3] < 0)))
         if bad.size:
             i = int(bad[0])
-            raise _fail(source, locate(i), f"{name} {box[i].tolist()}: expected [x, y, w, h] "
-                        "with w, h >= 0, or [-1, -1, -1, -1] for an invisible instance")
+            raise _fail(
+                source,
+                locate(i),
+                f"{name} {box[i].tolist()}: expected [x, y, w, h] "
+                "with w, h >= 0, or [-1, -1, -1, -1] for an invisible instance",
+            )
     return _sorted_by_image(table, image_ids)
 
 
@@ -434,8 +434,7 @@ def _parse_models_info(raw: Any, source: Any) -> dict[int, ModelInfo]:
         sym_d = _number_rows(sym_d, 16, source, "symmetries_discrete", locate).reshape(-1, 4, 4)
         bad = np.flatnonzero(np.abs(sym_d[:, 3] - (0, 0, 0, 1)).max(axis=1, initial=0) > 1e-6)
         if bad.size:
-            raise _fail(source, locate(int(bad[0])),
-                        "symmetries_discrete: last row of the 4x4 must be [0, 0, 0, 1]")
+            raise _fail(source, locate(int(bad[0])), "symmetries_discrete: last row of the 4x4 must be [0, 0, 0, 1]")
         _check_rotations(sym_d[:, :3, :3], source, "symmetries_discrete", locate)
         sym_c = entry.get("symmetries_continuous", [])
         if not isinstance(sym_c, list):
@@ -444,8 +443,7 @@ def _parse_models_info(raw: Any, source: Any) -> dict[int, ModelInfo]:
         for i, sym in enumerate(sym_c):
             _require_keys(sym, ("axis", "offset"), source, locate(i))
             axis, offset = (
-                _number_rows([sym[k]], 3, source, f"symmetries_continuous {k}",
-                             lambda _, i=i: locate(i))[0]
+                _number_rows([sym[k]], 3, source, f"symmetries_continuous {k}", lambda _, i=i: locate(i))[0]
                 for k in ("axis", "offset")
             )
             if np.linalg.norm(axis) == 0:
@@ -524,8 +522,7 @@ def load_ply(path: str | os.PathLike) -> PlyMesh:
         # drop the stored normals (trimesh 5.2 recomputes them).
         mesh = trimesh.load(path, file_type="ply", process=False)
     except Exception as err:  # trimesh raises many types for bad files
-        raise BopFormatError(f"{path}: cannot read PLY mesh ({type(err).__name__}: {err})") \
-            from None
+        raise BopFormatError(f"{path}: cannot read PLY mesh ({type(err).__name__}: {err})") from None
     if not isinstance(mesh, trimesh.Trimesh):
         raise BopFormatError(f"{path}: expected a triangle mesh, got {type(mesh).__name__}")
     vertices = np.asarray(mesh.vertices, np.float64)
@@ -589,16 +586,21 @@ class _ImageRecords(Mapping):
 
 def _gt_from_table(table: dict) -> _ImageRecords:
     obj, R, t = table["obj_id"], table["cam_R_m2c"], table["cam_t_m2c"]
-    return _ImageRecords(_group_rows(table), lambda r: GtPose(
-        obj_id=int(obj[r]), cam_R_m2c=R[r], cam_t_m2c=t[r]))
+    return _ImageRecords(_group_rows(table), lambda r: GtPose(obj_id=int(obj[r]), cam_R_m2c=R[r], cam_t_m2c=t[r]))
 
 
 def _gt_info_from_table(table: dict) -> _ImageRecords:
-    return _ImageRecords(_group_rows(table), lambda r: GtInfo(
-        bbox_obj=table["bbox_obj"][r], bbox_visib=table["bbox_visib"][r],
-        px_count_all=int(table["px_count_all"][r]), px_count_visib=int(table["px_count_visib"][r]),
-        px_count_valid=int(table["px_count_valid"][r]),
-        visib_fract=float(table["visib_fract"][r])))
+    return _ImageRecords(
+        _group_rows(table),
+        lambda r: GtInfo(
+            bbox_obj=table["bbox_obj"][r],
+            bbox_visib=table["bbox_visib"][r],
+            px_count_all=int(table["px_count_all"][r]),
+            px_count_visib=int(table["px_count_visib"][r]),
+            px_count_valid=int(table["px_count_valid"][r]),
+            visib_fract=float(table["visib_fract"][r]),
+        ),
+    )
 
 
 def load_test_targets(path: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -611,8 +613,7 @@ def _load_scene(scene_dir: Path, scene_id: int, models_info: Mapping[int, ModelI
     gt_path, info_path = scene_dir / "scene_gt.json", scene_dir / "scene_gt_info.json"
     gt = _parse_scene_gt(_read_json(gt_path), gt_path)
     info = _parse_scene_gt_info(_read_json(info_path), info_path)
-    if not (np.array_equal(gt["image_ids"], info["image_ids"])
-            and np.array_equal(gt["im_id"], info["im_id"])):
+    if not (np.array_equal(gt["image_ids"], info["image_ids"]) and np.array_equal(gt["im_id"], info["im_id"])):
         gt_rows, info_rows = _group_rows(gt), _group_rows(info)
         for im in sorted(set(gt_rows) | set(info_rows)):
             n_gt, n_info = len(gt_rows.get(im, ())), len(info_rows.get(im, ()))
@@ -624,8 +625,9 @@ def _load_scene(scene_dir: Path, scene_id: int, models_info: Mapping[int, ModelI
                 )
     missing_cam = np.setdiff1d(gt["image_ids"], np.array(sorted(camera), np.int64))
     if missing_cam.size:
-        raise BopFormatError(f"{scene_dir / 'scene_camera.json'}: no entry for im_id "
-                             f"{int(missing_cam[0])} of {gt_path.name}")
+        raise BopFormatError(
+            f"{scene_dir / 'scene_camera.json'}: no entry for im_id {int(missing_cam[0])} of {gt_path.name}"
+        )
     unknown = np.setdiff1d(gt["obj_id"], np.array(sorted(models_info), np.int64))
     if unknown.size:
         row = int(np.flatnonzero(gt["obj_id"] == unknown[0])[0])
@@ -634,8 +636,7 @@ def _load_scene(scene_dir: Path, scene_id: int, models_info: Mapping[int, ModelI
             f"{int(unknown[0])} is not in models_info.json (has {sorted(models_info)})"
         )
     cam_ids = gt["im_id"]
-    Ks = np.stack([camera[int(i)].K for i in gt["image_ids"]]) if len(gt["image_ids"]) \
-        else np.zeros((0, 3, 3))
+    Ks = np.stack([camera[int(i)].K for i in gt["image_ids"]]) if len(gt["image_ids"]) else np.zeros((0, 3, 3))
     scales = np.array([camera[int(i)].depth_scale for i in gt["image_ids"]], np.float64)
     at = np.searchsorted(gt["image_ids"], cam_ids)
     instances = {
@@ -649,8 +650,14 @@ def _load_scene(scene_dir: Path, scene_id: int, models_info: Mapping[int, ModelI
         "depth_scale": scales[at].reshape(len(cam_ids)),
         **{k: info[k] for k in _GT_INFO_KEYS},
     }
-    return Scene(scene_id=scene_id, path=scene_dir, camera=camera, gt=_gt_from_table(gt),
-                 gt_info=_gt_info_from_table(info), instances=instances)
+    return Scene(
+        scene_id=scene_id,
+        path=scene_dir,
+        camera=camera,
+        gt=_gt_from_table(gt),
+        gt_info=_gt_info_from_table(info),
+        instances=instances,
+    )
 
 
 def list_splits(root: str | os.PathLike) -> list[str]:
@@ -659,15 +666,16 @@ def list_splits(root: str | os.PathLike) -> list[str]:
     if not root.is_dir():
         raise BopFormatError(f"{root}: dataset root not found")
     return sorted(
-        p.name for p in root.iterdir()
-        if p.is_dir() and p.name != "models" and not p.name.startswith("models_")
+        p.name
+        for p in root.iterdir()
+        if p.is_dir()
+        and p.name != "models"
+        and not p.name.startswith("models_")
         and any(s.is_dir() and s.name.isdigit() for s in p.iterdir())
     )
 
 
-def load_dataset(
-    root: str | os.PathLike, split: str, scene_ids: Iterable[int] | None = None
-) -> BopDataset:
+def load_dataset(root: str | os.PathLike, split: str, scene_ids: Iterable[int] | None = None) -> BopDataset:
     """Read and cross-check root/models/models_info.json and every root/SPLIT/%06d scene
     (scene_camera, scene_gt, scene_gt_info). Images are only located, by image_path."""
     root = Path(root)
@@ -675,8 +683,7 @@ def load_dataset(
         raise BopFormatError(f"{root}: dataset root not found")
     split_dir = root / split
     if not split_dir.is_dir():
-        raise BopFormatError(f"{split_dir}: split folder not found (splits here: "
-                             f"{list_splits(root)})")
+        raise BopFormatError(f"{split_dir}: split folder not found (splits here: {list_splits(root)})")
     models_info = load_models_info(root / "models" / "models_info.json")
     if scene_ids is None:
         ids = sorted(int(p.name) for p in split_dir.iterdir() if p.is_dir() and p.name.isdigit())
@@ -693,8 +700,16 @@ def load_dataset(
     return BopDataset(root=root, split=split, models_info=models_info, scenes=scenes)
 
 
-GT_TABLE_KEYS = ("scene_id", "im_id", "inst_idx", "obj_id", "cam_R_m2c", "cam_t_m2c", "K",
-                 "depth_scale") + _GT_INFO_KEYS
+GT_TABLE_KEYS = (
+    "scene_id",
+    "im_id",
+    "inst_idx",
+    "obj_id",
+    "cam_R_m2c",
+    "cam_t_m2c",
+    "K",
+    "depth_scale",
+) + _GT_INFO_KEYS
 
 
 def gt_table(dataset: BopDataset, obj_ids: Iterable[int] | None = None) -> dict[str, np.ndarray]:
@@ -733,32 +748,46 @@ def _flat(values: Any) -> list:
 
 def write_scene_camera(path: str | os.PathLike, cameras: Mapping[int, SceneCamera]) -> None:
     """{im_id: SceneCamera} -> scene_camera.json (cam_K row-major, depth_scale)."""
-    raw = _roundtrip({str(int(im)): {"cam_K": _flat(c.K), "depth_scale": float(c.depth_scale)}
-                      for im, c in cameras.items()})
+    raw = _roundtrip(
+        {str(int(im)): {"cam_K": _flat(c.K), "depth_scale": float(c.depth_scale)} for im, c in cameras.items()}
+    )
     _parse_scene_camera(raw, Path(path))
     _write_json(path, raw)
 
 
 def write_scene_gt(path: str | os.PathLike, gt: Mapping[int, Sequence[GtPose]]) -> None:
     """{im_id: [GtPose]} -> scene_gt.json (cam_R_m2c row-major, cam_t_m2c mm, obj_id)."""
-    raw = _roundtrip({
-        str(int(im)): [{"cam_R_m2c": _flat(p.cam_R_m2c), "cam_t_m2c": _flat(p.cam_t_m2c),
-                        "obj_id": int(p.obj_id)} for p in poses]
-        for im, poses in gt.items()
-    })
+    raw = _roundtrip(
+        {
+            str(int(im)): [
+                {"cam_R_m2c": _flat(p.cam_R_m2c), "cam_t_m2c": _flat(p.cam_t_m2c), "obj_id": int(p.obj_id)}
+                for p in poses
+            ]
+            for im, poses in gt.items()
+        }
+    )
     _parse_scene_gt(raw, Path(path))
     _write_json(path, raw)
 
 
 def write_scene_gt_info(path: str | os.PathLike, gt_info: Mapping[int, Sequence[GtInfo]]) -> None:
     """{im_id: [GtInfo]} -> scene_gt_info.json."""
-    raw = _roundtrip({
-        str(int(im)): [{"bbox_obj": _flat(g.bbox_obj), "bbox_visib": _flat(g.bbox_visib),
-                        "px_count_all": g.px_count_all, "px_count_valid": g.px_count_valid,
-                        "px_count_visib": g.px_count_visib, "visib_fract": float(g.visib_fract)}
-                       for g in infos]
-        for im, infos in gt_info.items()
-    })
+    raw = _roundtrip(
+        {
+            str(int(im)): [
+                {
+                    "bbox_obj": _flat(g.bbox_obj),
+                    "bbox_visib": _flat(g.bbox_visib),
+                    "px_count_all": g.px_count_all,
+                    "px_count_valid": g.px_count_valid,
+                    "px_count_visib": g.px_count_visib,
+                    "visib_fract": float(g.visib_fract),
+                }
+                for g in infos
+            ]
+            for im, infos in gt_info.items()
+        }
+    )
     _parse_scene_gt_info(raw, Path(path))
     _write_json(path, raw)
 
@@ -773,8 +802,9 @@ def write_models_info(path: str | os.PathLike, models_info: Mapping[int, ModelIn
         if len(info.symmetries_discrete):
             entry["symmetries_discrete"] = [_flat(s) for s in info.symmetries_discrete]
         if len(info.symmetries_continuous):
-            entry["symmetries_continuous"] = [{"axis": _flat(a), "offset": _flat(o)}
-                                              for a, o in info.symmetries_continuous]
+            entry["symmetries_continuous"] = [
+                {"axis": _flat(a), "offset": _flat(o)} for a, o in info.symmetries_continuous
+            ]
         raw[str(int(obj_id))] = entry
     raw = _roundtrip(raw)
     _parse_models_info(raw, Path(path))
@@ -790,9 +820,7 @@ def write_test_targets(path: str | os.PathLike, targets: Mapping[str, Any]) -> N
         raise _fail(path, None, f"targets miss key(s) {missing}")
     cols = {k: _flat(targets[k]) for k in keys}
     if len({len(v) for v in cols.values()}) != 1:
-        raise _fail(path, None, f"targets columns differ in length "
-                    f"{ {k: len(v) for k, v in cols.items()} }")
+        raise _fail(path, None, f"targets columns differ in length { {k: len(v) for k, v in cols.items()} }")
     raw = _roundtrip([dict(zip(keys, row)) for row in zip(*(cols[k] for k in keys))])
     parsed = _parse_test_targets(raw, path)
-    _write_json(path, [dict(zip(keys, row)) for row in
-                             zip(*(parsed[k].tolist() for k in keys))])
+    _write_json(path, [dict(zip(keys, row)) for row in zip(*(parsed[k].tolist() for k in keys))])

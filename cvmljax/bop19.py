@@ -21,13 +21,14 @@ imports a renderer, so `evaluate_bop19` takes the VSD error as a function (`vsd_
 which the data_prep rendering side is to provide (not connected yet; LM-O here has no depth
 images). Without it AR_VSD and AR are None.
 """
+
 from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Mapping
 
 import numpy as np
 
@@ -128,9 +129,11 @@ class Bop19Scores:
             "|---|---:|---:|---:|",
         ]
         for obj_id in sorted(self.object_targets):
-            lines.append(f"| {names.get(obj_id, f'obj {obj_id}')} ({obj_id}) | "
-                         f"{self.object_targets[obj_id]} | {self.object_ar['mssd'][obj_id]:.4f} | "
-                         f"{self.object_ar['mspd'][obj_id]:.4f} |")
+            lines.append(
+                f"| {names.get(obj_id, f'obj {obj_id}')} ({obj_id}) | "
+                f"{self.object_targets[obj_id]} | {self.object_ar['mssd'][obj_id]:.4f} | "
+                f"{self.object_ar['mspd'][obj_id]:.4f} |"
+            )
         return "\n".join(lines)
 
 
@@ -148,8 +151,7 @@ class _Group:
 
 def _targets_by_image(targets: Mapping[str, np.ndarray]) -> dict:
     out: dict = {}
-    for s, im, o, c in zip(*(np.asarray(targets[k]).tolist()
-                             for k in ("scene_id", "im_id", "obj_id", "inst_count"))):
+    for s, im, o, c in zip(*(np.asarray(targets[k]).tolist() for k in ("scene_id", "im_id", "obj_id", "inst_count"))):
         out.setdefault((s, im), {})[o] = c  # a repeated target: the last one wins, as there
     return out
 
@@ -166,12 +168,13 @@ def _top_estimates(results: Mapping[str, np.ndarray], wanted: dict) -> dict:
     for key, r in rows.items():
         r = np.array(r, np.int64)
         order = np.argsort(-score[r], kind="stable")
-        out[key] = r[order][:wanted[key]]
+        out[key] = r[order][: wanted[key]]
     return out
 
 
-def _build_groups(dataset: bop.BopDataset, targets: Mapping[str, np.ndarray],
-                  results: Mapping[str, np.ndarray]) -> tuple[list, int]:
+def _build_groups(
+    dataset: bop.BopDataset, targets: Mapping[str, np.ndarray], results: Mapping[str, np.ndarray]
+) -> tuple[list, int]:
     by_image = _targets_by_image(targets)
     wanted = {(s, im, o): c for (s, im), objs in by_image.items() for o, c in objs.items()}
     top = _top_estimates(results, wanted)
@@ -179,8 +182,9 @@ def _build_groups(dataset: bop.BopDataset, targets: Mapping[str, np.ndarray],
     for (scene_id, im_id), objs in sorted(by_image.items()):
         scene = dataset.scenes.get(scene_id)
         if scene is None:
-            raise Bop19Error(f"targets list scene {scene_id}, which the dataset split "
-                             f"{dataset.root / dataset.split} does not have")
+            raise Bop19Error(
+                f"targets list scene {scene_id}, which the dataset split {dataset.root / dataset.split} does not have"
+            )
         if im_id not in scene.gt:
             raise Bop19Error(f"{scene.path / 'scene_gt.json'}: no GT for target im_id {im_id}")
         im_gt, im_info = scene.gt[im_id], scene.gt_info[im_id]
@@ -197,12 +201,16 @@ def _build_groups(dataset: bop.BopDataset, targets: Mapping[str, np.ndarray],
                 to_add[o] -= 1
         for obj_id in sorted(objs):
             gts = [g for g in range(len(im_gt)) if im_gt[g].obj_id == obj_id]
-            groups.append(_Group(
-                scene_id=scene_id, im_id=im_id, obj_id=obj_id,
-                est_rows=top.get((scene_id, im_id, obj_id), np.zeros(0, np.int64)),
-                gt_valid=np.array([valid[g] for g in gts], bool),
-                gt_rows=[(im_gt[g].cam_R_m2c, im_gt[g].cam_t_m2c, K) for g in gts],
-            ))
+            groups.append(
+                _Group(
+                    scene_id=scene_id,
+                    im_id=im_id,
+                    obj_id=obj_id,
+                    est_rows=top.get((scene_id, im_id, obj_id), np.zeros(0, np.int64)),
+                    gt_valid=np.array([valid[g] for g in gts], bool),
+                    gt_rows=[(im_gt[g].cam_R_m2c, im_gt[g].cam_t_m2c, K) for g in gts],
+                )
+            )
     return groups, gt_count
 
 
@@ -220,8 +228,10 @@ def _pairs_by_object(groups: list, results: Mapping[str, np.ndarray]) -> dict:
             obj_id=obj_id,
             scene_id=np.array([it[7] for it in items], np.int64),
             im_id=np.array([it[8] for it in items], np.int64),
-            R_est=results["R"][rows], t_est=results["t"][rows],
-            R_gt=np.stack([it[4] for it in items]), t_gt=np.stack([it[5] for it in items]),
+            R_est=results["R"][rows],
+            t_est=results["t"][rows],
+            R_gt=np.stack([it[4] for it in items]),
+            t_gt=np.stack([it[5] for it in items]),
             K=np.stack([it[6] for it in items]),
         )
         out[obj_id] = (pairs, [(it[0], it[1], it[2]) for it in items])
@@ -263,10 +273,16 @@ def _group_errors(groups: list, pair_map: dict, values: dict) -> list:
     return errors
 
 
-def evaluate_bop19(dataset: bop.BopDataset, results: Mapping[str, np.ndarray],
-                   targets: Mapping[str, np.ndarray], model_points: Mapping[int, np.ndarray],
-                   models_info: Mapping[int, bop.ModelInfo], image_width: int, *,
-                   vsd_error_fn: VsdErrorFn | None = None) -> Bop19Scores:
+def evaluate_bop19(
+    dataset: bop.BopDataset,
+    results: Mapping[str, np.ndarray],
+    targets: Mapping[str, np.ndarray],
+    model_points: Mapping[int, np.ndarray],
+    models_info: Mapping[int, bop.ModelInfo],
+    image_width: int,
+    *,
+    vsd_error_fn: VsdErrorFn | None = None,
+) -> Bop19Scores:
     """Score BOP19 `results` (bop_results.load_results_csv arrays) on `dataset` (bop.load_dataset)
     with `targets` (bop.load_test_targets), models_eval points and models_info (diameters,
     symmetries), and the image width (px) that scales MSPD. See the module docstring."""
@@ -284,8 +300,7 @@ def evaluate_bop19(dataset: bop.BopDataset, results: Mapping[str, np.ndarray],
         if near.any():
             e[near] = metrics.mssd(pts, p.R_est[near], p.t_est[near], p.R_gt[near], p.t_gt[near], syms)
         mssd[obj_id] = e / float(info.diameter)
-        mspd[obj_id] = metrics.mspd(pts, p.R_est, p.t_est, p.R_gt, p.t_gt, p.K, syms) \
-            * (REFERENCE_WIDTH / image_width)
+        mspd[obj_id] = metrics.mspd(pts, p.R_est, p.t_est, p.R_gt, p.t_gt, p.K, syms) * (REFERENCE_WIDTH / image_width)
         if vsd_error_fn is not None:
             vsd[obj_id] = _vsd_errors(p, info.diameter, vsd_error_fn)
     valid_obj = [(g.obj_id, int(g.gt_valid.sum())) for g in groups]
@@ -305,16 +320,23 @@ def evaluate_bop19(dataset: bop.BopDataset, results: Mapping[str, np.ndarray],
     recall_mspd, obj_mspd = recalls(mspd, MSPD_THRESHOLDS)
     recall_vsd = None
     if vsd_error_fn is not None:
-        recall_vsd = np.stack([recalls({o: v[:, i] for o, v in vsd.items()}, VSD_THRESHOLDS)[0]
-                               for i in range(len(VSD_TAUS))])
+        recall_vsd = np.stack(
+            [recalls({o: v[:, i] for o, v in vsd.items()}, VSD_THRESHOLDS)[0] for i in range(len(VSD_TAUS))]
+        )
     return Bop19Scores(
-        ar_mssd=float(np.mean(recall_mssd)), ar_mspd=float(np.mean(recall_mspd)),
+        ar_mssd=float(np.mean(recall_mssd)),
+        ar_mspd=float(np.mean(recall_mspd)),
         ar_vsd=None if recall_vsd is None else float(np.mean(recall_vsd)),
-        recall_mssd=recall_mssd, recall_mspd=recall_mspd, recall_vsd=recall_vsd,
-        object_ar={"mssd": obj_mssd, "mspd": obj_mspd}, object_targets=object_targets,
-        targets_count=targets_count, gt_count=gt_count,
+        recall_mssd=recall_mssd,
+        recall_mspd=recall_mspd,
+        recall_vsd=recall_vsd,
+        object_ar={"mssd": obj_mssd, "mspd": obj_mspd},
+        object_targets=object_targets,
+        targets_count=targets_count,
+        gt_count=gt_count,
         estimates_count=int(sum(len(g.est_rows) for g in groups)),
-        results_count=int(len(results["score"])), image_width=int(image_width),
+        results_count=int(len(results["score"])),
+        image_width=int(image_width),
     )
 
 
@@ -327,13 +349,21 @@ def _vsd_errors(p: PosePairs, diameter: float, vsd_error_fn: VsdErrorFn) -> np.n
         overlap = (z_e != 0) & (z_g != 0) & (dist < radius * (1.0 / z_e + 1.0 / z_g))
     out = np.ones((len(z_e), len(VSD_TAUS)))
     if overlap.any():
-        sub = PosePairs(obj_id=p.obj_id, scene_id=p.scene_id[overlap], im_id=p.im_id[overlap],
-                        R_est=p.R_est[overlap], t_est=p.t_est[overlap], R_gt=p.R_gt[overlap],
-                        t_gt=p.t_gt[overlap], K=p.K[overlap])
+        sub = PosePairs(
+            obj_id=p.obj_id,
+            scene_id=p.scene_id[overlap],
+            im_id=p.im_id[overlap],
+            R_est=p.R_est[overlap],
+            t_est=p.t_est[overlap],
+            R_gt=p.R_gt[overlap],
+            t_gt=p.t_gt[overlap],
+            K=p.K[overlap],
+        )
         got = np.asarray(vsd_error_fn(sub, float(diameter), VSD_TAUS), np.float64)
         if got.shape != (int(overlap.sum()), len(VSD_TAUS)):
-            raise Bop19Error(f"vsd_error_fn returned shape {got.shape}, expected "
-                             f"({int(overlap.sum())}, {len(VSD_TAUS)})")
+            raise Bop19Error(
+                f"vsd_error_fn returned shape {got.shape}, expected ({int(overlap.sum())}, {len(VSD_TAUS)})"
+            )
         out[overlap] = got
     return out
 
@@ -359,13 +389,19 @@ def image_width_of(root: Path, dataset: bop.BopDataset) -> int:
                     return int(images.read_rgb(path, allow_gray=True).shape[1])
                 except images.ImageError:
                     continue
-    raise Bop19Error(f"{camera}: not found, and no image of {dataset.root / dataset.split} to "
-                     "read the width from; MSPD needs the image width")
+    raise Bop19Error(
+        f"{camera}: not found, and no image of {dataset.root / dataset.split} to "
+        "read the width from; MSPD needs the image width"
+    )
 
 
-def evaluate_results_file(bop_root, results_csv, split: str = "test",
-                          targets_filename: str = "test_targets_bop19.json",
-                          vsd_error_fn: VsdErrorFn | None = None) -> Bop19Scores:
+def evaluate_results_file(
+    bop_root,
+    results_csv,
+    split: str = "test",
+    targets_filename: str = "test_targets_bop19.json",
+    vsd_error_fn: VsdErrorFn | None = None,
+) -> Bop19Scores:
     """Score a BOP19 results CSV against the GT of BOP dataset `bop_root`/`split`, with the
     models_eval meshes (models/ where there is no models_eval/, as for synthetic data)."""
     root = Path(bop_root)
@@ -384,5 +420,6 @@ def evaluate_results_file(bop_root, results_csv, split: str = "test",
     if missing:
         raise Bop19Error(f"{info_path}: no entry for target obj_id(s) {missing}")
     points = {o: bop.load_model_points(models_dir, o) for o in obj_ids}
-    return evaluate_bop19(dataset, results, targets, points, models_info,
-                          image_width_of(root, dataset), vsd_error_fn=vsd_error_fn)
+    return evaluate_bop19(
+        dataset, results, targets, points, models_info, image_width_of(root, dataset), vsd_error_fn=vsd_error_fn
+    )

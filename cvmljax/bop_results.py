@@ -8,8 +8,9 @@ same checks and writes atomically.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -35,8 +36,7 @@ def load_detections(path: str | os.PathLike) -> dict[str, np.ndarray]:
     path = Path(path)
     raw = _read_json(path)
     if not isinstance(raw, list):
-        raise _fail(path, None, "expected a JSON list of {scene_id, image_id, category_id, "
-                    "bbox, score}")
+        raise _fail(path, None, "expected a JSON list of {scene_id, image_id, category_id, bbox, score}")
 
     def locate(i: int) -> str:
         return f"detection {i}"
@@ -55,8 +55,9 @@ def load_detections(path: str | os.PathLike) -> dict[str, np.ndarray]:
     }
     bad = np.flatnonzero((out["bbox"][:, 2] <= 0) | (out["bbox"][:, 3] <= 0))
     if bad.size:
-        raise _fail(path, locate(int(bad[0])),
-                    f"bbox {out['bbox'][bad[0]].tolist()}: expected [x, y, w, h] with w, h > 0")
+        raise _fail(
+            path, locate(int(bad[0])), f"bbox {out['bbox'][bad[0]].tolist()}: expected [x, y, w, h] with w, h > 0"
+        )
     return out
 
 
@@ -64,8 +65,7 @@ def best_detections(dets: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Keep per (scene_id, im_id, obj_id) the highest-scoring detection (first on ties),
     rows sorted by (scene_id, im_id, obj_id)."""
     n = len(dets["score"])
-    order = np.lexsort((np.arange(n), -np.asarray(dets["score"]), dets["obj_id"], dets["im_id"],
-                        dets["scene_id"]))
+    order = np.lexsort((np.arange(n), -np.asarray(dets["score"]), dets["obj_id"], dets["im_id"], dets["scene_id"]))
     key = np.stack([np.asarray(dets[k])[order] for k in ("scene_id", "im_id", "obj_id")], axis=1)
     first = np.ones(n, bool)
     first[1:] = (key[1:] != key[:-1]).any(axis=1)
@@ -80,17 +80,19 @@ def best_detections(dets: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
 def results_filename(method: str, dataset: str, split: str = "test") -> str:
     """METHOD_DATASET-SPLIT.csv, the name the BOP evaluation parses (so no "_" in METHOD)."""
     if not method or "_" in method:
-        raise BopFormatError(f"method name {method!r}: must be non-empty without '_' "
-                             "(BOP splits the file name METHOD_DATASET-SPLIT.csv at '_')")
+        raise BopFormatError(
+            f"method name {method!r}: must be non-empty without '_' "
+            "(BOP splits the file name METHOD_DATASET-SPLIT.csv at '_')"
+        )
     for name, value in (("dataset", dataset), ("split", split)):
         if not value or "_" in value or (name == "dataset" and "-" in value):
-            raise BopFormatError(f"{name} name {value!r}: must be non-empty without '_'"
-                                 + (" or '-'" if name == "dataset" else ""))
+            raise BopFormatError(
+                f"{name} name {value!r}: must be non-empty without '_'" + (" or '-'" if name == "dataset" else "")
+            )
     return f"{method}_{dataset}-{split}.csv"
 
 
-def _check_time_per_image(res: Mapping[str, np.ndarray], source: Any,
-                          locate: Callable[[int], str]) -> None:
+def _check_time_per_image(res: Mapping[str, np.ndarray], source: Any, locate: Callable[[int], str]) -> None:
     # The BOP evaluation rejects a file whose rows of one image disagree on the time.
     n = len(res["time"])
     order = np.lexsort((np.arange(n), res["im_id"], res["scene_id"]))
@@ -99,15 +101,17 @@ def _check_time_per_image(res: Mapping[str, np.ndarray], source: Any,
     bad = np.flatnonzero(same & (tm[1:] != tm[:-1]))
     if bad.size:
         i = int(order[bad[0] + 1])
-        raise _fail(source, locate(i), f"time {res['time'][i]} differs from another row of "
-                    f"scene {res['scene_id'][i]}, im_id {res['im_id'][i]}; expected one time "
-                    "per image")
+        raise _fail(
+            source,
+            locate(i),
+            f"time {res['time'][i]} differs from another row of "
+            f"scene {res['scene_id'][i]}, im_id {res['im_id'][i]}; expected one time "
+            "per image",
+        )
 
 
-def _check_results(res: Mapping[str, Any], source: Any,
-                   locate: Callable[[int], str]) -> dict[str, np.ndarray]:
-    missing = [k for k in ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
-               if k not in res]
+def _check_results(res: Mapping[str, Any], source: Any, locate: Callable[[int], str]) -> dict[str, np.ndarray]:
+    missing = [k for k in ("scene_id", "im_id", "obj_id", "score", "R", "t", "time") if k not in res]
     if missing:
         raise _fail(source, None, f"results miss key(s) {missing}")
     n = len(res["score"])
@@ -116,8 +120,15 @@ def _check_results(res: Mapping[str, Any], source: Any,
     out["time"] = np.asarray(res["time"], np.float64).reshape(-1)
     out["R"] = np.asarray(res["R"], np.float64)
     out["t"] = np.asarray(res["t"], np.float64)
-    for k, shape in (("scene_id", (n,)), ("im_id", (n,)), ("obj_id", (n,)), ("score", (n,)),
-                     ("time", (n,)), ("R", (n, 3, 3)), ("t", (n, 3))):
+    for k, shape in (
+        ("scene_id", (n,)),
+        ("im_id", (n,)),
+        ("obj_id", (n,)),
+        ("score", (n,)),
+        ("time", (n,)),
+        ("R", (n, 3, 3)),
+        ("t", (n, 3)),
+    ):
         if out[k].shape != shape:
             raise _fail(source, None, f"results {k} has shape {out[k].shape}, expected {shape}")
     for k in ("score", "time", "R", "t"):
@@ -140,11 +151,19 @@ def write_results_csv(path: str | os.PathLike, results: Mapping[str, Any]) -> No
     res = _check_results(results, path, lambda i: f"row {i}")
     lines = [RESULTS_HEADER]
     for i in range(len(res["score"])):
-        lines.append(",".join((
-            str(res["scene_id"][i]), str(res["im_id"][i]), str(res["obj_id"][i]),
-            _fmt(res["score"][i]), " ".join(map(_fmt, res["R"][i].ravel())),
-            " ".join(map(_fmt, res["t"][i])), _fmt(res["time"][i]),
-        )))
+        lines.append(
+            ",".join(
+                (
+                    str(res["scene_id"][i]),
+                    str(res["im_id"][i]),
+                    str(res["obj_id"][i]),
+                    _fmt(res["score"][i]),
+                    " ".join(map(_fmt, res["R"][i].ravel())),
+                    " ".join(map(_fmt, res["t"][i])),
+                    _fmt(res["time"][i]),
+                )
+            )
+        )
     atomic.write_text(path, "\n".join(lines) + "\n")
 
 
@@ -157,23 +176,25 @@ def load_results_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
     if not lines or lines[0].strip().replace(" ", "") != RESULTS_HEADER:
         got = lines[0][:80] if lines else "an empty file"
         raise BopFormatError(f"{path}: line 1: expected header {RESULTS_HEADER!r}, got {got!r}")
-    line_numbers, cols = [], {k: [] for k in ("scene_id", "im_id", "obj_id", "score", "R", "t",
-                                              "time")}
+    line_numbers, cols = [], {k: [] for k in ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")}
     names = RESULTS_HEADER.split(",")
     for n, line in enumerate(lines[1:], start=2):
         if not line.strip():
             continue
         fields = line.split(",")
         if len(fields) != 7:
-            raise BopFormatError(f"{path}: line {n}: expected 7 comma-separated columns "
-                                 f"({RESULTS_HEADER}), got {len(fields)}")
+            raise BopFormatError(
+                f"{path}: line {n}: expected 7 comma-separated columns ({RESULTS_HEADER}), got {len(fields)}"
+            )
         for name, text, width in zip(names, fields, (0, 0, 0, 0, 9, 3, 0)):
             try:
                 if width:
                     values = [float(v) for v in text.split()]
                     if len(values) != width:
-                        raise BopFormatError(f"{path}: line {n}: column {name}: expected {width} "
-                                             f"space-separated numbers, got {len(values)}")
+                        raise BopFormatError(
+                            f"{path}: line {n}: column {name}: expected {width} "
+                            f"space-separated numbers, got {len(values)}"
+                        )
                     cols[name].append(values)
                 elif name in ("scene_id", "im_id", "obj_id"):
                     cols[name].append(int(text))
@@ -183,8 +204,9 @@ def load_results_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
                 if isinstance(err, BopFormatError):
                     raise
                 kind = "an integer" if name.endswith("_id") else "numbers"
-                raise BopFormatError(f"{path}: line {n}: column {name}: expected {kind}, got "
-                                     f"{text.strip()[:40]!r}") from None
+                raise BopFormatError(
+                    f"{path}: line {n}: column {name}: expected {kind}, got {text.strip()[:40]!r}"
+                ) from None
         line_numbers.append(n)
     count = len(line_numbers)
     res = {

@@ -18,6 +18,7 @@ step is complete before the older one is garbage-collected, so a kill -9 at any 
 the previous checkpoint readable. The RNG needs no saving: every step's key is
 fold_in(key(seed), step) and the batch order is a function of (seed, epoch).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -92,7 +93,7 @@ class RunDir:
         self._best = _checkpointer(self.path / "checkpoints" / "best", keep=1)
 
     @classmethod
-    def open(cls, run_dir, cfg: AEConfig, *, resume: bool) -> "RunDir":
+    def open(cls, run_dir, cfg: AEConfig, *, resume: bool) -> RunDir:
         """Creates a run directory, or reopens one to resume with the same config.
 
         Without resume, a directory that already holds a run is refused. With resume, the
@@ -110,8 +111,9 @@ class RunDir:
                     f"resume with the same settings or start a new run directory"
                 )
         elif looks_like_run(run_dir) and not resume:
-            raise RunDirError(f"{run_dir}: already holds a training run; pass --resume to continue "
-                              f"it or --overwrite to replace it")
+            raise RunDirError(
+                f"{run_dir}: already holds a training run; pass --resume to continue it or --overwrite to replace it"
+            )
         if jax.process_index() == 0:
             atomic.write_text(config_path, json.dumps(config_to_dict(cfg), indent=2) + "\n")
         return cls(run_dir)

@@ -4,6 +4,7 @@ Every command module defines `HELP` (one line), `EXAMPLE` (a shell example for -
 `add_arguments(parser)` and `run(args) -> int`. Modules are imported only when their command
 runs, so `cvml --help` is fast and nothing here imports pyrender.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,9 +38,7 @@ def _module(name: str):
 
 def available_commands() -> list[str]:
     return [
-        name
-        for name in COMMANDS
-        if importlib.util.find_spec(f"cvmljax.commands.{name.replace('-', '_')}") is not None
+        name for name in COMMANDS if importlib.util.find_spec(f"cvmljax.commands.{name.replace('-', '_')}") is not None
     ]
 
 

@@ -5,6 +5,7 @@ rotation is that of the entry with the highest cosine similarity. The search run
 blocks (query block x entry block similarities at a time), so memory stays bounded whatever the
 codebook size; ties go to the lowest entry index, as a full argmax would.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -65,8 +66,9 @@ def _best_entries(queries_BxL, entries_KxExL, valid_KxE):
     return best_idx, best_sim
 
 
-def query_codebook(codebook: Codebook, mu_QxL, query_block: int = 1024,
-                   entry_block: int = 8192) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def query_codebook(
+    codebook: Codebook, mu_QxL, query_block: int = 1024, entry_block: int = 8192
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rotations (Q, 3, 3) of the most cosine-similar entries, their indices (Q,) int64 and
     similarities (Q,) float32. Memory: about query_block x entry_block floats at a time."""
     entries = np.asarray(codebook.latents_NxL, dtype=np.float32)
@@ -94,13 +96,13 @@ def query_codebook(codebook: Codebook, mu_QxL, query_block: int = 1024,
     index = np.empty(n_q, np.int64)
     similarity = np.empty(n_q, np.float32)
     for start in range(0, n_q, query_block):
-        block = queries[start:start + query_block]
+        block = queries[start : start + query_block]
         rows = len(block)
         if rows < query_block:  # one shape, one compile
             block = np.concatenate([block, np.zeros((query_block - rows, dim), np.float32)])
         idx, sim = _best_entries(jnp.asarray(block), entries_dev, valid_dev)
-        index[start:start + rows] = np.asarray(idx)[:rows]
-        similarity[start:start + rows] = np.asarray(sim)[:rows]
+        index[start : start + rows] = np.asarray(idx)[:rows]
+        similarity[start : start + rows] = np.asarray(sim)[:rows]
     return np.asarray(codebook.rotations_Nx3x3)[index], index, similarity
 
 
@@ -121,5 +123,6 @@ def load_codebook(path) -> Codebook:
         raise CodebookError(f"{path}: cannot read codebook file ({err})") from err
     if latents.ndim != 2 or latents.dtype != np.float32 or rotations.shape != (len(latents), 3, 3):
         raise CodebookError(
-            f"{path}: expected float32 latents (N, L) and rotations (N, 3, 3), got {latents.shape}, {rotations.shape}")
+            f"{path}: expected float32 latents (N, L) and rotations (N, 3, 3), got {latents.shape}, {rotations.shape}"
+        )
     return Codebook(latents, rotations.astype(np.float32))

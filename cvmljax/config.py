@@ -1,9 +1,10 @@
 """Frozen dataclass configs for the autoencoder, presets, and "section.field=value" overrides.
 
 Presets are functions returning configs (big_vision's `get_config`): `paper()` is the paper's
-setting (docs/method.md, Architectures; Training and augmentation), `demo()` a small net that trains on a laptop CPU in minutes,
-`tiny()` the smallest thing that runs every code path (tests).
+setting (docs/method.md, Architectures; Training and augmentation), `demo()` a small net that
+trains on a laptop CPU in minutes, `tiny()` the smallest thing that runs every code path (tests).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -35,9 +36,7 @@ class ModelConfig:
         if self.dtype not in DTYPES:
             raise ConfigError(f"model.dtype: expected one of {DTYPES}, got {self.dtype!r}")
         if not (32 <= self.image_size <= 256 and self.image_size % 32 == 0):
-            raise ConfigError(
-                f"model.image_size: expected a multiple of 32 in [32, 256], got {self.image_size}"
-            )
+            raise ConfigError(f"model.image_size: expected a multiple of 32 in [32, 256], got {self.image_size}")
         if self.latent_dim < 1:
             raise ConfigError(f"model.latent_dim: expected >= 1, got {self.latent_dim}")
         if not self.width > 0:
@@ -90,8 +89,14 @@ def demo(arch: str = "base") -> AEConfig:
     crops per object it halves the validation loss reached in 30 epochs."""
     return AEConfig(
         model=ModelConfig(arch=arch, image_size=64, latent_dim=128, width=0.25),
-        train=TrainConfig(batch_size=64, learning_rate=1e-3, max_epochs=30, plateau_patience=5,
-                          early_stop_patience=5, recon_grid_every=5),
+        train=TrainConfig(
+            batch_size=64,
+            learning_rate=1e-3,
+            max_epochs=30,
+            plateau_patience=5,
+            early_stop_patience=5,
+            recon_grid_every=5,
+        ),
     )
 
 
@@ -99,16 +104,19 @@ def bench(arch: str = "base") -> AEConfig:
     """The demo's net on 10,000+ crops per object (the demo's bench preset): with ~140 steps per
     epoch instead of ~5, 16 epochs at most, plateau and early stop sooner."""
     cfg = demo(arch)
-    return dataclasses.replace(cfg, train=dataclasses.replace(
-        cfg.train, max_epochs=16, plateau_patience=2, early_stop_patience=4, recon_grid_every=2))
+    return dataclasses.replace(
+        cfg,
+        train=dataclasses.replace(
+            cfg.train, max_epochs=16, plateau_patience=2, early_stop_patience=4, recon_grid_every=2
+        ),
+    )
 
 
 def tiny(arch: str = "base") -> AEConfig:
     """The smallest config that runs every code path: 32x32, width 1/16, n = 8 (tests)."""
     return AEConfig(
         model=ModelConfig(arch=arch, image_size=32, latent_dim=8, width=1 / 16),
-        train=TrainConfig(batch_size=8, max_epochs=2, plateau_patience=1, early_stop_patience=1,
-                          recon_grid_every=1),
+        train=TrainConfig(batch_size=8, max_epochs=2, plateau_patience=1, early_stop_patience=1, recon_grid_every=1),
     )
 
 

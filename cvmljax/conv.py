@@ -23,14 +23,16 @@ on this project's 2-core AVX-512 machine, jaxlib 0.10.2, batch 32, ms per call, 
 - 3x3 and 5x5 convs onto maps of 16x16 and more with at least 32 channels each side, in
   batches of 16 and more: forward and both gradients by Winograd F(4x4, k x k)
   (cvmljax.winograd: batched matmuls with 4x / 6.25x fewer multiply-adds); a 5x5 stride-2
-  conv first becomes the 3x3 stride-1 conv of its 4 input phases (space-to-depth). CVML-18's 32 px residual conv, forward + both gradients:
-  about 2.7 s -> 0.9 s; the fast decoder's 32 px 3x3 layer: 1,660 -> 880 ms.
+  conv first becomes the 3x3 stride-1 conv of its 4 input phases (space-to-depth). CVML-18's
+  32 px residual conv, forward + both gradients: about 2.7 s -> 0.9 s; the fast decoder's 32 px
+  3x3 layer: 1,660 -> 880 ms.
 
 Each form sums the same products as lax's (exact in float64, tests/test_conv.py); float32
 results differ by rounding only (Winograd's transforms: a few 1e-6 of the output's scale, up
 to ~1e-5 for a filter gradient summed over a whole batch; tests/test_winograd.py). The rules
 are static per layer shape.
 """
+
 from __future__ import annotations
 
 import functools
@@ -52,8 +54,9 @@ WINOGRAD_TILE = 4  # F(4x4, k x k): 6.25x (5x5) and 4x (3x3) fewer multiply-adds
 
 
 def _lax_conv(x, kernel, stride: int, pad: int):
-    return jax.lax.conv_general_dilated(x, kernel, (stride, stride), ((pad, pad), (pad, pad)),
-                                        dimension_numbers=DIMENSION_NUMBERS)
+    return jax.lax.conv_general_dilated(
+        x, kernel, (stride, stride), ((pad, pad), (pad, pad)), dimension_numbers=DIMENSION_NUMBERS
+    )
 
 
 def _forward(x, kernel, stride: int, pad: int):
@@ -84,8 +87,13 @@ def _conv2d_fwd(x, kernel, stride, pad):
 
 def _tap_slices(xp, k: int, stride: int, out_h: int, out_w: int):
     """xp's pixels that tap (u, v) of the kernel meets, for every output pixel: [u][v] -> BxHoxWoxC."""
-    return [[xp[:, u:u + stride * (out_h - 1) + 1:stride, v:v + stride * (out_w - 1) + 1:stride, :]
-             for v in range(k)] for u in range(k)]
+    return [
+        [
+            xp[:, u : u + stride * (out_h - 1) + 1 : stride, v : v + stride * (out_w - 1) + 1 : stride, :]
+            for v in range(k)
+        ]
+        for u in range(k)
+    ]
 
 
 def _output_size(size: int, k: int, stride: int, pad: int) -> int:
@@ -140,12 +148,15 @@ def input_grad_matmul(dy_BxHoxWoxO, kernel, stride: int, pad: int, in_h: int, in
             total = None
             for e in range(-(-(k - a) // stride)):
                 for f in range(-(-(k - b_) // stride)):
-                    shifted = jax.lax.pad(patches[:, :, :, a + stride * e, b_ + stride * f, :], zero,
-                                          ((0, 0, 0), (e, rows - out_h - e, 0), (f, cols - out_w - f, 0), (0, 0, 0)))
+                    shifted = jax.lax.pad(
+                        patches[:, :, :, a + stride * e, b_ + stride * f, :],
+                        zero,
+                        ((0, 0, 0), (e, rows - out_h - e, 0), (f, cols - out_w - f, 0), (0, 0, 0)),
+                    )
                     total = shifted if total is None else total + shifted
             phases.append(total if total is not None else jnp.zeros((b, rows, cols, c), patches.dtype))
     dxp = depth_to_space(jnp.concatenate(phases, axis=3), stride)
-    return dxp[:, pad:pad + in_h, pad:pad + in_w, :]
+    return dxp[:, pad : pad + in_h, pad : pad + in_w, :]
 
 
 def _phase_taps(k: int, stride: int, pad: int):
@@ -154,8 +165,7 @@ def _phase_taps(k: int, stride: int, pad: int):
     From y[i] = sum_u x[stride * i + u - pad] k[u]: x row stride * q + a meets output row i = q + e
     through tap u = a + pad - stride * e. Returns (taps, e0), e0 the lowest offset e.
     """
-    offsets = [(a + pad - u) // stride for a in range(stride) for u in range(k)
-               if (a + pad - u) % stride == 0]
+    offsets = [(a + pad - u) // stride for a in range(stride) for u in range(k) if (a + pad - u) % stride == 0]
     e0, e1 = min(offsets), max(offsets)
     taps = np.zeros((stride, e1 - e0 + 1, k), np.float32)
     for a in range(stride):
@@ -182,8 +192,12 @@ def input_grad_phases(dy_BxHoxWoxO, kernel, stride: int, pad: int, in_h: int, in
     out_h, out_w = dy_BxHoxWoxO.shape[1:3]
     rows, cols = -(-in_h // stride), -(-in_w // stride)  # low-res rows q of every phase
     # output rows q + e for q in [0, rows), e in [e0, e0 + span): pad (or crop) dy to that range
-    pads = ((0, 0, 0), (-e0, rows - 1 + e0 + span - 1 - (out_h - 1), 0),
-            (-e0, cols - 1 + e0 + span - 1 - (out_w - 1), 0), (0, 0, 0))
+    pads = (
+        (0, 0, 0),
+        (-e0, rows - 1 + e0 + span - 1 - (out_h - 1), 0),
+        (-e0, cols - 1 + e0 + span - 1 - (out_w - 1), 0),
+        (0, 0, 0),
+    )
     dyp = jax.lax.pad(dy_BxHoxWoxO, jnp.zeros((), dy_BxHoxWoxO.dtype), pads)
     phases = _lax_conv(dyp, w, 1, 0)  # B rows cols (a b c)
     return depth_to_space(phases, stride)[:, :in_h, :in_w, :]
@@ -203,12 +217,11 @@ def filter_grad_scan(x_BxHxWxC, dy_BxHoxWoxO, k: int, stride: int, pad: int):
     b, _, w, c = x_BxHxWxC.shape
     out_h, out_w, c_out = dy_BxHoxWoxO.shape[1:]
     per_row = out_w * k * k * c
-    rows = max([t for t in range(1, out_h + 1) if out_h % t == 0 and t * per_row <= PATCHES_CHUNK_FLOATS]
-               or [1])
+    rows = max([t for t in range(1, out_h + 1) if out_h % t == 0 and t * per_row <= PATCHES_CHUNK_FLOATS] or [1])
     tiles = out_h // rows
     span = stride * (rows - 1) + k  # padded input rows under one tile of output rows
     xp = jnp.pad(x_BxHxWxC, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
-    x_tiles = jnp.stack([xp[:, stride * rows * t:stride * rows * t + span] for t in range(tiles)], 1)
+    x_tiles = jnp.stack([xp[:, stride * rows * t : stride * rows * t + span] for t in range(tiles)], 1)
     x_tiles = x_tiles.reshape(b * tiles, 1, span, w + 2 * pad, c)
     dy_tiles = dy_BxHoxWoxO.reshape(b * tiles, 1, rows, out_w, c_out)
 
@@ -231,8 +244,11 @@ def _space_to_depth(x_BxHxWxC, k: int, stride: int, pad: int):
     span = -(-k // stride)
     out_h, out_w = (_output_size(n, k, stride, pad) for n in (h, w))
     rows, cols = out_h + span - 1, out_w + span - 1
-    xp = jax.lax.pad(x_BxHxWxC, jnp.zeros((), x_BxHxWxC.dtype),
-                     ((0, 0, 0), (pad, stride * rows - h - pad, 0), (pad, stride * cols - w - pad, 0), (0, 0, 0)))
+    xp = jax.lax.pad(
+        x_BxHxWxC,
+        jnp.zeros((), x_BxHxWxC.dtype),
+        ((0, 0, 0), (pad, stride * rows - h - pad, 0), (pad, stride * cols - w - pad, 0), (0, 0, 0)),
+    )
     return space_to_depth(xp, stride)
 
 
@@ -241,8 +257,11 @@ def _depth_to_space_grad(dz, x_shape, k: int, stride: int, pad: int):
     _, h, w, _ = x_shape
     rows, cols = dz.shape[1:3]
     dxp = depth_to_space(dz, stride)
-    return jax.lax.pad(dxp, jnp.zeros((), dz.dtype),
-                       ((0, 0, 0), (-pad, h + pad - stride * rows, 0), (-pad, w + pad - stride * cols, 0), (0, 0, 0)))
+    return jax.lax.pad(
+        dxp,
+        jnp.zeros((), dz.dtype),
+        ((0, 0, 0), (-pad, h + pad - stride * rows, 0), (-pad, w + pad - stride * cols, 0), (0, 0, 0)),
+    )
 
 
 def _phase_kernel(kernel_KxKxCxO, stride: int):
@@ -275,8 +294,9 @@ def winograd_conv_grads(x, kernel, dy, stride: int, pad: int):
     if stride == 1:
         return winograd.conv_grads(x, kernel, dy, pad, WINOGRAD_TILE)
     k = kernel.shape[0]
-    dz, dk2 = winograd.conv_grads(_space_to_depth(x, k, stride, pad), _phase_kernel(kernel, stride), dy, 0,
-                                  WINOGRAD_TILE)
+    dz, dk2 = winograd.conv_grads(
+        _space_to_depth(x, k, stride, pad), _phase_kernel(kernel, stride), dy, 0, WINOGRAD_TILE
+    )
     return _depth_to_space_grad(dz, x.shape, k, stride, pad), _phase_kernel_grad(dk2, k, stride)
 
 
@@ -285,8 +305,7 @@ def has_winograd_form(k: int, stride: int) -> bool:
     return stride <= 2 and -(-k // stride) in (3, 5)
 
 
-def uses_winograd(k: int, stride: int, batch: int, c_in: int, c_out: int, out_h: int, out_w: int,
-                  dtype) -> bool:
+def uses_winograd(k: int, stride: int, batch: int, c_in: int, c_out: int, out_h: int, out_w: int, dtype) -> bool:
     """3x3 and 5x5 convs (stride 1, or 5x5 stride 2 as 3x3 on phases) onto maps of 16x16 and more.
 
     With fewer than WINOGRAD_MIN_CHANNELS channels in (phases counted) or out, or batches below
@@ -296,9 +315,13 @@ def uses_winograd(k: int, stride: int, batch: int, c_in: int, c_out: int, out_h:
     """
     if not isinstance(batch, (int, np.integer)):  # a symbolic batch (jax.export): any size
         return False
-    return (has_winograd_form(k, stride) and out_h * out_w >= WINOGRAD_MIN_PIXELS
-            and batch >= WINOGRAD_MIN_BATCH and min(stride * stride * c_in, c_out) >= WINOGRAD_MIN_CHANNELS
-            and jnp.dtype(dtype) in (jnp.float32, jnp.float64))
+    return (
+        has_winograd_form(k, stride)
+        and out_h * out_w >= WINOGRAD_MIN_PIXELS
+        and batch >= WINOGRAD_MIN_BATCH
+        and min(stride * stride * c_in, c_out) >= WINOGRAD_MIN_CHANNELS
+        and jnp.dtype(dtype) in (jnp.float32, jnp.float64)
+    )
 
 
 def uses_matmul_forward(k: int, in_h: int, in_w: int) -> bool:
@@ -307,14 +330,14 @@ def uses_matmul_forward(k: int, in_h: int, in_w: int) -> bool:
 
 
 def input_grad_form(k: int, stride: int, out_h: int, out_w: int) -> str:
-    """"matmul" (outputs of at most 8x8, 1x1 kernels), "phases" (other strided convs) or "lax"."""
+    """ "matmul" (outputs of at most 8x8, 1x1 kernels), "phases" (other strided convs) or "lax"."""
     if k == 1 or out_h * out_w <= MATMUL_INPUT_GRAD_MAX_PIXELS:
         return "matmul"
     return "phases" if stride > 1 else "lax"
 
 
 def filter_grad_form(k: int, out_h: int, out_w: int) -> str:
-    """"patches" (1x1 kernels: no K*K blow-up), "scan" (maps of 16x16 and more) or "lax"."""
+    """ "patches" (1x1 kernels: no K*K blow-up), "scan" (maps of 16x16 and more) or "lax"."""
     if k == 1:
         return "patches"
     return "scan" if out_h * out_w >= SCAN_FILTER_GRAD_MIN_PIXELS else "lax"

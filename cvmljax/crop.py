@@ -6,6 +6,7 @@ the reference's slice image[y0 : y0 + side, x0 : x0 + side] for integer windows;
 fractional and may reach outside the image (the outside reads as zeros: we pad, the
 reference clipped and stretched).
 """
+
 from __future__ import annotations
 
 import cv2
@@ -48,9 +49,7 @@ def window_overlaps_image(window, width: int, height: int) -> bool:
     """True when the window (x0, y0, side) px covers at least part of a width x height image."""
     x0, y0, side = (float(v) for v in window)
     # Continuous spans: window [x0 - 0.5, x0 + side - 0.5], image [-0.5, width - 0.5].
-    return x0 - 0.5 < width - 0.5 and x0 + side - 0.5 > -0.5 and y0 - 0.5 < height - 0.5 and (
-        y0 + side - 0.5 > -0.5
-    )
+    return x0 - 0.5 < width - 0.5 and x0 + side - 0.5 > -0.5 and y0 - 0.5 < height - 0.5 and (y0 + side - 0.5 > -0.5)
 
 
 def _window_affine(window, size: int) -> np.ndarray:

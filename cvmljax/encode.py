@@ -4,6 +4,7 @@ mu (not a sample) is the representation every head and the KNN read (docs/method
 validation and encoding use mu"). Crops are uint8 RGB (N, S, S, 3), converted to float in [0, 1]
 on the device (as torchvision's ToTensor in the reference, and as cvmljax.train feeds them).
 """
+
 from __future__ import annotations
 
 import functools
@@ -58,10 +59,10 @@ def encode_shards(model, crops_NxSxSx3, batch_size: int = 256) -> np.ndarray:
         mu = np.asarray(mu)
         if out is None:
             out = np.empty((n, mu.shape[1]), np.float32)
-        out[start:start + rows] = mu[:rows]
+        out[start : start + rows] = mu[:rows]
 
     for start in range(0, n, batch_size):
-        batch = np.asarray(crops_NxSxSx3[start:start + batch_size])
+        batch = np.asarray(crops_NxSxSx3[start : start + batch_size])
         rows = len(batch)
         if rows < batch_size:
             batch = np.concatenate([batch, np.zeros((batch_size - rows, *shape[1:]), np.uint8)])
@@ -95,7 +96,8 @@ def save_latents(path, mu_NxL, meta: dict | None = None) -> Path:
             raise EncodeError(f"save_latents {path}: meta field {name!r} is an object array (would need pickle)")
         if value.ndim == 0 or len(value) != len(mu):
             raise EncodeError(
-                f"save_latents {path}: meta field {name!r} has shape {value.shape}, expected {len(mu)} rows")
+                f"save_latents {path}: meta field {name!r} has shape {value.shape}, expected {len(mu)} rows"
+            )
         arrays[name] = value
     return atomic.write_npz(path, arrays)
 

@@ -15,6 +15,7 @@ of the run on the split and writes RUN_DIR/eval/<split>/:
 The report builders (`linemod_report`, `markdown`) take arrays and are tested on hand-made poses.
 Accuracies are fractions in [0, 1] in the JSON (the markdown shows percent, as the paper).
 """
+
 from __future__ import annotations
 
 import re
@@ -44,8 +45,13 @@ def _median(x) -> float | None:
     return float(np.median(x)) if x.size else None
 
 
-def linemod_report(poses_list: list[SplitPoses], models_info: dict, model_points: dict,
-                   readouts=READOUTS, threshold: float = ADD_THRESHOLD) -> dict:
+def linemod_report(
+    poses_list: list[SplitPoses],
+    models_info: dict,
+    model_points: dict,
+    readouts=READOUTS,
+    threshold: float = ADD_THRESHOLD,
+) -> dict:
     """Per object and mean: ADD(S) accuracy (fraction, [0, 1]) per read-out and error medians.
 
     poses_list: SplitPoses (R per read-out, t, meta with the GT cam_R_m2c / cam_t_m2c), one
@@ -70,13 +76,20 @@ def linemod_report(poses_list: list[SplitPoses], models_info: dict, model_points
         error_fn = metrics.adds if symmetric else metrics.add
         t_err = metrics.translation_error_mm(p.t, t_gt)
         all_t.append(t_err)
-        entry = {"n": len(p), "metric": "ADD-S" if symmetric else "ADD", "diameter_mm": float(info.diameter),
-                 "accuracy": {}, "add_error_mm_median": {}, "rotation_error_deg_median": {},
-                 "translation_error_mm_median": _median(t_err),
-                 "depth_error_mm_median": _median(np.abs(p.t[:, 2] - t_gt[:, 2]))}
+        entry = {
+            "n": len(p),
+            "metric": "ADD-S" if symmetric else "ADD",
+            "diameter_mm": float(info.diameter),
+            "accuracy": {},
+            "add_error_mm_median": {},
+            "rotation_error_deg_median": {},
+            "translation_error_mm_median": _median(t_err),
+            "depth_error_mm_median": _median(np.abs(p.t[:, 2] - t_gt[:, 2])),
+        }
         for r in readouts:
-            lm = metrics.evaluate_linemod(models_info, model_points, np.full(len(p), o), p.R[r], p.t,
-                                          R_gt, t_gt, threshold=threshold)
+            lm = metrics.evaluate_linemod(
+                models_info, model_points, np.full(len(p), o), p.R[r], p.t, R_gt, t_gt, threshold=threshold
+            )
             err = error_fn(pts, p.R[r], p.t, R_gt, t_gt)
             rot = metrics.rotation_error_deg(p.R[r], R_gt)
             entry["accuracy"][r] = lm.accuracy[o] / 100.0
@@ -109,8 +122,9 @@ def results_csv_name(method: str, readout: str, dataset: str) -> str:
     """METHOD_DATASET-test.csv, METHOD = method + read-out ('cvml' + 'codebook'; just 'cvml' for the
     CVML read-out); characters other than letters and digits are dropped from each part."""
     method, readout = _filename_part(method, "method"), _filename_part(readout, "read-out")
-    return bop_results.results_filename(method if readout == method else f"{method}{readout}",
-                                _filename_part(dataset, "dataset").lower(), "test")
+    return bop_results.results_filename(
+        method if readout == method else f"{method}{readout}", _filename_part(dataset, "dataset").lower(), "test"
+    )
 
 
 def bop19_report(poses_list: list[SplitPoses], readouts=READOUTS) -> dict | None:
@@ -135,11 +149,16 @@ def bop19_report(poses_list: list[SplitPoses], readouts=READOUTS) -> dict | None
     models_info = bop.load_models_info(models_dir / "models_info.json")
     points = {o: bop.load_model_points(models_dir, o) for o in objs}
     width = bop19.image_width_of(Path(root), dataset)
-    out = {"targets_file": str(targets_file), "targets_all_objects": int(np.sum(targets["inst_count"])),
-           "objects": objs, "scores": {}}
+    out = {
+        "targets_file": str(targets_file),
+        "targets_all_objects": int(np.sum(targets["inst_count"])),
+        "objects": objs,
+        "scores": {},
+    }
     for r in readouts:
-        scores = bop19.evaluate_bop19(dataset, pipeline.pose_results(poses_list, r), run_targets, points,
-                                      models_info, width)
+        scores = bop19.evaluate_bop19(
+            dataset, pipeline.pose_results(poses_list, r), run_targets, points, models_info, width
+        )
         out["scores"][r] = scores.to_dict()
     return out
 
@@ -156,43 +175,62 @@ def markdown(report: dict) -> str:
     """report.md: the LineMod table (read-outs side by side), error medians, BOP19 scores."""
     lm = report["linemod"]
     readouts = lm["readouts"]
-    lines = [f"# Pose evaluation: {report['run_dir']} on {report['split']}", "",
-             f"{lm['mean']['instances']} test instances of {lm['mean']['objects']} object(s). "
-             f"ADD(S) accuracy at {lm['threshold']:.0%} of the diameter (ADD-S for objects with "
-             "symmetries), in %; all read-outs share one translation (centre MLP + KNN depth).", "",
-             "| object | metric | N | " + " | ".join(READOUT_TITLES[r] for r in readouts)
-             + " | rot. err. median (deg) CVML / codebook | t err. median (mm) |",
-             "|---|---|---:|" + "---:|" * len(readouts) + "---:|---:|"]
+    lines = [
+        f"# Pose evaluation: {report['run_dir']} on {report['split']}",
+        "",
+        f"{lm['mean']['instances']} test instances of {lm['mean']['objects']} object(s). "
+        f"ADD(S) accuracy at {lm['threshold']:.0%} of the diameter (ADD-S for objects with "
+        "symmetries), in %; all read-outs share one translation (centre MLP + KNN depth).",
+        "",
+        "| object | metric | N | "
+        + " | ".join(READOUT_TITLES[r] for r in readouts)
+        + " | rot. err. median (deg) CVML / codebook | t err. median (mm) |",
+        "|---|---|---:|" + "---:|" * len(readouts) + "---:|---:|",
+    ]
     for o, e in lm["objects"].items():
         name = metrics.LINEMOD_NAMES.get(int(o), "") if report.get("linemod_names") else ""
         label = f"{name} ({o})" if name else f"obj {o}"
         rot = e["rotation_error_deg_median"]
-        lines.append(f"| {label} | {e['metric']} | {e['n']} | "
-                     + " | ".join(_pct(e["accuracy"][r]) for r in readouts)
-                     + f" | {_num(rot.get('cvml'))} / {_num(rot.get('codebook'))} | "
-                       f"{_num(e['translation_error_mm_median'])} |")
+        lines.append(
+            f"| {label} | {e['metric']} | {e['n']} | "
+            + " | ".join(_pct(e["accuracy"][r]) for r in readouts)
+            + f" | {_num(rot.get('cvml'))} / {_num(rot.get('codebook'))} | "
+            f"{_num(e['translation_error_mm_median'])} |"
+        )
     m = lm["mean"]
-    lines.append("| **AP(ADD(S))** | | " + str(m["instances"]) + " | "
-                 + " | ".join(f"**{_pct(m['ap_adds'][r])}**" for r in readouts)
-                 + f" | {_num(m['rotation_error_deg_median'].get('cvml'))} / "
-                   f"{_num(m['rotation_error_deg_median'].get('codebook'))} | "
-                   f"{_num(m['translation_error_mm_median'])} |")
-    lines += ["", "Median over all instances: rotation error (deg) "
-              + ", ".join(f"{READOUT_TITLES[r]} {_num(m['rotation_error_deg_median'][r])}" for r in readouts)
-              + f"; translation error {_num(m['translation_error_mm_median'])} mm."]
+    lines.append(
+        "| **AP(ADD(S))** | | "
+        + str(m["instances"])
+        + " | "
+        + " | ".join(f"**{_pct(m['ap_adds'][r])}**" for r in readouts)
+        + f" | {_num(m['rotation_error_deg_median'].get('cvml'))} / "
+        f"{_num(m['rotation_error_deg_median'].get('codebook'))} | "
+        f"{_num(m['translation_error_mm_median'])} |"
+    )
+    lines += [
+        "",
+        "Median over all instances: rotation error (deg) "
+        + ", ".join(f"{READOUT_TITLES[r]} {_num(m['rotation_error_deg_median'][r])}" for r in readouts)
+        + f"; translation error {_num(m['translation_error_mm_median'])} mm.",
+    ]
     b = report.get("bop19")
     lines += ["", "## BOP19"]
     if b is None:
         lines.append("No test targets for this split: BOP19 scores not computed.")
     else:
         n_run = next(iter(b["scores"].values()))["targets_count"]
-        lines += [f"Targets {b['targets_file']}: {n_run} of the run's object(s) {b['objects']} "
-                  f"(the file lists {b['targets_all_objects']} for all objects). AR_VSD needs depth "
-                  "renders and is not computed.", "",
-                  "| read-out | AR_MSSD | AR_MSPD |", "|---|---:|---:|"]
+        lines += [
+            f"Targets {b['targets_file']}: {n_run} of the run's object(s) {b['objects']} "
+            f"(the file lists {b['targets_all_objects']} for all objects). AR_VSD needs depth "
+            "renders and is not computed.",
+            "",
+            "| read-out | AR_MSSD | AR_MSPD |",
+            "|---|---:|---:|",
+        ]
         for r, s in b["scores"].items():
-            lines.append(f"| {READOUT_TITLES[r]} | {s['bop19_average_recall_mssd']:.4f} | "
-                         f"{s['bop19_average_recall_mspd']:.4f} |")
+            lines.append(
+                f"| {READOUT_TITLES[r]} | {s['bop19_average_recall_mssd']:.4f} | {s['bop19_average_recall_mspd']:.4f} |"
+            )
     if report.get("results_csv"):
         lines += ["", "BOP results files: " + ", ".join(f"`{v}`" for v in report["results_csv"].values())]
     if report.get("overlays"):
@@ -201,8 +239,17 @@ def markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def evaluate_run(run_dir, split: str, *, obj_ids=None, method: str = "cvml", overlays: bool = True,
-                 crops_per_object: int = 8, images: int = 4, seed: int = 0) -> dict:
+def evaluate_run(
+    run_dir,
+    split: str,
+    *,
+    obj_ids=None,
+    method: str = "cvml",
+    overlays: bool = True,
+    crops_per_object: int = 8,
+    images: int = 4,
+    seed: int = 0,
+) -> dict:
     """Predict, score and write RUN_DIR/eval/<split>/ for every object with latents on the split.
 
     Returns the report dict (also report.json). Raises EvaluateError when no object of the run
@@ -212,13 +259,16 @@ def evaluate_run(run_dir, split: str, *, obj_ids=None, method: str = "cvml", ove
     objects = [int(o) for o in obj_ids] if obj_ids else pipeline.run_objects(run_dir)
     ready = [o for o in objects if pipeline.latents_path(run_dir, o, split).is_file()]
     if not ready:
-        raise EvaluateError(f"{run_dir}: no object has latents of split {split!r} "
-                            f"(looked for obj_*/latents/{split}.npz; run cvml encode first)")
+        raise EvaluateError(
+            f"{run_dir}: no object has latents of split {split!r} "
+            f"(looked for obj_*/latents/{split}.npz; run cvml encode first)"
+        )
     poses_list = [pipeline.predict_split(run_dir, o, split, seed=seed) for o in ready]
     roots = {p.info.get("source_root") for p in poses_list}
     if len(roots) != 1 or None in roots:
-        raise EvaluateError(f"{run_dir}: the latents of split {split!r} come from several or unknown "
-                            f"datasets {sorted(map(str, roots))}")
+        raise EvaluateError(
+            f"{run_dir}: the latents of split {split!r} come from several or unknown datasets {sorted(map(str, roots))}"
+        )
     root = Path(roots.pop())
     models_dir = models_dir_for(root)
     models_info = bop.load_models_info(models_dir / "models_info.json")
@@ -226,19 +276,28 @@ def evaluate_run(run_dir, split: str, *, obj_ids=None, method: str = "cvml", ove
     out_dir = pipeline.eval_dir(run_dir, split)
     out_dir.mkdir(parents=True, exist_ok=True)
     dataset_name = poses_list[0].info.get("dataset") or root.name
-    report = {"run_dir": str(run_dir), "split": split, "dataset": dataset_name, "source_root": str(root),
-              "models_dir": str(models_dir), "objects": ready, "seed": seed,
-              "linemod_names": dataset_name.lower() in ("lm", "lmo", "linemod"),
-              "linemod": linemod_report(poses_list, models_info, points),
-              "bop19": bop19_report(poses_list), "results_csv": {}}
+    report = {
+        "run_dir": str(run_dir),
+        "split": split,
+        "dataset": dataset_name,
+        "source_root": str(root),
+        "models_dir": str(models_dir),
+        "objects": ready,
+        "seed": seed,
+        "linemod_names": dataset_name.lower() in ("lm", "lmo", "linemod"),
+        "linemod": linemod_report(poses_list, models_info, points),
+        "bop19": bop19_report(poses_list),
+        "results_csv": {},
+    }
     for r in METHOD_READOUTS:
         name = results_csv_name(method, r, dataset_name)
         bop_results.write_results_csv(out_dir / name, pipeline.pose_results(poses_list, r))
         report["results_csv"][r] = name
     report["overlays"] = []
     if overlays:
-        paths = overlays_lib.write_split_overlays(out_dir / "overlays", poses_list, models_info,
-                                                  crops_per_object=crops_per_object, images=images, seed=seed)
+        paths = overlays_lib.write_split_overlays(
+            out_dir / "overlays", poses_list, models_info, crops_per_object=crops_per_object, images=images, seed=seed
+        )
         report["overlays"] = [str(p.relative_to(out_dir)) for p in paths]
     atomic.write_json(out_dir / "report.json", report)
     atomic.write_bytes(out_dir / "report.md", markdown(report).encode())

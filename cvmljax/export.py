@@ -19,6 +19,7 @@ needs neither the training data nor pickle (npz with allow_pickle=False, orbax, 
 and refuses another format or version, a missing file, or a file whose size or digest differs
 from predictor.json's record (truncated, modified), each with a one-line message.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -64,13 +65,15 @@ def serialize_network(model_cfg: ModelConfig, weights: dict, platforms=EXPORT_PL
     try:
         import flatbuffers  # noqa: F401  (jax.export's serializer needs it)
     except ImportError:
-        raise PredictorFormatError("exporting the network needs the 'flatbuffers' package "
-                                   "(pip install flatbuffers)") from None
+        raise PredictorFormatError(
+            "exporting the network needs the 'flatbuffers' package (pip install flatbuffers)"
+        ) from None
     (b,) = jax.export.symbolic_shape("b")
     S = model_cfg.image_size
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), jnp.asarray(x).dtype), weights)
     exported = jax.export.export(jax.jit(network.make_network(model_cfg)), platforms=tuple(platforms))(
-        abstract, jax.ShapeDtypeStruct((b, S, S, 3), jnp.uint8), jax.ShapeDtypeStruct((b, 4), jnp.float32))
+        abstract, jax.ShapeDtypeStruct((b, S, S, 3), jnp.uint8), jax.ShapeDtypeStruct((b, 4), jnp.float32)
+    )
     return bytes(exported.serialize())
 
 
@@ -89,14 +92,15 @@ def _object_record(obj: ObjectPredictor) -> dict:
         "has_codebook": obj.codebook is not None,
         "heads_config": obj.heads_config,
         "model_box": None if box is None else box.to_record(),
-        "files": {"knn": f"{_obj_key(obj.obj_id)}/{KNN_FILE}",
-                  "codebook": f"{_obj_key(obj.obj_id)}/{CODEBOOK_FILE}" if obj.codebook is not None else None,
-                  "network": f"{_obj_key(obj.obj_id)}/{NETWORK_FILE}"},
+        "files": {
+            "knn": f"{_obj_key(obj.obj_id)}/{KNN_FILE}",
+            "codebook": f"{_obj_key(obj.obj_id)}/{CODEBOOK_FILE}" if obj.codebook is not None else None,
+            "network": f"{_obj_key(obj.obj_id)}/{NETWORK_FILE}",
+        },
     }
 
 
-def write_predictor(predictor: Predictor, out_dir, *, overwrite: bool = False,
-                    source: str | None = None) -> Path:
+def write_predictor(predictor: Predictor, out_dir, *, overwrite: bool = False, source: str | None = None) -> Path:
     """Write a Predictor as a predictor folder (module docstring), atomically; returns out_dir."""
     from orbax.checkpoint import v1 as ocp
 
@@ -119,10 +123,16 @@ def write_predictor(predictor: Predictor, out_dir, *, overwrite: bool = False,
             (folder / NETWORK_FILE).write_bytes(serialize_network(obj.model_config, obj.weights))
             objects[str(obj_id)] = _object_record(obj)
         ocp.save((tmp / PARAMS_DIR).absolute(), {_obj_key(o): predictor.objects[o].weights for o in predictor.obj_ids})
-        record = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION,
-                  "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                  "source": source or predictor.source, "software": stages.software_versions(),
-                  "params": PARAMS_DIR, "objects": objects, "files": stages.file_records(tmp)}
+        record = {
+            "format": FORMAT_NAME,
+            "format_version": FORMAT_VERSION,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "source": source or predictor.source,
+            "software": stages.software_versions(),
+            "params": PARAMS_DIR,
+            "objects": objects,
+            "files": stages.file_records(tmp),
+        }
         (tmp / PREDICTOR_JSON).write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
         if out_dir.exists():
             old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
@@ -153,14 +163,21 @@ def from_run(run_dir, which: str = "best") -> Predictor:
         fitted = pipeline.load_heads(run_dir, obj_id)
         size = fitted.config.get("image_size", cfg.model.image_size)
         if int(size) != cfg.model.image_size:
-            raise PredictorError(f"{pipeline.heads_dir(run_dir, obj_id)}: heads trained on {size} px crops, "
-                                 f"the autoencoder takes {cfg.model.image_size} px")
+            raise PredictorError(
+                f"{pipeline.heads_dir(run_dir, obj_id)}: heads trained on {size} px crops, "
+                f"the autoencoder takes {cfg.model.image_size} px"
+            )
         objects[int(obj_id)] = ObjectPredictor(
-            obj_id=int(obj_id), model_config=cfg.model,
+            obj_id=int(obj_id),
+            model_config=cfg.model,
             weights=network.weights_from_model(model, cfg.model, fitted.rotation, fitted.centre),
-            network=network.jitted_network(cfg.model), depth=fitted.depth, codebook=fitted.codebook,
+            network=network.jitted_network(cfg.model),
+            depth=fitted.depth,
+            codebook=fitted.codebook,
             K_train=network.check_K(fitted.K_train, f"{pipeline.heads_dir(run_dir, obj_id)} K_train"),
-            heads_config=dict(fitted.config), model_box=_run_model_box(run_dir, obj_id))
+            heads_config=dict(fitted.config),
+            model_box=_run_model_box(run_dir, obj_id),
+        )
     return Predictor(objects=objects, backend="model", source=str(run_dir))
 
 
@@ -181,8 +198,7 @@ def is_run_dir(path) -> bool:
     return (path / "run.json").is_file() or any(p.is_dir() for p in path.glob("obj_*/heads"))
 
 
-def export_predictor(run_dir, out_dir, *, which: str = "best", models_info=None,
-                     overwrite: bool = False) -> Path:
+def export_predictor(run_dir, out_dir, *, which: str = "best", models_info=None, overwrite: bool = False) -> Path:
     """`cvml export`: the predictor of a pose run directory -> a predictor folder.
 
     which: the autoencoder checkpoint ("best" or "latest"); models_info: a models_info.json
@@ -191,9 +207,13 @@ def export_predictor(run_dir, out_dir, *, which: str = "best", models_info=None,
     predictor = from_run(run_dir, which=which)
     if models_info is not None:
         infos = bop.load_models_info(models_info)
-        predictor = dataclasses.replace(predictor, objects={
-            o: dataclasses.replace(obj, model_box=ModelBox.from_info(infos[o]))
-            if o in infos else obj for o, obj in predictor.objects.items()})
+        predictor = dataclasses.replace(
+            predictor,
+            objects={
+                o: dataclasses.replace(obj, model_box=ModelBox.from_info(infos[o])) if o in infos else obj
+                for o, obj in predictor.objects.items()
+            },
+        )
     return write_predictor(predictor, out_dir, overwrite=overwrite, source=str(Path(run_dir).resolve()))
 
 
@@ -212,12 +232,15 @@ def read_record(folder) -> dict:
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise PredictorFormatError(f"{path}: not valid JSON ({err}); truncated?") from None
     if not isinstance(record, dict) or record.get("format") != FORMAT_NAME:
-        raise PredictorFormatError(f"{path}: format {record.get('format') if isinstance(record, dict) else None!r}, "
-                                   f"expected {FORMAT_NAME!r}")
+        raise PredictorFormatError(
+            f"{path}: format {record.get('format') if isinstance(record, dict) else None!r}, expected {FORMAT_NAME!r}"
+        )
     version = record.get("format_version")
     if version != FORMAT_VERSION:
-        raise PredictorFormatError(f"{path}: format_version {version!r}, this cvmljax reads version "
-                                   f"{FORMAT_VERSION}; re-export the predictor with this version")
+        raise PredictorFormatError(
+            f"{path}: format_version {version!r}, this cvmljax reads version "
+            f"{FORMAT_VERSION}; re-export the predictor with this version"
+        )
     for key in ("objects", "files", "params"):
         if key not in record:
             raise PredictorFormatError(f"{path}: no {key!r} entry")
@@ -227,8 +250,9 @@ def read_record(folder) -> dict:
             raise PredictorFormatError(f"{file}: missing from the predictor folder (listed in {PREDICTOR_JSON})")
         size = file.stat().st_size
         if size != want["bytes"]:
-            raise PredictorFormatError(f"{file}: {size} bytes, {PREDICTOR_JSON} records {want['bytes']} "
-                                       f"(truncated or modified)")
+            raise PredictorFormatError(
+                f"{file}: {size} bytes, {PREDICTOR_JSON} records {want['bytes']} (truncated or modified)"
+            )
         if stages.sha256_file(file) != want["sha256"]:
             raise PredictorFormatError(f"{file}: contents differ from the sha256 in {PREDICTOR_JSON} (corrupted)")
     return record
@@ -238,9 +262,13 @@ def _load_network(file: Path):
     try:
         return jax.export.deserialize(bytearray(file.read_bytes()))
     except ImportError:
-        raise PredictorFormatError(f"{file}: loading needs the 'flatbuffers' package (pip install flatbuffers)") from None
+        raise PredictorFormatError(
+            f"{file}: loading needs the 'flatbuffers' package (pip install flatbuffers)"
+        ) from None
     except Exception as err:  # flatbuffers / version errors come in many types
-        raise PredictorFormatError(f"{file}: not a loadable jax.export artifact ({type(err).__name__}: {err})") from None
+        raise PredictorFormatError(
+            f"{file}: not a loadable jax.export artifact ({type(err).__name__}: {err})"
+        ) from None
 
 
 def _abstract_from_exported(exported) -> dict:
@@ -279,8 +307,10 @@ def load_exported(folder, backend: str = "model") -> Predictor:
     try:
         weights = ocp.load((folder / record["params"]).absolute(), abstract)
     except Exception as err:  # orbax / tensorstore raise many types for a damaged checkpoint
-        raise PredictorFormatError(f"{folder / record['params']}: cannot load the weights "
-                                   f"({type(err).__name__}: {str(err).splitlines()[0][:300]})") from None
+        raise PredictorFormatError(
+            f"{folder / record['params']}: cannot load the weights "
+            f"({type(err).__name__}: {str(err).splitlines()[0][:300]})"
+        ) from None
 
     objects = {}
     for obj_id, (model_cfg, entry) in entries.items():
@@ -288,16 +318,24 @@ def load_exported(folder, backend: str = "model") -> Predictor:
         network.check_weights(w, model_cfg, f"{where} object {obj_id}")
         depth = knn.KnnDepthModel.load(folder / entry["files"]["knn"])
         if depth.k != entry["knn_k"] or depth.features.shape[1] != model_cfg.latent_dim + 3:
-            raise PredictorFormatError(f"{folder / entry['files']['knn']}: k {depth.k} / {depth.features.shape[1]} "
-                                       f"features, {PREDICTOR_JSON} expects k {entry['knn_k']} / "
-                                       f"{model_cfg.latent_dim + 3}")
+            raise PredictorFormatError(
+                f"{folder / entry['files']['knn']}: k {depth.k} / {depth.features.shape[1]} "
+                f"features, {PREDICTOR_JSON} expects k {entry['knn_k']} / "
+                f"{model_cfg.latent_dim + 3}"
+            )
         book = None
         if entry["files"].get("codebook"):
             book = codebook.load_codebook(folder / entry["files"]["codebook"])
         box = entry.get("model_box")
         objects[obj_id] = ObjectPredictor(
-            obj_id=obj_id, model_config=model_cfg, weights=w, network=networks[obj_id], depth=depth,
-            codebook=book, K_train=network.check_K(entry["K_train"], f"{where} object {obj_id} K_train"),
+            obj_id=obj_id,
+            model_config=model_cfg,
+            weights=w,
+            network=networks[obj_id],
+            depth=depth,
+            codebook=book,
+            K_train=network.check_K(entry["K_train"], f"{where} object {obj_id} K_train"),
             heads_config=entry.get("heads_config") or {},
-            model_box=None if box is None else ModelBox.from_record(box))
+            model_box=None if box is None else ModelBox.from_record(box),
+        )
     return Predictor(objects=objects, backend=backend, source=str(folder))

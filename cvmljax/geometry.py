@@ -9,6 +9,7 @@ two ROWS of R. Everything here is NumPy in and out except `rot6d_to_matrix`, whi
 jax.numpy so it can sit inside a jitted loss; `matrix_to_rot6d` is plain slicing and works on
 either kind of array.
 """
+
 from __future__ import annotations
 
 import jax.numpy as jnp
@@ -71,7 +72,8 @@ def project_points(pts_Nx3, R_3x3, t_3, K_3x3) -> np.ndarray:
         raise GeometryError(f"project_points: expected points Nx3, got shape {pts.shape}")
     if R.shape[-2:] != (3, 3) or t.shape != R.shape[:-1] or R.ndim not in (2, 3):
         raise GeometryError(
-            f"project_points: expected R 3x3 with t 3 or R Px3x3 with t Px3, got {R.shape} and {t.shape}")
+            f"project_points: expected R 3x3 with t 3 or R Px3x3 with t Px3, got {R.shape} and {t.shape}"
+        )
     if K.shape != (3, 3):
         raise GeometryError(f"project_points: expected one 3x3 K, got shape {K.shape}")
     cam = np.einsum("...ij,nj->...ni", R, pts) + t[..., None, :]
@@ -111,7 +113,8 @@ def translation_from_centre_depth(c_2, t_z, K) -> np.ndarray:
         raise GeometryError(f"translation_from_centre_depth: expected centres ...x2, got shape {c.shape}")
     if t_z.shape != c.shape[:-1]:
         raise GeometryError(
-            f"translation_from_centre_depth: t_z shape {t_z.shape} does not match centres {c.shape[:-1]}")
+            f"translation_from_centre_depth: t_z shape {t_z.shape} does not match centres {c.shape[:-1]}"
+        )
     fx, fy, cx, cy = K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]
     t_x = (c[..., 0] - cx) * t_z / fx
     t_y = (c[..., 1] - cy) * t_z / fy

@@ -16,6 +16,7 @@ ReduceLROnPlateau step (mode min, relative threshold, eps on the lr change), the
 (strictly lower validation loss) -> keep these weights, reset the stop counter; worse while the
 lr is at its floor -> count", stopping when the counter reaches `early_stop_patience`.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -80,15 +81,21 @@ def paper() -> HeadsConfig:
 def demo() -> HeadsConfig:
     """The paper's schedule with patience and cap cut 5-16x: a few hundred training latents per
     object converge in a few thousand full-batch epochs (seconds on a CPU)."""
-    return HeadsConfig(plateau_patience=200, early_stop_patience=300, lr_floor=1e-6, max_epochs=6000,
-                       epochs_per_chunk=500)
+    return HeadsConfig(
+        plateau_patience=200, early_stop_patience=300, lr_floor=1e-6, max_epochs=6000, epochs_per_chunk=500
+    )
 
 
 def tiny() -> HeadsConfig:
     """Seconds on a CPU, for tests: short patience, a few thousand epochs at most."""
     return HeadsConfig(
-        learning_rate=1e-2, plateau_patience=20, early_stop_patience=30, lr_floor=1e-4,
-        max_epochs=3000, epochs_per_chunk=500)
+        learning_rate=1e-2,
+        plateau_patience=20,
+        early_stop_patience=30,
+        lr_floor=1e-4,
+        max_epochs=3000,
+        epochs_per_chunk=500,
+    )
 
 
 PRESETS = {"paper": paper, "demo": demo, "tiny": tiny}
@@ -112,10 +119,12 @@ def init_mlp(key: jax.Array, sizes: tuple[int, ...]) -> MLPHead:
     for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
         bound = np.float32(1.0 / np.sqrt(fan_in))
         n_w, n_b = fan_in * fan_out, fan_out
-        layers.append({
-            "kernel": jnp.asarray(flat[start:start + n_w].reshape(fan_in, fan_out) * bound),
-            "bias": jnp.asarray(flat[start + n_w:start + n_w + n_b] * bound),
-        })
+        layers.append(
+            {
+                "kernel": jnp.asarray(flat[start : start + n_w].reshape(fan_in, fan_out) * bound),
+                "bias": jnp.asarray(flat[start + n_w : start + n_w + n_b] * bound),
+            }
+        )
         start += n_w + n_b
     return MLPHead(tuple(layers), jnp.zeros(sizes[0], jnp.float32), jnp.ones(sizes[0], jnp.float32))
 
@@ -220,12 +229,17 @@ def _optimizer(b1: float, b2: float, eps: float, weight_decay: float) -> optax.G
 
 def _controller(cfg: HeadsConfig) -> dict[str, jax.Array]:
     # Traced scalars, not static ones, so that configs differing only in schedule share one compile.
-    return {"factor": jnp.float32(cfg.plateau_factor), "patience": jnp.int32(cfg.plateau_patience),
-            "threshold": jnp.float32(cfg.plateau_threshold), "min_delta": jnp.float32(cfg.plateau_min_delta),
-            "floor": jnp.float32(cfg.lr_floor), "stop_patience": jnp.int32(cfg.early_stop_patience)}
+    return {
+        "factor": jnp.float32(cfg.plateau_factor),
+        "patience": jnp.int32(cfg.plateau_patience),
+        "threshold": jnp.float32(cfg.plateau_threshold),
+        "min_delta": jnp.float32(cfg.plateau_min_delta),
+        "floor": jnp.float32(cfg.lr_floor),
+        "stop_patience": jnp.int32(cfg.early_stop_patience),
+    }
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _chunk_runner(kind: str, b1: float, b2: float, eps: float, weight_decay: float):
     """A jitted `run(state, data, ctrl, chunk_end) -> state` running epochs until chunk_end or a stop."""
     loss_fn = _loss_fn(kind)
@@ -260,15 +274,22 @@ def _chunk_runner(kind: str, b1: float, b2: float, eps: float, weight_decay: flo
         no_improve = jnp.where(improved, 0, jnp.where(worse_at_floor, state.no_improve + 1, state.no_improve))
 
         return _FitState(
-            head=head, opt_state=opt_state, lr=lr, best_head=best_head,
+            head=head,
+            opt_state=opt_state,
+            lr=lr,
+            best_head=best_head,
             best_val=jnp.where(improved, val_loss, state.best_val),
             best_epoch=jnp.where(improved, e, state.best_epoch),
-            sched_best=sched_best, num_bad=num_bad, no_improve=no_improve, epoch=e + 1,
+            sched_best=sched_best,
+            num_bad=num_bad,
+            no_improve=no_improve,
+            epoch=e + 1,
             stopped=no_improve >= ctrl["stop_patience"],
             nonfinite=~(jnp.isfinite(train_loss) & jnp.isfinite(val_loss)),
             hist_train=state.hist_train.at[e].set(train_loss),
             hist_val=state.hist_val.at[e].set(val_loss),
-            hist_lr=state.hist_lr.at[e].set(state.lr))
+            hist_lr=state.hist_lr.at[e].set(state.lr),
+        )
 
     def run(state: _FitState, data, ctrl, chunk_end) -> _FitState:
         def cond(s):
@@ -294,17 +315,29 @@ def _fit(kind, head, x_train, y_train, x_val, y_val, sym, cfg: HeadsConfig, prog
         std = x_np.std(axis=0)
         head = head._replace(
             in_shift=jnp.asarray(x_np.mean(axis=0), jnp.float32),
-            in_scale=jnp.asarray(np.where(std > 0, std, 1.0), jnp.float32))
+            in_scale=jnp.asarray(np.where(std > 0, std, 1.0), jnp.float32),
+        )
     opt_state = _optimizer(cfg.b1, cfg.b2, cfg.eps, cfg.weight_decay).init(head.layers)
     nan_history = functools.partial(jnp.full, (cfg.max_epochs,), jnp.nan, jnp.float32)
     # Every leaf its own buffer: the state is donated, and a buffer donated twice is an error.
     inf, zero = functools.partial(jnp.full, (), jnp.inf, jnp.float32), functools.partial(jnp.zeros, (), jnp.int32)
     state = _FitState(
-        head=head, opt_state=opt_state, lr=jnp.float32(cfg.learning_rate),
-        best_head=jax.tree.map(jnp.copy, head), best_val=inf(), best_epoch=jnp.full((), -1, jnp.int32),
-        sched_best=inf(), num_bad=zero(), no_improve=zero(), epoch=zero(), stopped=jnp.zeros((), bool),
+        head=head,
+        opt_state=opt_state,
+        lr=jnp.float32(cfg.learning_rate),
+        best_head=jax.tree.map(jnp.copy, head),
+        best_val=inf(),
+        best_epoch=jnp.full((), -1, jnp.int32),
+        sched_best=inf(),
+        num_bad=zero(),
+        no_improve=zero(),
+        epoch=zero(),
+        stopped=jnp.zeros((), bool),
         nonfinite=jnp.zeros((), bool),
-        hist_train=nan_history(), hist_val=nan_history(), hist_lr=nan_history())
+        hist_train=nan_history(),
+        hist_val=nan_history(),
+        hist_lr=nan_history(),
+    )
     run = _chunk_runner(kind, cfg.b1, cfg.b2, cfg.eps, cfg.weight_decay)
     data, ctrl = (x_train, y_train, x_val, y_val, sym), _controller(cfg)
 
@@ -324,7 +357,9 @@ def _fit(kind, head, x_train, y_train, x_val, y_val, sym, cfg: HeadsConfig, prog
         if callback is not None:
             callback(epoch, float(state.best_val), float(state.lr))
         if bool(state.nonfinite):
-            raise HeadsError(f"{kind} head: non-finite loss at epoch {epoch - 1} (lr {float(state.hist_lr[epoch - 1]):.3g})")
+            raise HeadsError(
+                f"{kind} head: non-finite loss at epoch {epoch - 1} (lr {float(state.hist_lr[epoch - 1]):.3g})"
+            )
         if bool(state.stopped) or epoch >= cfg.max_epochs:
             break
     if bar is not None:
@@ -342,8 +377,17 @@ def _fit(kind, head, x_train, y_train, x_val, y_val, sym, cfg: HeadsConfig, prog
     return jax.device_get(state.best_head), history
 
 
-def train_rotation_head(mu_train, R_train, mu_val, R_val, cfg: HeadsConfig, key: jax.Array,
-                        symmetries=None, progress: bool = False, callback=None) -> tuple[MLPHead, dict]:
+def train_rotation_head(
+    mu_train,
+    R_train,
+    mu_val,
+    R_val,
+    cfg: HeadsConfig,
+    key: jax.Array,
+    symmetries=None,
+    progress: bool = False,
+    callback=None,
+) -> tuple[MLPHead, dict]:
     """Train the rotation MLP on latents mu (N, 128) against GT cam_R_m2c (N, 3, 3).
 
     symmetries: (S, 3, 3) model symmetry rotations, required when cfg.symmetry_aware (and refused
@@ -371,14 +415,24 @@ def train_rotation_head(mu_train, R_train, mu_val, R_val, cfg: HeadsConfig, key:
     return _fit(kind, init_rotation_head(key, latent_dim), x_tr, y_tr, x_va, y_va, sym, cfg, progress, callback)
 
 
-def train_centre_head(features_train, centre_train, features_val, centre_val, cfg: HeadsConfig,
-                      key: jax.Array, progress: bool = False, callback=None) -> tuple[MLPHead, dict]:
+def train_centre_head(
+    features_train,
+    centre_train,
+    features_val,
+    centre_val,
+    cfg: HeadsConfig,
+    key: jax.Array,
+    progress: bool = False,
+    callback=None,
+) -> tuple[MLPHead, dict]:
     """Train the centre MLP: features [mu, x, y, w, h, s] (N, 133) (cvmljax.readout.centre_features) against
     the projected object centre (N, 2) px (`geometry.centre_from_translation`). Returns as
     `train_rotation_head`."""
     in_dim = np.shape(features_train)[-1] if np.ndim(features_train) == 2 else CENTRE_SIZES[0]
     if in_dim < 6:
-        raise HeadsError(f"train_centre_head features_train: expected (N, L + 5) features, got {np.shape(features_train)}")
+        raise HeadsError(
+            f"train_centre_head features_train: expected (N, L + 5) features, got {np.shape(features_train)}"
+        )
     x_tr = _as_f32("train_centre_head features_train", features_train, (in_dim,))
     x_va = _as_f32("train_centre_head features_val", features_val, (in_dim,))
     y_tr = _as_f32("train_centre_head centre_train", centre_train, (2,))
@@ -392,7 +446,8 @@ def _check_rows(fn, x_tr, y_tr, x_va, y_va):
     if x_tr.shape[0] != y_tr.shape[0] or x_va.shape[0] != y_va.shape[0]:
         raise HeadsError(
             f"{fn}: inputs and targets differ in rows (train {x_tr.shape[0]} vs {y_tr.shape[0]}, "
-            f"val {x_va.shape[0]} vs {y_va.shape[0]})")
+            f"val {x_va.shape[0]} vs {y_va.shape[0]})"
+        )
 
 
 _apply_jit = jax.jit(mlp_apply)
@@ -412,8 +467,11 @@ def predict_centre(head: MLPHead, features_NxD) -> np.ndarray:
 def save_head(path, head: MLPHead, meta: dict | None = None) -> Path:
     """Write a head to .npz (arrays only, no pickle), atomically; meta must be JSON-serialisable."""
     path = Path(path)
-    arrays = {"in_shift": np.asarray(head.in_shift), "in_scale": np.asarray(head.in_scale),
-              "meta_json": np.array(json.dumps(meta or {}, sort_keys=True))}
+    arrays = {
+        "in_shift": np.asarray(head.in_shift),
+        "in_scale": np.asarray(head.in_scale),
+        "meta_json": np.array(json.dumps(meta or {}, sort_keys=True)),
+    }
     for i, layer in enumerate(head.layers):
         arrays[f"layer{i}_kernel"] = np.asarray(layer["kernel"])
         arrays[f"layer{i}_bias"] = np.asarray(layer["bias"])
@@ -428,8 +486,10 @@ def load_head(path) -> tuple[MLPHead, dict]:
             n_layers = sum(1 for k in z.files if k.endswith("_kernel"))
             if n_layers == 0 or "in_shift" not in z.files:
                 raise HeadsError(f"{path}: not a head file (expected layer0_kernel, ..., in_shift, in_scale)")
-            layers = tuple({"kernel": jnp.asarray(z[f"layer{i}_kernel"]), "bias": jnp.asarray(z[f"layer{i}_bias"])}
-                           for i in range(n_layers))
+            layers = tuple(
+                {"kernel": jnp.asarray(z[f"layer{i}_kernel"]), "bias": jnp.asarray(z[f"layer{i}_bias"])}
+                for i in range(n_layers)
+            )
             head = MLPHead(layers, jnp.asarray(z["in_shift"]), jnp.asarray(z["in_scale"]))
             meta = json.loads(str(z["meta_json"])) if "meta_json" in z.files else {}
     except (OSError, KeyError, ValueError) as err:

@@ -16,13 +16,14 @@ distance 0 and ties are decided on exact values. A block row whose candidate mar
 exclude the expansion's rounding error (many duplicates at the k-th distance) falls back to an
 exact search of the whole training set, so the result never depends on that rounding.
 """
+
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -82,9 +83,16 @@ def _select(rows_C, cols_C, d2_C, n_rows: int, k: int):
     return d2_C[take], cols_C[take]
 
 
-def _search_block(q_BxF: np.ndarray, q_centred: np.ndarray, train: np.ndarray,
-                  train_aug: np.ndarray, k: int, chunk: int, tol_scale: float,
-                  train_sq_max: float):
+def _search_block(
+    q_BxF: np.ndarray,
+    q_centred: np.ndarray,
+    train: np.ndarray,
+    train_aug: np.ndarray,
+    k: int,
+    chunk: int,
+    tol_scale: float,
+    train_sq_max: float,
+):
     """Exact k nearest (d2 (B, k), idx (B, k)) of one block of queries; see nearest_neighbours.
 
     `train_aug` is [t, |t|^2] of the centred training points, in the candidate dtype, padded
@@ -107,7 +115,7 @@ def _search_block(q_BxF: np.ndarray, q_centred: np.ndarray, train: np.ndarray,
     found_rows, found_cols, found_vals = [], [], []
     pending = 0  # found entries not yet merged into best
     for tile_index, start in enumerate(range(0, train_aug.shape[0], chunk)):
-        np.matmul(q_aug, train_aug[start:start + chunk].T, out=tile)
+        np.matmul(q_aug, train_aug[start : start + chunk].T, out=tile)
         if best is None:
             best = np.partition(tile, k - 1, axis=1)[:, :k]
             tau = best.max(axis=1) + slack
@@ -120,8 +128,8 @@ def _search_block(q_BxF: np.ndarray, q_centred: np.ndarray, train: np.ndarray,
         if tile_index & (tile_index - 1) == 0 and tile_index > 0:
             # Tighten the bound on tiles 1, 2, 4, 8, ...: the k smallest of best and what was
             # found since (a looser bound in between only adds candidates, never drops one).
-            rows = np.concatenate(found_rows[-pending - 1:]) if pending else rows
-            vals = np.concatenate(found_vals[-pending - 1:]) if pending else found_vals[-1]
+            rows = np.concatenate(found_rows[-pending - 1 :]) if pending else rows
+            vals = np.concatenate(found_vals[-pending - 1 :]) if pending else found_vals[-1]
             best = _merge_smallest(best, rows, vals, k)
             tau = best.max(axis=1) + slack
             pending = 0
@@ -148,8 +156,7 @@ class NeighbourIndex:
     train_sq_max: float
 
 
-def build_index(train_NxF, *, chunk: int = 1024, k_max: int = K_MAX,
-                candidate_dtype=np.float32) -> NeighbourIndex:
+def build_index(train_NxF, *, chunk: int = 1024, k_max: int = K_MAX, candidate_dtype=np.float32) -> NeighbourIndex:
     """Prepare training points for searches of up to k_max neighbours (see nearest_neighbours)."""
     train = _as_features(train_NxF, "nearest_neighbours train")
     n, f = train.shape
@@ -164,14 +171,26 @@ def build_index(train_NxF, *, chunk: int = 1024, k_max: int = K_MAX,
     train_aug[:n, f] = train_sq
     train_aug[n:, :f] = 0.0
     train_aug[n:, f] = np.inf
-    return NeighbourIndex(train=train, mean=mean, train_aug=train_aug, chunk=chunk,
-                          tol_scale=4.0 * (f + 4) * float(np.finfo(candidate_dtype).eps),
-                          train_sq_max=float(train_sq.max()))
+    return NeighbourIndex(
+        train=train,
+        mean=mean,
+        train_aug=train_aug,
+        chunk=chunk,
+        tol_scale=4.0 * (f + 4) * float(np.finfo(candidate_dtype).eps),
+        train_sq_max=float(train_sq.max()),
+    )
 
 
-def nearest_neighbours(train_NxF, queries_QxF, k: int, *, block_rows: int = 256,
-                       chunk: int = 1024, workers: int | None = None,
-                       candidate_dtype=np.float32):
+def nearest_neighbours(
+    train_NxF,
+    queries_QxF,
+    k: int,
+    *,
+    block_rows: int = 256,
+    chunk: int = 1024,
+    workers: int | None = None,
+    candidate_dtype=np.float32,
+):
     """The k nearest training points of every query, sorted by (distance, training index).
 
     Returns (dist_QxK float64 exact Euclidean distances, idx_QxK int64 training indices).
@@ -180,8 +199,11 @@ def nearest_neighbours(train_NxF, queries_QxF, k: int, *, block_rows: int = 256,
     (1 MiB by default, so it stays in cache). Blocks of queries run on `workers` threads
     (default: the CPU count) with single-threaded BLAS, as scikit-learn's brute search does.
     """
-    index = train_NxF if isinstance(train_NxF, NeighbourIndex) else build_index(
-        train_NxF, chunk=chunk, k_max=k, candidate_dtype=candidate_dtype)
+    index = (
+        train_NxF
+        if isinstance(train_NxF, NeighbourIndex)
+        else build_index(train_NxF, chunk=chunk, k_max=k, candidate_dtype=candidate_dtype)
+    )
     train = index.train
     queries = _as_features(queries_QxF, "nearest_neighbours queries")
     n, f = train.shape
@@ -194,11 +216,12 @@ def nearest_neighbours(train_NxF, queries_QxF, k: int, *, block_rows: int = 256,
     idx = np.empty((queries.shape[0], k), dtype=np.int64)
 
     def run(start: int) -> None:
-        q = queries[start:start + block_rows]
-        d2, sel = _search_block(q, q - index.mean, train, index.train_aug, k, index.chunk, index.tol_scale,
-                                index.train_sq_max)
-        dist[start:start + d2.shape[0]] = np.sqrt(d2)
-        idx[start:start + d2.shape[0]] = sel
+        q = queries[start : start + block_rows]
+        d2, sel = _search_block(
+            q, q - index.mean, train, index.train_aug, k, index.chunk, index.tol_scale, index.train_sq_max
+        )
+        dist[start : start + d2.shape[0]] = np.sqrt(d2)
+        idx[start : start + d2.shape[0]] = sel
 
     workers = min(len(starts), os.cpu_count() or 1) if workers is None else max(1, workers)
     # Multithreaded BLAS on these small tiles only adds contention: one BLAS thread per worker.
@@ -239,8 +262,7 @@ def predict_all_k(train_NxF, targets_N, queries_QxF, k_max: int = K_MAX) -> np.n
     targets = _as_targets(targets_N, train.shape[0], "predict_all_k targets")
     dist, idx = nearest_neighbours(train, queries_QxF, k_max)
     neighbour_targets = targets[idx]
-    return np.stack([distance_weighted_mean(dist[:, :k], neighbour_targets[:, :k])
-                     for k in range(1, k_max + 1)])
+    return np.stack([distance_weighted_mean(dist[:, :k], neighbour_targets[:, :k]) for k in range(1, k_max + 1)])
 
 
 def translation_mae_fn(centres_Vx2, K_3x3, cam_t_m2c_Vx3) -> Callable[[np.ndarray], float]:
@@ -253,8 +275,9 @@ def translation_mae_fn(centres_Vx2, K_3x3, cam_t_m2c_Vx3) -> Callable[[np.ndarra
     centres = np.asarray(centres_Vx2, dtype=np.float64)
     t_gt = np.asarray(cam_t_m2c_Vx3, dtype=np.float64)
     if centres.ndim != 2 or centres.shape[1] != 2 or t_gt.shape != (centres.shape[0], 3):
-        raise KnnError(f"translation_mae_fn: expected centres (V, 2) and translations (V, 3), "
-                       f"got {centres.shape} and {t_gt.shape}")
+        raise KnnError(
+            f"translation_mae_fn: expected centres (V, 2) and translations (V, 3), got {centres.shape} and {t_gt.shape}"
+        )
 
     def error(t_z_V: np.ndarray) -> float:
         t = translation_from_centre_depth(centres, np.asarray(t_z_V, dtype=np.float64), K_3x3)
@@ -263,8 +286,9 @@ def translation_mae_fn(centres_Vx2, K_3x3, cam_t_m2c_Vx3) -> Callable[[np.ndarra
     return error
 
 
-def select_k(train_NxF, targets_N, val_QxF, error_fn: Callable[[np.ndarray], float],
-             k_max: int = K_MAX) -> tuple[int, np.ndarray]:
+def select_k(
+    train_NxF, targets_N, val_QxF, error_fn: Callable[[np.ndarray], float], k_max: int = K_MAX
+) -> tuple[int, np.ndarray]:
     """The K in 1..k_max whose validation predictions give the lowest `error_fn`.
 
     Ties go to the smallest K (the reference's `valid_err.index(min(valid_err)) + 1`).
@@ -308,11 +332,18 @@ class KnnDepthModel:
 
     def save(self, path) -> None:
         """Write the model to `path` (.npz) atomically (a temporary name, then a rename)."""
-        atomic.write_npz(path, {"features": self.features, "targets": self.targets, "k": np.int64(self.k),
-                                "format_version": np.int64(_FORMAT_VERSION)})
+        atomic.write_npz(
+            path,
+            {
+                "features": self.features,
+                "targets": self.targets,
+                "k": np.int64(self.k),
+                "format_version": np.int64(_FORMAT_VERSION),
+            },
+        )
 
     @classmethod
-    def load(cls, path) -> "KnnDepthModel":
+    def load(cls, path) -> KnnDepthModel:
         """Read a model written by `save` (np.load without pickle); validated."""
         path = Path(path)
         try:
@@ -321,8 +352,7 @@ class KnnDepthModel:
                 if missing:
                     raise KnnError(f"{path}: not a KnnDepthModel file, missing {sorted(missing)}")
                 if int(data["format_version"]) != _FORMAT_VERSION:
-                    raise KnnError(f"{path}: format_version {int(data['format_version'])}, "
-                                   f"expected {_FORMAT_VERSION}")
+                    raise KnnError(f"{path}: format_version {int(data['format_version'])}, expected {_FORMAT_VERSION}")
                 return cls(features=data["features"], targets=data["targets"], k=int(data["k"]))
         except (OSError, ValueError) as err:
             if isinstance(err, KnnError):
@@ -330,8 +360,9 @@ class KnnDepthModel:
             raise KnnError(f"{path}: cannot read a KnnDepthModel .npz ({err})") from None
 
 
-def fit_depth_knn(train_NxF, depths_N, val_QxF, error_fn: Callable[[np.ndarray], float],
-                  k_max: int = K_MAX) -> tuple[KnnDepthModel, np.ndarray]:
+def fit_depth_knn(
+    train_NxF, depths_N, val_QxF, error_fn: Callable[[np.ndarray], float], k_max: int = K_MAX
+) -> tuple[KnnDepthModel, np.ndarray]:
     """Fit the depth KNN: choose K by `error_fn` on the validation features (see select_k).
 
     Returns (model, validation errors (k_max,) for K = 1..k_max).

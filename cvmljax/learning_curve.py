@@ -7,6 +7,7 @@ heads on every crop. The autoencoder itself stays the one trained on every crop,
 isolates what the read-outs need; how the latent space itself grows with data shows in runs of
 different sizes (the demo, medium and bench presets).
 """
+
 from __future__ import annotations
 
 import json
@@ -28,11 +29,12 @@ def nested_subsets(lat: pipeline.Latents, sizes, seed: int, obj_id: int):
     train = rng.permutation(np.flatnonzero(~lat.is_val))
     val = rng.permutation(np.flatnonzero(lat.is_val))
     for n in sorted({int(s) for s in sizes if 0 < int(s) < len(train)}):
-        yield n, train[:n], val[:max(5, -(-n // 9))]
+        yield n, train[:n], val[: max(5, -(-n // 9))]
 
 
-def heads_learning_curve(run_dir, obj_ids, sizes, test_splits, heads_cfg, *, train_split: str = "train_pbr",
-                         seed: int = 0, echo=None) -> dict:
+def heads_learning_curve(
+    run_dir, obj_ids, sizes, test_splits, heads_cfg, *, train_split: str = "train_pbr", seed: int = 0, echo=None
+) -> dict:
     """AP(ADD(S)) and error medians per read-out against crops per object (see the module doc).
 
     Writes RUN_DIR/learning_curve.json and .png; a re-run with the same inputs reads them back.
@@ -41,12 +43,22 @@ def heads_learning_curve(run_dir, obj_ids, sizes, test_splits, heads_cfg, *, tra
     """
     run_dir = Path(run_dir)
     obj_ids = [int(o) for o in obj_ids]
-    inputs = {f"{o}/{s}": stages.sha256_file(pipeline.latents_path(run_dir, o, s))
-              for o in obj_ids for s in (train_split, *test_splits)}
-    inputs.update({f"{o}/heads": stages.sha256_file(pipeline.heads_dir(run_dir, o) / "heads_config.json")
-                   for o in obj_ids})
-    record = {"stage": "learning_curve", "version": _VERSION, "sizes": sorted(int(s) for s in sizes),
-              "splits": list(test_splits), "seed": int(seed), "inputs": inputs}
+    inputs = {
+        f"{o}/{s}": stages.sha256_file(pipeline.latents_path(run_dir, o, s))
+        for o in obj_ids
+        for s in (train_split, *test_splits)
+    }
+    inputs.update(
+        {f"{o}/heads": stages.sha256_file(pipeline.heads_dir(run_dir, o) / "heads_config.json") for o in obj_ids}
+    )
+    record = {
+        "stage": "learning_curve",
+        "version": _VERSION,
+        "sizes": sorted(int(s) for s in sizes),
+        "splits": list(test_splits),
+        "seed": int(seed),
+        "inputs": inputs,
+    }
     out = run_dir / CURVE_JSON
     if stages.stage_is_current(out, record) and (run_dir / CURVE_PNG).is_file():
         return json.loads(out.read_text())
@@ -59,8 +71,10 @@ def heads_learning_curve(run_dir, obj_ids, sizes, test_splits, heads_cfg, *, tra
             raise pipeline.PipelineError(f"{pipeline.latents_path(run_dir, o, train_split)}: no validation split")
         tests = {s: pipeline.load_latents(run_dir, o, s) for s in test_splits}
         n_full[o] = int((~lat.is_val).sum())
-        fits = [(n, readout.fit_heads(lat, tr, va, heads_cfg, obj_id=o, seed=seed).heads)
-                for n, tr, va in nested_subsets(lat, sizes, seed, o)]
+        fits = [
+            (n, readout.fit_heads(lat, tr, va, heads_cfg, obj_id=o, seed=seed).heads)
+            for n, tr, va in nested_subsets(lat, sizes, seed, o)
+        ]
         fits.append(("all", pipeline.load_heads(run_dir, o)))
         for n, fitted in fits:
             for s, test in tests.items():
@@ -69,8 +83,11 @@ def heads_learning_curve(run_dir, obj_ids, sizes, test_splits, heads_cfg, *, tra
                 echo(f"[learning curve] obj {o}: heads on {n_full[o] if n == 'all' else n} crops")
 
     points = sorted({n for n, _ in poses if n != "all"}) + ["all"]
-    result = {"sizes": [n if n != "all" else int(np.median(list(n_full.values()))) for n in points],
-              "n_train_full": {str(o): n for o, n in n_full.items()}, "splits": {}}
+    result = {
+        "sizes": [n if n != "all" else int(np.median(list(n_full.values()))) for n in points],
+        "n_train_full": {str(o): n for o, n in n_full.items()},
+        "splits": {},
+    }
     for s in test_splits:
         root = Path(poses[("all", s)][0].info["source_root"])
         models_dir = evaluate.models_dir_for(root)
@@ -83,8 +100,9 @@ def heads_learning_curve(run_dir, obj_ids, sizes, test_splits, heads_cfg, *, tra
         result["splits"][s] = {
             "objects": [len(poses[(n, s)]) for n in points],
             "ap_adds": {r: [rep["mean"]["ap_adds"][r] for rep in reports] for r in readouts},
-            "rotation_error_deg_median": {r: [rep["mean"]["rotation_error_deg_median"][r] for rep in reports]
-                                          for r in readouts},
+            "rotation_error_deg_median": {
+                r: [rep["mean"]["rotation_error_deg_median"][r] for rep in reports] for r in readouts
+            },
             "translation_error_mm_median": [rep["mean"]["translation_error_mm_median"] for rep in reports],
         }
     plot(run_dir / CURVE_PNG, result)
@@ -106,9 +124,11 @@ def plot(path, result: dict) -> Path:
             axes[0].plot(x, 100 * np.asarray(curve["ap_adds"][r]), style, marker="o", label=f"{r}, {s}")
             axes[1].plot(x, curve["rotation_error_deg_median"][r], style, marker="o", label=f"{r}, {s}")
         axes[2].plot(x, curve["translation_error_mm_median"], marker="o", label=s)
-    for ax, ylabel, title in ((axes[0], "AP(ADD(S)) %", "ADD(S) at 10 % of the diameter"),
-                              (axes[1], "median rotation error (deg)", "rotation"),
-                              (axes[2], "median translation error (mm)", "translation (centre MLP + KNN)")):
+    for ax, ylabel, title in (
+        (axes[0], "AP(ADD(S)) %", "ADD(S) at 10 % of the diameter"),
+        (axes[1], "median rotation error (deg)", "rotation"),
+        (axes[2], "median translation error (mm)", "translation (centre MLP + KNN)"),
+    ):
         ax.set(xscale="log", xlabel="training crops per object (heads)", ylabel=ylabel, title=title)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
@@ -124,9 +144,13 @@ def table(result: dict) -> str:
     lines = [head, "-" * len(head)]
     for i, n in enumerate(result["sizes"]):
         row = f"{n:>12}"
-        row += "".join(f"{100 * result['splits'][s]['ap_adds'][r][i]:>21.1f}%"
-                       for s in splits for r in ("cvml", "codebook"))
-        row += "".join(f"{result['splits'][s]['rotation_error_deg_median']['cvml'][i]:>16.1f} / "
-                       f"{result['splits'][s]['rotation_error_deg_median']['codebook'][i]:<5.1f}" for s in splits)
+        row += "".join(
+            f"{100 * result['splits'][s]['ap_adds'][r][i]:>21.1f}%" for s in splits for r in ("cvml", "codebook")
+        )
+        row += "".join(
+            f"{result['splits'][s]['rotation_error_deg_median']['cvml'][i]:>16.1f} / "
+            f"{result['splits'][s]['rotation_error_deg_median']['codebook'][i]:<5.1f}"
+            for s in splits
+        )
         lines.append(row)
     return "\n".join(lines)

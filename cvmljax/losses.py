@@ -1,4 +1,5 @@
 """The autoencoder's losses, summed over the batch as the reference does (docs/method.md, Training and augmentation)."""
+
 from __future__ import annotations
 
 import jax
@@ -18,8 +19,9 @@ def kl_divergence(mu_BxL: jax.Array, logvar_BxL: jax.Array) -> jax.Array:
     return -0.5 * jnp.sum(1.0 + logvar - mu * mu - jnp.exp(logvar))
 
 
-def elbo_loss(recon_BxSxSx3: jax.Array, target_BxSxSx3: jax.Array, mu_BxL: jax.Array,
-              logvar_BxL: jax.Array, kl_weight: float) -> tuple[jax.Array, dict[str, jax.Array]]:
+def elbo_loss(
+    recon_BxSxSx3: jax.Array, target_BxSxSx3: jax.Array, mu_BxL: jax.Array, logvar_BxL: jax.Array, kl_weight: float
+) -> tuple[jax.Array, dict[str, jax.Array]]:
     """The reference's per-batch loss: SSE + kl_weight * KL, and its two terms.
 
     Returns (loss, {"recon": SSE, "kl": KL}); the KL is reported even where kl_weight is 0.

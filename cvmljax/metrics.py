@@ -8,11 +8,12 @@ the diameter, averaged over objects) is here too; the BOP19 protocol is in cvmlj
 Projection is plain pinhole like bop_toolkit's misc.project_pts: no check that points are in
 front of the camera (an estimate behind it just gets a large error).
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Mapping, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -24,8 +25,21 @@ _MAX_ENTRIES = 8 * 2**20
 
 # LineMod object names (BOP obj_id), for tables.
 LINEMOD_NAMES = {
-    1: "ape", 2: "benchvise", 3: "bowl", 4: "cam", 5: "can", 6: "cat", 7: "cup", 8: "driller",
-    9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher", 13: "iron", 14: "lamp", 15: "phone",
+    1: "ape",
+    2: "benchvise",
+    3: "bowl",
+    4: "cam",
+    5: "can",
+    6: "cat",
+    7: "cup",
+    8: "driller",
+    9: "duck",
+    10: "eggbox",
+    11: "glue",
+    12: "holepuncher",
+    13: "iron",
+    14: "lamp",
+    15: "phone",
 }
 # The LineMod protocol's objects (bowl 3 and cup 7 left out; docs/method.md, Metrics and BOP19).
 LINEMOD_OBJ_IDS = (1, 2, 4, 5, 6, 8, 9, 10, 11, 12, 13, 14, 15)
@@ -123,15 +137,17 @@ def _per_symmetry_max(pts, R_e, t_e, R_g, t_g, syms, K, chunk_entries: int) -> n
         t_gs = np.matmul(R_g[b][:, None], t_s[None, :, :, None])[..., 0] + t_g[b][:, None, :]
         if K is None:
             # P_e x - P_gs x = (R_e - R_gs) x + (t_e - t_gs): one product per symmetry.
-            diff = _affine_rows((R_e[b][:, None] - R_gs).reshape(-1, 3, 3),
-                                (t_e[b][:, None] - t_gs).reshape(-1, 3), pts_3xN)
+            diff = _affine_rows(
+                (R_e[b][:, None] - R_gs).reshape(-1, 3, 3), (t_e[b][:, None] - t_gs).reshape(-1, 3), pts_3xN
+            )
             sq = np.einsum("xcn,xcn->xn", diff, diff)
         else:
             # Homogeneous image points K (R x + t) = (K R) x + K t, then divide by the third.
             K_b = K[b]
             est = _affine_rows(K_b @ R_e[b], np.einsum("pij,pj->pi", K_b, t_e[b]), pts_3xN)
-            gt = _affine_rows((K_b[:, None] @ R_gs).reshape(-1, 3, 3),
-                              np.einsum("pij,psj->psi", K_b, t_gs).reshape(-1, 3), pts_3xN)
+            gt = _affine_rows(
+                (K_b[:, None] @ R_gs).reshape(-1, 3, 3), np.einsum("pij,psj->psi", K_b, t_gs).reshape(-1, 3), pts_3xN
+            )
             uv_e = est[:, :2] / est[:, 2:3]
             uv_g = (gt[:, :2] / gt[:, 2:3]).reshape(m, s, 2, n)
             d = uv_g - uv_e[:, None]
@@ -253,16 +269,25 @@ class LinemodReport:
         lines = [f"| object | metric | instances | {title} (%) |", "|---|---|---:|---:|"]
         for obj_id in sorted(self.accuracy):
             name = names.get(obj_id, f"obj {obj_id}")
-            lines.append(f"| {name} ({obj_id}) | {self.metric[obj_id]} | {self.counts[obj_id]} | "
-                         f"{self.accuracy[obj_id]:.2f} |")
+            lines.append(
+                f"| {name} ({obj_id}) | {self.metric[obj_id]} | {self.counts[obj_id]} | {self.accuracy[obj_id]:.2f} |"
+            )
         lines.append(f"| **mean** | | {sum(self.counts.values())} | **{self.mean:.2f}** |")
         return "\n".join(lines)
 
 
-def evaluate_linemod(models_info: Mapping[int, ModelInfo], model_points: Mapping[int, np.ndarray],
-                     obj_ids: Sequence[int], R_est, t_est, R_gt, t_gt, *,
-                     symmetric_obj_ids: Sequence[int] | None = None,
-                     threshold: float = 0.1) -> LinemodReport:
+def evaluate_linemod(
+    models_info: Mapping[int, ModelInfo],
+    model_points: Mapping[int, np.ndarray],
+    obj_ids: Sequence[int],
+    R_est,
+    t_est,
+    R_gt,
+    t_gt,
+    *,
+    symmetric_obj_ids: Sequence[int] | None = None,
+    threshold: float = 0.1,
+) -> LinemodReport:
     """The LineMod protocol (as the reference's evaluate.py): per instance ADD, or ADD-S for a
     symmetric object (default: any symmetry in models_info; LineMod: eggbox 10, glue 11), is
     correct when < threshold x diameter; accuracy per object; AP(ADD(S)) = their mean.
@@ -281,12 +306,17 @@ def evaluate_linemod(models_info: Mapping[int, ModelInfo], model_points: Mapping
         if obj_id not in models_info or obj_id not in model_points:
             raise MetricsError(f"evaluate_linemod: obj_id {obj_id} has no models_info entry or model points")
         rows = obj_ids == obj_id
-        symmetric = (obj_id in symmetric_obj_ids) if symmetric_obj_ids is not None \
-            else is_symmetric(models_info[obj_id])
-        error = (adds if symmetric else add)(model_points[obj_id], R_est[rows], t_est[rows],
-                                             R_gt[rows], t_gt[rows])
+        symmetric = (
+            (obj_id in symmetric_obj_ids) if symmetric_obj_ids is not None else is_symmetric(models_info[obj_id])
+        )
+        error = (adds if symmetric else add)(model_points[obj_id], R_est[rows], t_est[rows], R_gt[rows], t_gt[rows])
         accuracy[obj_id] = 100.0 * float(np.mean(error < threshold * models_info[obj_id].diameter))
         counts[obj_id] = int(rows.sum())
         metric[obj_id] = "ADD-S" if symmetric else "ADD"
-    return LinemodReport(accuracy=accuracy, counts=counts, metric=metric,
-                         mean=float(np.mean(list(accuracy.values()))), threshold=threshold)
+    return LinemodReport(
+        accuracy=accuracy,
+        counts=counts,
+        metric=metric,
+        mean=float(np.mean(list(accuracy.values()))),
+        threshold=threshold,
+    )

@@ -12,6 +12,7 @@ starts from that side and doubles it 5 (AAE: 4) times, so it reproduces the inpu
 Channel widths scale with ModelConfig.width: c -> max(1, round(c * width)), as in
 ../shared/bench/torch_reference.py; the latent size stays latent_dim.
 """
+
 from __future__ import annotations
 
 import jax
@@ -54,20 +55,19 @@ class Conv(nnx.Conv):
     """
 
     def __call__(self, x_BxHxWxC: jax.Array) -> jax.Array:
-        y = conv2d(x_BxHxWxC.astype(self.dtype), self.kernel[...].astype(self.dtype),
-                   self.strides[0], self.padding[0][0])
+        y = conv2d(
+            x_BxHxWxC.astype(self.dtype), self.kernel[...].astype(self.dtype), self.strides[0], self.padding[0][0]
+        )
         return y + self.bias[...].astype(self.dtype)[None, None, None, :]
 
 
 def _conv(cin, cout, kernel, stride, dtype, rngs):
     pad = kernel // 2  # explicit: "SAME" pads stride-2 layers (1, 2) and shifts the maps
-    return Conv(cin, cout, (kernel, kernel), (stride, stride), padding=((pad, pad), (pad, pad)),
-                dtype=dtype, rngs=rngs)
+    return Conv(cin, cout, (kernel, kernel), (stride, stride), padding=((pad, pad), (pad, pad)), dtype=dtype, rngs=rngs)
 
 
 def _bn(num_features, dtype, rngs):
-    return nnx.BatchNorm(num_features, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, dtype=dtype,
-                         rngs=rngs)
+    return nnx.BatchNorm(num_features, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, dtype=dtype, rngs=rngs)
 
 
 def upsample_nearest_2x(x_BxHxWxC: jax.Array) -> jax.Array:
@@ -83,8 +83,7 @@ def phase_kernels(kernel_5x5xIxO: jax.Array) -> jax.Array:
     Output channel (2a + b) * O + o is phase (a, b) (output pixel (2i + a, 2j + b)) of channel o.
     """
     taps = jnp.asarray(_PHASE_TAPS, kernel_5x5xIxO.dtype)
-    k = jnp.einsum("aiu,bjv,uvco->ijcabo", taps, taps, kernel_5x5xIxO,
-                   precision=jax.lax.Precision.HIGHEST)
+    k = jnp.einsum("aiu,bjv,uvco->ijcabo", taps, taps, kernel_5x5xIxO, precision=jax.lax.Precision.HIGHEST)
     cin, cout = kernel_5x5xIxO.shape[2:]
     return k.reshape(3, 3, cin, 4 * cout)
 
@@ -178,15 +177,24 @@ class Decoder(nnx.Module):
     act is ELU then BatchNorm for CVML-base, BatchNorm then ELU for CVML-18/34.
     """
 
-    def __init__(self, latent_dim: int, side: int, c_first: int, width: float, *, bn_first: bool,
-                 fast: bool, dtype, rngs: nnx.Rngs):
+    def __init__(
+        self,
+        latent_dim: int,
+        side: int,
+        c_first: int,
+        width: float,
+        *,
+        bn_first: bool,
+        fast: bool,
+        dtype,
+        rngs: nnx.Rngs,
+    ):
         self.side, self.c_first, self.bn_first = side, c_first, bn_first
         flat = c_first * side * side
         self.dense = nnx.Linear(latent_dim, flat, dtype=dtype, rngs=rngs)
         self.dense_bn = _bn(flat, dtype, rngs)
         chans = [c_first] + [channels(c, width) for c in DECODER_WIDTHS] + [3]
-        self.convs = nnx.List([UpConv(chans[i], chans[i + 1], fast=fast, dtype=dtype, rngs=rngs)
-                               for i in range(5)])
+        self.convs = nnx.List([UpConv(chans[i], chans[i + 1], fast=fast, dtype=dtype, rngs=rngs) for i in range(5)])
         self.norms = nnx.List([_bn(c, dtype, rngs) for c in chans[1:-1]])
 
     def _act(self, x, norm, train):
@@ -224,9 +232,16 @@ class CvmlVAE(nnx.Module):
         flat = self.encoder.out_channels * side * side
         self.fc_mu = nnx.Linear(flat, cfg.latent_dim, dtype=dtype, rngs=rngs)
         self.fc_logvar = nnx.Linear(flat, cfg.latent_dim, dtype=dtype, rngs=rngs)
-        self.decoder = Decoder(cfg.latent_dim, side, self.encoder.out_channels, cfg.width,
-                               bn_first=cfg.arch != "base", fast=cfg.fast_decoder, dtype=dtype,
-                               rngs=rngs)
+        self.decoder = Decoder(
+            cfg.latent_dim,
+            side,
+            self.encoder.out_channels,
+            cfg.width,
+            bn_first=cfg.arch != "base",
+            fast=cfg.fast_decoder,
+            dtype=dtype,
+            rngs=rngs,
+        )
 
     def encode(self, images_BxSxSx3, *, train: bool = False):
         """(mu_BxL, logvar_BxL) in float32 of images in [0, 1]."""
@@ -266,8 +281,9 @@ class AAE(nnx.Module):
         self.fc_latent = nnx.Linear(flat, cfg.latent_dim, dtype=dtype, rngs=rngs)
         self.dense = nnx.Linear(cfg.latent_dim, flat, dtype=dtype, rngs=rngs)
         dec = widths[::-1] + [3]  # 512 (dense) -> 512 -> 256 -> 128 -> 3
-        self.up_convs = nnx.List([UpConv(dec[i], dec[i + 1], fast=cfg.fast_decoder, dtype=dtype,
-                                         rngs=rngs) for i in range(4)])
+        self.up_convs = nnx.List(
+            [UpConv(dec[i], dec[i + 1], fast=cfg.fast_decoder, dtype=dtype, rngs=rngs) for i in range(4)]
+        )
 
     def encode(self, images_BxSxSx3, *, train: bool = False):
         """(latent_BxL, zeros_BxL) in float32; `train` is accepted for the common API."""

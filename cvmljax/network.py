@@ -13,8 +13,9 @@ R_Bx3x3, centre_Bx2 px)`; the centre MLP reads cvmljax.readout's centre features
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -49,8 +50,11 @@ class ModelBox:
     @classmethod
     def from_record(cls, record: Mapping) -> ModelBox:
         """The box of a predictor.json entry (`to_record`'s output)."""
-        return cls(float(record["diameter"]), np.asarray(record["min_xyz"], np.float64),
-                   np.asarray(record["size_xyz"], np.float64))
+        return cls(
+            float(record["diameter"]),
+            np.asarray(record["min_xyz"], np.float64),
+            np.asarray(record["size_xyz"], np.float64),
+        )
 
     def to_record(self) -> dict:
         return {"diameter": self.diameter, "min_xyz": self.min_xyz.tolist(), "size_xyz": self.size_xyz.tolist()}
@@ -104,9 +108,11 @@ def _unstringify(tree, like):
 
 def head_to_tree(head) -> dict:
     """A cvmljax.heads.MLPHead as a nested dict of arrays with string keys."""
-    return {"layers": {str(i): {"kernel": layer["kernel"], "bias": layer["bias"]}
-                       for i, layer in enumerate(head.layers)},
-            "in_shift": head.in_shift, "in_scale": head.in_scale}
+    return {
+        "layers": {str(i): {"kernel": layer["kernel"], "bias": layer["bias"]} for i, layer in enumerate(head.layers)},
+        "in_shift": head.in_shift,
+        "in_scale": head.in_scale,
+    }
 
 
 def head_from_tree(tree) -> MLPHead:
@@ -125,7 +131,7 @@ def _encoder_part(model, arch: str):
     return EncoderPart(_ENCODE_ATTRS.get(arch, _VAE_ENCODE_ATTRS))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _network_parts(model_cfg: ModelConfig):
     """(graphdef, abstract params, abstract stats, encode fn) of a config's encoder (no init)."""
 
@@ -149,8 +155,9 @@ def make_network(model_cfg: ModelConfig) -> Callable:
     size = model_cfg.image_size
 
     def network(weights, crops_BxSxSx3, boxes_Bx4):
-        part = nnx.merge(graphdef, _unstringify(weights["encoder"], like_params),
-                         _unstringify(weights["batch_stats"], like_stats))
+        part = nnx.merge(
+            graphdef, _unstringify(weights["encoder"], like_params), _unstringify(weights["batch_stats"], like_stats)
+        )
         mu, _ = encode(part, crops_BxSxSx3.astype(jnp.float32) / 255.0, train=False)
         R = geometry.rot6d_to_matrix(mlp_apply(head_from_tree(weights["rotation"]), mu))
         features = readout.centre_features_jax(mu, boxes_Bx4, size)
@@ -160,7 +167,7 @@ def make_network(model_cfg: ModelConfig) -> Callable:
     return network
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def jitted_network(model_cfg: ModelConfig) -> Callable:
     """make_network(model_cfg), jitted once per config (objects with one config share it)."""
     return jax.jit(make_network(model_cfg))
@@ -175,14 +182,22 @@ def abstract_weights(model_cfg: ModelConfig, rotation_sizes, centre_sizes) -> di
         return jax.ShapeDtypeStruct(tuple(shape), dtype, sharding=sharding)
 
     def head(sizes):
-        return {"layers": {str(i): {"kernel": leaf((a, b)), "bias": leaf((b,))}
-                           for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:]))},
-                "in_shift": leaf((sizes[0],)), "in_scale": leaf((sizes[0],))}
+        return {
+            "layers": {
+                str(i): {"kernel": leaf((a, b)), "bias": leaf((b,))}
+                for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:]))
+            },
+            "in_shift": leaf((sizes[0],)),
+            "in_scale": leaf((sizes[0],)),
+        }
 
     to_leaf = lambda x: leaf(x.shape, x.dtype)  # noqa: E731
-    return {"encoder": jax.tree.map(to_leaf, _stringify(like_params)),
-            "batch_stats": jax.tree.map(to_leaf, _stringify(like_stats)),
-            "rotation": head(rotation_sizes), "centre": head(centre_sizes)}
+    return {
+        "encoder": jax.tree.map(to_leaf, _stringify(like_params)),
+        "batch_stats": jax.tree.map(to_leaf, _stringify(like_stats)),
+        "rotation": head(rotation_sizes),
+        "centre": head(centre_sizes),
+    }
 
 
 def head_sizes(head_tree) -> tuple[int, ...]:
@@ -196,8 +211,12 @@ def weights_from_model(model, model_cfg: ModelConfig, rotation_head, centre_head
     """The network weights tree of a trained autoencoder (nnx module) and its two MLP heads."""
     _, params, stats = nnx.split(_encoder_part(model, model_cfg.arch), nnx.Param, nnx.BatchStat)
     to_array = lambda x: jnp.asarray(x)  # noqa: E731
-    weights = {"encoder": _stringify(nnx.to_pure_dict(params)), "batch_stats": _stringify(nnx.to_pure_dict(stats)),
-               "rotation": head_to_tree(rotation_head), "centre": head_to_tree(centre_head)}
+    weights = {
+        "encoder": _stringify(nnx.to_pure_dict(params)),
+        "batch_stats": _stringify(nnx.to_pure_dict(stats)),
+        "rotation": head_to_tree(rotation_head),
+        "centre": head_to_tree(centre_head),
+    }
     weights = jax.tree.map(to_array, weights)
     check_weights(weights, model_cfg, f"object weights ({model_cfg.arch})")
     return weights
@@ -224,6 +243,7 @@ def check_K(K, name: str = "K") -> np.ndarray:
     if not np.all(np.isfinite(K)):
         raise PredictorError(f"{name}: not finite ({K.tolist()})")
     if not (K[0, 0] > 0 and K[1, 1] > 0) or not np.allclose(K[2], [0.0, 0.0, 1.0]):
-        raise PredictorError(f"{name}: expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, "
-                             f"got {K.tolist()}")
+        raise PredictorError(
+            f"{name}: expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {K.tolist()}"
+        )
     return K

@@ -6,6 +6,7 @@ Crop overlays project through the crop-aware intrinsics of the crop window (crop
 so they are drawn in the crop's own pixels; image overlays project with the image's K onto the
 dataset's RGB image. Every PNG is written under a temporary name and renamed.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -18,8 +19,12 @@ from cvmljax.geometry import BOX_EDGES
 from cvmljax.images import ImageError, read_rgb
 
 GT_COLOUR = (0, 200, 0)  # RGB
-READOUT_COLOURS = {"cvml": (230, 30, 30), "codebook": (40, 110, 255), "chance": (200, 0, 200),
-                   "mean_rotation": (230, 160, 0)}
+READOUT_COLOURS = {
+    "cvml": (230, 30, 30),
+    "codebook": (40, 110, 255),
+    "chance": (200, 0, 200),
+    "mean_rotation": (230, 160, 0),
+}
 
 
 class OverlayError(ValueError):
@@ -39,8 +44,15 @@ def draw_box(image_HxWx3: np.ndarray, corners_uv_8x2: np.ndarray, colour, thickn
     limit = 1 << 20  # keep far-off corners inside OpenCV's coordinate range
     fixed = np.clip(fixed, -limit, limit)
     for a, b in BOX_EDGES:
-        cv2.line(out, tuple(int(v) for v in fixed[a]), tuple(int(v) for v in fixed[b]), tuple(int(c) for c in colour),
-                 thickness, cv2.LINE_AA, shift=4)
+        cv2.line(
+            out,
+            tuple(int(v) for v in fixed[a]),
+            tuple(int(v) for v in fixed[b]),
+            tuple(int(c) for c in colour),
+            thickness,
+            cv2.LINE_AA,
+            shift=4,
+        )
     return out
 
 
@@ -85,7 +97,7 @@ def grid(images: list[np.ndarray], cols: int, sep: int = 2) -> np.ndarray:
     out = np.full((rows * (h + sep) - sep, cols * (w + sep) - sep, 3), 255, np.uint8)
     for i, im in enumerate(images):
         r, c = divmod(i, cols)
-        out[r * (h + sep):r * (h + sep) + h, c * (w + sep):c * (w + sep) + w] = im
+        out[r * (h + sep) : r * (h + sep) + h, c * (w + sep) : c * (w + sep) + w] = im
     return out
 
 
@@ -102,10 +114,12 @@ def legend(readouts, width: int) -> np.ndarray:
 
 def sample_rows(n: int, count: int, seed: int = 0) -> np.ndarray:
     """A seeded sorted sample of min(count, n) row indices."""
-    return np.sort(np.random.default_rng(seed).permutation(n)[:min(count, n)])
+    return np.sort(np.random.default_rng(seed).permutation(n)[: min(count, n)])
 
 
-def crop_sheet(poses, crops, info: bop.ModelInfo, rows, readouts=("cvml", "codebook"), scale: int | None = None) -> np.ndarray:
+def crop_sheet(
+    poses, crops, info: bop.ModelInfo, rows, readouts=("cvml", "codebook"), scale: int | None = None
+) -> np.ndarray:
     """A labelled grid of crops (rows of `crops`) with GT and read-out boxes, upscaled `scale` x.
 
     poses: cvmljax.pipeline.SplitPoses whose rows match `crops` (latents are in shard row order).
@@ -123,8 +137,7 @@ def crop_sheet(poses, crops, info: bop.ModelInfo, rows, readouts=("cvml", "codeb
         x0, y0, side = m["crop_window"][i]
         # The upscaled crop is the same window seen at scale x the resolution.
         estimates = [(poses.R[r][i], poses.t[i], READOUT_COLOURS[r]) for r in readouts]
-        tile = crop_overlay(image, (x0, y0, side), m["K"][i], info,
-                            (m["cam_R_m2c"][i], m["cam_t_m2c"][i]), estimates)
+        tile = crop_overlay(image, (x0, y0, side), m["K"][i], info, (m["cam_R_m2c"][i], m["cam_t_m2c"][i]), estimates)
         tiles.append(_label(tile, f"s{int(m['scene_id'][i])} im{int(m['im_id'][i])}"))
     sheet = grid(tiles, cols=min(4, len(tiles)))
     return np.concatenate([legend(readouts, sheet.shape[1]), sheet], axis=0)
@@ -134,13 +147,20 @@ def image_overlay(image_rgb, entries, readouts=("cvml", "codebook")) -> np.ndarr
     """All objects of one image: entries = [(ModelInfo, K, (R_gt, t_gt), {readout: (R, t)})]."""
     out = np.asarray(image_rgb, np.uint8)
     for info, K, gt, est in entries:
-        out = draw_poses(out, info, K, gt, [(est[r][0], est[r][1], READOUT_COLOURS[r]) for r in readouts],
-                         thickness=2)
+        out = draw_poses(out, info, K, gt, [(est[r][0], est[r][1], READOUT_COLOURS[r]) for r in readouts], thickness=2)
     return np.concatenate([legend(readouts, out.shape[1]), out], axis=0)
 
 
-def write_split_overlays(out_dir, poses_list, models_info: dict, *, crops_per_object: int = 8,
-                         images: int = 4, readouts=("cvml", "codebook"), seed: int = 0) -> list[Path]:
+def write_split_overlays(
+    out_dir,
+    poses_list,
+    models_info: dict,
+    *,
+    crops_per_object: int = 8,
+    images: int = 4,
+    readouts=("cvml", "codebook"),
+    seed: int = 0,
+) -> list[Path]:
     """Crop sheets (one per object) and full-image overlays (a seeded sample of images) as PNGs.
 
     poses_list: cvmljax.pipeline.SplitPoses, one per object of one split; their info names the

@@ -15,6 +15,7 @@ fingerprint of its inputs (file contents, or a shard folder's manifest, which al
 its samples) and of its config. A stage whose outputs exist with a matching fingerprint is
 skipped; a changed input or config redoes it. Same inputs and seeds -> the same files.
 """
+
 from __future__ import annotations
 
 import json
@@ -25,11 +26,10 @@ import numpy as np
 
 from cvmljax import atomic, batches, checkpoint, codebook, encode, heads, knn, readout, shards, stages, train
 from cvmljax.readout import READOUTS, Heads, SplitPoses
-from cvmljax.stages import sha256_file, sha256_tree, stage_is_current, write_stage
 
 # TEMP: cvmljax/demo.py (being rewritten on main) reaches these (and the stages imported above)
 # as pipeline.*; after the merge it imports cvmljax.stages and this line goes.
-from cvmljax.stages import STAGE_SUFFIX, fingerprint  # noqa: F401, E402
+from cvmljax.stages import STAGE_SUFFIX, fingerprint, sha256_file, sha256_tree, stage_is_current, write_stage  # noqa: F401, E402
 
 RUN_JSON = "run.json"
 _LATENTS_VERSION = 1
@@ -105,8 +105,11 @@ def update_run(run_dir, **fields) -> dict:
         if isinstance(value, dict) and isinstance(info.get(key), dict):
             merged = dict(info[key])
             for k, v in value.items():
-                merged[str(k)] = ({**merged[str(k)], **{str(a): b for a, b in v.items()}}
-                                  if isinstance(v, dict) and isinstance(merged.get(str(k)), dict) else v)
+                merged[str(k)] = (
+                    {**merged[str(k)], **{str(a): b for a, b in v.items()}}
+                    if isinstance(v, dict) and isinstance(merged.get(str(k)), dict)
+                    else v
+                )
             info[key] = merged
         else:
             info[key] = value
@@ -139,8 +142,10 @@ def _ae_fingerprint(run_dir, obj_id: int, which: str) -> dict:
     folder = ae_dir(run_dir, obj_id)
     ckpt = folder / "checkpoints" / which
     if not (folder / "config.json").is_file() or not ckpt.is_dir():
-        raise PipelineError(f"{folder}: no trained autoencoder (config.json and checkpoints/{which}); "
-                            f"train it first (cvml train-ae SHARD_DIR --out {folder})")
+        raise PipelineError(
+            f"{folder}: no trained autoencoder (config.json and checkpoints/{which}); "
+            f"train it first (cvml train-ae SHARD_DIR --out {folder})"
+        )
     return {"config": sha256_file(folder / "config.json"), "checkpoint": sha256_tree(ckpt), "which": which}
 
 
@@ -158,22 +163,38 @@ def train_ae(run_dir, obj_id: int, shard_dir, ae_cfg, *, progress: bool = False,
     """
     data = shards.open_shards(shard_dir)
     if data.image_size != ae_cfg.model.image_size:
-        raise PipelineError(f"{shard_dir}: crops are {data.image_size} px, the AE config has "
-                            f"model.image_size={ae_cfg.model.image_size}")
+        raise PipelineError(
+            f"{shard_dir}: crops are {data.image_size} px, the AE config has model.image_size={ae_cfg.model.image_size}"
+        )
     train_idx, val_idx = batches.ae_split(data, ae_cfg.train)
-    update_run(run_dir, objects=sorted(set(read_run(run_dir).get("objects", [])) | {int(obj_id)}),
-               ae={str(int(obj_id)): {"shard_dir": str(Path(shard_dir).resolve()), "arch": ae_cfg.model.arch,
-                                      "image_size": ae_cfg.model.image_size}})
-    return train.train_autoencoder(ae_cfg, batches.Subset(data, train_idx), batches.Subset(data, val_idx),
-                                   ae_dir(run_dir, obj_id), resume=True, progress=progress,
-                                   max_steps=max_steps)
+    update_run(
+        run_dir,
+        objects=sorted(set(read_run(run_dir).get("objects", [])) | {int(obj_id)}),
+        ae={
+            str(int(obj_id)): {
+                "shard_dir": str(Path(shard_dir).resolve()),
+                "arch": ae_cfg.model.arch,
+                "image_size": ae_cfg.model.image_size,
+            }
+        },
+    )
+    return train.train_autoencoder(
+        ae_cfg,
+        batches.Subset(data, train_idx),
+        batches.Subset(data, val_idx),
+        ae_dir(run_dir, obj_id),
+        resume=True,
+        progress=progress,
+        max_steps=max_steps,
+    )
 
 
 # -------------------------------------------------------------------------------- latents
 
 
-def encode_split(run_dir, obj_id: int, shard_dir, split_name: str, *, which: str = "best",
-                 batch_size: int = 256, force: bool = False) -> Path:
+def encode_split(
+    run_dir, obj_id: int, shard_dir, split_name: str, *, which: str = "best", batch_size: int = 256, force: bool = False
+) -> Path:
     """Encode a shard folder's crops with the object's frozen AE -> RUN_DIR/obj/latents/<split>.npz.
 
     The npz (cvmljax.encode.save_latents) holds mu (N, L) float32, every shard metadata field
@@ -186,8 +207,14 @@ def encode_split(run_dir, obj_id: int, shard_dir, split_name: str, *, which: str
     out = latents_path(run_dir, obj_id, split_name)
     data = shards.open_shards(shard_dir)
     manifest_digest = sha256_file(shard_dir / shards.MANIFEST)
-    record = {"stage": "encode", "version": _LATENTS_VERSION, "obj_id": int(obj_id), "split": split_name,
-              "shards": manifest_digest, "ae": _ae_fingerprint(run_dir, obj_id, which)}
+    record = {
+        "stage": "encode",
+        "version": _LATENTS_VERSION,
+        "obj_id": int(obj_id),
+        "split": split_name,
+        "shards": manifest_digest,
+        "ae": _ae_fingerprint(run_dir, obj_id, which),
+    }
     if not force and stage_is_current(out, record):
         return out
     objs = np.unique(data.meta["obj_id"])
@@ -195,8 +222,10 @@ def encode_split(run_dir, obj_id: int, shard_dir, split_name: str, *, which: str
         raise PipelineError(f"{shard_dir}: holds object(s) {objs.tolist()}, expected only {int(obj_id)}")
     model, cfg = train.load_autoencoder(ae_dir(run_dir, obj_id), which=which)
     if data.image_size != cfg.model.image_size:
-        raise PipelineError(f"{shard_dir}: crops are {data.image_size} px, the autoencoder in "
-                            f"{ae_dir(run_dir, obj_id)} takes {cfg.model.image_size} px")
+        raise PipelineError(
+            f"{shard_dir}: crops are {data.image_size} px, the autoencoder in "
+            f"{ae_dir(run_dir, obj_id)} takes {cfg.model.image_size} px"
+        )
     mu = encode.encode_shards(model, data.crops, batch_size)
     arrays = {"row": np.arange(len(data), dtype=np.int64)}
     arrays.update({k: np.asarray(v) for k, v in data.meta.items()})
@@ -206,17 +235,28 @@ def encode_split(run_dir, obj_id: int, shard_dir, split_name: str, *, which: str
         is_val[val_idx] = True
         arrays["is_val"] = is_val
     manifest = data.manifest
-    info = {"split": split_name, "shard_dir": str(shard_dir.resolve()), "dataset": manifest.get("dataset"),
-            "shard_split": manifest.get("split"), "source_root": manifest.get("source_root"),
-            "source_split": (manifest.get("arguments") or {}).get("split", manifest.get("split")),
-            "targets_file": (manifest.get("arguments") or {}).get("targets_file"),
-            "has_targets": data.targets is not None, "image_size": data.image_size,
-            "latent_dim": int(mu.shape[1]), "obj_id": int(obj_id), "ae_which": which}
+    info = {
+        "split": split_name,
+        "shard_dir": str(shard_dir.resolve()),
+        "dataset": manifest.get("dataset"),
+        "shard_split": manifest.get("split"),
+        "source_root": manifest.get("source_root"),
+        "source_split": (manifest.get("arguments") or {}).get("split", manifest.get("split")),
+        "targets_file": (manifest.get("arguments") or {}).get("targets_file"),
+        "has_targets": data.targets is not None,
+        "image_size": data.image_size,
+        "latent_dim": int(mu.shape[1]),
+        "obj_id": int(obj_id),
+        "ae_which": which,
+    }
     atomic.write_json(_info_path(out), info)
     encode.save_latents(out, mu, arrays)
     write_stage(out, record)
-    update_run(run_dir, objects=sorted(set(read_run(run_dir).get("objects", [])) | {int(obj_id)}),
-               shard_dirs={split_name: {str(int(obj_id)): str(shard_dir.resolve())}})
+    update_run(
+        run_dir,
+        objects=sorted(set(read_run(run_dir).get("objects", [])) | {int(obj_id)}),
+        shard_dirs={split_name: {str(int(obj_id)): str(shard_dir.resolve())}},
+    )
     return out
 
 
@@ -265,8 +305,10 @@ def _train_latents_split(run_dir, obj_id: int, train_split: str | None) -> str:
             if "is_val" in z.files:
                 candidates.append(p.stem)
     if len(candidates) != 1:
-        raise PipelineError(f"{folder}: expected exactly one training-split latents file (with a "
-                            f"validation split), found {candidates or 'none'}; name the training split")
+        raise PipelineError(
+            f"{folder}: expected exactly one training-split latents file (with a "
+            f"validation split), found {candidates or 'none'}; name the training split"
+        )
     return candidates[0]
 
 
@@ -275,8 +317,10 @@ def _heads_curves(path: Path, rot_hist: dict, cen_hist: dict, knn_errors: np.nda
 
     plt = plots.plt
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
-    for ax, hist, title, unit in ((axes[0], rot_hist, "rotation MLP", "mean |R - R_gt|"),
-                                  (axes[1], cen_hist, "centre MLP", "mean |c - c_gt| px")):
+    for ax, hist, title, unit in (
+        (axes[0], rot_hist, "rotation MLP", "mean |R - R_gt|"),
+        (axes[1], cen_hist, "centre MLP", "mean |c - c_gt| px"),
+    ):
         epochs = np.arange(1, len(hist["train_loss"]) + 1)
         ax.plot(epochs, hist["train_loss"], label="train")
         ax.plot(epochs, hist["val_loss"], label="validation")
@@ -295,8 +339,16 @@ def _heads_curves(path: Path, rot_hist: dict, cen_hist: dict, knn_errors: np.nda
 HEADS_FILES = ("heads_config.json", "rotation.npz", "centre.npz", "knn.npz", "codebook.npz", "history.npz")
 
 
-def train_heads(run_dir, obj_id: int, heads_cfg, *, train_split: str | None = None, seed: int = 0,
-                progress: bool = False, force: bool = False) -> Path:
+def train_heads(
+    run_dir,
+    obj_id: int,
+    heads_cfg,
+    *,
+    train_split: str | None = None,
+    seed: int = 0,
+    progress: bool = False,
+    force: bool = False,
+) -> Path:
     """Fit the rotation MLP, centre MLP, depth KNN and AAE codebook on the training latents.
 
     Train/validation rows are the autoencoder's own split (`is_val` of the latents file).
@@ -309,19 +361,29 @@ def train_heads(run_dir, obj_id: int, heads_cfg, *, train_split: str | None = No
     if not lat_path.is_file():
         raise PipelineError(f"{lat_path}: no training latents; run cvml encode for split {split!r} first")
     folder = heads_dir(run_dir, obj_id)
-    record = {"stage": "train_heads", "version": _HEADS_VERSION, "obj_id": int(obj_id), "split": split,
-              "latents": sha256_file(lat_path), "heads": heads.config_dict(heads_cfg), "seed": int(seed)}
+    record = {
+        "stage": "train_heads",
+        "version": _HEADS_VERSION,
+        "obj_id": int(obj_id),
+        "split": split,
+        "latents": sha256_file(lat_path),
+        "heads": heads.config_dict(heads_cfg),
+        "seed": int(seed),
+    }
     marker = folder / "heads_config.json"
     if not force and stage_is_current(marker, record) and all((folder / f).is_file() for f in HEADS_FILES):
         return folder
     lat = load_latents(run_dir, obj_id, split)
     if lat.is_val is None:
-        raise PipelineError(f"{lat_path}: has no validation split (is_val); encode a training split "
-                            f"(shards with targets) to train heads on")
+        raise PipelineError(
+            f"{lat_path}: has no validation split (is_val); encode a training split "
+            f"(shards with targets) to train heads on"
+        )
     tr, va = ~lat.is_val, lat.is_val
     if tr.sum() < 1 or va.sum() < 1:
-        raise PipelineError(f"{lat_path}: {int(tr.sum())} training and {int(va.sum())} validation "
-                            f"latents; both need at least one")
+        raise PipelineError(
+            f"{lat_path}: {int(tr.sum())} training and {int(va.sum())} validation latents; both need at least one"
+        )
     fitted = readout.fit_heads(lat, tr, va, heads_cfg, obj_id=obj_id, seed=seed, progress=progress)
     rot_hist, cen_hist, knn_errors = fitted.rotation_history, fitted.centre_history, fitted.knn_errors
     fit = fitted.heads
@@ -332,14 +394,23 @@ def train_heads(run_dir, obj_id: int, heads_cfg, *, train_split: str | None = No
     heads.save_head(folder / "centre.npz", fit.centre, {**meta, "best_val_loss": cen_hist["best_val_loss"]})
     fit.depth.save(folder / "knn.npz")
     codebook.save_codebook(folder / "codebook.npz", fit.codebook)
-    atomic.write_npz(folder / "history.npz", {
-        **{f"rotation_{k}": np.asarray(rot_hist[k]) for k in ("train_loss", "val_loss", "lr")},
-        **{f"centre_{k}": np.asarray(cen_hist[k]) for k in ("train_loss", "val_loss", "lr")},
-        "knn_val_mae_mm": knn_errors, "mean_rotation": fit.mean_rotation})
+    atomic.write_npz(
+        folder / "history.npz",
+        {
+            **{f"rotation_{k}": np.asarray(rot_hist[k]) for k in ("train_loss", "val_loss", "lr")},
+            **{f"centre_{k}": np.asarray(cen_hist[k]) for k in ("train_loss", "val_loss", "lr")},
+            "knn_val_mae_mm": knn_errors,
+            "mean_rotation": fit.mean_rotation,
+        },
+    )
     _heads_curves(folder / "curves.png", rot_hist, cen_hist, knn_errors, fit.depth.k)
     summary = {
-        **meta, "seed": int(seed), "n_train": int(tr.sum()), "n_val": int(va.sum()),
-        "image_size": int(lat.info["image_size"]), "latent_dim": int(lat.mu.shape[1]),
+        **meta,
+        "seed": int(seed),
+        "n_train": int(tr.sum()),
+        "n_val": int(va.sum()),
+        "image_size": int(lat.info["image_size"]),
+        "latent_dim": int(lat.mu.shape[1]),
         "K_train": fit.K_train.tolist(),
         "cameras_in_training": int(len(np.unique(lat.meta["K"][tr].reshape(-1, 9), axis=0))),
         "symmetry_rotations": 0 if fitted.symmetries is None else int(len(fitted.symmetries)),
@@ -361,10 +432,15 @@ def load_heads(run_dir, obj_id: int) -> Heads:
     rotation, _ = heads.load_head(folder / "rotation.npz")
     centre, _ = heads.load_head(folder / "centre.npz")
     history = load_npz(folder / "history.npz", "heads history")
-    return Heads(rotation=rotation, centre=centre, depth=knn.KnnDepthModel.load(folder / "knn.npz"),
-                 codebook=codebook.load_codebook(folder / "codebook.npz"),
-                 K_train=np.asarray(cfg["K_train"], np.float64), mean_rotation=history["mean_rotation"],
-                 config=cfg)
+    return Heads(
+        rotation=rotation,
+        centre=centre,
+        depth=knn.KnnDepthModel.load(folder / "knn.npz"),
+        codebook=codebook.load_codebook(folder / "codebook.npz"),
+        K_train=np.asarray(cfg["K_train"], np.float64),
+        mean_rotation=history["mean_rotation"],
+        config=cfg,
+    )
 
 
 # ----------------------------------------------------------------------------------- poses
@@ -384,18 +460,31 @@ def predict_split(run_dir, obj_id: int, split: str, *, seed: int = 0, force: boo
     marker = heads_dir(run_dir, obj_id) / "heads_config.json"
     if not marker.is_file():
         raise PipelineError(f"{marker}: no heads; run cvml train-heads first")
-    record = {"stage": "predict", "version": _POSES_VERSION, "obj_id": int(obj_id), "split": split,
-              "latents": sha256_file(lat_path), "seed": int(seed),
-              "heads": sha256_file(stages.stage_path(marker)) if stages.stage_path(marker).is_file() else sha256_file(marker)}
+    record = {
+        "stage": "predict",
+        "version": _POSES_VERSION,
+        "obj_id": int(obj_id),
+        "split": split,
+        "latents": sha256_file(lat_path),
+        "seed": int(seed),
+        "heads": sha256_file(stages.stage_path(marker)) if stages.stage_path(marker).is_file() else sha256_file(marker),
+    }
     latents = load_latents(run_dir, obj_id, split)
     if not force and stage_is_current(out, record):
         z = load_npz(out, "poses")
         R = {name: z[f"R_{name}"] for name in READOUTS}
         return SplitPoses(obj_id=int(obj_id), split=split, R=R, t=z["t"], meta=latents.meta, info=latents.info)
     poses = readout.estimate_poses(latents, load_heads(run_dir, obj_id), obj_id, split, seed)
-    atomic.write_npz(out, {**{f"R_{name}": poses.R[name] for name in READOUTS}, "t": poses.t,
-                           "scene_id": latents.meta["scene_id"], "im_id": latents.meta["im_id"],
-                           "inst_idx": latents.meta["inst_idx"]})
+    atomic.write_npz(
+        out,
+        {
+            **{f"R_{name}": poses.R[name] for name in READOUTS},
+            "t": poses.t,
+            "scene_id": latents.meta["scene_id"],
+            "im_id": latents.meta["im_id"],
+            "inst_idx": latents.meta["inst_idx"],
+        },
+    )
     write_stage(out, record)
     return poses
 
@@ -409,8 +498,12 @@ def pose_results(poses: list[SplitPoses], readout: str) -> dict:
         raise PipelineError(f"unknown read-out {readout!r} (known: {READOUTS})")
     cat = lambda key: np.concatenate([p.meta[key] for p in poses]) if poses else np.zeros(0)  # noqa: E731
     score = cat("det_score").astype(np.float64)
-    return {"scene_id": cat("scene_id").astype(np.int64), "im_id": cat("im_id").astype(np.int64),
-            "obj_id": cat("obj_id").astype(np.int64), "score": np.where(np.isfinite(score), score, 1.0),
-            "R": np.concatenate([p.R[readout] for p in poses]) if poses else np.zeros((0, 3, 3)),
-            "t": np.concatenate([p.t for p in poses]) if poses else np.zeros((0, 3)),
-            "time": -np.ones(len(score))}
+    return {
+        "scene_id": cat("scene_id").astype(np.int64),
+        "im_id": cat("im_id").astype(np.int64),
+        "obj_id": cat("obj_id").astype(np.int64),
+        "score": np.where(np.isfinite(score), score, 1.0),
+        "R": np.concatenate([p.R[readout] for p in poses]) if poses else np.zeros((0, 3, 3)),
+        "t": np.concatenate([p.t for p in poses]) if poses else np.zeros((0, 3)),
+        "time": -np.ones(len(score)),
+    }

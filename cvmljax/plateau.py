@@ -14,6 +14,7 @@ PyTorch's rules (torch/optim/lr_scheduler.py, `step` and `_reduce_lr`), all kept
               then cooldown_counter = cooldown, num_bad_epochs = 0
 The initial best is +inf, so the first epoch is always "better".
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -74,7 +75,11 @@ def plateau_step(state: PlateauState, value: float, cfg: PlateauConfig) -> Plate
             lr = new_lr
         cooldown, bad = cfg.cooldown, 0
     return dataclasses.replace(
-        state, lr=lr, best=best, num_bad_epochs=bad, cooldown_counter=cooldown,
+        state,
+        lr=lr,
+        best=best,
+        num_bad_epochs=bad,
+        cooldown_counter=cooldown,
         last_epoch=state.last_epoch + 1,
     )
 

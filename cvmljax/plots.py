@@ -3,6 +3,7 @@
 Every figure is written under a temporary name in the target folder and renamed, so a reader
 (or a kill) never sees a half-written PNG.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -12,8 +13,8 @@ import matplotlib
 matplotlib.use("Agg")  # headless: no display, no GUI toolkit
 
 import matplotlib.pyplot as plt  # noqa: E402
-from matplotlib.ticker import MaxNLocator  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from cvmljax import atomic  # noqa: E402
 
@@ -32,15 +33,22 @@ def training_curves(history: list[dict], path) -> Path:
     if not history:
         raise ValueError("training_curves: empty history")
     epochs = np.array([h["epoch"] + 1 for h in history])
-    col = {k: np.array([h[k] for h in history], np.float64)
-           for k in ("train_loss", "train_recon", "train_kl", "val_loss", "lr")}
+    col = {
+        k: np.array([h[k] for h in history], np.float64)
+        for k in ("train_loss", "train_recon", "train_kl", "val_loss", "lr")
+    }
     fig, (ax_loss, ax_kl, ax_lr) = plt.subplots(1, 3, figsize=(13, 3.8))
     ax_loss.plot(epochs, col["train_loss"], label="train loss (ELBO)")
     ax_loss.plot(epochs, col["train_recon"], label="train recon SSE", linestyle="--")
     ax_loss.plot(epochs, col["val_loss"], label="val recon SSE (mu)")
     best = int(np.argmin(col["val_loss"]))
-    ax_loss.scatter([epochs[best]], [col["val_loss"][best]], color="k", zorder=3,
-                    label=f"best val {col['val_loss'][best]:.3g} (epoch {epochs[best]})")
+    ax_loss.scatter(
+        [epochs[best]],
+        [col["val_loss"][best]],
+        color="k",
+        zorder=3,
+        label=f"best val {col['val_loss'][best]:.3g} (epoch {epochs[best]})",
+    )
     ax_loss.set(xlabel="epoch", ylabel="per crop", title="losses")
     if np.all(col["train_loss"] > 0) and np.all(col["val_loss"] > 0):
         ax_loss.set_yscale("log")
@@ -66,12 +74,16 @@ def _as_unit(images) -> np.ndarray:
 def reconstruction_grid(crops_NxSxSx3, targets_NxSxSx3, recon_NxSxSx3, path, *, title: str = "") -> Path:
     """Rows: input crop, target render, reconstruction from mu; one column per sample.
     uint8 arrays are read as 0..255, float arrays as [0, 1]."""
-    rows = [("input", _as_unit(crops_NxSxSx3)), ("target", _as_unit(targets_NxSxSx3)),
-            ("reconstruction", _as_unit(recon_NxSxSx3))]
+    rows = [
+        ("input", _as_unit(crops_NxSxSx3)),
+        ("target", _as_unit(targets_NxSxSx3)),
+        ("reconstruction", _as_unit(recon_NxSxSx3)),
+    ]
     n = len(rows[0][1])
     if n == 0 or any(r.shape != rows[0][1].shape for _, r in rows):
-        raise ValueError(f"reconstruction_grid: expected equal non-empty NxSxSx3 arrays, got "
-                         f"{[r.shape for _, r in rows]}")
+        raise ValueError(
+            f"reconstruction_grid: expected equal non-empty NxSxSx3 arrays, got {[r.shape for _, r in rows]}"
+        )
     fig, axes = plt.subplots(3, n, figsize=(1.4 * n + 0.8, 4.6), squeeze=False)
     for r, (name, images) in enumerate(rows):
         for c in range(n):

@@ -14,8 +14,8 @@ the host (cvmljax.readout; docs/method.md, Heads and KNN):
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 import cv2
 import jax.numpy as jnp
@@ -53,8 +53,10 @@ def load_predictor(path, backend: str = "model") -> Predictor:
         if backend != "model":
             raise PredictorError(f"{path}: a run directory has no exported networks; run cvml export first")
         return export.from_run(path)
-    raise PredictorError(f"{path}: neither a predictor folder ({export.PREDICTOR_JSON}) nor a pose run "
-                         f"directory (run.json, obj_%06d/heads)")
+    raise PredictorError(
+        f"{path}: neither a predictor folder ({export.PREDICTOR_JSON}) nor a pose run "
+        f"directory (run.json, obj_%06d/heads)"
+    )
 
 
 # ------------------------------------------------------------------------------ validation
@@ -89,8 +91,10 @@ def check_boxes(boxes, n: int | None = None, image_shape=None) -> np.ndarray:
         if image_shape is not None:
             height, width = image_shape[:2]
             if x < 0 or y < 0 or x + w > width or y + h > height:
-                raise PredictorError(f"box {i} {[x, y, w, h]}: outside the {width}x{height} image "
-                                     f"(expected 0 <= x, x + w <= {width}, 0 <= y, y + h <= {height})")
+                raise PredictorError(
+                    f"box {i} {[x, y, w, h]}: outside the {width}x{height} image "
+                    f"(expected 0 <= x, x + w <= {width}, 0 <= y, y + h <= {height})"
+                )
     return boxes
 
 
@@ -100,7 +104,8 @@ def check_obj_ids(predictor: Predictor, obj_ids, n: int) -> np.ndarray:
     if ids.ndim == 0:
         ids = np.full(n, ids)
     integral = np.issubdtype(ids.dtype, np.integer) or (
-        np.issubdtype(ids.dtype, np.floating) and np.all(np.isfinite(ids)) and np.all(ids == np.round(ids)))
+        np.issubdtype(ids.dtype, np.floating) and np.all(np.isfinite(ids)) and np.all(ids == np.round(ids))
+    )
     if ids.shape != (n,) or not integral:
         raise PredictorError(f"obj_ids: expected {n} integer object ids, got {ids.dtype} of shape {ids.shape}")
     ids = ids.astype(np.int64)
@@ -122,8 +127,8 @@ def run_network(obj: ObjectPredictor, crops_NxSxSx3: np.ndarray, boxes_Nx4: np.n
     n = len(crops_NxSxSx3)
     mu, R, centre = [], [], []
     for start in range(0, n, BUCKETS[-1]):
-        crops = crops_NxSxSx3[start:start + BUCKETS[-1]]
-        boxes = boxes_Nx4[start:start + BUCKETS[-1]].astype(np.float32)
+        crops = crops_NxSxSx3[start : start + BUCKETS[-1]]
+        boxes = boxes_Nx4[start : start + BUCKETS[-1]].astype(np.float32)
         rows, size = len(crops), _bucket(len(crops))
         if rows < size:  # padding rows: black crops with a valid box, dropped below
             crops = np.concatenate([crops, np.zeros((size - rows,) + crops.shape[1:], np.uint8)])
@@ -168,8 +173,9 @@ def _assemble(predictor: Predictor, obj_ids: np.ndarray, crops_for, boxes, K, re
     return R_out, t_out
 
 
-def estimate_from_crops(predictor: Predictor, crops_NxSxSx3, boxes_Nx4, K_3x3, obj_ids_N,
-                        readout: str = "cvml") -> tuple[np.ndarray, np.ndarray]:
+def estimate_from_crops(
+    predictor: Predictor, crops_NxSxSx3, boxes_Nx4, K_3x3, obj_ids_N, readout: str = "cvml"
+) -> tuple[np.ndarray, np.ndarray]:
     """Poses of pre-cut crops: (cam_R_m2c (N, 3, 3), cam_t_m2c (N, 3) mm), float64.
 
     crops: uint8 (N, S, S, 3) RGB cut with cvmljax.crop's rule around boxes_Nx4, the original
@@ -188,8 +194,9 @@ def estimate_from_crops(predictor: Predictor, crops_NxSxSx3, boxes_Nx4, K_3x3, o
     for obj_id in set(ids.tolist()):
         size = predictor.objects[obj_id].image_size
         if crops.shape[1] != size:
-            raise PredictorError(f"crops: {crops.shape[1]}x{crops.shape[2]} px, the model of obj_id {obj_id} "
-                                 f"takes {size}x{size}")
+            raise PredictorError(
+                f"crops: {crops.shape[1]}x{crops.shape[2]} px, the model of obj_id {obj_id} takes {size}x{size}"
+            )
     return _assemble(predictor, ids, lambda obj, rows: crops[rows], boxes, K, readout)
 
 
@@ -200,8 +207,9 @@ def cut_crops(image_HxWx3, boxes_Nx4, size: int) -> np.ndarray:
     return np.stack(crops) if crops else np.zeros((0, size, size, 3), np.uint8)
 
 
-def estimate_poses(predictor: Predictor, image_HxWx3, boxes_Nx4, K_3x3, obj_ids_N,
-                   readout: str = "cvml") -> tuple[np.ndarray, np.ndarray]:
+def estimate_poses(
+    predictor: Predictor, image_HxWx3, boxes_Nx4, K_3x3, obj_ids_N, readout: str = "cvml"
+) -> tuple[np.ndarray, np.ndarray]:
     """Poses of the objects in boxes of one RGB image: (cam_R_m2c (N, 3, 3), cam_t_m2c (N, 3) mm).
 
     image: uint8 (H, W, 3) RGB; boxes: (N, 4) [x, y, w, h] px inside the image (a detector's
@@ -214,8 +222,7 @@ def estimate_poses(predictor: Predictor, image_HxWx3, boxes_Nx4, K_3x3, obj_ids_
     boxes = check_boxes(boxes_Nx4, None, image.shape)
     K = check_K(K_3x3)
     ids = check_obj_ids(predictor, obj_ids_N, len(boxes))
-    return _assemble(predictor, ids, lambda obj, rows: cut_crops(image, boxes[rows], obj.image_size),
-                     boxes, K, readout)
+    return _assemble(predictor, ids, lambda obj, rows: cut_crops(image, boxes[rows], obj.image_size), boxes, K, readout)
 
 
 def camera_from_json(obj, where: str, im_id: int | None = None) -> np.ndarray:
@@ -242,9 +249,16 @@ def camera_from_json(obj, where: str, im_id: int | None = None) -> np.ndarray:
 
 def poses_record(R_Nx3x3, t_Nx3, obj_ids_N, boxes_Nx4, scores_N) -> list[dict]:
     """JSON-ready poses: obj_id, box [x, y, w, h] px, score, R (9 numbers, row-major), t (mm)."""
-    return [{"obj_id": int(o), "box": [float(v) for v in b], "score": float(s),
-             "R": [float(v) for v in np.asarray(R).reshape(9)], "t": [float(v) for v in t]}
-            for R, t, o, b, s in zip(R_Nx3x3, t_Nx3, obj_ids_N, boxes_Nx4, scores_N)]
+    return [
+        {
+            "obj_id": int(o),
+            "box": [float(v) for v in b],
+            "score": float(s),
+            "R": [float(v) for v in np.asarray(R).reshape(9)],
+            "t": [float(v) for v in t],
+        }
+        for R, t, o, b, s in zip(R_Nx3x3, t_Nx3, obj_ids_N, boxes_Nx4, scores_N)
+    ]
 
 
 _AXIS_COLOURS = ((230, 30, 30), (30, 200, 30), (40, 110, 255))  # x red, y green, z blue (RGB)
@@ -268,6 +282,12 @@ def draw_overlay(predictor: Predictor, image_HxWx3, R_Nx3x3, t_Nx3, K_3x3, obj_i
         except geometry.GeometryError:
             continue  # part of the drawing behind the camera: nothing sensible to draw
         for axis in range(3):
-            cv2.line(out, tuple(int(v) for v in uv[0]), tuple(int(v) for v in uv[axis + 1]),
-                     _AXIS_COLOURS[axis], 2, cv2.LINE_AA)
+            cv2.line(
+                out,
+                tuple(int(v) for v in uv[0]),
+                tuple(int(v) for v in uv[axis + 1]),
+                _AXIS_COLOURS[axis],
+                2,
+                cv2.LINE_AA,
+            )
     return out

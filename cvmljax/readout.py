@@ -25,7 +25,12 @@ READOUTS = ("cvml", "codebook", "chance", "mean_rotation")
 # The read-outs that are methods: a predictor serves them, BOP results files are written for
 # them; "chance" and "mean_rotation" are baselines, scored in the reports only.
 METHOD_READOUTS = ("cvml", "codebook")
-READOUT_TITLES = {"cvml": "CVML (MLP)", "codebook": "codebook (AAE)", "chance": "chance", "mean_rotation": "mean rotation"}
+READOUT_TITLES = {
+    "cvml": "CVML (MLP)",
+    "codebook": "codebook (AAE)",
+    "chance": "chance",
+    "mean_rotation": "mean rotation",
+}
 
 
 class ReadoutError(ValueError):
@@ -174,7 +179,11 @@ def fit_depth(features_NxF, meta: dict, train_rows, val_rows):
     mae = knn.translation_mae_fn(centres, meta["K"][val_rows], meta["cam_t_m2c"][val_rows])
     k_max = int(min(knn.K_MAX, len(features[train_rows])))
     model, errors = knn.fit_depth_knn(
-        features[train_rows], depth_ref[train_rows], features[val_rows], lambda t_z: mae(t_z * ratio[val_rows]), k_max=k_max
+        features[train_rows],
+        depth_ref[train_rows],
+        features[val_rows],
+        lambda t_z: mae(t_z * ratio[val_rows]),
+        k_max=k_max,
     )
     return model, errors, K_train
 
@@ -201,7 +210,9 @@ def _models_info_for(latents) -> dict:
     return bop.load_models_info(path)
 
 
-def fit_heads(lat, train_rows, val_rows, heads_cfg, *, obj_id: int, seed: int = 0, progress: bool = False) -> FittedHeads:
+def fit_heads(
+    lat, train_rows, val_rows, heads_cfg, *, obj_id: int, seed: int = 0, progress: bool = False
+) -> FittedHeads:
     """Fit the rotation MLP, centre MLP, depth KNN and codebook on lat's train_rows (boolean or
     index arrays), selecting by val_rows: arrays in, arrays out (pipeline.train_heads writes them).
 

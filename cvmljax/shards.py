@@ -12,6 +12,7 @@ One folder per (dataset, split, object, image size), `shard_dir(out, dataset, sp
 Every file is written under a temporary name and renamed, so a folder holds finished shards
 and nothing half-written; `open_shards` reads only complete folders, memory-mapping the arrays.
 """
+
 from __future__ import annotations
 
 import json
@@ -114,9 +115,7 @@ def write_shard(folder, index: int, crops, targets, meta: dict, record: dict) ->
         arrays[name] = arr
     _write_atomic(folder / f"{stem}.crops.npy", lambda f: np.save(f, np.asarray(crops, np.uint8)))
     if targets is not None:
-        _write_atomic(
-            folder / f"{stem}.targets.npy", lambda f: np.save(f, np.asarray(targets, np.uint8))
-        )
+        _write_atomic(folder / f"{stem}.targets.npy", lambda f: np.save(f, np.asarray(targets, np.uint8)))
     _write_atomic(folder / f"{stem}.meta.npz", lambda f: np.savez(f, **arrays))
     path = folder / f"{stem}.json"
     atomic.write_json(path, {**record, "index": int(index), "count": int(n)}, tmp_name=tmp_name(path))
@@ -164,8 +163,7 @@ class LazyArray:
         for p in parts:
             if p.shape[1:] != tail or p.dtype != parts[0].dtype:
                 raise ShardFormatError(
-                    f"cannot join arrays of shapes {p.shape} and {parts[0].shape} "
-                    f"({p.dtype} vs {parts[0].dtype})"
+                    f"cannot join arrays of shapes {p.shape} and {parts[0].shape} ({p.dtype} vs {parts[0].dtype})"
                 )
         self.parts = list(parts)
         self.offsets = np.cumsum([0] + [len(p) for p in parts])
@@ -259,9 +257,7 @@ class ShardSet:
 
 def _check_part(path: Path, arr: np.ndarray, count: int, size: int) -> None:
     if arr.shape != (count, size, size, 3) or arr.dtype != np.uint8:
-        raise ShardFormatError(
-            f"{path}: expected uint8 ({count}, {size}, {size}, 3), got {arr.dtype} {arr.shape}"
-        )
+        raise ShardFormatError(f"{path}: expected uint8 ({count}, {size}, {size}, 3), got {arr.dtype} {arr.shape}")
 
 
 def open_shards(path) -> ShardSet:
@@ -278,8 +274,7 @@ def open_shards(path) -> ShardSet:
     manifest = read_json(manifest_path)
     if manifest.get("format_version") != FORMAT_VERSION:
         raise ShardFormatError(
-            f"{manifest_path}: format_version {manifest.get('format_version')!r}, "
-            f"this reader reads {FORMAT_VERSION}"
+            f"{manifest_path}: format_version {manifest.get('format_version')!r}, this reader reads {FORMAT_VERSION}"
         )
     size = int(manifest["image_size"])
     has_targets = bool(manifest["has_targets"])
@@ -323,11 +318,7 @@ def combine(sets: list[ShardSet]) -> ShardSet:
     if len(with_targets) != 1:
         raise ShardFormatError("cannot combine shard sets with and without targets")
     crops = LazyArray([p for s in sets for p in s.crops.parts])
-    targets = (
-        LazyArray([p for s in sets for p in s.targets.parts])
-        if sets[0].targets is not None
-        else None
-    )
+    targets = LazyArray([p for s in sets for p in s.targets.parts]) if sets[0].targets is not None else None
     meta = {name: np.concatenate([s.meta[name] for s in sets]) for name in META_FIELDS}
     parts = [m for s in sets for m in (s.manifest.get("parts") or [s.manifest])]
     manifest = {"format_version": FORMAT_VERSION, "image_size": sizes.pop(), "parts": parts}

@@ -21,9 +21,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -33,14 +34,20 @@ from flax import nnx, struct
 from jax.sharding import Mesh
 
 from cvmljax import augment, checkpoint, losses, models
-from cvmljax.batches import BatchFeeder, TrainDataError, check_data, epoch_batches, validation_loss
-from cvmljax.config import AEConfig, TrainConfig
-from cvmljax.plateau import PlateauConfig, PlateauState, at_floor, plateau_step
-from cvmljax.sharding import DATA_AXIS, batch_sharded, make_mesh, replicated
 
 # TEMP: cvmljax/demo.py (being rewritten on main) reaches Subset as train.Subset; after the
 # merge it imports cvmljax.batches and this line goes.
-from cvmljax.batches import Subset  # noqa: F401, E402
+from cvmljax.batches import (
+    BatchFeeder,
+    Subset,  # noqa: F401, E402
+    TrainDataError,
+    check_data,
+    epoch_batches,
+    validation_loss,
+)
+from cvmljax.config import AEConfig, TrainConfig
+from cvmljax.plateau import PlateauConfig, PlateauState, at_floor, plateau_step
+from cvmljax.sharding import DATA_AXIS, batch_sharded, make_mesh, replicated
 
 
 class TrainingDivergedError(ValueError):
@@ -61,7 +68,10 @@ def make_optimizer(train: TrainConfig) -> optax.GradientTransformation:
     """AdamW with PyTorch's defaults (weight decay 1e-2, on every parameter as torch does);
     the lr is a hyperparameter in the state so the host-side plateau controller can change it."""
     return optax.inject_hyperparams(optax.adamw)(
-        learning_rate=train.learning_rate, b1=train.b1, b2=train.b2, eps=train.eps,
+        learning_rate=train.learning_rate,
+        b1=train.b1,
+        b2=train.b2,
+        eps=train.eps,
         weight_decay=train.weight_decay,
     )
 
@@ -82,8 +92,7 @@ def init_state(cfg: AEConfig, mesh: Mesh | None = None) -> tuple[nnx.GraphDef, T
     model = models.build_autoencoder(cfg.model, nnx.Rngs(params=init_key))
     graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
     tx = make_optimizer(cfg.train)
-    state = TrainState(params=params, batch_stats=batch_stats, opt_state=tx.init(params),
-                       step=jnp.zeros((), jnp.int32))
+    state = TrainState(params=params, batch_stats=batch_stats, opt_state=tx.init(params), step=jnp.zeros((), jnp.int32))
     if mesh is not None:
         state = jax.device_put(state, replicated(mesh))
     return graphdef, state
@@ -120,30 +129,28 @@ def make_train_step(graphdef: nnx.GraphDef, cfg: AEConfig, mesh: Mesh) -> Callab
         crops = to_unit_float(batch["crops"])
         targets = to_unit_float(batch["targets"])
         if train.augment:
-            crops = augment.augment_batch(augment_key, crops, prob=train.augment_prob,
-                                          random_erasing=train.random_erasing)
+            crops = augment.augment_batch(
+                augment_key, crops, prob=train.augment_prob, random_erasing=train.random_erasing
+            )
 
         def loss_fn(params, batch_stats):
             # copy=True: fresh Variables at this trace level, so BatchNorm may update them
             model = nnx.merge(graphdef, params, batch_stats, copy=True)
             recon, mu, logvar = model(crops, train=True, noise_key=noise_key if sample else None)
-            loss, parts = losses.elbo_loss(recon.astype(jnp.float32), targets,
-                                           mu.astype(jnp.float32), logvar.astype(jnp.float32),
-                                           train.kl_weight)
+            loss, parts = losses.elbo_loss(
+                recon.astype(jnp.float32), targets, mu.astype(jnp.float32), logvar.astype(jnp.float32), train.kl_weight
+            )
             return loss, (parts, nnx.state(model, nnx.BatchStat))
 
-        (loss, (parts, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            state.params, state.batch_stats)
+        (loss, (parts, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, state.batch_stats)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        new_state = state.replace(params=params, batch_stats=batch_stats, opt_state=opt_state,
-                                  step=state.step + 1)
+        new_state = state.replace(params=params, batch_stats=batch_stats, opt_state=opt_state, step=state.step + 1)
         metrics = {"loss": loss, "recon": parts["recon"], "kl": parts["kl"]}
         return new_state, metrics
 
     rep, data = replicated(mesh), batch_sharded(mesh)
-    return jax.jit(train_step, in_shardings=(rep, data, rep), out_shardings=(rep, rep),
-                   donate_argnums=0)
+    return jax.jit(train_step, in_shardings=(rep, data, rep), out_shardings=(rep, rep), donate_argnums=0)
 
 
 def make_eval_step(graphdef: nnx.GraphDef, mesh: Mesh) -> Callable:
@@ -157,8 +164,7 @@ def make_eval_step(graphdef: nnx.GraphDef, mesh: Mesh) -> Callable:
         model = nnx.merge(graphdef, state.params, state.batch_stats)
         recon, _, _ = model(to_unit_float(batch["crops"]), train=False, noise_key=None)
         keep = mask_B[:, None, None, None]
-        return losses.reconstruction_sse(recon.astype(jnp.float32) * keep,
-                                         to_unit_float(batch["targets"]) * keep)
+        return losses.reconstruction_sse(recon.astype(jnp.float32) * keep, to_unit_float(batch["targets"]) * keep)
 
     rep, data = replicated(mesh), batch_sharded(mesh)
     return jax.jit(eval_step, in_shardings=(rep, data, data), out_shardings=rep)
@@ -189,12 +195,15 @@ class TrainResult:
 
 
 def plateau_config(train: TrainConfig) -> PlateauConfig:
-    return PlateauConfig(factor=train.plateau_factor, patience=train.plateau_patience,
-                         threshold=train.plateau_threshold, min_lr=train.lr_floor)
+    return PlateauConfig(
+        factor=train.plateau_factor,
+        patience=train.plateau_patience,
+        threshold=train.plateau_threshold,
+        min_lr=train.lr_floor,
+    )
 
 
-def should_stop_early(plateau: PlateauState, pcfg: PlateauConfig, epochs_since_best: int,
-                      patience: int) -> bool:
+def should_stop_early(plateau: PlateauState, pcfg: PlateauConfig, epochs_since_best: int, patience: int) -> bool:
     """The reference's stop: the lr is at its floor and `patience` epochs passed without a new
     best validation loss (a new best is strict, `val < best`, as for keeping the best weights;
     the plateau controller keeps its own best with PyTorch's relative threshold)."""
@@ -237,8 +246,16 @@ def _fresh_host_state(cfg: AEConfig, n_train: int, n_val: int) -> dict:
     }
 
 
-def train_autoencoder(cfg: AEConfig, train_data, val_data, run_dir, *, resume: bool = False,
-                      progress: bool = False, max_steps: int | None = None) -> TrainResult:
+def train_autoencoder(
+    cfg: AEConfig,
+    train_data,
+    val_data,
+    run_dir,
+    *,
+    resume: bool = False,
+    progress: bool = False,
+    max_steps: int | None = None,
+) -> TrainResult:
     """Trains one autoencoder; writes checkpoints, metrics.jsonl, curves and grids to run_dir.
 
     train_data, val_data: objects with .crops and .targets, uint8 (N, S, S, 3), indexable by
@@ -269,7 +286,8 @@ def train_autoencoder(cfg: AEConfig, train_data, val_data, run_dir, *, resume: b
         if (host["n_train"], host["n_val"]) != (n_train, n_val):
             raise TrainDataError(
                 f"{run_dir}: the run was trained on {host['n_train']} train / {host['n_val']} "
-                f"validation crops, now given {n_train} / {n_val}; resume needs the same data")
+                f"validation crops, now given {n_train} / {n_val}; resume needs the same data"
+            )
     history = run.read_history(before_epoch=host["epoch"])
 
     base_key = jax.random.fold_in(jax.random.key(cfg.train.seed), 1)
@@ -281,14 +299,44 @@ def train_autoencoder(cfg: AEConfig, train_data, val_data, run_dir, *, resume: b
     val_feed = BatchFeeder(val_data, mesh, B)
 
     try:
-        return _epochs(cfg, run, state, host, history, train_step, eval_step, reconstruct,
-                       train_feed, val_feed, val_data, mesh, base_key, progress, max_steps)
+        return _epochs(
+            cfg,
+            run,
+            state,
+            host,
+            history,
+            train_step,
+            eval_step,
+            reconstruct,
+            train_feed,
+            val_feed,
+            val_data,
+            mesh,
+            base_key,
+            progress,
+            max_steps,
+        )
     finally:
         run.close()
 
 
-def _epochs(cfg, run, state, host, history, train_step, eval_step, reconstruct, train_feed,
-            val_feed, val_data, mesh, base_key, progress, max_steps) -> TrainResult:
+def _epochs(
+    cfg,
+    run,
+    state,
+    host,
+    history,
+    train_step,
+    eval_step,
+    reconstruct,
+    train_feed,
+    val_feed,
+    val_data,
+    mesh,
+    base_key,
+    progress,
+    max_steps,
+) -> TrainResult:
     """The epoch loop of train_autoencoder (resumes at host["epoch"], host["step_in_epoch"])."""
     from cvmljax import plots  # matplotlib, only once training runs
 
@@ -301,14 +349,19 @@ def _epochs(cfg, run, state, host, history, train_step, eval_step, reconstruct, 
     last_plot = -math.inf
 
     def finish(reason: str | None) -> TrainResult:
-        return TrainResult(run_dir=run.path, best_val_loss=host["best_val_loss"],
-                           best_epoch=host["best_epoch"], epochs_completed=host["epoch"],
-                           steps=host["epoch"] * steps_per_epoch + host["step_in_epoch"],
-                           stop_reason=reason or "stopped",
-                           history=history)
+        return TrainResult(
+            run_dir=run.path,
+            best_val_loss=host["best_val_loss"],
+            best_epoch=host["best_epoch"],
+            epochs_completed=host["epoch"],
+            steps=host["epoch"] * steps_per_epoch + host["step_in_epoch"],
+            stop_reason=reason or "stopped",
+            history=history,
+        )
 
-    if host["stop_reason"] == "early_stop" or (host["stop_reason"] == "max_epochs"
-                                                 and host["epoch"] >= cfg.train.max_epochs):
+    if host["stop_reason"] == "early_stop" or (
+        host["stop_reason"] == "max_epochs" and host["epoch"] >= cfg.train.max_epochs
+    ):
         return finish(host["stop_reason"])
     host["stop_reason"] = None
 
@@ -319,8 +372,13 @@ def _epochs(cfg, run, state, host, history, train_step, eval_step, reconstruct, 
         bar = None
         if progress:
             from tqdm import tqdm
-            bar = tqdm(total=steps_per_epoch, initial=host["step_in_epoch"],
-                       desc=f"epoch {epoch + 1}/{cfg.train.max_epochs}", leave=False)
+
+            bar = tqdm(
+                total=steps_per_epoch,
+                initial=host["step_in_epoch"],
+                desc=f"epoch {epoch + 1}/{cfg.train.max_epochs}",
+                leave=False,
+            )
         t0 = time.perf_counter()
         pending = None  # (global step, batch in epoch, metrics) of the step in flight
         sums = host["epoch_sums"]
@@ -375,17 +433,32 @@ def _epochs(cfg, run, state, host, history, train_step, eval_step, reconstruct, 
         else:
             host["epochs_since_best"] += 1
         n_seen = steps_per_epoch * B
-        line = {"epoch": epoch, "step": done, "lr": lr_used, "next_lr": plateau.lr,
-                "train_loss": sums["loss"] / n_seen, "train_recon": sums["recon"] / n_seen,
-                "train_kl": sums["kl"] / n_seen, "val_loss": val_loss, "best_val_loss":
-                host["best_val_loss"], "epoch_seconds": epoch_seconds, "time": time.time()}
+        line = {
+            "epoch": epoch,
+            "step": done,
+            "lr": lr_used,
+            "next_lr": plateau.lr,
+            "train_loss": sums["loss"] / n_seen,
+            "train_recon": sums["recon"] / n_seen,
+            "train_kl": sums["kl"] / n_seen,
+            "val_loss": val_loss,
+            "best_val_loss": host["best_val_loss"],
+            "epoch_seconds": epoch_seconds,
+            "time": time.time(),
+        }
         reason = None
         if should_stop_early(plateau, pcfg, host["epochs_since_best"], cfg.train.early_stop_patience):
             reason = "early_stop"
         elif epoch + 1 >= cfg.train.max_epochs:
             reason = "max_epochs"
-        host.update(epoch=epoch + 1, step_in_epoch=0, epoch_seconds=0.0, plateau=dataclasses.asdict(plateau),
-                    epoch_sums={"loss": 0.0, "recon": 0.0, "kl": 0.0}, stop_reason=reason)
+        host.update(
+            epoch=epoch + 1,
+            step_in_epoch=0,
+            epoch_seconds=0.0,
+            plateau=dataclasses.asdict(plateau),
+            epoch_sums={"loss": 0.0, "recon": 0.0, "kl": 0.0},
+            stop_reason=reason,
+        )
         history.append(line)
         # The metrics line goes first: a resume drops lines of epochs it replays, so a kill
         # between any two of these writes neither loses nor duplicates an epoch.
@@ -403,15 +476,22 @@ def _epochs(cfg, run, state, host, history, train_step, eval_step, reconstruct, 
         if cfg.train.recon_grid_every and (epoch + 1) % cfg.train.recon_grid_every == 0:
             # Every process joins the computation (the state lives on the global mesh).
             crops = np.asarray(val_data.crops[grid_idx])
-            recon = np.asarray(jax.device_get(
-                reconstruct(state, jax.device_put(crops, replicated(mesh)))))
+            recon = np.asarray(jax.device_get(reconstruct(state, jax.device_put(crops, replicated(mesh)))))
             if jax.process_index() == 0:
-                plots.reconstruction_grid(crops, np.asarray(val_data.targets[grid_idx]), recon,
-                                          run.grid_path(epoch), title=f"epoch {epoch + 1}")
+                plots.reconstruction_grid(
+                    crops,
+                    np.asarray(val_data.targets[grid_idx]),
+                    recon,
+                    run.grid_path(epoch),
+                    title=f"epoch {epoch + 1}",
+                )
         if progress:
-            print(f"epoch {epoch + 1}: train {line['train_loss']:.3f} (recon {line['train_recon']:.3f}"
-                  f", kl {line['train_kl']:.3f}) val {val_loss:.3f} lr {lr_used:.2e} "
-                  f"{epoch_seconds:.1f}s", flush=True)
+            print(
+                f"epoch {epoch + 1}: train {line['train_loss']:.3f} (recon {line['train_recon']:.3f}"
+                f", kl {line['train_kl']:.3f}) val {val_loss:.3f} lr {lr_used:.2e} "
+                f"{epoch_seconds:.1f}s",
+                flush=True,
+            )
         if max_steps is not None and done >= max_steps:
             return finish(reason)
         if reason is not None:

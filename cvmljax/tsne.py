@@ -7,6 +7,7 @@ Genus comes from models/objects_genus.json ({obj_id: {"name", "genus"}}, written
 synthetic generator) or a user's file of the same form; real datasets have none, and then the
 markers follow the object and the figure says that genus is unknown.
 """
+
 from __future__ import annotations
 
 import json
@@ -32,7 +33,7 @@ def read_genus(path) -> dict[int, dict]:
     except (OSError, json.JSONDecodeError) as err:
         raise TsneError(f"{path}: cannot read a genus file ({err})") from None
     if not isinstance(raw, dict):
-        raise TsneError(f"{path}: expected a JSON object {{obj_id: {{\"genus\": g}}}}")
+        raise TsneError(f'{path}: expected a JSON object {{obj_id: {{"genus": g}}}}')
     out = {}
     for key, value in raw.items():
         entry = value if isinstance(value, dict) else {"genus": value}
@@ -96,8 +97,16 @@ def plot(path, embedding_Nx2, obj_ids_N, genus: dict | None, title: str) -> Path
             marker, label = _MARKERS[g % len(_MARKERS)], f"{genus[o]['name']} ({o}), genus {g}"
         else:
             marker, label = _MARKERS[i % len(_MARKERS)], f"obj {o}"
-        ax.scatter(emb[rows, 0], emb[rows, 1], s=14, color=cmap(i % cmap.N), marker=marker, label=label,
-                   alpha=0.8, linewidths=0)
+        ax.scatter(
+            emb[rows, 0],
+            emb[rows, 1],
+            s=14,
+            color=cmap(i % cmap.N),
+            marker=marker,
+            label=label,
+            alpha=0.8,
+            linewidths=0,
+        )
     note = "colour: object, marker: genus" if known else "colour and marker: object (genus unknown)"
     ax.set(title=f"{title}\n{note}", xlabel="t-SNE 1", ylabel="t-SNE 2")
     ax.legend(fontsize=7, markerscale=1.5)
@@ -105,9 +114,18 @@ def plot(path, embedding_Nx2, obj_ids_N, genus: dict | None, title: str) -> Path
     return plots.save_figure_atomic(fig, path)
 
 
-def latent_study(ae_run_dir, shard_dirs, out_png, *, which: str = "best", genus_file=None,
-                 perplexity: float = 30.0, seed: int = 0, max_per_object: int | None = None,
-                 batch_size: int = 256) -> dict:
+def latent_study(
+    ae_run_dir,
+    shard_dirs,
+    out_png,
+    *,
+    which: str = "best",
+    genus_file=None,
+    perplexity: float = 30.0,
+    seed: int = 0,
+    max_per_object: int | None = None,
+    batch_size: int = 256,
+) -> dict:
     """Encode each shard folder with one (multi-object) AE, embed with t-SNE, write the PNG.
 
     Also writes <out>.npz (embedding, obj_id, mu) and returns a summary dict (counts per object,
@@ -123,8 +141,9 @@ def latent_study(ae_run_dir, shard_dirs, out_png, *, which: str = "best", genus_
     for folder in shard_dirs:
         data = shards.open_shards(folder)
         if data.image_size != cfg.model.image_size:
-            raise TsneError(f"{folder}: crops are {data.image_size} px, the autoencoder takes "
-                            f"{cfg.model.image_size} px")
+            raise TsneError(
+                f"{folder}: crops are {data.image_size} px, the autoencoder takes {cfg.model.image_size} px"
+            )
         rows = np.arange(len(data))
         if max_per_object is not None and len(rows) > max_per_object:
             rows = np.sort(rng.permutation(len(rows))[:max_per_object])
@@ -141,17 +160,24 @@ def latent_study(ae_run_dir, shard_dirs, out_png, *, which: str = "best", genus_
     emb = embed(mu, seed=seed, perplexity=perplexity)
     out_png = Path(out_png)
     m = cfg.model
-    title = (f"t-SNE of {len(mu)} latents, {len(objects)} object(s)\n{m.arch} {m.image_size} px "
-             f"width {m.width:g}, {which} checkpoint of {Path(ae_run_dir).resolve().parent.name}/"
-             f"{Path(ae_run_dir).name}")
+    title = (
+        f"t-SNE of {len(mu)} latents, {len(objects)} object(s)\n{m.arch} {m.image_size} px "
+        f"width {m.width:g}, {which} checkpoint of {Path(ae_run_dir).resolve().parent.name}/"
+        f"{Path(ae_run_dir).name}"
+    )
     plot(out_png, emb, obj_ids, genus, title)
     atomic.write_npz(out_png.with_suffix(".npz"), {"embedding": emb, "obj_id": obj_ids, "mu": mu})
     agreement = {"object_latent": neighbour_agreement(mu, obj_ids), "object_tsne": neighbour_agreement(emb, obj_ids)}
     if known:
         g = np.array([genus[o]["genus"] for o in obj_ids.tolist()])
         agreement.update(genus_latent=neighbour_agreement(mu, g), genus_tsne=neighbour_agreement(emb, g))
-    return {"png": str(out_png), "points": int(len(mu)), "neighbour_agreement_k5": agreement,
-            "per_object": {str(o): int(np.sum(obj_ids == o)) for o in objects},
-            "genus_file": None if genus_file is None else str(genus_file), "genus_known": known,
-            "genus": {str(o): genus[o]["genus"] for o in objects if genus and o in genus},
-            "perplexity": float(min(perplexity, max(1.0, (len(mu) - 1) / 3.0)))}
+    return {
+        "png": str(out_png),
+        "points": int(len(mu)),
+        "neighbour_agreement_k5": agreement,
+        "per_object": {str(o): int(np.sum(obj_ids == o)) for o in objects},
+        "genus_file": None if genus_file is None else str(genus_file),
+        "genus_known": known,
+        "genus": {str(o): genus[o]["genus"] for o in objects if genus and o in genus},
+        "perplexity": float(min(perplexity, max(1.0, (len(mu) - 1) / 3.0))),
+    }

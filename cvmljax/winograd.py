@@ -14,6 +14,7 @@ in float32 the error is a few 1e-6 of the output's scale (up to ~1e-5 of a filte
 a sum over the whole batch). The work runs over chunks of the batch (lax.map / scan) so that the Winograd-domain
 arrays, n^2 / m^2 times the input, stay small and reuse one buffer.
 """
+
 from __future__ import annotations
 
 import functools
@@ -53,23 +54,23 @@ def _solve(rows: list[list[Fraction]], rhs: list[Fraction]) -> list[Fraction]:
     return x
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def matrices(m: int, r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(A^T: m x n, G: n x r, B^T: n x n) of F(m, r), exact rationals as float64."""
     n = m + r - 1
     if n - 1 > len(POINTS):
         raise ValueError(f"F({m}, {r}) needs {n - 1} points, POINTS has {len(POINTS)}")
-    points = [Fraction(p) for p in POINTS[:n - 1]]
+    points = [Fraction(p) for p in POINTS[: n - 1]]
     at = [[Fraction(0)] * n for _ in range(m)]
     g = [[Fraction(0)] * r for _ in range(n)]
     for j, p in enumerate(points):
         scale = Fraction(1)
-        for q in points[:j] + points[j + 1:]:
+        for q in points[:j] + points[j + 1 :]:
             scale *= p - q
         for i in range(m):
-            at[i][j] = p ** i
+            at[i][j] = p**i
         for k in range(r):
-            g[j][k] = p ** k / scale
+            g[j][k] = p**k / scale
     at[m - 1][n - 1] = g[n - 1][r - 1] = Fraction(1)  # the point at infinity
     # B^T from the identity sum_j A^T[i, j] G[j, k] B^T[j, l] = [l == i + k]
     system = [[at[i][j] * g[j][k] for j in range(n)] for i in range(m) for k in range(r)]
@@ -109,8 +110,8 @@ def _input_transform(x_BxHxWxC, r: int, pad: int, m: int):
     b, h, w, c = x_BxHxWxC.shape
     (_, th), (_, tw) = _tiles(h, r, pad, m), _tiles(w, r, pad, m)
     xp = jnp.pad(x_BxHxWxC, ((0, 0), (pad, th * m + r - 1 - h - pad), (pad, tw * m + r - 1 - w - pad), (0, 0)))
-    rows = _mix(bt, [xp[:, a:a + m * (th - 1) + 1:m] for a in range(n)], 0)  # n B th Wp C
-    v = _mix(bt, [rows[:, :, :, a:a + m * (tw - 1) + 1:m] for a in range(n)], 1)  # n n B th tw C
+    rows = _mix(bt, [xp[:, a : a + m * (th - 1) + 1 : m] for a in range(n)], 0)  # n B th Wp C
+    v = _mix(bt, [rows[:, :, :, a : a + m * (tw - 1) + 1 : m] for a in range(n)], 1)  # n n B th tw C
     return v.reshape(n * n, b * th * tw, c)
 
 
@@ -125,12 +126,16 @@ def _input_transform_t(dv, x_shape, r: int, pad: int, m: int):
     zero = jnp.zeros((), dv.dtype)
     # tile column a of every tile lands on padded column m * tile + a (interior padding m - 1)
     cols = _mix(bt.T, [dv[:, v] for v in range(n)], 0)  # n(a) n(u) B th tw C
-    dcols = sum(jax.lax.pad(cols[a], zero, ((0, 0, 0),) * 3 + ((a, wp - a - m * (tw - 1) - 1, m - 1), (0, 0, 0)))
-                for a in range(n))  # n(u) B th Wp C
+    dcols = sum(
+        jax.lax.pad(cols[a], zero, ((0, 0, 0),) * 3 + ((a, wp - a - m * (tw - 1) - 1, m - 1), (0, 0, 0)))
+        for a in range(n)
+    )  # n(u) B th Wp C
     rows = _mix(bt.T, [dcols[u] for u in range(n)], 0)  # n(a) B th Wp C
-    dxp = sum(jax.lax.pad(rows[a], zero, ((0, 0, 0), (a, hp - a - m * (th - 1) - 1, m - 1), (0, 0, 0), (0, 0, 0)))
-              for a in range(n))
-    return dxp[:, pad:pad + h, pad:pad + w]
+    dxp = sum(
+        jax.lax.pad(rows[a], zero, ((0, 0, 0), (a, hp - a - m * (th - 1) - 1, m - 1), (0, 0, 0), (0, 0, 0)))
+        for a in range(n)
+    )
+    return dxp[:, pad : pad + h, pad : pad + w]
 
 
 def _output_transform(mm, out_shape, m: int, r: int):
@@ -169,8 +174,7 @@ def _kernel_transform_t(du, r: int, m: int):
     """The transpose of _kernel_transform: G^T dU G, r x r x C x O."""
     n = m + r - 1
     g = jnp.asarray(matrices(m, r)[1], du.dtype)
-    return jnp.einsum("uk,uvco,vl->klco", g, du.reshape(n, n, *du.shape[1:]), g,
-                      precision=jax.lax.Precision.HIGHEST)
+    return jnp.einsum("uk,uvco,vl->klco", g, du.reshape(n, n, *du.shape[1:]), g, precision=jax.lax.Precision.HIGHEST)
 
 
 def _batched_matmul(a, b, contract):
@@ -218,6 +222,7 @@ def conv_grads(x_BxHxWxC, kernel_RxRxCxO, dy_BxHoxWoxO, pad: int, m: int):
         return du, dx
 
     du0 = jnp.zeros(u.shape, jnp.promote_types(u.dtype, jnp.float32))
-    du, dx = jax.lax.scan(chunk, du0, (x_BxHxWxC.reshape(b // per, per, h, w, c),
-                                       dy_BxHoxWoxO.reshape(b // per, per, ho, wo, o)))
+    du, dx = jax.lax.scan(
+        chunk, du0, (x_BxHxWxC.reshape(b // per, per, h, w, c), dy_BxHoxWoxO.reshape(b // per, per, ho, wo, o))
+    )
     return dx.reshape(b, h, w, c), _kernel_transform_t(du, r, m).astype(kernel_RxRxCxO.dtype)

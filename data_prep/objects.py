@@ -22,6 +22,7 @@ BOP's models_eval: the metrics' cost grows with the vertex count, their values h
 `obj_%06d.ply` (binary PLY, vertex normals and colours, as BOP's) and `models_info.json`, plus
 the side file `models/objects_genus.json` ({obj_id: {"name", "genus"}}).
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
@@ -236,10 +237,22 @@ def crate() -> ProceduralObject:
 
 def bottle() -> ProceduralObject:
     """A plain-coloured bottle 180 mm tall: a solid of revolution, continuous symmetry about z."""
-    profile = np.array([  # (radius, z) in mm, from the bottom centre to the top centre
-        [0.0, 0.0], [30.0, 0.0], [34.0, 4.0], [35.0, 10.0], [35.0, 110.0], [32.0, 125.0],
-        [22.0, 142.0], [13.0, 152.0], [12.0, 170.0], [14.0, 172.0], [14.0, 180.0], [0.0, 180.0],
-    ])
+    profile = np.array(
+        [  # (radius, z) in mm, from the bottom centre to the top centre
+            [0.0, 0.0],
+            [30.0, 0.0],
+            [34.0, 4.0],
+            [35.0, 10.0],
+            [35.0, 110.0],
+            [32.0, 125.0],
+            [22.0, 142.0],
+            [13.0, 152.0],
+            [12.0, 170.0],
+            [14.0, 172.0],
+            [14.0, 180.0],
+            [0.0, 180.0],
+        ]
+    )
     mesh = trimesh.creation.revolve(profile, sections=96)
     mesh = _union(mesh)  # the manifold pass welds the poles into one closed surface
 
@@ -255,8 +268,12 @@ def drill() -> ProceduralObject:
     grip = _box((36.0, 44.0, 110.0), centre=(0.0, 0.0, 0.0), subdivisions=4)
     grip.apply_transform(_rotation([0, 1, 0], -12.0))
     battery = _box((80.0, 64.0, 28.0), centre=(8.0, 0.0, -62.0), subdivisions=4)
-    barrel = _cylinder(26.0, -50.0, 95.0, transform=trimesh.transformations.translation_matrix([0.0, 0.0, 0.0])
-                       @ _rotation([0, 1, 0], 90.0))
+    barrel = _cylinder(
+        26.0,
+        -50.0,
+        95.0,
+        transform=trimesh.transformations.translation_matrix([0.0, 0.0, 0.0]) @ _rotation([0, 1, 0], 90.0),
+    )
     barrel.apply_translation([0.0, 0.0, 62.0])
     chuck = trimesh.creation.cone(radius=16.0, height=45.0, sections=64)
     chuck.apply_transform(_rotation([0, 1, 0], 90.0))
@@ -309,8 +326,12 @@ def models_info_entry(vertices_Nx3: np.ndarray, symmetries_discrete=(), symmetri
     size = vertices_Nx3.max(axis=0) - lo
     entry = {
         "diameter": mesh_diameter(vertices_Nx3),
-        "min_x": float(lo[0]), "min_y": float(lo[1]), "min_z": float(lo[2]),
-        "size_x": float(size[0]), "size_y": float(size[1]), "size_z": float(size[2]),
+        "min_x": float(lo[0]),
+        "min_y": float(lo[1]),
+        "min_z": float(lo[2]),
+        "size_x": float(size[0]),
+        "size_y": float(size[1]),
+        "size_z": float(size[2]),
     }
     if symmetries_discrete:
         entry["symmetries_discrete"] = [[float(a) for a in s] for s in symmetries_discrete]

@@ -176,8 +176,7 @@ def plan_dataset(root, split: str, obj_ids, out, options: PrepOptions, name: str
     for obj_id in obj_ids:
         if obj_id not in dataset.models_info:
             raise PrepError(
-                f"object {obj_id} is not in {models_dir / 'models_info.json'} "
-                f"(it lists {sorted(dataset.models_info)})"
+                f"object {obj_id} is not in {models_dir / 'models_info.json'} (it lists {sorted(dataset.models_info)})"
             )
         if render and not mesh_path(models_dir, obj_id).is_file():
             raise PrepError(
@@ -257,9 +256,7 @@ def plan_dataset(root, split: str, obj_ids, out, options: PrepOptions, name: str
             )
         plan.samples = samples
         n = len(samples["obj_id"])
-        plan.shard_counts = [
-            min(options.shard_size, n - i) for i in range(0, n, options.shard_size)
-        ]
+        plan.shard_counts = [min(options.shard_size, n - i) for i in range(0, n, options.shard_size)]
         plans.append(plan)
 
     def plan_record(plan: ObjectPlan) -> dict:
@@ -283,7 +280,9 @@ def plan_dataset(root, split: str, obj_ids, out, options: PrepOptions, name: str
                 "targets_file": targets_file,
                 "render_targets": render,
             },
-            "samples_digest": stages.sha256_arrays([plan.samples[k] for k in ("scene_id", "im_id", "inst_idx", "crop_box")]),
+            "samples_digest": stages.sha256_arrays(
+                [plan.samples[k] for k in ("scene_id", "im_id", "inst_idx", "crop_box")]
+            ),
             "planned_shards": [{"index": i, "count": c} for i, c in enumerate(plan.shard_counts)],
         }
 

@@ -6,6 +6,7 @@ shards itself (atomic renames), so an interrupted run keeps finished shards and 
 redoes only the rest. `--num-shards N --shard-index I` runs one piece of the same plan, for an
 array job across machines; whichever piece finds every shard finished writes the manifest.
 """
+
 from __future__ import annotations
 
 import os
@@ -72,11 +73,7 @@ def _prepare_folder(plan: ObjectPlan, record: dict, overwrite: bool) -> None:
         if isinstance(old.get("arguments"), dict) and "arguments" in differ:
             differ.remove("arguments")
             args = set(old["arguments"]) | set(record["arguments"])
-            differ += [
-                f"arguments.{a}"
-                for a in sorted(args)
-                if old["arguments"].get(a) != record["arguments"].get(a)
-            ]
+            differ += [f"arguments.{a}" for a in sorted(args) if old["arguments"].get(a) != record["arguments"].get(a)]
         if differ:
             raise PrepError(
                 f"{folder} holds shards made from other inputs ({', '.join(differ)} differ): "
@@ -180,8 +177,10 @@ def _make_shard(task: dict) -> dict:
             keep[j] = True
         except crop.CropError as err:
             reason = (
-                "unreadable_image" if image is None
-                else "window_outside_image" if "outside" in str(err)
+                "unreadable_image"
+                if image is None
+                else "window_outside_image"
+                if "outside" in str(err)
                 else "bad_geometry"
             )
             skips[reason] += 1
@@ -200,9 +199,7 @@ def _make_shard(task: dict) -> dict:
 def _write_manifest_if_complete(plan: ObjectPlan, record: dict) -> dict:
     """Merge finished shard records into manifest.json once all are there; returns a status."""
     folder = plan.folder
-    done = [
-        i for i in range(len(plan.shard_counts)) if shards.shard_finished(folder, i, record["has_targets"])
-    ]
+    done = [i for i in range(len(plan.shard_counts)) if shards.shard_finished(folder, i, record["has_targets"])]
     skips, examples = Counter(plan.skips), {k: list(v) for k, v in plan.examples.items()}
     status = {
         "obj_id": plan.obj_id,
@@ -299,8 +296,10 @@ def prep_dataset(
         raise PrepError(f"--shard-index {shard_index} must be in 0..{num_shards - 1}")
     if overwrite and num_shards > 1:
         # Every piece would wipe the shards the others are writing.
-        raise PrepError("--overwrite with --num-shards > 1: clear the output once (a run with "
-                        "--overwrite and no --num-shards, or delete it) before the array job")
+        raise PrepError(
+            "--overwrite with --num-shards > 1: clear the output once (a run with "
+            "--overwrite and no --num-shards, or delete it) before the array job"
+        )
     workers = (os.cpu_count() or 1) if workers is None else int(workers)
     if workers < 1:
         raise PrepError(f"--workers {workers}: expected >= 1")

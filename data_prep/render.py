@@ -16,6 +16,7 @@ shaders/directional_mesh.frag, pyrender's without its point- and spot-light loop
 arithmetic (the same pixels as pyrender's stock shader, tested), 2.6x the targets per second on
 Mesa's llvmpipe, which pays for a light loop even when it runs zero times.
 """
+
 from __future__ import annotations
 
 import os
@@ -117,8 +118,12 @@ def _camera(K, cx_shift: float = 0.0, cy_shift: float = 0.0) -> pyrender.Intrins
     K = np.asarray(K, np.float64).reshape(3, 3)
     # +0.5: OpenCV pixel centres are integers, OpenGL's are half-integers.
     return pyrender.IntrinsicsCamera(
-        fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5 + cx_shift, cy=K[1, 2] + 0.5 + cy_shift,
-        znear=ZNEAR_MM, zfar=ZFAR_MM,
+        fx=K[0, 0],
+        fy=K[1, 1],
+        cx=K[0, 2] + 0.5 + cx_shift,
+        cy=K[1, 2] + 0.5 + cy_shift,
+        znear=ZNEAR_MM,
+        zfar=ZFAR_MM,
     )
 
 
@@ -170,7 +175,9 @@ class ObjectMask:
 
     mask: np.ndarray  # HxW bool, inside the image
     depth: np.ndarray  # HxW float32 mm, 0 off the object
-    bbox_obj: tuple[int, int, int, int]  # [x, y, w, h] px (w = x_max - x_min) of the whole silhouette; may leave the image
+    bbox_obj: tuple[
+        int, int, int, int
+    ]  # [x, y, w, h] px (w = x_max - x_min) of the whole silhouette; may leave the image
     px_count_all: int  # silhouette pixels, inside and outside the image
 
 
@@ -191,7 +198,7 @@ class Renderer:
         self._vertices = {k: np.asarray(m.vertices, np.float64) for k, m in self._trimeshes.items()}
 
     @classmethod
-    def from_models_dir(cls, models_dir: str | Path, obj_ids: Sequence[int] | None = None) -> "Renderer":
+    def from_models_dir(cls, models_dir: str | Path, obj_ids: Sequence[int] | None = None) -> Renderer:
         """Load obj_%06d.ply of a BOP models folder (all listed in models_info.json, or obj_ids)."""
         models_dir = Path(models_dir)
         if obj_ids is None:
@@ -223,8 +230,9 @@ class Renderer:
             if obj_id not in wanted:
                 scene.add(mesh, pose=np.eye(4))
 
-    def render_target(self, obj_id: int, cam_R_m2c, cam_t_m2c, K, width: int, height: int, *,
-                      stock_shader: bool = False) -> np.ndarray:
+    def render_target(
+        self, obj_id: int, cam_R_m2c, cam_t_m2c, K, width: int, height: int, *, stock_shader: bool = False
+    ) -> np.ndarray:
         """The reconstruction target: the object alone on black, one directional light of
         intensity 5 at the camera, smooth shading; uint8 height x width x 3. stock_shader: draw
         with pyrender's general fragment shader instead of the one-light copy (for comparison)."""
@@ -316,7 +324,9 @@ class Renderer:
             rgb, depth = _render_with_shader(offscreen, scene, "directional")
         depth = np.asarray(depth, np.float32)
         alone = tuple(self.object_mask(obj_id, R, t, K, width, height) for obj_id, R, t in objects)
-        visib = np.stack(
-            [m.mask & (np.abs(m.depth - depth) < VISIBLE_DEPTH_TOL_MM) for m in alone]
-        ) if alone else np.zeros((0, height, width), bool)
+        visib = (
+            np.stack([m.mask & (np.abs(m.depth - depth) < VISIBLE_DEPTH_TOL_MM) for m in alone])
+            if alone
+            else np.zeros((0, height, width), bool)
+        )
         return SceneRender(rgb=np.ascontiguousarray(rgb[..., :3]), depth=depth, objects=alone, masks_visib=visib)

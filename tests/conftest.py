@@ -1,4 +1,5 @@
 """Shared test configuration: strict JAX numerics, the ../shared data, a temporary workspace."""
+
 from __future__ import annotations
 
 import os

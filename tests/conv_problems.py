@@ -2,6 +2,7 @@
 
 Import with `from conv_problems import conv_problem`.
 """
+
 import jax
 
 from cvmljax import conv

@@ -6,6 +6,7 @@ test only, for the t-SNE) -> one epoch of the tiny autoencoder (latent 128, the 
 size) -> encode -> heads (a short tiny schedule) -> evaluate test and test_lmo.
 Import the fixture into a test module with `from pose_run_fixture import tiny_pose_run`.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -24,8 +25,14 @@ def ae_config():
     from cvmljax import config
 
     return config.with_overrides(
-        config.tiny(), "model.latent_dim=128", "train.batch_size=2", "train.max_epochs=1",
-        "train.recon_grid_every=0", "train.checkpoint_every_steps=0", "train.augment=false")
+        config.tiny(),
+        "model.latent_dim=128",
+        "train.batch_size=2",
+        "train.max_epochs=1",
+        "train.recon_grid_every=0",
+        "train.checkpoint_every_steps=0",
+        "train.augment=false",
+    )
 
 
 def heads_config():
@@ -45,16 +52,29 @@ def tiny_pose_run(tiny_dataset, tmp_path_factory) -> SimpleNamespace:
     targets = {"test": str(root / "test_targets_lm.json"), "test_lmo": str(root / "test_targets_bop19.json")}
     for split in SPLITS:
         objs = [OBJ] if split == "train_pbr" else [OBJ, OTHER_OBJ]
-        prep.prep_dataset(root, split, objs, shard_root,
-                          plan.PrepOptions(image_size=SIZE, targets_file=targets.get(split)), workers=1)
-    shard = {(split, o): shards.shard_dir(shard_root, root.name, split, o, SIZE)
-             for split in SPLITS for o in (OBJ, OTHER_OBJ) if (split, o) != ("train_pbr", OTHER_OBJ)}
+        prep.prep_dataset(
+            root, split, objs, shard_root, plan.PrepOptions(image_size=SIZE, targets_file=targets.get(split)), workers=1
+        )
+    shard = {
+        (split, o): shards.shard_dir(shard_root, root.name, split, o, SIZE)
+        for split in SPLITS
+        for o in (OBJ, OTHER_OBJ)
+        if (split, o) != ("train_pbr", OTHER_OBJ)
+    }
     pipeline.train_ae(run_dir, OBJ, shard[("train_pbr", OBJ)], ae_config())
     for split in SPLITS:
         # One batch size for every split: one encoder compile.
         pipeline.encode_split(run_dir, OBJ, shard[(split, OBJ)], split, batch_size=2)
     pipeline.train_heads(run_dir, OBJ, heads_config())
-    reports = {split: evaluate.evaluate_run(run_dir, split, crops_per_object=4, images=2)
-               for split in ("test", "test_lmo")}
-    return SimpleNamespace(root=root, run_dir=run_dir, shard=shard, obj_id=OBJ, other_obj=OTHER_OBJ,
-                           reports=reports, heads_cfg=heads_config())
+    reports = {
+        split: evaluate.evaluate_run(run_dir, split, crops_per_object=4, images=2) for split in ("test", "test_lmo")
+    }
+    return SimpleNamespace(
+        root=root,
+        run_dir=run_dir,
+        shard=shard,
+        obj_id=OBJ,
+        other_obj=OTHER_OBJ,
+        reports=reports,
+        heads_cfg=heads_config(),
+    )

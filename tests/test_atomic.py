@@ -1,4 +1,5 @@
 """cvmljax.atomic: whole files or nothing, readable modes, one writer per kind of file."""
+
 from __future__ import annotations
 
 import json

@@ -1,4 +1,5 @@
 """Per-sample jittable augmentation: identity at prob 0, parameter ranges, torchvision formulas."""
+
 from __future__ import annotations
 
 import jax
@@ -20,10 +21,17 @@ def images():
 def _params(batch=1, **overrides):
     """Every augmentation off, neutral values, with `overrides` set (each a length-B array)."""
     base = dict(
-        jitter=jnp.zeros(batch, bool), brightness=jnp.ones(batch), contrast=jnp.ones(batch),
-        saturation=jnp.ones(batch), jitter_order=jnp.tile(jnp.arange(3, dtype=jnp.int32), (batch, 1)),
-        blur=jnp.zeros(batch, bool), sigma=jnp.ones(batch), affine=jnp.zeros(batch, bool),
-        translate_xy=jnp.zeros((batch, 2)), scale=jnp.ones(batch), erase=jnp.zeros(batch, bool),
+        jitter=jnp.zeros(batch, bool),
+        brightness=jnp.ones(batch),
+        contrast=jnp.ones(batch),
+        saturation=jnp.ones(batch),
+        jitter_order=jnp.tile(jnp.arange(3, dtype=jnp.int32), (batch, 1)),
+        blur=jnp.zeros(batch, bool),
+        sigma=jnp.ones(batch),
+        affine=jnp.zeros(batch, bool),
+        translate_xy=jnp.zeros((batch, 2)),
+        scale=jnp.ones(batch),
+        erase=jnp.zeros(batch, bool),
         erase_box=jnp.zeros((batch, 4), jnp.int32),
     )
     base.update(overrides)
@@ -37,9 +45,13 @@ def test_prob_zero_is_identity(images):
 
 def test_parameters_stay_in_range_over_many_draws():
     p = sample_params(jax.random.key(2), 4000, 128, prob=0.3, random_erasing=True)
-    for name, (lo, hi) in [("brightness", augment.BRIGHTNESS), ("contrast", augment.CONTRAST),
-                           ("saturation", augment.SATURATION), ("sigma", augment.BLUR_SIGMA),
-                           ("scale", augment.SCALE)]:
+    for name, (lo, hi) in [
+        ("brightness", augment.BRIGHTNESS),
+        ("contrast", augment.CONTRAST),
+        ("saturation", augment.SATURATION),
+        ("sigma", augment.BLUR_SIGMA),
+        ("scale", augment.SCALE),
+    ]:
         v = np.asarray(getattr(p, name))
         assert v.min() >= lo and v.max() <= hi, name
         assert v.max() - v.min() > 0.9 * (hi - lo), f"{name} does not cover its range"
@@ -72,8 +84,7 @@ def test_output_range_and_jit(images):
         out = np.asarray(fn(jax.random.key(seed), images))
         assert out.shape == images.shape and out.dtype == np.float32
         assert out.min() >= 0.0 and out.max() <= 1.0
-    np.testing.assert_array_equal(np.asarray(fn(jax.random.key(7), images)),
-                                  np.asarray(fn(jax.random.key(7), images)))
+    np.testing.assert_array_equal(np.asarray(fn(jax.random.key(7), images)), np.asarray(fn(jax.random.key(7), images)))
 
 
 def test_color_jitter_matches_torchvision_formulas():

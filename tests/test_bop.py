@@ -1,4 +1,5 @@
 """cvmljax.bop: the real LM-O files, writer -> reader round trips, one clear error per bad input."""
+
 from __future__ import annotations
 
 import json
@@ -127,22 +128,30 @@ def _pose(seed: int, obj_id: int) -> bop.GtPose:
 
 
 def _info(box, px_visib=100, fract=0.5) -> bop.GtInfo:
-    return bop.GtInfo(bbox_obj=np.array(box), bbox_visib=np.array(box), px_count_all=200,
-                      px_count_visib=px_visib, px_count_valid=190, visib_fract=fract)
+    return bop.GtInfo(
+        bbox_obj=np.array(box),
+        bbox_visib=np.array(box),
+        px_count_all=200,
+        px_count_visib=px_visib,
+        px_count_valid=190,
+        visib_fract=fract,
+    )
 
 
 def _write_tiny(root: Path) -> dict:
     infos = {
         1: bop.ModelInfo(1, 100.0, np.array([-10.0, -20.0, -30.0]), np.array([20.0, 40.0, 60.0])),
         2: bop.ModelInfo(
-            2, 50.5, np.array([-1.0, -2.0, -3.0]), np.array([2.0, 4.0, 6.0]),
+            2,
+            50.5,
+            np.array([-1.0, -2.0, -3.0]),
+            np.array([2.0, 4.0, 6.0]),
             symmetries_discrete=np.array([np.diag([-1.0, -1.0, 1.0, 1.0])]),
             symmetries_continuous=((np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 0.5])),),
         ),
     }
     gt = {0: [_pose(1, 1), _pose(2, 2)], 5: [_pose(3, 2)]}
-    gt_info = {0: [_info([10, 20, 30, 40]), _info([-5, 0, 12, 7])],
-               5: [_info([-1, -1, -1, -1], px_visib=0, fract=0.0)]}
+    gt_info = {0: [_info([10, 20, 30, 40]), _info([-5, 0, 12, 7])], 5: [_info([-1, -1, -1, -1], px_visib=0, fract=0.0)]}
     cams = {0: bop.SceneCamera(K_LM.copy(), 1.0), 5: bop.SceneCamera(K_LM * [[2], [2], [1]], 0.1)}
     bop.write_models_info(root / "models" / "models_info.json", infos)
     scene = root / "test" / "000000"
@@ -165,7 +174,11 @@ def test_writers_round_trip_through_readers(tmp_path):
         for a, b in zip(written["gt_info"][im], scene.gt_info[im], strict=True):
             np.testing.assert_array_equal(a.bbox_visib, b.bbox_visib)
             assert (a.px_count_all, a.px_count_visib, a.px_count_valid, a.visib_fract) == (
-                b.px_count_all, b.px_count_visib, b.px_count_valid, b.visib_fract)
+                b.px_count_all,
+                b.px_count_visib,
+                b.px_count_valid,
+                b.visib_fract,
+            )
         np.testing.assert_array_equal(written["camera"][im].K, scene.camera[im].K)
         assert written["camera"][im].depth_scale == scene.camera[im].depth_scale
     for obj_id, a in written["models_info"].items():
@@ -220,8 +233,12 @@ def test_single_file_readers_and_json_layout(tmp_path):
 
 
 def test_test_targets_round_trip(tmp_path):
-    targets = {"scene_id": np.array([2, 1, 1]), "im_id": np.array([0, 7, 3]),
-               "obj_id": np.array([5, 5, 5]), "inst_count": np.array([1, 2, 1])}
+    targets = {
+        "scene_id": np.array([2, 1, 1]),
+        "im_id": np.array([0, 7, 3]),
+        "obj_id": np.array([5, 5, 5]),
+        "inst_count": np.array([1, 2, 1]),
+    }
     bop.write_test_targets(tmp_path / "t.json", targets)
     back = bop.load_test_targets(tmp_path / "t.json")
     assert back["scene_id"].tolist() == [1, 1, 2] and back["im_id"].tolist() == [3, 7, 0]
@@ -257,63 +274,105 @@ def _set(path_in_raw, value):
         for key in path_in_raw[:-1]:
             node = node[key]
         node[path_in_raw[-1]] = value
+
     return change
 
 
 BROKEN = {
-    "missing file": (lambda s: (s / "scene_gt_info.json").unlink(),
-                     r"scene_gt_info.json: file not found"),
-    "malformed json": (lambda s: (s / "scene_gt.json").write_text('{"0": [{"obj_id": 1,]}'),
-                       r"scene_gt.json: malformed JSON at line 1 column"),
-    "cam_K 8 numbers": (lambda s: _edit(s / "scene_camera.json", _set(["5", "cam_K"], [1.0] * 8)),
-                        r"scene_camera.json: im_id 5: cam_K must be a list of 9 numbers"),
-    "cam_K text": (lambda s: _edit(s / "scene_camera.json", _set(["0", "cam_K", 0], "572.4")),
-                   r"scene_camera.json: im_id 0: cam_K must be a list of 9 numbers"),
-    "depth_scale missing": (lambda s: _edit(s / "scene_camera.json", lambda r: r["5"].pop("depth_scale")),
-                            r"scene_camera.json: im_id 5: missing key\(s\) \['depth_scale'\]"),
-    "R not orthonormal": (lambda s: _edit(s / "scene_gt.json",
-                                          _set(["0", 1, "cam_R_m2c"], [1, 0.1, 0, 0, 1, 0, 0, 0, 1])),
-                          r"scene_gt.json: im_id 0, instance 1: cam_R_m2c is not a rotation"),
-    "R reflection": (lambda s: _edit(s / "scene_gt.json",
-                                     _set(["5", 0, "cam_R_m2c"], [1, 0, 0, 0, 1, 0, 0, 0, -1])),
-                     r"scene_gt.json: im_id 5, instance 0: cam_R_m2c is not a rotation .*det = -1"),
-    "t two numbers": (lambda s: _edit(s / "scene_gt.json", _set(["5", 0, "cam_t_m2c"], [1.0, 2.0])),
-                      r"scene_gt.json: im_id 5, instance 0: cam_t_m2c must be a list of 3 numbers"),
-    "unknown obj_id": (lambda s: _edit(s / "scene_gt.json", _set(["5", 0, "obj_id"], 7)),
-                       r"scene_gt.json: im_id 5, instance 0: obj_id 7 is not in models_info.json"),
-    "obj_id as text": (lambda s: _edit(s / "scene_gt.json", _set(["0", 0, "obj_id"], "1")),
-                       r"scene_gt.json: im_id 0, instance 0: obj_id must be an integer"),
-    "missing key": (lambda s: _edit(s / "scene_gt.json", lambda r: r["0"][1].pop("cam_t_m2c")),
-                    r"scene_gt.json: im_id 0, instance 1: missing key\(s\) \['cam_t_m2c'\]"),
-    "image not a list": (lambda s: _edit(s / "scene_gt.json", _set(["5"], {"obj_id": 1})),
-                         r"scene_gt.json: im_id 5: expected a list of"),
-    "key not an id": (lambda s: _edit(s / "scene_gt.json", lambda r: r.update({"x1": r.pop("5")})),
-                      r"scene_gt.json: key 'x1': expected im_id as a string of digits"),
-    "negative width": (lambda s: _edit(s / "scene_gt_info.json", _set(["0", 0, "bbox_visib"], [10, 20, -3, 40])),
-                       r"scene_gt_info.json: im_id 0, instance 0: bbox_visib \[10, 20, -3, 40\]: expected"),
-    "negative height obj": (lambda s: _edit(s / "scene_gt_info.json", _set(["0", 1, "bbox_obj"], [1, 2, 3, -1])),
-                            r"scene_gt_info.json: im_id 0, instance 1: bbox_obj \[1, 2, 3, -1\]: expected"),
-    "marker but visible": (lambda s: _edit(s / "scene_gt_info.json", _set(["5", 0, "px_count_visib"], 12)),
-                           r"scene_gt_info.json: im_id 5, instance 0: bbox_obj \[-1, -1, -1, -1\] marks an "
-                           r"invisible instance but px_count_visib is 12"),
-    "bbox floats": (lambda s: _edit(s / "scene_gt_info.json", _set(["0", 0, "bbox_visib"], [1.5, 2, 3, 4])),
-                    r"scene_gt_info.json: im_id 0, instance 0: bbox_visib must be a list of 4 integers"),
-    "visib_fract above 1": (lambda s: _edit(s / "scene_gt_info.json", _set(["0", 0, "visib_fract"], 1.5)),
-                            r"scene_gt_info.json: im_id 0, instance 0: visib_fract 1.5 must lie in \[0, 1\]"),
-    "info shorter than gt": (lambda s: _edit(s / "scene_gt_info.json", lambda r: r["0"].pop()),
-                             r"scene_gt_info.json: im_id 0: 1 instances but scene_gt.json has 2"),
-    "info lacks an image": (lambda s: _edit(s / "scene_gt_info.json", lambda r: r.pop("5")),
-                            r"scene_gt_info.json: im_id 5: no instances but scene_gt.json has 1"),
-    "camera lacks an image": (lambda s: _edit(s / "scene_camera.json", lambda r: r.pop("5")),
-                              r"scene_camera.json: no entry for im_id 5 of scene_gt.json"),
-    "models_info diameter": (lambda s: _edit(s.parents[1] / "models/models_info.json", _set(["2", "diameter"], -1)),
-                             r"models_info.json: obj_id 2: diameter -1 must be > 0"),
-    "models_info symmetry": (lambda s: _edit(s.parents[1] / "models/models_info.json",
-                                             _set(["2", "symmetries_discrete", 0], [1.0] * 16)),
-                             r"models_info.json: obj_id 2, symmetry 0: symmetries_discrete: last row"),
-    "models_info min missing": (lambda s: _edit(s.parents[1] / "models/models_info.json",
-                                                lambda r: r["1"].pop("min_y")),
-                                r"models_info.json: obj_id 1: missing key\(s\) \['min_y'\]"),
+    "missing file": (lambda s: (s / "scene_gt_info.json").unlink(), r"scene_gt_info.json: file not found"),
+    "malformed json": (
+        lambda s: (s / "scene_gt.json").write_text('{"0": [{"obj_id": 1,]}'),
+        r"scene_gt.json: malformed JSON at line 1 column",
+    ),
+    "cam_K 8 numbers": (
+        lambda s: _edit(s / "scene_camera.json", _set(["5", "cam_K"], [1.0] * 8)),
+        r"scene_camera.json: im_id 5: cam_K must be a list of 9 numbers",
+    ),
+    "cam_K text": (
+        lambda s: _edit(s / "scene_camera.json", _set(["0", "cam_K", 0], "572.4")),
+        r"scene_camera.json: im_id 0: cam_K must be a list of 9 numbers",
+    ),
+    "depth_scale missing": (
+        lambda s: _edit(s / "scene_camera.json", lambda r: r["5"].pop("depth_scale")),
+        r"scene_camera.json: im_id 5: missing key\(s\) \['depth_scale'\]",
+    ),
+    "R not orthonormal": (
+        lambda s: _edit(s / "scene_gt.json", _set(["0", 1, "cam_R_m2c"], [1, 0.1, 0, 0, 1, 0, 0, 0, 1])),
+        r"scene_gt.json: im_id 0, instance 1: cam_R_m2c is not a rotation",
+    ),
+    "R reflection": (
+        lambda s: _edit(s / "scene_gt.json", _set(["5", 0, "cam_R_m2c"], [1, 0, 0, 0, 1, 0, 0, 0, -1])),
+        r"scene_gt.json: im_id 5, instance 0: cam_R_m2c is not a rotation .*det = -1",
+    ),
+    "t two numbers": (
+        lambda s: _edit(s / "scene_gt.json", _set(["5", 0, "cam_t_m2c"], [1.0, 2.0])),
+        r"scene_gt.json: im_id 5, instance 0: cam_t_m2c must be a list of 3 numbers",
+    ),
+    "unknown obj_id": (
+        lambda s: _edit(s / "scene_gt.json", _set(["5", 0, "obj_id"], 7)),
+        r"scene_gt.json: im_id 5, instance 0: obj_id 7 is not in models_info.json",
+    ),
+    "obj_id as text": (
+        lambda s: _edit(s / "scene_gt.json", _set(["0", 0, "obj_id"], "1")),
+        r"scene_gt.json: im_id 0, instance 0: obj_id must be an integer",
+    ),
+    "missing key": (
+        lambda s: _edit(s / "scene_gt.json", lambda r: r["0"][1].pop("cam_t_m2c")),
+        r"scene_gt.json: im_id 0, instance 1: missing key\(s\) \['cam_t_m2c'\]",
+    ),
+    "image not a list": (
+        lambda s: _edit(s / "scene_gt.json", _set(["5"], {"obj_id": 1})),
+        r"scene_gt.json: im_id 5: expected a list of",
+    ),
+    "key not an id": (
+        lambda s: _edit(s / "scene_gt.json", lambda r: r.update({"x1": r.pop("5")})),
+        r"scene_gt.json: key 'x1': expected im_id as a string of digits",
+    ),
+    "negative width": (
+        lambda s: _edit(s / "scene_gt_info.json", _set(["0", 0, "bbox_visib"], [10, 20, -3, 40])),
+        r"scene_gt_info.json: im_id 0, instance 0: bbox_visib \[10, 20, -3, 40\]: expected",
+    ),
+    "negative height obj": (
+        lambda s: _edit(s / "scene_gt_info.json", _set(["0", 1, "bbox_obj"], [1, 2, 3, -1])),
+        r"scene_gt_info.json: im_id 0, instance 1: bbox_obj \[1, 2, 3, -1\]: expected",
+    ),
+    "marker but visible": (
+        lambda s: _edit(s / "scene_gt_info.json", _set(["5", 0, "px_count_visib"], 12)),
+        r"scene_gt_info.json: im_id 5, instance 0: bbox_obj \[-1, -1, -1, -1\] marks an "
+        r"invisible instance but px_count_visib is 12",
+    ),
+    "bbox floats": (
+        lambda s: _edit(s / "scene_gt_info.json", _set(["0", 0, "bbox_visib"], [1.5, 2, 3, 4])),
+        r"scene_gt_info.json: im_id 0, instance 0: bbox_visib must be a list of 4 integers",
+    ),
+    "visib_fract above 1": (
+        lambda s: _edit(s / "scene_gt_info.json", _set(["0", 0, "visib_fract"], 1.5)),
+        r"scene_gt_info.json: im_id 0, instance 0: visib_fract 1.5 must lie in \[0, 1\]",
+    ),
+    "info shorter than gt": (
+        lambda s: _edit(s / "scene_gt_info.json", lambda r: r["0"].pop()),
+        r"scene_gt_info.json: im_id 0: 1 instances but scene_gt.json has 2",
+    ),
+    "info lacks an image": (
+        lambda s: _edit(s / "scene_gt_info.json", lambda r: r.pop("5")),
+        r"scene_gt_info.json: im_id 5: no instances but scene_gt.json has 1",
+    ),
+    "camera lacks an image": (
+        lambda s: _edit(s / "scene_camera.json", lambda r: r.pop("5")),
+        r"scene_camera.json: no entry for im_id 5 of scene_gt.json",
+    ),
+    "models_info diameter": (
+        lambda s: _edit(s.parents[1] / "models/models_info.json", _set(["2", "diameter"], -1)),
+        r"models_info.json: obj_id 2: diameter -1 must be > 0",
+    ),
+    "models_info symmetry": (
+        lambda s: _edit(s.parents[1] / "models/models_info.json", _set(["2", "symmetries_discrete", 0], [1.0] * 16)),
+        r"models_info.json: obj_id 2, symmetry 0: symmetries_discrete: last row",
+    ),
+    "models_info min missing": (
+        lambda s: _edit(s.parents[1] / "models/models_info.json", lambda r: r["1"].pop("min_y")),
+        r"models_info.json: obj_id 1: missing key\(s\) \['min_y'\]",
+    ),
 }
 
 
@@ -354,9 +413,13 @@ def _results(n: int = 5, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     im_id = np.array([3, 3, 8, 8, 8][:n])
     return {
-        "scene_id": np.full(n, 2), "im_id": im_id, "obj_id": np.arange(n) + 1,
-        "score": rng.random(n), "R": Rotation.random(n, random_state=seed).as_matrix(),
-        "t": rng.normal(0, 300, (n, 3)) + [0, 0, 1000], "time": np.where(im_id == 3, 0.25, -1.0),
+        "scene_id": np.full(n, 2),
+        "im_id": im_id,
+        "obj_id": np.arange(n) + 1,
+        "score": rng.random(n),
+        "R": Rotation.random(n, random_state=seed).as_matrix(),
+        "t": rng.normal(0, 300, (n, 3)) + [0, 0, 1000],
+        "time": np.where(im_id == 3, 0.25, -1.0),
     }
 
 
@@ -401,20 +464,34 @@ def test_results_writer_refuses_bad_input(tmp_path):
 GOOD_ROW = "2,3,1,0.5,1 0 0 0 1 0 0 0 1,0 0 1000,0.1"
 BAD_CSV = {
     "header": ("scene_id,im_id,obj_id,score,R,t\n" + GOOD_ROW, r"line 1: expected header"),
-    "columns": (f"{bop_results.RESULTS_HEADER}\n{GOOD_ROW}\n2,3,1,0.5,1 0 0 0 1 0 0 0 1,0 0 1000",
-                r"line 3: expected 7 comma-separated columns"),
-    "R count": (f"{bop_results.RESULTS_HEADER}\n2,3,1,0.5,1 0 0 0 1 0 0 0,0 0 1000,0.1",
-                r"line 2: column R: expected 9 space-separated numbers, got 8"),
-    "t count": (f"{bop_results.RESULTS_HEADER}\n{GOOD_ROW}\n{GOOD_ROW}\n2,4,1,0.5,1 0 0 0 1 0 0 0 1,0 0,0.1",
-                r"line 4: column t: expected 3 space-separated numbers, got 2"),
-    "score text": (f"{bop_results.RESULTS_HEADER}\n2,3,1,high,1 0 0 0 1 0 0 0 1,0 0 1000,0.1",
-                   r"line 2: column score: expected numbers, got 'high'"),
-    "id float": (f"{bop_results.RESULTS_HEADER}\n2,3.5,1,0.5,1 0 0 0 1 0 0 0 1,0 0 1000,0.1",
-                 r"line 2: column im_id: expected an integer, got '3.5'"),
-    "R not rotation": (f"{bop_results.RESULTS_HEADER}\n{GOOD_ROW}\n2,3,2,0.5,1 0 0 0 1 0 0 0 3,0 0 1000,0.1",
-                       r"line 3: R is not a rotation"),
-    "time differs": (f"{bop_results.RESULTS_HEADER}\n{GOOD_ROW}\n2,3,2,0.5,1 0 0 0 1 0 0 0 1,0 0 1000,0.2",
-                     r"line 3: time 0.2 differs"),
+    "columns": (
+        f"{bop_results.RESULTS_HEADER}\n{GOOD_ROW}\n2,3,1,0.5,1 0 0 0 1 0 0 0 1,0 0 1000",
+        r"line 3: expected 7 comma-separated columns",
+    ),
+    "R count": (
+        f"{bop_results.RESULTS_HEADER}\n2,3,1,0.5,1 0 0 0 1 0 0 0,0 0 1000,0.1",
+        r"line 2: column R: expected 9 space-separated numbers, got 8",
+    ),
+    "t count": (
+        f"{bop_results.RESULTS_HEADER}\n{GOOD_ROW}\n{GOOD_ROW}\n2,4,1,0.5,1 0 0 0 1 0 0 0 1,0 0,0.1",
+        r"line 4: column t: expected 3 space-separated numbers, got 2",
+    ),
+    "score text": (
+        f"{bop_results.RESULTS_HEADER}\n2,3,1,high,1 0 0 0 1 0 0 0 1,0 0 1000,0.1",
+        r"line 2: column score: expected numbers, got 'high'",
+    ),
+    "id float": (
+        f"{bop_results.RESULTS_HEADER}\n2,3.5,1,0.5,1 0 0 0 1 0 0 0 1,0 0 1000,0.1",
+        r"line 2: column im_id: expected an integer, got '3.5'",
+    ),
+    "R not rotation": (
+        f"{bop_results.RESULTS_HEADER}\n{GOOD_ROW}\n2,3,2,0.5,1 0 0 0 1 0 0 0 3,0 0 1000,0.1",
+        r"line 3: R is not a rotation",
+    ),
+    "time differs": (
+        f"{bop_results.RESULTS_HEADER}\n{GOOD_ROW}\n2,3,2,0.5,1 0 0 0 1 0 0 0 1,0 0 1000,0.2",
+        r"line 3: time 0.2 differs",
+    ),
     "empty": ("", r"line 1: expected header .* got 'an empty file'"),
 }
 

@@ -1,5 +1,6 @@
 """BOP19 scoring: the protocol's rules on tiny constructed datasets, bop_toolkit's published
 scores of a real LM-O submission, and `cvml evaluate`."""
+
 from __future__ import annotations
 
 import json
@@ -26,61 +27,97 @@ def _write_dataset(root, gts, width=640):
     scene = root / "test" / "000001"
     scene.mkdir(parents=True)
     (root / "models").mkdir()
-    info = {o: bop.ModelInfo(obj_id=o, diameter=DIAMETER, min_xyz=np.full(3, -35.0),
-                             size_xyz=np.array([70.0, 70.0, 0.0])) for o in (1, 2)}
+    info = {
+        o: bop.ModelInfo(obj_id=o, diameter=DIAMETER, min_xyz=np.full(3, -35.0), size_xyz=np.array([70.0, 70.0, 0.0]))
+        for o in (1, 2)
+    }
     bop.write_models_info(root / "models" / "models_info.json", info)
-    atomic.write_json(root / "camera.json", layout="bop", obj={"cx": K[0, 2], "cy": K[1, 2], "depth_scale": 1.0,
-                                                 "fx": K[0, 0], "fy": K[1, 1], "height": 480,
-                                                 "width": width})
-    bop.write_scene_camera(scene / "scene_camera.json",
-                           {im: bop.SceneCamera(K=K, depth_scale=1.0) for im in gts})
-    bop.write_scene_gt(scene / "scene_gt.json", {
-        im: [bop.GtPose(obj_id=o, cam_R_m2c=np.eye(3), cam_t_m2c=np.asarray(t, float)) for o, t, _ in g]
-        for im, g in gts.items()})
+    atomic.write_json(
+        root / "camera.json",
+        layout="bop",
+        obj={
+            "cx": K[0, 2],
+            "cy": K[1, 2],
+            "depth_scale": 1.0,
+            "fx": K[0, 0],
+            "fy": K[1, 1],
+            "height": 480,
+            "width": width,
+        },
+    )
+    bop.write_scene_camera(scene / "scene_camera.json", {im: bop.SceneCamera(K=K, depth_scale=1.0) for im in gts})
+    bop.write_scene_gt(
+        scene / "scene_gt.json",
+        {
+            im: [bop.GtPose(obj_id=o, cam_R_m2c=np.eye(3), cam_t_m2c=np.asarray(t, float)) for o, t, _ in g]
+            for im, g in gts.items()
+        },
+    )
     box = np.array([100, 100, 50, 50])
-    bop.write_scene_gt_info(scene / "scene_gt_info.json", {
-        im: [bop.GtInfo(bbox_obj=box, bbox_visib=box, px_count_all=1000,
-                        px_count_visib=int(round(1000 * v)), px_count_valid=1000, visib_fract=v)
-             for _, _, v in g]
-        for im, g in gts.items()})
+    bop.write_scene_gt_info(
+        scene / "scene_gt_info.json",
+        {
+            im: [
+                bop.GtInfo(
+                    bbox_obj=box,
+                    bbox_visib=box,
+                    px_count_all=1000,
+                    px_count_visib=int(round(1000 * v)),
+                    px_count_valid=1000,
+                    visib_fract=v,
+                )
+                for _, _, v in g
+            ]
+            for im, g in gts.items()
+        },
+    )
     return info
 
 
 def _results(rows):
     """rows of (im_id, obj_id, score, t) with R = I in scene 1."""
     n = len(rows)
-    return {"scene_id": np.ones(n, np.int64), "im_id": np.array([r[0] for r in rows], np.int64),
-            "obj_id": np.array([r[1] for r in rows], np.int64),
-            "score": np.array([r[2] for r in rows], float), "R": np.tile(np.eye(3), (n, 1, 1)),
-            "t": np.array([r[3] for r in rows], float).reshape(n, 3), "time": np.full(n, -1.0)}
+    return {
+        "scene_id": np.ones(n, np.int64),
+        "im_id": np.array([r[0] for r in rows], np.int64),
+        "obj_id": np.array([r[1] for r in rows], np.int64),
+        "score": np.array([r[2] for r in rows], float),
+        "R": np.tile(np.eye(3), (n, 1, 1)),
+        "t": np.array([r[3] for r in rows], float).reshape(n, 3),
+        "time": np.full(n, -1.0),
+    }
 
 
 def _targets(rows):
-    return {k: np.array(v, np.int64) for k, v in
-            zip(("scene_id", "im_id", "obj_id", "inst_count"), zip(*[(1, *r) for r in rows]))}
+    return {
+        k: np.array(v, np.int64)
+        for k, v in zip(("scene_id", "im_id", "obj_id", "inst_count"), zip(*[(1, *r) for r in rows]))
+    }
 
 
 def _score(tmp_path, gts, results, targets, width=640, **kwargs):
     info = _write_dataset(tmp_path, gts, width)
     dataset = bop.load_dataset(tmp_path, "test")
     points = {1: _planar_points(), 2: _planar_points(seed=1)}
-    return bop19.evaluate_bop19(dataset, results, targets, points, info,
-                                bop19.image_width_of(tmp_path, dataset), **kwargs)
+    return bop19.evaluate_bop19(
+        dataset, results, targets, points, info, bop19.image_width_of(tmp_path, dataset), **kwargs
+    )
 
 
 T0 = np.array([0.0, 0.0, 1000.0])
 
 
 def test_targets_are_the_most_visible_instances_and_only_the_top_estimates_count(tmp_path):
-    gts = {5: [(1, T0, 0.9), (1, T0 + [200, 0, 0], 0.8), (1, T0 + [-200, 0, 0], 0.05),
-               (2, T0 + [0, 150, 0], 0.5)]}
-    results = _results([
-        (5, 1, 0.95, T0 + [-200, 0, 0]),   # exact on the least visible instance: not a target
-        (5, 1, 0.90, T0),                   # exact on the most visible one: a true positive
-        (5, 1, 0.80, T0 + [200, 0, 0]),     # exact, but only inst_count = 2 estimates count
-        (5, 2, 0.10, T0 + [0, 150, 0]),     # the object-2 target
-        (7, 1, 0.99, T0),                   # an image that is not a target: ignored
-    ])
+    gts = {5: [(1, T0, 0.9), (1, T0 + [200, 0, 0], 0.8), (1, T0 + [-200, 0, 0], 0.05), (2, T0 + [0, 150, 0], 0.5)]}
+    results = _results(
+        [
+            (5, 1, 0.95, T0 + [-200, 0, 0]),  # exact on the least visible instance: not a target
+            (5, 1, 0.90, T0),  # exact on the most visible one: a true positive
+            (5, 1, 0.80, T0 + [200, 0, 0]),  # exact, but only inst_count = 2 estimates count
+            (5, 2, 0.10, T0 + [0, 150, 0]),  # the object-2 target
+            (7, 1, 0.99, T0),  # an image that is not a target: ignored
+        ]
+    )
     scores = _score(tmp_path, gts, results, _targets([(5, 1, 2), (5, 2, 1)]))
     assert scores.targets_count == 3 and scores.gt_count == 4
     assert scores.estimates_count == 3 and scores.results_count == 5
@@ -140,8 +177,17 @@ def test_a_target_image_without_gt_is_an_error(tmp_path):
 def test_lmo_published_scores_and_the_cli(lmo_root, tmp_path):
     """MegaPose (CNOS fast) on LM-O: bop_toolkit's official AR_MSSD 0.494118, AR_MSPD 0.606713."""
     out = tmp_path / "scores.json"
-    rc = cli.main(["evaluate", "--bop-root", str(lmo_root), "--results",
-                   str(lmo_root / "results" / "megapose-cnosfast_lmo-test.csv"), "--json", str(out)])
+    rc = cli.main(
+        [
+            "evaluate",
+            "--bop-root",
+            str(lmo_root),
+            "--results",
+            str(lmo_root / "results" / "megapose-cnosfast_lmo-test.csv"),
+            "--json",
+            str(out),
+        ]
+    )
     assert rc == 0
     scores = json.loads(out.read_text())
     assert scores["bop19_average_recall_mssd"] == pytest.approx(0.494118, abs=1e-3)

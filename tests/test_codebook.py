@@ -1,4 +1,5 @@
 """AAE-style codebook: cosine nearest neighbour on a constructed problem, blocking, ties, files."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,10 +1,11 @@
 """cvmljax.conv: the CPU gradient forms equal lax's convolution gradients."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conv_problems import conv_problem as _problem
+
 from cvmljax import conv
 
 
@@ -14,9 +15,20 @@ def _lax_grads(x, kernel, stride, pad, dy):
 
 # (h, w, k, stride, pad): the nets' layers (5x5 s2 p2, 7x7 s2 p3, 1x1 s2, 3x3 s1 p1) and
 # the corners: odd and non-square maps, stride 3, no padding, padding beyond k // 2, 2x2 outputs
-EXACT_CASES = [(8, 9, 5, 2, 2), (7, 6, 5, 2, 2), (9, 10, 7, 2, 3), (8, 8, 1, 2, 0), (6, 7, 3, 1, 1),
-               (5, 5, 5, 1, 2), (7, 7, 3, 3, 1), (7, 8, 5, 3, 3), (6, 6, 3, 2, 0), (4, 4, 5, 2, 2),
-               (5, 6, 1, 1, 0), (8, 8, 3, 2, 1)]
+EXACT_CASES = [
+    (8, 9, 5, 2, 2),
+    (7, 6, 5, 2, 2),
+    (9, 10, 7, 2, 3),
+    (8, 8, 1, 2, 0),
+    (6, 7, 3, 1, 1),
+    (5, 5, 5, 1, 2),
+    (7, 7, 3, 3, 1),
+    (7, 8, 5, 3, 3),
+    (6, 6, 3, 2, 0),
+    (4, 4, 5, 2, 2),
+    (5, 6, 1, 1, 0),
+    (8, 8, 3, 2, 1),
+]
 
 
 @pytest.mark.parametrize("h, w, k, stride, pad", EXACT_CASES)
@@ -24,14 +36,19 @@ def test_gradient_forms_are_exact_in_float64(h, w, k, stride, pad):
     """Every form is the same sum of products as lax's gradient: equal to float64 rounding."""
     with jax.enable_x64(True):
         x, kernel, dy = _problem(h, w, 3, 4, k, stride, pad, jnp.float64)
+
         @jax.jit  # one compile per case instead of one per eager op
         def forms(x, kernel, dy):
-            return ([conv.forward_matmul(x, kernel, stride, pad),
-                     conv.input_grad_matmul(dy, kernel, stride, pad, h, w),
-                     conv.input_grad_phases(dy, kernel, stride, pad, h, w),
-                     conv.filter_grad_patches(x, dy, k, stride, pad),
-                     conv.filter_grad_scan(x, dy, k, stride, pad)],
-                    (conv._lax_conv(x, kernel, stride, pad), *_lax_grads(x, kernel, stride, pad, dy)))
+            return (
+                [
+                    conv.forward_matmul(x, kernel, stride, pad),
+                    conv.input_grad_matmul(dy, kernel, stride, pad, h, w),
+                    conv.input_grad_phases(dy, kernel, stride, pad, h, w),
+                    conv.filter_grad_patches(x, dy, k, stride, pad),
+                    conv.filter_grad_scan(x, dy, k, stride, pad),
+                ],
+                (conv._lax_conv(x, kernel, stride, pad), *_lax_grads(x, kernel, stride, pad, dy)),
+            )
 
         got, (y, dx, dk) = forms(x, kernel, dy)
         for a, b in zip(got, (y, dx, dx, dk, dk)):

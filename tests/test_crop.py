@@ -1,4 +1,5 @@
 """The square-crop rule against hand-computed windows, border padding and crop-aware intrinsics."""
+
 from __future__ import annotations
 
 import cv2
@@ -89,9 +90,7 @@ def test_window_intrinsics_hand_computed():
     K = np.array([[500.0, 0.0, 320.0], [0.0, 400.0, 240.0], [0.0, 0.0, 1.0]])
     Kw = crop.window_intrinsics(K, 100.0, 40.0, 200.0, 128)
     k = 0.64
-    assert Kw == pytest.approx(
-        np.array([[500 * k, 0, k * 220.5 - 0.5], [0, 400 * k, k * 200.5 - 0.5], [0, 0, 1]])
-    )
+    assert Kw == pytest.approx(np.array([[500 * k, 0, k * 220.5 - 0.5], [0, 400 * k, k * 200.5 - 0.5], [0, 0, 1]]))
 
 
 def test_window_intrinsics_agrees_with_the_crop_map():

@@ -1,5 +1,6 @@
 """cvml demo end to end on the tiny preset: every stage for real (pyrender, jitted training, orbax,
 export), the machine-readable last line, and a re-run that reuses every finished stage."""
+
 from __future__ import annotations
 
 import json
@@ -10,8 +11,10 @@ import pytest
 
 from cvmljax import cli, demo
 
-SUMMARY = re.compile(r"^demo summary: lm_cvml=(\S+) lm_codebook=(\S+) lmo_cvml=(\S+) lmo_codebook=(\S+) "
-                     r"lm_chance=(\S+) minutes=(\S+)$")
+SUMMARY = re.compile(
+    r"^demo summary: lm_cvml=(\S+) lm_codebook=(\S+) lmo_cvml=(\S+) lmo_codebook=(\S+) "
+    r"lm_chance=(\S+) minutes=(\S+)$"
+)
 
 
 @pytest.fixture(scope="module")
@@ -42,9 +45,17 @@ def test_demo_writes_reports_and_a_summary_line(demo_runs):
     assert all(0.0 <= v <= 1.0 for v in values[:5])
     summary = json.loads((out / "summary.json").read_text())
     assert values[0] == pytest.approx(summary["ap_adds"]["test"]["cvml"], abs=1e-4)
-    for name in ("report.md", "tsne.png", "predict_overlay.png", "predictor/predictor.json",
-                 "eval/test/report.md", "eval/test_lmo/report.md", "obj_000001/ae/curves.png",
-                 "obj_000001/heads/curves.png", "learning_curve.png"):
+    for name in (
+        "report.md",
+        "tsne.png",
+        "predict_overlay.png",
+        "predictor/predictor.json",
+        "eval/test/report.md",
+        "eval/test_lmo/report.md",
+        "obj_000001/ae/curves.png",
+        "obj_000001/heads/curves.png",
+        "learning_curve.png",
+    ):
         assert (out / name).is_file(), name
     report = (out / "report.md").read_text()
     assert "AP(ADD(S))" in report and "BOP19 AR_MSSD" in report and "## Learning curve" in report
@@ -78,8 +89,9 @@ def test_demo_changed_config_retrains(demo_runs, monkeypatch):
     from cvmljax import config
 
     tiny = demo.PRESETS["tiny"]
-    changed = demo.DemoPreset(**{**tiny.__dict__, "ae": lambda: config.with_overrides(
-        tiny.ae(), "train.max_epochs=1", "train.batch_size=2")})
+    changed = demo.DemoPreset(
+        **{**tiny.__dict__, "ae": lambda: config.with_overrides(tiny.ae(), "train.max_epochs=1", "train.batch_size=2")}
+    )
     monkeypatch.setitem(demo.PRESETS, "tiny", changed)
     lines: list[str] = []
     demo.run_demo(out, preset="tiny", workers=2, progress=False, echo=lines.append)
@@ -95,8 +107,9 @@ def test_cli_demo_rejects_unknown_preset(capsys):
 
 
 def test_present_targets_keeps_images_on_disk(lmo_root, tmp_path):
-    path, kept, listed = demo.present_targets(lmo_root, "test", lmo_root / "test_targets_bop19.json",
-                                              tmp_path / "t.json")
+    path, kept, listed = demo.present_targets(
+        lmo_root, "test", lmo_root / "test_targets_bop19.json", tmp_path / "t.json"
+    )
     from cvmljax import bop
 
     t = bop.load_test_targets(path)

@@ -1,4 +1,5 @@
 """Encode stage: batched jitted mu of a real (tiny) autoencoder, and the latents file."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,6 +1,7 @@
 """cvmljax.export and the export / predict commands: identical poses from the run directory, the
 exported folder (model code) and the serialized jax.export artifacts; refusal of other format
 versions, missing and truncated files; the CLI's outputs and its errors."""
+
 from __future__ import annotations
 
 import argparse
@@ -10,13 +11,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_predictor import BOXES, K_TEST, OBJ_IDS, build_run  # noqa: E402  (shared fixtures' builder)
 
 from cvmljax import atomic, cli, export, images
 from cvmljax import predictor as pred
 from cvmljax.commands import export as export_cmd
 from cvmljax.commands import predict as predict_cmd
-
-from test_predictor import BOXES, K_TEST, OBJ_IDS, build_run  # noqa: E402  (shared fixtures' builder)
 
 
 @pytest.fixture(scope="session")
@@ -59,8 +59,9 @@ def test_folder_layout_and_record(exported_dir):
     assert sorted(record["objects"]) == ["1", "5"]
     obj = record["objects"]["1"]
     assert obj["model_config"]["arch"] == "base" and obj["image_size"] == 32 and obj["knn_k"] == 3
-    np.testing.assert_array_equal(obj["K_train"], [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899],
-                                                   [0.0, 0.0, 1.0]])
+    np.testing.assert_array_equal(
+        obj["K_train"], [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]]
+    )
     assert obj["model_box"]["size_xyz"] == [60.0, 60.0, 40.0]
     assert record["software"]["jax"] and record["software"]["orbax-checkpoint"]
     for rel in ("obj_000001/knn.npz", "obj_000001/codebook.npz", "obj_000005/network.jax_export"):
@@ -72,9 +73,11 @@ def test_folder_layout_and_record(exported_dir):
 @pytest.mark.parametrize("readout", ["cvml", "codebook"])
 def test_round_trip_gives_identical_poses(run_dir, exported_dir, image, readout):
     poses = {}
-    for name, predictor in (("run", pred.load_predictor(run_dir)),
-                            ("folder", pred.load_predictor(exported_dir, backend="model")),
-                            ("artifact", pred.load_predictor(exported_dir, backend="exported"))):
+    for name, predictor in (
+        ("run", pred.load_predictor(run_dir)),
+        ("folder", pred.load_predictor(exported_dir, backend="model")),
+        ("artifact", pred.load_predictor(exported_dir, backend="exported")),
+    ):
         poses[name] = pred.estimate_poses(predictor, image, BOXES, K_TEST, OBJ_IDS, readout=readout)
     for name in ("folder", "artifact"):
         np.testing.assert_array_equal(poses[name][0], poses["run"][0], err_msg=name)
@@ -119,8 +122,9 @@ def test_refuses_a_missing_file(broken_copy, rel):
 
 def test_refuses_a_truncated_file(broken_copy):
     record = json.loads((broken_copy / export.PREDICTOR_JSON).read_text())
-    biggest = max((rel for rel in record["files"] if rel.startswith("params/")),
-                  key=lambda rel: record["files"][rel]["bytes"])
+    biggest = max(
+        (rel for rel in record["files"] if rel.startswith("params/")), key=lambda rel: record["files"][rel]["bytes"]
+    )
     data = (broken_copy / biggest).read_bytes()
     (broken_copy / biggest).write_bytes(data[: len(data) // 2])
     with pytest.raises(export.PredictorFormatError, match="truncated or modified"):
@@ -175,13 +179,32 @@ def test_predict_command_writes_poses_and_overlay(exported_dir, image, tmp_path)
 def test_predict_command_with_detections_and_manual_camera(exported_dir, image, tmp_path):
     image_path = atomic.write_png(tmp_path / "image.png", image)
     dets = tmp_path / "dets.json"
-    dets.write_text(json.dumps([
-        {"scene_id": 2, "image_id": 3, "category_id": 1, "bbox": BOXES[0].tolist(), "score": 0.8},
-        {"scene_id": 2, "image_id": 3, "category_id": 9, "bbox": BOXES[1].tolist(), "score": 0.7},
-        {"scene_id": 2, "image_id": 4, "category_id": 1, "bbox": BOXES[2].tolist(), "score": 0.6}]))
+    dets.write_text(
+        json.dumps(
+            [
+                {"scene_id": 2, "image_id": 3, "category_id": 1, "bbox": BOXES[0].tolist(), "score": 0.8},
+                {"scene_id": 2, "image_id": 3, "category_id": 9, "bbox": BOXES[1].tolist(), "score": 0.7},
+                {"scene_id": 2, "image_id": 4, "category_id": 1, "bbox": BOXES[2].tolist(), "score": 0.6},
+            ]
+        )
+    )
     out = tmp_path / "poses.json"
-    base = [str(exported_dir), str(image_path), "--detections", str(dets), "--fx", "600", "--fy", "610",
-            "--cx", "320", "--cy", "240", "--out", str(out)]
+    base = [
+        str(exported_dir),
+        str(image_path),
+        "--detections",
+        str(dets),
+        "--fx",
+        "600",
+        "--fy",
+        "610",
+        "--cx",
+        "320",
+        "--cy",
+        "240",
+        "--out",
+        str(out),
+    ]
     assert _command(predict_cmd, base) == 2  # two images in the file
     assert _command(predict_cmd, base + ["--im-id", "3"]) == 2  # object 9 is not in the predictor
     assert not out.exists()
@@ -190,14 +213,17 @@ def test_predict_command_with_detections_and_manual_camera(exported_dir, image, 
     assert len(poses) == 1 and poses[0]["obj_id"] == 1 and poses[0]["score"] == 0.8
 
 
-@pytest.mark.parametrize("extra, needs_valid_image", [
-    (["--box", "150,30,40,30", "--obj-id", "1"], True),  # box outside the image
-    (["--box", "20,30,0,30", "--obj-id", "1"], True),  # w = 0
-    (["--box", "20,30,40", "--obj-id", "1"], True),  # three numbers
-    (["--box", "20,30,40,30", "--obj-id", "7"], True),  # unknown object
-    (["--box", "20,30,40,30"], True),  # no obj id
-    (["--box", "20,30,40,30", "--obj-id", "1"], False),  # unreadable image
-])
+@pytest.mark.parametrize(
+    "extra, needs_valid_image",
+    [
+        (["--box", "150,30,40,30", "--obj-id", "1"], True),  # box outside the image
+        (["--box", "20,30,0,30", "--obj-id", "1"], True),  # w = 0
+        (["--box", "20,30,40", "--obj-id", "1"], True),  # three numbers
+        (["--box", "20,30,40,30", "--obj-id", "7"], True),  # unknown object
+        (["--box", "20,30,40,30"], True),  # no obj id
+        (["--box", "20,30,40,30", "--obj-id", "1"], False),  # unreadable image
+    ],
+)
 def test_predict_command_bad_input_exits_non_zero(exported_dir, image, tmp_path, extra, needs_valid_image):
     image_path = tmp_path / "image.png"
     if needs_valid_image:
@@ -205,8 +231,20 @@ def test_predict_command_bad_input_exits_non_zero(exported_dir, image, tmp_path,
     else:
         image_path.write_bytes(b"garbage")
     out = tmp_path / "poses.json"
-    argv = [str(exported_dir), str(image_path), "--fx", "600", "--fy", "610", "--cx", "320", "--cy", "240",
-            "--out", str(out)] + extra
+    argv = [
+        str(exported_dir),
+        str(image_path),
+        "--fx",
+        "600",
+        "--fy",
+        "610",
+        "--cx",
+        "320",
+        "--cy",
+        "240",
+        "--out",
+        str(out),
+    ] + extra
     assert _command(predict_cmd, argv) == 2
     assert not out.exists()
 
@@ -215,8 +253,16 @@ def test_predict_command_bad_camera(exported_dir, image, tmp_path):
     image_path = atomic.write_png(tmp_path / "image.png", image)
     camera = tmp_path / "camera.json"
     camera.write_text(json.dumps({"cam_K": [600, 0, 320, 0, 610, 240, 0, 0]}))
-    argv = [str(exported_dir), str(image_path), "--box", "20,30,40,30", "--obj-id", "1", "--out",
-            str(tmp_path / "p.json")]
+    argv = [
+        str(exported_dir),
+        str(image_path),
+        "--box",
+        "20,30,40,30",
+        "--obj-id",
+        "1",
+        "--out",
+        str(tmp_path / "p.json"),
+    ]
     assert _command(predict_cmd, argv + ["--camera", str(camera)]) == 2
     assert _command(predict_cmd, argv) == 2  # no camera at all
     assert _command(predict_cmd, argv + ["--fx", "nan", "--fy", "1", "--cx", "0", "--cy", "0"]) == 2
@@ -225,9 +271,27 @@ def test_predict_command_bad_camera(exported_dir, image, tmp_path):
 def test_cli_dispatch_when_registered(exported_dir, tmp_path):
     if "predict" not in cli.COMMANDS:
         pytest.skip("cvmljax/cli.py does not list 'export' / 'predict' yet (the lead's file)")
-    code = cli.main(["predict", str(exported_dir), str(tmp_path / "missing.png"), "--box", "1,1,2,2",
-                     "--obj-id", "1", "--fx", "1", "--fy", "1", "--cx", "0", "--cy", "0",
-                     "--out", str(tmp_path / "p.json")])
+    code = cli.main(
+        [
+            "predict",
+            str(exported_dir),
+            str(tmp_path / "missing.png"),
+            "--box",
+            "1,1,2,2",
+            "--obj-id",
+            "1",
+            "--fx",
+            "1",
+            "--fy",
+            "1",
+            "--cx",
+            "0",
+            "--cy",
+            "0",
+            "--out",
+            str(tmp_path / "p.json"),
+        ]
+    )
     assert code == 2
 
 
@@ -239,8 +303,27 @@ def test_predict_command_refuses_a_truncated_jpeg(exported_dir, image, tmp_path,
     cut = tmp_path / "cut.jpg"
     cut.write_bytes(whole.read_bytes()[:1000])  # OpenCV alone decodes this, grey below the cut
     out = tmp_path / "poses.json"
-    code = cli.main(["predict", str(exported_dir), str(cut), "--box", "20,30,40,30", "--obj-id", "1",
-                     "--fx", "600", "--fy", "610", "--cx", "320", "--cy", "240", "--out", str(out)])
+    code = cli.main(
+        [
+            "predict",
+            str(exported_dir),
+            str(cut),
+            "--box",
+            "20,30,40,30",
+            "--obj-id",
+            "1",
+            "--fx",
+            "600",
+            "--fy",
+            "610",
+            "--cx",
+            "320",
+            "--cy",
+            "240",
+            "--out",
+            str(out),
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 2 and not out.exists()
     assert err.startswith("cvml predict: error: ") and "cut.jpg: truncated or corrupt JPEG" in err

@@ -1,4 +1,5 @@
 """Geometry: 6D <-> R property tests, Eq. 5-6 round trip, projection worked by hand, camera ratio."""
+
 from __future__ import annotations
 
 import jax
@@ -15,11 +16,13 @@ finite = st.floats(min_value=-10.0, max_value=10.0, allow_nan=False, allow_infin
 
 def quaternion_to_matrix(q):
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 @settings(max_examples=200, deadline=None)
@@ -142,7 +145,9 @@ def test_camera_ratio_keeps_the_image_of_an_object_when_depth_is_scaled():
     t_test = geometry.translation_from_centre_depth(geometry.centre_from_translation(t, K_train), t[2] * ratio, K_test)
     seen_test = geometry.project_points(pts, np.eye(3), t_test, K_test)
     # Same centre and (for an object small against its depth) nearly the same extent.
-    np.testing.assert_allclose(geometry.centre_from_translation(t_test, K_test), geometry.centre_from_translation(t, K_train))
+    np.testing.assert_allclose(
+        geometry.centre_from_translation(t_test, K_test), geometry.centre_from_translation(t, K_train)
+    )
     np.testing.assert_allclose(seen_test, seen_train, atol=1.5)
 
 

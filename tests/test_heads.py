@@ -1,5 +1,6 @@
 """Pose heads: sizes, init, the jitted training loop (plateau controller, early stop, best weights),
 the symmetry-aware loss, saving."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -11,7 +12,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cvmljax import geometry, heads, readout
-
 
 # Every training test uses 800 training and 200 validation rows and max_epochs = EPOCHS, so the
 # jitted loop compiles once per loss kind (its shapes are the compile key).
@@ -56,7 +56,9 @@ def test_rotation_head_learns_a_synthetic_latent_problem():
     assert err < 0.05, err
     np.testing.assert_allclose(err, hist["best_val_loss"], rtol=1e-4)
     assert hist["train_loss"].shape == hist["val_loss"].shape == hist["lr"].shape == (hist["epochs"],)
-    np.testing.assert_allclose(np.einsum("nij,nkj->nik", R_pred, R_pred), np.broadcast_to(np.eye(3), R_pred.shape), atol=1e-5)
+    np.testing.assert_allclose(
+        np.einsum("nij,nkj->nik", R_pred, R_pred), np.broadcast_to(np.eye(3), R_pred.shape), atol=1e-5
+    )
 
 
 def centre_problem(n, seed=0):
@@ -132,8 +134,14 @@ def test_early_stop_fires_and_the_controller_matches_the_reference_loop():
     mu_val, _ = rotation_problem(N_VAL, seed=6)
     _, R_other = rotation_problem(N_VAL, seed=7)
     cfg = dataclasses.replace(
-        heads.tiny(), learning_rate=1e-2, plateau_patience=5, early_stop_patience=15, lr_floor=1e-3,
-        max_epochs=EPOCHS, epochs_per_chunk=64)
+        heads.tiny(),
+        learning_rate=1e-2,
+        plateau_patience=5,
+        early_stop_patience=15,
+        lr_floor=1e-3,
+        max_epochs=EPOCHS,
+        epochs_per_chunk=64,
+    )
     head, hist = heads.train_rotation_head(mu, R, mu_val, R_other, cfg, jax.random.key(0))
     assert hist["stopped_early"]
     assert hist["epochs"] < cfg.max_epochs
@@ -150,8 +158,9 @@ def test_early_stop_fires_and_the_controller_matches_the_reference_loop():
     assert best_loss < hist["val_loss"][-1]
 
     # Chunking (the progress granularity) changes nothing: same epochs, losses and weights.
-    head_b, hist_b = heads.train_rotation_head(mu, R, mu_val, R_other, dataclasses.replace(cfg, epochs_per_chunk=7),
-                                               jax.random.key(0))
+    head_b, hist_b = heads.train_rotation_head(
+        mu, R, mu_val, R_other, dataclasses.replace(cfg, epochs_per_chunk=7), jax.random.key(0)
+    )
     assert hist_b["epochs"] == hist["epochs"]
     np.testing.assert_array_equal(hist_b["val_loss"], hist["val_loss"])
     for a, b in zip(jax.tree.leaves(head), jax.tree.leaves(head_b)):
@@ -161,14 +170,18 @@ def test_early_stop_fires_and_the_controller_matches_the_reference_loop():
     capped = dataclasses.replace(cfg, early_stop_patience=10**6, epochs_per_chunk=400)
     _, hist_c = heads.train_rotation_head(mu, R, mu_val, R_other, capped, jax.random.key(0))
     assert hist_c["epochs"] == EPOCHS and not hist_c["stopped_early"]
-    np.testing.assert_array_equal(hist_c["val_loss"][:hist["epochs"]], hist["val_loss"])
+    np.testing.assert_array_equal(hist_c["val_loss"][: hist["epochs"]], hist["val_loss"])
 
 
 def test_symmetric_loss_is_zero_for_a_symmetric_equivalent_prediction():
     _, R = rotation_problem(50, seed=8)
     # A 180-degree flip about z and a 90-degree turn about x: a discrete symmetry set.
-    sym = np.stack([Rotation.from_euler("z", 180, degrees=True).as_matrix(),
-                    Rotation.from_euler("x", 90, degrees=True).as_matrix()]).astype(np.float32)
+    sym = np.stack(
+        [
+            Rotation.from_euler("z", 180, degrees=True).as_matrix(),
+            Rotation.from_euler("x", 90, degrees=True).as_matrix(),
+        ]
+    ).astype(np.float32)
     which = np.arange(50) % 3  # identity, the flip or the turn per sample
     S_all = np.concatenate([np.eye(3, dtype=np.float32)[None], sym])[which]
     pred6 = geometry.matrix_to_rot6d(R @ S_all)
@@ -192,8 +205,9 @@ def test_symmetry_aware_training_on_a_symmetric_problem():
     mu = geometry.matrix_to_rot6d(canon) @ rng.normal(size=(6, 128)).astype(np.float32)
     R_gt = np.where(rng.random(n)[:, None, None] < 0.5, canon, canon @ flip).astype(np.float32)
     cfg = dataclasses.replace(heads.tiny(), max_epochs=EPOCHS, symmetry_aware=True)
-    head, hist = heads.train_rotation_head(mu[:800], R_gt[:800], mu[800:], R_gt[800:], cfg,
-                                           jax.random.key(0), symmetries=flip[None])
+    head, hist = heads.train_rotation_head(
+        mu[:800], R_gt[:800], mu[800:], R_gt[800:], cfg, jax.random.key(0), symmetries=flip[None]
+    )
     R_pred = heads.predict_rotation(head, mu[800:])
     sym_err = np.minimum(np.abs(R_pred - R_gt[800:]).mean((1, 2)), np.abs(R_pred - R_gt[800:] @ flip).mean((1, 2)))
     assert sym_err.mean() < 0.1, sym_err.mean()
@@ -204,7 +218,9 @@ def test_config_and_input_errors_are_clear():
     with pytest.raises(heads.HeadsError, match="symmetry_aware is False"):
         heads.train_rotation_head(mu, R, mu, R, heads.tiny(), jax.random.key(0), symmetries=np.eye(3)[None])
     with pytest.raises(heads.HeadsError, match="no symmetries"):
-        heads.train_rotation_head(mu, R, mu, R, dataclasses.replace(heads.tiny(), symmetry_aware=True), jax.random.key(0))
+        heads.train_rotation_head(
+            mu, R, mu, R, dataclasses.replace(heads.tiny(), symmetry_aware=True), jax.random.key(0)
+        )
     # the head takes the latent width of its training latents (128 in the paper); others must match
     with pytest.raises(heads.HeadsError, match=r"mu_val: expected shape \(N>0, 64\), got \(20, 128\)"):
         heads.train_rotation_head(mu[:, :64], R, mu, R, heads.tiny(), jax.random.key(0))
@@ -247,8 +263,14 @@ def fake_meta(n, seed=0):
     K[1::2, 0, 0] = 600.0  # per-row cameras
     t = np.column_stack([rng.uniform(-80, 80, n), rng.uniform(-80, 80, n), rng.uniform(500, 1200, n)])
     box = np.column_stack([rng.uniform(0, 400, (n, 2)), rng.uniform(30, 150, (n, 2))])
-    return {"cam_R_m2c": Rotation.random(n, random_state=seed).as_matrix(), "cam_t_m2c": t, "K": K,
-            "crop_box": box, "crop_scale": 128.0 / box[:, 2:].max(axis=1), "inst_idx": np.arange(n)}
+    return {
+        "cam_R_m2c": Rotation.random(n, random_state=seed).as_matrix(),
+        "cam_t_m2c": t,
+        "K": K,
+        "crop_box": box,
+        "crop_scale": 128.0 / box[:, 2:].max(axis=1),
+        "inst_idx": np.arange(n),
+    }
 
 
 class _Latents:
@@ -288,7 +310,8 @@ def test_fit_heads_trains_both():
     mu = np.random.default_rng(1).normal(size=(n, 128)).astype(np.float32)
     # Targets unrelated to random latents: both stop early, after a few dozen epochs.
     cfg = dataclasses.replace(heads.tiny(), max_epochs=EPOCHS)
-    out = readout.fit_heads(_Latents(mu, meta, {"image_size": 128}), np.arange(N_TRAIN), np.arange(N_TRAIN, n), cfg,
-                            obj_id=1, seed=0)
+    out = readout.fit_heads(
+        _Latents(mu, meta, {"image_size": 128}), np.arange(N_TRAIN), np.arange(N_TRAIN, n), cfg, obj_id=1, seed=0
+    )
     assert heads.count_params(out.heads.rotation) == 10_966 and heads.count_params(out.heads.centre) == 11_338
     assert out.rotation_history["stopped_early"] and out.centre_history["stopped_early"]

@@ -1,4 +1,5 @@
 """`cvml inspect` and cvmljax.dataset_preview on the real LM-O data and on a tiny written dataset."""
+
 from __future__ import annotations
 
 import json
@@ -28,8 +29,9 @@ def test_inspect_prints_the_table(lmo_root, capsys):
         assert float(r[7]) == pytest.approx(table["visib_fract"][sel].max(), abs=5e-4)
     header = next(line for line in out.splitlines() if line.startswith("split"))
     # Aligned: every row's obj_id column starts where the header's does.
-    assert all(line.index(line.split()[1]) == header.index("obj_id")
-               for line in out.splitlines() if line.startswith("test "))
+    assert all(
+        line.index(line.split()[1]) == header.index("obj_id") for line in out.splitlines() if line.startswith("test ")
+    )
 
 
 def test_inspect_json(lmo_root, capsys):
@@ -60,7 +62,7 @@ def test_preview_png(lmo_root, tmp_path, capsys):
     changed = np.any(tile != original, axis=2)
     ds = bop.load_dataset(lmo_root, "test")
     x, y, w, h = ds.scenes[2].gt_info[3][1].bbox_visib
-    assert changed[y, x: x + w].mean() > 0.9  # the top edge of a visible box
+    assert changed[y, x : x + w].mean() > 0.9  # the top edge of a visible box
     assert changed[300:480, :100].mean() < 0.01  # far from every object nothing is drawn
 
 
@@ -71,8 +73,9 @@ def test_projected_model_boxes_sit_on_the_objects(lmo_root):
     visible = np.flatnonzero(table["px_count_visib"] > 0)
     for row in visible[::7]:
         info = ds.models_info[int(table["obj_id"][row])]
-        uv = project_points(box_corners(info.min_xyz, info.size_xyz), table["cam_R_m2c"][row],
-                            table["cam_t_m2c"][row], table["K"][row])
+        uv = project_points(
+            box_corners(info.min_xyz, info.size_xyz), table["cam_R_m2c"][row], table["cam_t_m2c"][row], table["K"][row]
+        )
         x, y, w, h = table["bbox_obj"][row]
         assert uv[:, 0].min() <= x + 3 and uv[:, 0].max() >= x + w - 3
         assert uv[:, 1].min() <= y + 3 and uv[:, 1].max() >= y + h - 3
@@ -80,16 +83,20 @@ def test_projected_model_boxes_sit_on_the_objects(lmo_root):
 
 def _tiny_dataset(root, with_image=True):
     K = np.array([[500.0, 0, 80], [0, 500.0, 60], [0, 0, 1]])
-    bop.write_models_info(root / "models/models_info.json", {
-        3: bop.ModelInfo(3, 40.0, np.array([-10.0, -10, -10]), np.array([20.0, 20, 20])),
-        4: bop.ModelInfo(4, 40.0, np.array([-10.0, -10, -10]), np.array([20.0, 20, 20])),
-    })
+    bop.write_models_info(
+        root / "models/models_info.json",
+        {
+            3: bop.ModelInfo(3, 40.0, np.array([-10.0, -10, -10]), np.array([20.0, 20, 20])),
+            4: bop.ModelInfo(4, 40.0, np.array([-10.0, -10, -10]), np.array([20.0, 20, 20])),
+        },
+    )
     scene = root / "train_pbr/000001"
     bop.write_scene_camera(scene / "scene_camera.json", {7: bop.SceneCamera(K, 1.0)})
-    bop.write_scene_gt(scene / "scene_gt.json",
-                       {7: [bop.GtPose(3, np.eye(3), np.array([0.0, 0, 500]))]})
-    bop.write_scene_gt_info(scene / "scene_gt_info.json", {7: [bop.GtInfo(
-        np.array([10, 90, 20, 20]), np.array([10, 90, 20, 20]), 1600, 800, 1600, 0.5)]})
+    bop.write_scene_gt(scene / "scene_gt.json", {7: [bop.GtPose(3, np.eye(3), np.array([0.0, 0, 500]))]})
+    bop.write_scene_gt_info(
+        scene / "scene_gt_info.json",
+        {7: [bop.GtInfo(np.array([10, 90, 20, 20]), np.array([10, 90, 20, 20]), 1600, 800, 1600, 0.5)]},
+    )
     if with_image:
         (scene / "rgb").mkdir()
         cv2.imwrite(str(scene / "rgb/000007.jpg"), np.zeros((120, 160, 3), np.uint8))
@@ -99,13 +106,11 @@ def test_tiny_dataset_summary_and_preview(tmp_path):
     _tiny_dataset(tmp_path)
     summary = dataset_preview.summarize_dataset(tmp_path)
     objects = summary["splits"]["train_pbr"]["objects"]
-    assert objects[3] == {"instances": 1, "usable": 1, "t_z_mm": (500.0, 500.0),
-                          "visib_fract": (0.5, 0.5)}
+    assert objects[3] == {"instances": 1, "usable": 1, "t_z_mm": (500.0, 500.0), "visib_fract": (0.5, 0.5)}
     assert objects[4]["instances"] == 0  # in models_info, never in the scenes
     text = dataset_preview.format_summary(summary)
     assert text.splitlines()[-1].split() == ["train_pbr", "4", "0", "0", "-", "-", "-", "-"]
-    drawn = dataset_preview.write_preview(bop.load_dataset(tmp_path, "train_pbr"),
-                                          tmp_path / "p.png")
+    drawn = dataset_preview.write_preview(bop.load_dataset(tmp_path, "train_pbr"), tmp_path / "p.png")
     assert drawn == [(1, 7)]
     image = cv2.imread(str(tmp_path / "p.png"))
     assert image.shape == (120, 160, 3)

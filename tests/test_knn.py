@@ -1,4 +1,5 @@
 """The NumPy depth KNN against scikit-learn's KNeighborsRegressor(weights='distance')."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -27,14 +28,16 @@ def _data(rng, n=600, q=120, f=131):
     mu = rng.normal(size=(n, f - 3))
     wh = rng.uniform(20.0, 300.0, size=(n, 2))
     x = np.concatenate([mu, wh, 128.0 / wh.max(axis=1, keepdims=True)], axis=1)
-    x[n // 2:n // 2 + 40] = x[:40]              # 40 duplicated pairs
-    x[n - 5:] = x[7]                            # one point six times
+    x[n // 2 : n // 2 + 40] = x[:40]  # 40 duplicated pairs
+    x[n - 5 :] = x[7]  # one point six times
     y = rng.uniform(300.0, 1500.0, size=n)
-    queries = np.concatenate([
-        x[rng.choice(n, q // 3, replace=False)],                     # exact matches
-        x[:q // 3] + rng.normal(scale=0.3, size=(q // 3, f)),          # near duplicated points
-        x[rng.choice(n, q - 2 * (q // 3))] + rng.normal(scale=2.0, size=(q - 2 * (q // 3), f)),
-    ])
+    queries = np.concatenate(
+        [
+            x[rng.choice(n, q // 3, replace=False)],  # exact matches
+            x[: q // 3] + rng.normal(scale=0.3, size=(q // 3, f)),  # near duplicated points
+            x[rng.choice(n, q - 2 * (q // 3))] + rng.normal(scale=2.0, size=(q - 2 * (q // 3), f)),
+        ]
+    )
     return x, y, queries
 
 
@@ -43,8 +46,8 @@ def _exact_ties_at_boundary(x, queries, k):
     there, which of them count is a free choice (see cvmljax.knn's docstring)."""
     d = np.sqrt(((queries[:, None, :] - x[None, :, :]) ** 2).sum(-1))
     s = np.sort(d, axis=1)
-    kth = s[:, k - 1:k]
-    return (np.sum(d == kth, axis=1) > np.sum(s[:, :k] == kth, axis=1))
+    kth = s[:, k - 1 : k]
+    return np.sum(d == kth, axis=1) > np.sum(s[:, :k] == kth, axis=1)
 
 
 def _check_against_sklearn(x, y, queries, k, rtol):
@@ -85,7 +88,7 @@ def test_matches_sklearn_exactly_on_integer_features(k):
 
 def test_exact_match_gives_zero_distance_and_the_mean_of_the_matches():
     x, y, queries = _data(np.random.default_rng(5))
-    copies = np.flatnonzero((x == x[7]).all(1))               # x[7]: a pair member, and 5 more
+    copies = np.flatnonzero((x == x[7]).all(1))  # x[7]: a pair member, and 5 more
     assert len(copies) == 7
     dist, idx = nearest_neighbours(x, x[[7, 3]], 9)
     assert np.all(dist[0, :7] == 0.0) and dist[0, 7] > 0
@@ -143,8 +146,9 @@ def test_translation_mae_fn_and_fit_depth_knn_pick_the_depth_that_fits():
     depth_v = rng.uniform(450.0, 1150.0, size=v)
     xv = np.stack([depth_v / 100.0] + [np.zeros(v)] * 2, 1)
     centres = rng.uniform([100, 100], [500, 400], size=(v, 2))
-    t_gt = np.stack([(centres[:, 0] - K[0, 2]) * depth_v / K[0, 0],
-                     (centres[:, 1] - K[1, 2]) * depth_v / K[1, 1], depth_v], 1)
+    t_gt = np.stack(
+        [(centres[:, 0] - K[0, 2]) * depth_v / K[0, 0], (centres[:, 1] - K[1, 2]) * depth_v / K[1, 1], depth_v], 1
+    )
     error_fn = translation_mae_fn(centres, K, t_gt)
     assert error_fn(depth_v) == pytest.approx(0.0, abs=1e-9)
     model, errors = fit_depth_knn(x, y, xv, error_fn)

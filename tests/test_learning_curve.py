@@ -1,4 +1,5 @@
 """cvmljax.learning_curve: the nested subsets the heads are refitted on."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,5 @@
 """ELBO and reconstruction loss against hand-computed values."""
+
 from __future__ import annotations
 
 import math
@@ -54,5 +55,5 @@ def test_kl_is_zero_at_the_prior_and_loss_sums_over_batch():
     recon = jnp.asarray(rng.random((3, 2, 2, 3)), jnp.float32)
     target = jnp.asarray(rng.random((3, 2, 2, 3)), jnp.float32)
     whole = float(reconstruction_sse(recon, target))
-    parts = sum(float(reconstruction_sse(recon[i:i + 1], target[i:i + 1])) for i in range(3))
+    parts = sum(float(reconstruction_sse(recon[i : i + 1], target[i : i + 1])) for i in range(3))
     assert whole == pytest.approx(parts, rel=1e-6)

@@ -1,5 +1,6 @@
 """Pose errors: worked examples, symmetries, and the vectorised code against per-pose loops
 written the way bop_toolkit's pose_error.py computes them."""
+
 from __future__ import annotations
 
 import math
@@ -17,10 +18,14 @@ K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0,
 
 
 def _info(obj_id=1, diameter=100.0, discrete=(), continuous=()):
-    return ModelInfo(obj_id=obj_id, diameter=diameter, min_xyz=np.full(3, -50.0),
-                     size_xyz=np.full(3, 100.0),
-                     symmetries_discrete=np.asarray(discrete, np.float64).reshape(-1, 4, 4),
-                     symmetries_continuous=tuple(continuous))
+    return ModelInfo(
+        obj_id=obj_id,
+        diameter=diameter,
+        min_xyz=np.full(3, -50.0),
+        size_xyz=np.full(3, 100.0),
+        symmetries_discrete=np.asarray(discrete, np.float64).reshape(-1, 4, 4),
+        symmetries_continuous=tuple(continuous),
+    )
 
 
 def _rot_z(deg):
@@ -47,14 +52,14 @@ def _project(pts, K, R, t):
 
 def _ref_mssd(R_e, t_e, R_g, t_g, pts, syms):
     est = _transform(pts, R_e, t_e)
-    return min(np.linalg.norm(est - _transform(pts, R_g.dot(R), R_g.dot(t) + t_g), axis=1).max()
-               for R, t in zip(*syms))
+    return min(np.linalg.norm(est - _transform(pts, R_g.dot(R), R_g.dot(t) + t_g), axis=1).max() for R, t in zip(*syms))
 
 
 def _ref_mspd(R_e, t_e, R_g, t_g, K, pts, syms):
     est = _project(pts, K, R_e, t_e)
-    return min(np.linalg.norm(est - _project(pts, K, R_g.dot(R), R_g.dot(t) + t_g), axis=1).max()
-               for R, t in zip(*syms))
+    return min(
+        np.linalg.norm(est - _project(pts, K, R_g.dot(R), R_g.dot(t) + t_g), axis=1).max() for R, t in zip(*syms)
+    )
 
 
 def _ref_adi(R_e, t_e, R_g, t_g, pts):
@@ -171,8 +176,7 @@ def test_vectorised_errors_equal_per_pose_loops(seed, n_pts, chunk):
     got_adds = metrics.adds(pts, R_e, t_e, R_g, t_g)
     for p in range(4):
         np.testing.assert_allclose(got_mssd[p], _ref_mssd(R_e[p], t_e[p], R_g[p], t_g[p], pts, syms), rtol=1e-10)
-        np.testing.assert_allclose(got_mspd[p], _ref_mspd(R_e[p], t_e[p], R_g[p], t_g[p], Ks[p], pts, syms),
-                                   rtol=1e-10)
+        np.testing.assert_allclose(got_mspd[p], _ref_mspd(R_e[p], t_e[p], R_g[p], t_g[p], Ks[p], pts, syms), rtol=1e-10)
         np.testing.assert_allclose(got_adds[p], _ref_adi(R_e[p], t_e[p], R_g[p], t_g[p], pts), rtol=1e-10, atol=1e-10)
         ref_add = np.linalg.norm(_transform(pts, R_e[p], t_e[p]) - _transform(pts, R_g[p], t_g[p]), axis=1).mean()
         np.testing.assert_allclose(metrics.add(pts, R_e, t_e, R_g, t_g)[p], ref_add, rtol=1e-10)
@@ -190,12 +194,12 @@ def test_linemod_protocol_per_object_and_mean():
     R, t = _poses(rng, 6)
     obj_ids = np.array([1, 1, 1, 1, 10, 10])
     R_e, t_e = R.copy(), t.copy()
-    t_e[0] += [0, 0, 5.0]          # ADD 5 mm < 10 mm: correct
-    t_e[1] += [0, 0, 15.0]         # 15 mm: wrong
-    t_e[2] += [0, 0, 10.0]         # exactly 10 mm: wrong (strict <)
-    R_e[4] = R[4] @ sym[:3, :3]   # eggbox-like: its symmetry, ADD-S 0: correct
+    t_e[0] += [0, 0, 5.0]  # ADD 5 mm < 10 mm: correct
+    t_e[1] += [0, 0, 15.0]  # 15 mm: wrong
+    t_e[2] += [0, 0, 10.0]  # exactly 10 mm: wrong (strict <)
+    R_e[4] = R[4] @ sym[:3, :3]  # eggbox-like: its symmetry, ADD-S 0: correct
     t_e[4] = R[4] @ sym[:3, 3] + t[4]
-    t_e[5] += [50.0, 0, 0]         # far: wrong
+    t_e[5] += [50.0, 0, 0]  # far: wrong
     report = metrics.evaluate_linemod(infos, {1: pts_a, 10: pts_b}, obj_ids, R_e, t_e, R, t)
     assert report.accuracy == {1: 50.0, 10: 50.0}
     assert report.metric == {1: "ADD", 10: "ADD-S"} and report.counts == {1: 4, 10: 2}
@@ -203,8 +207,7 @@ def test_linemod_protocol_per_object_and_mean():
     table = report.table()
     assert "| ape (1) | ADD | 4 | 50.00 |" in table and "| eggbox (10) | ADD-S | 2 | 50.00 |" in table
     assert table.splitlines()[-1] == "| **mean** | | 6 | **50.00** |"
-    forced = metrics.evaluate_linemod(infos, {1: pts_a, 10: pts_b}, obj_ids, R_e, t_e, R, t,
-                                      symmetric_obj_ids=())
+    forced = metrics.evaluate_linemod(infos, {1: pts_a, 10: pts_b}, obj_ids, R_e, t_e, R, t, symmetric_obj_ids=())
     assert forced.metric[10] == "ADD" and forced.accuracy[10] == 0.0
 
 

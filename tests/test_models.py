@@ -1,5 +1,6 @@
 """Autoencoders: Table 3 parameter counts, shapes at every size, eval determinism, sampling,
 the exact fast decoder against the plain one; and the config presets and overrides."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -16,9 +17,13 @@ from flax import nnx
 from cvmljax.config import AEConfig, ConfigError, ModelConfig, demo, paper, tiny, with_overrides
 from cvmljax.models import build_autoencoder, count_params
 
-TABLE_3 = {"base": 27_774_211, "resnet18": 79_082_243, "resnet34": 112_682_499,
-           # not in Table 3: derived from AAE's decoder.py/encoder.py at 128 px (see models.AAE)
-           "aae": 29_742_211}
+TABLE_3 = {
+    "base": 27_774_211,
+    "resnet18": 79_082_243,
+    "resnet34": 112_682_499,
+    # not in Table 3: derived from AAE's decoder.py/encoder.py at 128 px (see models.AAE)
+    "aae": 29_742_211,
+}
 
 
 def _abstract(cfg: ModelConfig):
@@ -80,8 +85,7 @@ def test_eval_mode_is_deterministic_and_uses_mu(arch):
     np.testing.assert_allclose(logvar3, logvar1, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(nnx.jit(lambda m, z: m.decode(z))(model, mu1), recon1, rtol=1e-6, atol=1e-6)
     assert float(recon1.min()) >= 0.0 and float(recon1.max()) <= 1.0
-    jax.tree.map(np.testing.assert_array_equal, stats_before,
-                 jax.tree.map(np.asarray, nnx.state(model, nnx.BatchStat)))
+    jax.tree.map(np.testing.assert_array_equal, stats_before, jax.tree.map(np.asarray, nnx.state(model, nnx.BatchStat)))
 
 
 def test_train_mode_updates_batch_statistics():
@@ -129,6 +133,7 @@ def _loss_and_grads(model, images, key):
 def test_fast_decoder_equals_plain_in_outputs_and_gradients(arch):
     fast, cfg = _tiny_model(arch, fast_decoder=True)
     plain, _ = _tiny_model(arch, fast_decoder=False)
+
     # identical parameter trees: checkpoints load either way
     def shapes(m):
         return jax.tree.map(lambda x: x.shape, nnx.state(m, nnx.Param))
@@ -142,6 +147,7 @@ def test_fast_decoder_equals_plain_in_outputs_and_gradients(arch):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
     (lf, gf), (lp, gp) = _loss_and_grads(fast, images, key), _loss_and_grads(plain, images, key)
     np.testing.assert_allclose(lf, lp, rtol=1e-5)
+
     # relative to the whole gradient: biases just before a BatchNorm have a true gradient of
     # zero, so their float32 values are rounding noise on both sides
     def flat(g):
@@ -178,8 +184,14 @@ def test_fast_decoder_is_exact_in_float64():
         print(max(float(d) for d in diffs))
     """)
     env = {"JAX_ENABLE_X64": "1", "JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin"}
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,
-                          cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]), timeout=300)
+    done = subprocess.run(
+        [sys.executable, "-c", script],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]),
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     assert float(done.stdout.strip().splitlines()[-1]) < 1e-12
 
@@ -216,23 +228,32 @@ def test_presets_are_frozen_and_valid():
 
 
 def test_overrides_convert_types():
-    cfg = with_overrides(paper(), "train.batch_size=32", "train.learning_rate=3e-4",
-                         "model.fast_decoder=false", "model.arch=aae", "train.augment=1")
+    cfg = with_overrides(
+        paper(),
+        "train.batch_size=32",
+        "train.learning_rate=3e-4",
+        "model.fast_decoder=false",
+        "model.arch=aae",
+        "train.augment=1",
+    )
     assert cfg.train.batch_size == 32 and isinstance(cfg.train.batch_size, int)
     assert cfg.train.learning_rate == 3e-4 and cfg.model.fast_decoder is False
     assert cfg.model.arch == "aae" and cfg.train.augment is True
     assert cfg.train.kl_weight == 0.1  # untouched fields keep their values
 
 
-@pytest.mark.parametrize("override,message", [
-    ("train.batchsize=3", "unknown field train.batchsize"),
-    ("optim.lr=3", "unknown section 'optim'"),
-    ("train.batch_size", "SECTION.FIELD=VALUE"),
-    ("train.batch_size=many", "train.batch_size: expected int"),
-    ("model.fast_decoder=maybe", "model.fast_decoder: expected a boolean"),
-    ("model.arch=vgg", "model.arch: expected one of"),
-    ("model.image_size=100", "model.image_size: expected a multiple of 32"),
-])
+@pytest.mark.parametrize(
+    "override,message",
+    [
+        ("train.batchsize=3", "unknown field train.batchsize"),
+        ("optim.lr=3", "unknown section 'optim'"),
+        ("train.batch_size", "SECTION.FIELD=VALUE"),
+        ("train.batch_size=many", "train.batch_size: expected int"),
+        ("model.fast_decoder=maybe", "model.fast_decoder: expected a boolean"),
+        ("model.arch=vgg", "model.arch: expected one of"),
+        ("model.image_size=100", "model.image_size: expected a multiple of 32"),
+    ],
+)
 def test_bad_overrides_raise_one_clear_error(override, message):
     with pytest.raises(ConfigError, match=message.replace("(", r"\(")):
         with_overrides(paper(), override)

@@ -1,4 +1,5 @@
 """Built-in procedural objects: topology, size, symmetries, colours and the BOP model files."""
+
 from __future__ import annotations
 
 import json
@@ -86,8 +87,13 @@ def test_declared_symmetries_map_shape_and_colours_onto_themselves(builtins):
 
 def test_other_poses_are_distinguishable(builtins):
     # No rotation other than the declared symmetries maps shape and colours onto themselves.
-    turns = [_rotation([0, 0, 1], 90), _rotation([0, 0, 1], 180), _rotation([1, 0, 0], 180),
-             _rotation([0, 1, 0], 180), _rotation([1, 1, 0], 120)]
+    turns = [
+        _rotation([0, 0, 1], 90),
+        _rotation([0, 0, 1], 180),
+        _rotation([1, 0, 0], 180),
+        _rotation([0, 1, 0], 180),
+        _rotation([1, 1, 0], 120),
+    ]
     for o in builtins:
         if o.symmetries_continuous:
             continue
@@ -143,8 +149,9 @@ def test_copy_models_from_a_bop_folder(tmp_path, lmo_root):
     assert len(info[10].symmetries_discrete) > 0  # eggbox keeps its symmetries
     for sub in ("models", "models_eval"):
         assert sorted(p.name for p in (tmp_path / sub).glob("*.ply")) == ["obj_000001.ply", "obj_000010.ply"]
-    assert (tmp_path / "models_eval" / "obj_000001.ply").read_bytes() == \
-        (lmo_root / "models_eval" / "obj_000001.ply").read_bytes()
+    assert (tmp_path / "models_eval" / "obj_000001.ply").read_bytes() == (
+        lmo_root / "models_eval" / "obj_000001.ply"
+    ).read_bytes()
     with pytest.raises(ValueError, match="no object"):
         objects.copy_models(lmo_root / "models", tmp_path / "x", [3])
 

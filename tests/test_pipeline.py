@@ -1,4 +1,5 @@
 """Pose-run stages: the layout they write, skipping finished work, the read-outs and Eq. 5-6."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -106,8 +107,11 @@ def test_translation_uses_the_test_camera(tiny_pose_run):
     np.testing.assert_allclose(ratio, 2.0)
     np.testing.assert_allclose(other.t[:, 2], 2.0 * base.t[:, 2], rtol=1e-9)
     # The centre MLP's pixels do not depend on K, so the back-projected centre must be the same.
-    np.testing.assert_allclose(geometry.centre_from_translation(other.t, K2),
-                               geometry.centre_from_translation(base.t, lat.meta["K"]), atol=1e-6)
+    np.testing.assert_allclose(
+        geometry.centre_from_translation(other.t, K2),
+        geometry.centre_from_translation(base.t, lat.meta["K"]),
+        atol=1e-6,
+    )
 
 
 def test_symmetry_rotations_follow_models_info(tiny_pose_run):
@@ -172,8 +176,22 @@ def test_commands_encode_and_train_heads(tiny_pose_run, capsys):
     run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
     assert cli.main(["encode", str(run), str(tiny_pose_run.shard[("test", o)]), "--batch-size", "2"]) == 0
     assert "split test" in capsys.readouterr().out
-    assert cli.main(["train-heads", str(run), "--preset", "tiny", "--set", "max_epochs=300",
-                     "--set", "epochs_per_chunk=300", "--no-progress"]) == 0
+    assert (
+        cli.main(
+            [
+                "train-heads",
+                str(run),
+                "--preset",
+                "tiny",
+                "--set",
+                "max_epochs=300",
+                "--set",
+                "epochs_per_chunk=300",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     assert "KNN K =" in capsys.readouterr().out
     assert cli.main(["train-heads", str(run), "--set", "max_epochs=many"]) == 2
     assert "max_epochs expects a value of type int" in capsys.readouterr().err

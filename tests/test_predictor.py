@@ -1,5 +1,6 @@
 """cvmljax.predictor: a frozen multi-object predictor from a pose run, the translation maths,
 estimate_poses == estimate_from_crops, read-outs, bad inputs (tiny configs, real jit/orbax)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -10,7 +11,21 @@ import jax
 import numpy as np
 import pytest
 
-from cvmljax import atomic, bop, checkpoint, codebook, config, crop, geometry, heads, knn, pipeline, readout, sharding, train
+from cvmljax import (
+    atomic,
+    bop,
+    checkpoint,
+    codebook,
+    config,
+    crop,
+    geometry,
+    heads,
+    knn,
+    pipeline,
+    readout,
+    sharding,
+    train,
+)
 from cvmljax import predictor as pred
 
 K_TRAIN = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
@@ -46,8 +61,10 @@ def build_run(root: Path) -> Path:
     with random weights: tiny autoencoders, heads, KNN and codebook as cvmljax.pipeline writes them."""
     rng = np.random.default_rng(0)
     models_root = root / "dataset"
-    bop.write_models_info(models_root / "models" / "models_info.json", {
-        1: bop.ModelInfo(1, 100.0, np.array([-30.0, -30.0, -20.0]), np.array([60.0, 60.0, 40.0]))})
+    bop.write_models_info(
+        models_root / "models" / "models_info.json",
+        {1: bop.ModelInfo(1, 100.0, np.array([-30.0, -30.0, -20.0]), np.array([60.0, 60.0, 40.0]))},
+    )
     for seed, (obj_id, arch) in enumerate(RUN_OBJECTS.items()):
         cfg = config.tiny(arch)
         if arch == "aae":
@@ -59,14 +76,19 @@ def build_run(root: Path) -> Path:
         k_rot, k_cen = jax.random.split(jax.random.key(seed))
         heads.save_head(folder / "rotation.npz", heads.init_mlp(k_rot, (L, 64, 32, 16, 6)))
         heads.save_head(folder / "centre.npz", heads.init_mlp(k_cen, (L + 5, 64, 32, 16, 8, 2)))
-        features = np.concatenate([rng.normal(size=(60, L)), rng.uniform(20, 60, (60, 2)),
-                                   rng.uniform(0.5, 1.5, (60, 1))], axis=1)
+        features = np.concatenate(
+            [rng.normal(size=(60, L)), rng.uniform(20, 60, (60, 2)), rng.uniform(0.5, 1.5, (60, 1))], axis=1
+        )
         knn.KnnDepthModel(features, rng.uniform(400.0, 1200.0, 60), k=3).save(folder / "knn.npz")
-        codebook.save_codebook(folder / "codebook.npz",
-                               codebook.build_codebook(rng.normal(size=(50, L)), readout.random_rotations(50, seed)))
+        codebook.save_codebook(
+            folder / "codebook.npz",
+            codebook.build_codebook(rng.normal(size=(50, L)), readout.random_rotations(50, seed)),
+        )
         atomic.write_npz(folder / "history.npz", {"mean_rotation": np.eye(3)})
-        atomic.write_json(folder / "heads_config.json", {
-            "obj_id": obj_id, "image_size": S, "latent_dim": L, "K_train": K_TRAIN.tolist()})
+        atomic.write_json(
+            folder / "heads_config.json",
+            {"obj_id": obj_id, "image_size": S, "latent_dim": L, "K_train": K_TRAIN.tolist()},
+        )
     pipeline.update_run(root, objects=sorted(RUN_OBJECTS), dataset_root=str(models_root))
     return root
 
@@ -143,12 +165,13 @@ def test_estimate_poses_recovers_a_constructed_pose(predictor, image):
     cen = obj.weights["centre"]
     last = str(len(cen["layers"]) - 1)
     layers = dict(cen["layers"])
-    layers[last] = {"kernel": np.zeros_like(layers[last]["kernel"]),
-                    "bias": np.array([x_c, y_c], np.float32)}
+    layers[last] = {"kernel": np.zeros_like(layers[last]["kernel"]), "bias": np.array([x_c, y_c], np.float32)}
     depth_train = t_true[2] / float(geometry.depth_camera_ratio(K_TEST, K_TRAIN))
     forced = dataclasses.replace(
-        obj, weights={**obj.weights, "centre": {**cen, "layers": layers}},
-        depth=knn.KnnDepthModel(obj.depth.features, np.full(len(obj.depth.targets), depth_train), obj.depth.k))
+        obj,
+        weights={**obj.weights, "centre": {**cen, "layers": layers}},
+        depth=knn.KnnDepthModel(obj.depth.features, np.full(len(obj.depth.targets), depth_train), obj.depth.k),
+    )
     constructed = pred.Predictor(objects={1: forced}, backend="model", source="test")
     R, t = pred.estimate_poses(constructed, image, BOXES[:1], K_TEST, [1])
     # The centre bias is float32: 1e-4 px of rounding moves t_x by ~1e-4 mm at 800 mm.
@@ -169,7 +192,7 @@ def test_estimate_poses_equals_estimate_from_crops(predictor, image):
 def test_multi_object_rows_equal_single_object_calls(predictor, image):
     R, t = pred.estimate_poses(predictor, image, BOXES, K_TEST, OBJ_IDS)
     for i, obj_id in enumerate(OBJ_IDS):
-        R_i, t_i = pred.estimate_poses(predictor, image, BOXES[i:i + 1], K_TEST, [obj_id])
+        R_i, t_i = pred.estimate_poses(predictor, image, BOXES[i : i + 1], K_TEST, [obj_id])
         np.testing.assert_allclose(R_i[0], R[i], atol=1e-5)
         np.testing.assert_allclose(t_i[0], t[i], rtol=1e-5)
 
@@ -199,28 +222,31 @@ def test_empty_input_gives_empty_poses(predictor, image):
     assert R.shape == (0, 3, 3) and t.shape == (0, 3)
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"image": np.zeros((120, 160, 3), np.float32)}, "uint8 RGB"),
-    ({"image": np.zeros((120, 160, 4), np.uint8)}, "HxWx3"),
-    ({"image": np.zeros((120, 160), np.uint8)}, "HxWx3"),
-    ({"boxes": [[150.0, 30.0, 40.0, 30.0]]}, "outside the 160x120 image"),
-    ({"boxes": [[-1.0, 30.0, 40.0, 30.0]]}, "outside"),
-    ({"boxes": [[20.0, 30.0, 0.0, 30.0]]}, "w and h must be > 0"),
-    ({"boxes": [[20.0, 30.0, np.nan, 30.0]]}, "not finite"),
-    ({"boxes": [[20.0, 30.0, 40.0]]}, "expected shape"),
-    ({"K": np.eye(3)[:2]}, "3x3"),
-    ({"K": np.full((3, 3), np.inf)}, "not finite"),
-    ({"K": -K_TEST}, "fx, fy > 0"),
-    ({"obj_ids": [7]}, "obj_id 7: not in this predictor"),
-    ({"obj_ids": [1.5]}, "integer object ids"),
-    ({"readout": "nearest"}, "readout"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"image": np.zeros((120, 160, 3), np.float32)}, "uint8 RGB"),
+        ({"image": np.zeros((120, 160, 4), np.uint8)}, "HxWx3"),
+        ({"image": np.zeros((120, 160), np.uint8)}, "HxWx3"),
+        ({"boxes": [[150.0, 30.0, 40.0, 30.0]]}, "outside the 160x120 image"),
+        ({"boxes": [[-1.0, 30.0, 40.0, 30.0]]}, "outside"),
+        ({"boxes": [[20.0, 30.0, 0.0, 30.0]]}, "w and h must be > 0"),
+        ({"boxes": [[20.0, 30.0, np.nan, 30.0]]}, "not finite"),
+        ({"boxes": [[20.0, 30.0, 40.0]]}, "expected shape"),
+        ({"K": np.eye(3)[:2]}, "3x3"),
+        ({"K": np.full((3, 3), np.inf)}, "not finite"),
+        ({"K": -K_TEST}, "fx, fy > 0"),
+        ({"obj_ids": [7]}, "obj_id 7: not in this predictor"),
+        ({"obj_ids": [1.5]}, "integer object ids"),
+        ({"readout": "nearest"}, "readout"),
+    ],
+)
 def test_bad_inputs_raise_one_clear_error(predictor, image, kwargs, message):
     args = {"image": image, "boxes": BOXES[:1], "K": K_TEST, "obj_ids": [1], "readout": "cvml", **kwargs}
     with pytest.raises(pred.PredictorError, match=message):
-        pred.estimate_poses(predictor, args["image"], args["boxes"], args["K"], args["obj_ids"],
-                            readout=args["readout"])
-
+        pred.estimate_poses(
+            predictor, args["image"], args["boxes"], args["K"], args["obj_ids"], readout=args["readout"]
+        )
 
 
 def test_box_errors_print_plain_numbers(predictor, image):
@@ -231,6 +257,7 @@ def test_box_errors_print_plain_numbers(predictor, image):
     assert "box 0 [900.0, 30.0, 40.0, 30.0]: outside" in str(err.value) and "np." not in str(err.value)
     with pytest.raises(pred.PredictorError, match=r"box 0 \[20.0, 30.0, 0.0, 30.0\]: w and h"):
         pred.check_boxes(np.array([[20, 30, 0, 30]], np.float32))
+
 
 def test_bad_crops_raise(predictor):
     with pytest.raises(pred.PredictorError, match="takes 32x32"):

@@ -1,4 +1,5 @@
 """cvml prep: target alignment, read-back, determinism, resume, refusals, bad input, real LM-O."""
+
 from __future__ import annotations
 
 import json
@@ -62,8 +63,8 @@ def _no_half_pixel_intrinsics(K, x0, y0, side, size):
 
 
 def _alignment_errors(renderer, points, cases):
-    """Worst centroid distance (px) and soft IoU over cases, the formula of docs/method.md, Data and crops, and without its half
-    pixels; cases: (obj_id, R, t, K)."""
+    """Worst centroid distance (px) and soft IoU over cases, the formula of docs/method.md, Data and
+    crops, and without its half pixels; cases: (obj_id, R, t, K)."""
     from data_prep import prep
 
     worst = {"spec": [0.0, 1.0], "no_half": [0.0, 1.0]}
@@ -102,8 +103,7 @@ def test_target_alignment_real_lmo(lmo_root):
     for o in obj_ids:  # 3 instances per object, 24 in all; one crossing the border where any
         rows = np.nonzero(table["obj_id"] == o)[0]
         windows = [
-            prep.target_window(points[o], table["cam_R_m2c"][i], table["cam_t_m2c"][i], table["K"][i])
-            for i in rows
+            prep.target_window(points[o], table["cam_R_m2c"][i], table["cam_t_m2c"][i], table["K"][i]) for i in rows
         ]
         border = [i for i, w in zip(rows, windows) if _crosses_border(w, 640, 480)]
         inside = [i for i, w in zip(rows, windows) if not _crosses_border(w, 640, 480)][::37]
@@ -238,8 +238,7 @@ def test_array_job_pieces_merge_into_one_manifest(tiny_dataset, tmp_path):
     _prep(tiny_dataset, "train_pbr", [5, 6], whole, shard_size=2, render_targets=False)
     out = tmp_path / "pieces"
     reports = [
-        _prep(tiny_dataset, "train_pbr", [5, 6], out, shard_size=2, render_targets=False,
-              num_shards=3, shard_index=i)
+        _prep(tiny_dataset, "train_pbr", [5, 6], out, shard_size=2, render_targets=False, num_shards=3, shard_index=i)
         for i in (2, 0, 1)
     ]
     assert [r.complete for r in reports] == [False, False, True]  # the last piece merges
@@ -265,10 +264,31 @@ def test_resume_after_a_real_interruption(tiny_dataset, tmp_path, how):
     full = tmp_path / "full"
     _prep(tiny_dataset, "train_pbr", [2, 5], full, shard_size=1)
     out = tmp_path / "cut"
-    cmd = [sys.executable, "-m", "cvmljax.cli", "prep", str(tiny_dataset), "--obj-ids", "2", "5",
-           "--out", str(out), "--shard-size", "1", "--workers", "2", "--quiet"]
-    proc = subprocess.Popen(cmd, cwd=Path(__file__).resolve().parents[1], start_new_session=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "cvmljax.cli",
+        "prep",
+        str(tiny_dataset),
+        "--obj-ids",
+        "2",
+        "5",
+        "--out",
+        str(out),
+        "--shard-size",
+        "1",
+        "--workers",
+        "2",
+        "--quiet",
+    ]
+    proc = subprocess.Popen(
+        cmd,
+        cwd=Path(__file__).resolve().parents[1],
+        start_new_session=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     folder = shards.shard_dir(out, "synth", "train_pbr", 2, S)
     workers = [c for c in _children_when(proc.pid, folder) if "spawn_main" in " ".join(c.cmdline())]
     if how == "kill_worker":
@@ -366,8 +386,12 @@ def test_detections_keep_the_best_box_per_object(tiny_dataset, tmp_path):
     dets = []
     for i in range(len(table["obj_id"])):
         box = table["bbox_visib"][i].astype(float)
-        base = {"scene_id": int(table["scene_id"][i]), "image_id": int(table["im_id"][i]),
-                "category_id": 2, "time": 0.1}
+        base = {
+            "scene_id": int(table["scene_id"][i]),
+            "image_id": int(table["im_id"][i]),
+            "category_id": 2,
+            "time": 0.1,
+        }
         dets.append({**base, "bbox": (box + [1, 1, 2, 2]).tolist(), "score": 0.9})
         dets.append({**base, "bbox": (box + [40, 0, 0, 0]).tolist(), "score": 0.5})
     # A box far outside the 640 x 480 image, the best of its image for object 3.
@@ -391,16 +415,35 @@ def test_detections_keep_the_best_box_per_object(tiny_dataset, tmp_path):
 
 def test_cli_prep_with_preview(tiny_dataset, tmp_path):
     preview = tmp_path / "sheet.png"
-    cmd = [sys.executable, "-m", "cvmljax.cli", "prep", str(tiny_dataset), "--obj-ids", "1",
-           "--size", "64", "--out", str(tmp_path / "out"), "--workers", "1", "--quiet",
-           "--preview", str(preview)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "cvmljax.cli",
+        "prep",
+        str(tiny_dataset),
+        "--obj-ids",
+        "1",
+        "--size",
+        "64",
+        "--out",
+        str(tmp_path / "out"),
+        "--workers",
+        "1",
+        "--quiet",
+        "--preview",
+        str(preview),
+    ]
     run = subprocess.run(cmd, cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     assert "samples" in run.stdout
     sheet = cv2.imread(str(preview))
     assert sheet is not None and sheet.shape[0] >= 64 and sheet.shape[1] >= 2 * 64
-    bad = subprocess.run(cmd[:-2] + ["--size", "64", "--obj-ids", "42"], capture_output=True,
-                         text=True, cwd=Path(__file__).resolve().parents[1])
+    bad = subprocess.run(
+        cmd[:-2] + ["--size", "64", "--obj-ids", "42"],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[1],
+    )
     assert bad.returncode == 2 and "cvml prep: error: object 42" in bad.stderr
 
 
@@ -412,9 +455,7 @@ def test_prep_real_lmo_test_split_counts_match_targets(lmo_root, tmp_path):
     assert report.complete
     targets = bop.load_test_targets(lmo_root / "test_targets_bop19.json")
     dataset = bop.load_dataset(lmo_root, "test")
-    present = np.array(
-        [any((dataset.scenes[2].path / "rgb").glob(f"{i:06d}.*")) for i in targets["im_id"]]
-    )
+    present = np.array([any((dataset.scenes[2].path / "rgb").glob(f"{i:06d}.*")) for i in targets["im_id"]])
     assert 0 < present.sum() < len(present)  # 40 of the 200 images are here
     total = 0
     for status in report.objects:

@@ -1,4 +1,5 @@
 """data_prep.render: frames (checked on real LM-O), targets, alone masks and scene visibility."""
+
 from __future__ import annotations
 
 import json
@@ -157,7 +158,6 @@ def _sphere_with_colours():
     return sphere
 
 
-
 def _assert_target_shader_matches_stock(mesh):
     renderer = Renderer({1: mesh})
     rng = np.random.default_rng(3)
@@ -190,11 +190,15 @@ def test_directional_scene_shader_draws_what_pyrenders_stock_shader_draws():
 
     renderer = Renderer({1: _cube(), 2: _sphere_with_colours()})
     rng = np.random.default_rng(5)
-    plane = trimesh.Trimesh([[-300, -300, 0], [300, -300, 0], [300, 300, 0], [-300, 300, 0]], [[0, 1, 2], [0, 2, 3]],
-                            visual=trimesh.visual.TextureVisuals(
-                                uv=[[0, 0], [1, 0], [1, 1], [0, 1]],
-                                image=Image.fromarray(rng.integers(0, 256, (64, 64, 3), dtype=np.uint8))),
-                            process=False)
+    plane = trimesh.Trimesh(
+        [[-300, -300, 0], [300, -300, 0], [300, 300, 0], [-300, 300, 0]],
+        [[0, 1, 2], [0, 2, 3]],
+        visual=trimesh.visual.TextureVisuals(
+            uv=[[0, 0], [1, 0], [1, 1], [0, 1]],
+            image=Image.fromarray(rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)),
+        ),
+        process=False,
+    )
     plane_pose = np.eye(4)
     plane_pose[:3, :3] = _rot_x(150.0)
     plane_pose[2, 3] = 900.0

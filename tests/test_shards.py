@@ -1,4 +1,5 @@
 """The shard format: memory-mapped read-back, lazy indexing, seeded per-object splits, refusals."""
+
 from __future__ import annotations
 
 import json

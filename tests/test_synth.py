@@ -1,4 +1,5 @@
 """The synthetic generator: BOP layout, GT consistency, determinism, resumability, CLI."""
+
 from __future__ import annotations
 
 import shutil
@@ -24,8 +25,15 @@ def _files(root: Path) -> dict[str, bytes]:
 def test_layout_and_loading(tiny_dataset):
     root = tiny_dataset
     assert sorted(bop.list_splits(root)) == sorted(SPLITS)
-    for name in ("camera.json", "test_targets_bop19.json", "test_targets_lm.json", "synth_config.json",
-                 "models/models_info.json", "models_eval/models_info.json", "models/objects_genus.json"):
+    for name in (
+        "camera.json",
+        "test_targets_bop19.json",
+        "test_targets_lm.json",
+        "synth_config.json",
+        "models/models_info.json",
+        "models_eval/models_info.json",
+        "models/objects_genus.json",
+    ):
         assert (root / name).is_file(), name
     lm = bop.load_dataset(root, "test")
     assert sorted(lm.scenes) == sorted(lm.models_info)  # one LineMod-like scene per object
@@ -106,8 +114,11 @@ def test_same_seed_same_bytes_and_resume(tiny_dataset, tmp_path):
     shutil.rmtree(again / "train_pbr" / "000001")
     (again / "train_pbr" / ".tmp_000001_999").mkdir()
     summary = synth.generate(again, preset="tiny", seed=0, progress=False)
-    assert summary["rendered"] == 1 and summary["skipped"] == len(synth.plan_jobs(
-        again, synth.PRESETS["tiny"], 0, "upright", (1, 2, 3, 4, 5, 6))) - 1
+    assert (
+        summary["rendered"] == 1
+        and summary["skipped"]
+        == len(synth.plan_jobs(again, synth.PRESETS["tiny"], 0, "upright", (1, 2, 3, 4, 5, 6))) - 1
+    )
     assert _files(again) == first
 
 
@@ -166,8 +177,9 @@ def test_several_instances_of_an_object_per_image(tmp_path):
     assert placed >= 8
     mask_files = sorted((tmp_path / "train_pbr" / "000000" / "mask_visib").glob("*.png"))
     assert len(mask_files) == placed
-    report = prep.prep_dataset(tmp_path, "train_pbr", [2], tmp_path / "shards",
-                               plan.PrepOptions(image_size=32), workers=1, progress=False)
+    report = prep.prep_dataset(
+        tmp_path, "train_pbr", [2], tmp_path / "shards", plan.PrepOptions(image_size=32), workers=1, progress=False
+    )
     visible = counts["visible"].get(2, counts["visible"].get("2"))
     assert report.complete and report.objects[0]["samples"] == visible
 
@@ -184,19 +196,24 @@ def test_settings_mismatch_and_bad_inputs(tiny_dataset, tmp_path):
 
 
 def test_models_folder_option(tmp_path, lmo_root):
-    summary = synth.generate(tmp_path / "lmo", preset="tiny", models_dir=lmo_root / "models", objects=["9"],
-                             progress=False)
+    summary = synth.generate(
+        tmp_path / "lmo", preset="tiny", models_dir=lmo_root / "models", objects=["9"], progress=False
+    )
     assert summary["splits"]["test"]["instances"] == {9: 2}
     assert sorted(p.name for p in (tmp_path / "lmo" / "models").glob("*.ply")) == ["obj_000009.ply"]
-    assert (tmp_path / "lmo" / "models_eval" / "obj_000009.ply").read_bytes() == \
-        (lmo_root / "models_eval" / "obj_000009.ply").read_bytes()
+    assert (tmp_path / "lmo" / "models_eval" / "obj_000009.ply").read_bytes() == (
+        lmo_root / "models_eval" / "obj_000009.ply"
+    ).read_bytes()
 
 
 def test_cli_help_and_error(tmp_path):
     ok = subprocess.run([sys.executable, "-m", "cvmljax.cli", "synth", "--help"], capture_output=True, text=True)
     assert ok.returncode == 0 and "--pose-distribution" in ok.stdout
-    bad = subprocess.run([sys.executable, "-m", "cvmljax.cli", "synth", str(tmp_path / "x"), "--objects", "teapot"],
-                         capture_output=True, text=True)
+    bad = subprocess.run(
+        [sys.executable, "-m", "cvmljax.cli", "synth", str(tmp_path / "x"), "--objects", "teapot"],
+        capture_output=True,
+        text=True,
+    )
     assert bad.returncode == 2 and "teapot" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
 
 
@@ -221,12 +238,12 @@ def test_training_objects_depth_in_range():
     """Every training object's t_z lies in 400-1500 mm, also at the cluster's edge (layouts only)."""
     from data_prep import objects
 
-    geo = {i + 1: synth._ObjectGeometry(np.asarray(o.mesh.vertices))
-           for i, o in enumerate(objects.builtin_objects())}
+    geo = {i + 1: synth._ObjectGeometry(np.asarray(o.mesh.vertices)) for i, o in enumerate(objects.builtin_objects())}
     job = synth.plan_jobs(Path("unused"), synth.PRESETS["demo"], 0, "upright", tuple(geo))[0]
     rng = np.random.default_rng(0)
-    depths = np.array([t[2] for _ in range(150)
-                       for _, _, t in synth._image_layout(rng, job, geo, synth.K_LINEMOD).objects])
+    depths = np.array(
+        [t[2] for _ in range(150) for _, _, t in synth._image_layout(rng, job, geo, synth.K_LINEMOD).objects]
+    )
     assert len(depths) > 400
     assert depths.min() >= 400.0 and depths.max() <= 1500.0
     assert depths.min() < 450.0 and depths.max() > 1400.0  # the range is used, not just its middle

@@ -1,5 +1,6 @@
 """Autoencoder training: the step learns, the plateau controller is PyTorch's, resume is exact,
 the NaN guard stops with the step number, 4 fake devices equal 1, and `cvml train-ae` works."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -16,8 +17,8 @@ import pytest
 
 from cvmljax import atomic, batches, config, losses, sharding, shards, train
 from cvmljax.checkpoint import RunDir, RunDirError
-from cvmljax.train import load_autoencoder
 from cvmljax.plateau import PlateauConfig, PlateauState, at_floor, plateau_step
+from cvmljax.train import load_autoencoder
 
 REPO = Path(__file__).resolve().parents[1]
 # The same tiny net everywhere, so the persistent compilation cache below serves most tests.
@@ -29,8 +30,9 @@ def compilation_cache(tmp_path_factory):
     """Compiling the tiny step takes most of this file's time: share it between tests and
     with the subprocesses (the CLI and fake-device tests) through jax's persistent cache."""
     cache = str(tmp_path_factory.mktemp("jax_cache"))
-    before = {k: getattr(jax.config, k) for k in ("jax_compilation_cache_dir",
-                                                   "jax_persistent_cache_min_compile_time_secs")}
+    before = {
+        k: getattr(jax.config, k) for k in ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
+    }
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
     yield cache
@@ -63,11 +65,11 @@ def blob_images(n: int, size: int = 32, seed: int = 0):
 def blob_data():
     crops, targets = blob_images(N_TRAIN + N_VAL)
     data = types.SimpleNamespace(crops=crops, targets=targets)
-    return (batches.Subset(data, np.arange(N_TRAIN)),
-            batches.Subset(data, np.arange(N_TRAIN, N_TRAIN + N_VAL)))
+    return (batches.Subset(data, np.arange(N_TRAIN)), batches.Subset(data, np.arange(N_TRAIN, N_TRAIN + N_VAL)))
 
 
 # ---------------------------------------------------------------- plateau controller
+
 
 def run_plateau(values, lr=1.0, **kw):
     cfg = PlateauConfig(**{"factor": 0.5, "patience": 2, "threshold": 0.1, "min_lr": 0.2, **kw})
@@ -91,7 +93,7 @@ def test_plateau_reproduces_pytorch_hand_worked():
     #  v=9, 9, 9                        bad 3 -> .2 - max(.1, .2) = 0 <= eps: unchanged
     values = [10, 9.5, 9.2, 9.1, 8.9, 9, 9, 9, 9, 9, 9, 9, 9, 9]
     state, lrs, cfg = run_plateau(values)
-    assert lrs == [1, 1, 1, .5, .5, .5, .5, .25, .25, .25, .2, .2, .2, .2]
+    assert lrs == [1, 1, 1, 0.5, 0.5, 0.5, 0.5, 0.25, 0.25, 0.25, 0.2, 0.2, 0.2, 0.2]
     assert state.best == 8.9 and state.num_bad_epochs == 0 and state.last_epoch == len(values)
     assert at_floor(state, cfg)
     assert not at_floor(PlateauState(lr=0.25), cfg)
@@ -101,9 +103,9 @@ def test_plateau_cooldown_and_strictness():
     # cooldown=1: the epoch after a reduction counts no bad epoch, so the next reduction comes
     # one epoch later than without cooldown; an equal value is never "better".
     _, lrs, _ = run_plateau([5, 5, 5, 5, 5, 5, 5, 5, 5], cooldown=1, min_lr=0.0)
-    assert lrs == [1, 1, 1, .5, .5, .5, .5, .25, .25]
+    assert lrs == [1, 1, 1, 0.5, 0.5, 0.5, 0.5, 0.25, 0.25]
     _, lrs, _ = run_plateau([5, 5, 5, 5, 5, 5, 5], min_lr=0.0)
-    assert lrs == [1, 1, 1, .5, .5, .5, .25]
+    assert lrs == [1, 1, 1, 0.5, 0.5, 0.5, 0.25]
 
 
 def test_early_stop_needs_the_floor_and_patience():
@@ -131,6 +133,7 @@ def test_plateau_paper_numbers_reach_the_floor():
 
 
 # ---------------------------------------------------------------- batches, steps
+
 
 def test_epoch_batches_reproducible_sorted_and_dropping_the_rest():
     a = batches.epoch_batches(37, 8, seed=3, epoch=2)
@@ -188,9 +191,11 @@ def test_check_data_refuses_missing_targets_and_wrong_size():
 
 # ---------------------------------------------------------------- loop, checkpoints, resume
 
+
 def _state_leaves(run_dir, which):
     model, _ = load_autoencoder(run_dir, which)
     from flax import nnx
+
     return [np.asarray(x) for x in jax.tree.leaves(nnx.state(model, (nnx.Param, nnx.BatchStat)))]
 
 
@@ -259,9 +264,14 @@ def test_resume_after_kill_9_mid_epoch_equals_an_uninterrupted_run(tmp_path, com
     tr, va = blob_data()
     train.train_autoencoder(cfg, tr, va, tmp_path / "full")
     run_dir = tmp_path / "killed"
-    proc = subprocess.run([sys.executable, "-c", KILL_SCRIPT, compilation_cache, str(REPO),
-                           str(run_dir), "3"], env={**os.environ, "JAX_PLATFORMS": "cpu"},
-                          capture_output=True, text=True, timeout=900, cwd=REPO)
+    proc = subprocess.run(
+        [sys.executable, "-c", KILL_SCRIPT, compilation_cache, str(REPO), str(run_dir), "3"],
+        env={**os.environ, "JAX_PLATFORMS": "cpu"},
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=REPO,
+    )
     assert proc.returncode == -9, proc.stderr[-3000:]
     # A save killed half-way leaves orbax's temporary directory; the resume must ignore it.
     torn = run_dir / "checkpoints" / "latest" / "4.orbax-checkpoint-tmp"
@@ -341,10 +351,15 @@ print(json.dumps(out))
 
 
 def test_four_fake_devices_match_one_device(tmp_path, compilation_cache):
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
-           "JAX_PLATFORMS": "cpu"}
-    proc = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT, compilation_cache, str(REPO)],
-                          env=env, capture_output=True, text=True, timeout=900, cwd=REPO)
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run(
+        [sys.executable, "-c", SHARDED_SCRIPT, compilation_cache, str(REPO)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=REPO,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     np.testing.assert_allclose(out["four"]["losses"], out["one"]["losses"], rtol=1e-5)
@@ -363,6 +378,7 @@ def test_four_fake_devices_match_one_device(tmp_path, compilation_cache):
 
 # ---------------------------------------------------------------- CLI on a tiny ShardSet
 
+
 def write_shard_folder(folder: Path, obj_id: int, n: int, seed: int) -> None:
     folder.mkdir(parents=True)
     crops, targets = blob_images(n, seed=seed)
@@ -370,16 +386,34 @@ def write_shard_folder(folder: Path, obj_id: int, n: int, seed: int) -> None:
     meta["obj_id"][:] = obj_id
     meta["im_id"][:] = np.arange(n)
     shards.write_shard(folder, 0, crops, targets, meta, {"skips": {}})
-    atomic.write_json(folder / shards.MANIFEST, tmp_name=shards.tmp_name(folder / shards.MANIFEST), obj={
-        "format_version": shards.FORMAT_VERSION, "image_size": 32, "has_targets": True,
-        "obj_id": obj_id, "shards": [{"index": 0, "count": n}]})
+    atomic.write_json(
+        folder / shards.MANIFEST,
+        tmp_name=shards.tmp_name(folder / shards.MANIFEST),
+        obj={
+            "format_version": shards.FORMAT_VERSION,
+            "image_size": 32,
+            "has_targets": True,
+            "obj_id": obj_id,
+            "shards": [{"index": 0, "count": n}],
+        },
+    )
 
 
 def cvml(*args, cache):
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": cache,
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
-    return subprocess.run([sys.executable, "-m", "cvmljax.cli", "train-ae", *args], env=env,
-                          capture_output=True, text=True, timeout=900, cwd=REPO)
+    env = {
+        **os.environ,
+        "JAX_PLATFORMS": "cpu",
+        "JAX_COMPILATION_CACHE_DIR": cache,
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+    }
+    return subprocess.run(
+        [sys.executable, "-m", "cvmljax.cli", "train-ae", *args],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=REPO,
+    )
 
 
 def test_cli_trains_two_objects_and_writes_the_run(tmp_path, compilation_cache):
@@ -387,8 +421,18 @@ def test_cli_trains_two_objects_and_writes_the_run(tmp_path, compilation_cache):
     write_shard_folder(a, 1, 24, seed=1)
     write_shard_folder(b, 2, 20, seed=2)
     out = tmp_path / "run"
-    proc = cvml(str(a), str(b), "--out", str(out), "--preset", "tiny", "--set",
-                "train.max_epochs=2", "--no-progress", cache=compilation_cache)
+    proc = cvml(
+        str(a),
+        str(b),
+        "--out",
+        str(out),
+        "--preset",
+        "tiny",
+        "--set",
+        "train.max_epochs=2",
+        "--no-progress",
+        cache=compilation_cache,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "object(s) [1, 2]" in proc.stdout
     lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]

@@ -1,10 +1,11 @@
 """cvmljax.winograd: Winograd F(m, r) convolution and its gradients equal lax's convolution."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conv_problems import conv_problem
+
 from cvmljax import conv, winograd
 
 
@@ -25,12 +26,24 @@ def _max_rel(a, b):
 
 # (h, w, k, stride, pad): maps that are and are not multiples of the tile, non-square, smaller
 # than one tile, no padding, padding beyond k // 2; stride 2 through the phase form
-CASES = [(16, 16, 5, 1, 2), (19, 17, 5, 1, 2), (6, 5, 5, 1, 2), (9, 11, 3, 1, 1), (8, 8, 3, 1, 0),
-         (7, 9, 5, 1, 3), (16, 16, 5, 2, 2), (17, 15, 5, 2, 2), (16, 16, 5, 2, 0), (19, 18, 5, 2, 3)]
+CASES = [
+    (16, 16, 5, 1, 2),
+    (19, 17, 5, 1, 2),
+    (6, 5, 5, 1, 2),
+    (9, 11, 3, 1, 1),
+    (8, 8, 3, 1, 0),
+    (7, 9, 5, 1, 3),
+    (16, 16, 5, 2, 2),
+    (17, 15, 5, 2, 2),
+    (16, 16, 5, 2, 0),
+    (19, 18, 5, 2, 3),
+]
 
 
-@pytest.mark.parametrize("h, w, k, stride, pad, m", [(*case, 4) for case in CASES]
-                         + [(19, 17, 5, 1, 2, 2), (17, 15, 5, 2, 2, 2), (9, 11, 3, 1, 1, 2)])
+@pytest.mark.parametrize(
+    "h, w, k, stride, pad, m",
+    [(*case, 4) for case in CASES] + [(19, 17, 5, 1, 2, 2), (17, 15, 5, 2, 2, 2), (9, 11, 3, 1, 1, 2)],
+)
 def test_forward_and_gradients_are_exact_in_float64(h, w, k, stride, pad, m, monkeypatch):
     """F(4x4) as conv2d uses it, and F(2x2) on a few cases: every tile size is exact."""
     monkeypatch.setattr(conv, "WINOGRAD_TILE", m)
@@ -40,8 +53,10 @@ def test_forward_and_gradients_are_exact_in_float64(h, w, k, stride, pad, m, mon
         @jax.jit
         def both(x, kernel, dy):
             y, vjp = jax.vjp(lambda x, kk: conv._lax_conv(x, kk, stride, pad), x, kernel)
-            return ((conv.winograd_conv(x, kernel, stride, pad), *conv.winograd_conv_grads(x, kernel, dy, stride, pad)),
-                    (y, *vjp(dy)))
+            return (
+                (conv.winograd_conv(x, kernel, stride, pad), *conv.winograd_conv_grads(x, kernel, dy, stride, pad)),
+                (y, *vjp(dy)),
+            )
 
         got, want = both(x, kernel, dy)
         for a, b in zip(got, want):
@@ -55,7 +70,9 @@ def test_batch_chunks_give_the_same_result(monkeypatch, chunk_floats):
     monkeypatch.setattr(winograd, "CHUNK_FLOATS", chunk_floats)
     with jax.enable_x64(True):
         x, kernel, dy = conv_problem(13, 14, 5, 3, 5, 1, 2, jnp.float64, batch=6)
-        got = jax.jit(lambda x, kk, dy: (winograd.conv(x, kk, 2, 4), *winograd.conv_grads(x, kk, dy, 2, 4)))(x, kernel, dy)
+        got = jax.jit(lambda x, kk, dy: (winograd.conv(x, kk, 2, 4), *winograd.conv_grads(x, kk, dy, 2, 4)))(
+            x, kernel, dy
+        )
         y, vjp = jax.vjp(lambda x, kk: conv._lax_conv(x, kk, 1, 2), x, kernel)
         for a, b in zip(got, (y, *vjp(dy))):
             assert _max_rel(a, b) < 1e-13
@@ -78,10 +95,12 @@ def test_rule_picks_winograd_only_where_it_pays():
     assert not conv.uses_winograd(5, 2, 32, 3, 128, 64, 64, f32)  # RGB input: 12 phase channels
     assert not conv.uses_winograd(3, 1, 32, 128, 12, 64, 64, f32)  # the decoder's RGB output layer
     assert not conv.uses_winograd(5, 1, 32, 512, 512, 8, 8, f32)  # maps below 16x16
-    assert not conv.uses_winograd(7, 2, 32, 64, 64, 64, 64, f32) and not conv.uses_winograd(1, 1, 32, 64, 64, 64, 64, f32)
+    assert not conv.uses_winograd(7, 2, 32, 64, 64, 64, 64, f32) and not conv.uses_winograd(
+        1, 1, 32, 64, 64, 64, 64, f32
+    )
     assert not conv.uses_winograd(5, 1, 32, 128, 128, 64, 64, jnp.bfloat16)
     assert not conv.uses_winograd(5, 1, 1, 128, 128, 64, 64, f32)  # the predictor's single crop
-    batch, = jax.export.symbolic_shape("b")  # an exported network's batch: any size, no Winograd
+    (batch,) = jax.export.symbolic_shape("b")  # an exported network's batch: any size, no Winograd
     assert not conv.uses_winograd(5, 1, batch, 128, 128, 64, 64, f32)
 
 

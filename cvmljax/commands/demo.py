@@ -1,4 +1,5 @@
 """`cvml demo`: the main job end to end on the built-in synthetic dataset (cvmljax.demo)."""
+
 from __future__ import annotations
 
 HELP = "synth -> prep -> autoencoders -> heads -> evaluation -> t-SNE, all under one folder"
@@ -6,14 +7,26 @@ EXAMPLE = "cvml demo --out runs/demo        # or: cvml demo --real-lmo ../shared
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--out", default=None, metavar="DIR",
-                        help="where everything goes (default runs/demo, or runs/demo_lmo with --real-lmo)")
-    parser.add_argument("--preset", choices=("demo", "medium", "bench", "tiny"), default="demo",
-                        help="demo: 4 objects, ~7 minutes on a 2-core CPU; medium: 3x the training images, "
-                             "every object (22 minutes for LM-O's 8); bench: 2 objects with 10,000+ crops each "
-                             "and a learning curve (47 minutes); tiny: seconds, smoke test")
-    parser.add_argument("--real-lmo", metavar="LMO_ROOT", default=None,
-                        help="train on renders of this LM-O root's meshes, evaluate on its real test images")
+    parser.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="where everything goes (default runs/demo, or runs/demo_lmo with --real-lmo)",
+    )
+    parser.add_argument(
+        "--preset",
+        choices=("demo", "medium", "bench", "tiny"),
+        default="demo",
+        help="demo: 4 objects, ~7 minutes on a 2-core CPU; medium: 3x the training images, "
+        "every object (22 minutes for LM-O's 8); bench: 2 objects with 10,000+ crops each "
+        "and a learning curve (47 minutes); tiny: seconds, smoke test",
+    )
+    parser.add_argument(
+        "--real-lmo",
+        metavar="LMO_ROOT",
+        default=None,
+        help="train on renders of this LM-O root's meshes, evaluate on its real test images",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of every stage (data, training, heads)")
     parser.add_argument("--workers", type=int, default=None, help="processes for synth and prep (default all cores)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -23,6 +36,12 @@ def run(args) -> int:
     from cvmljax import demo
 
     out = args.out or ("runs/demo_lmo" if args.real_lmo else "runs/demo")
-    demo.run_demo(out, preset=args.preset, seed=args.seed, workers=args.workers, real_lmo=args.real_lmo,
-                  progress=not args.no_progress)
+    demo.run_demo(
+        out,
+        preset=args.preset,
+        seed=args.seed,
+        workers=args.workers,
+        real_lmo=args.real_lmo,
+        progress=not args.no_progress,
+    )
     return 0

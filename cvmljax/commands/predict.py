@@ -1,4 +1,5 @@
 """`cvml predict`: poses of objects in one RGB image from a predictor folder (or a pose run)."""
+
 from __future__ import annotations
 
 import argparse
@@ -6,31 +7,59 @@ import json
 from pathlib import Path
 
 HELP = "estimate 6D poses in one RGB image from boxes (or a detections file) and the camera"
-EXAMPLE = ("cvml predict runs/lmo_predictor scene/rgb/000003.png --box 210,150,60,72 --obj-id 1 "
-           "--camera camera.json --out poses.json --overlay poses.png")
+EXAMPLE = (
+    "cvml predict runs/lmo_predictor scene/rgb/000003.png --box 210,150,60,72 --obj-id 1 "
+    "--camera camera.json --out poses.json --overlay poses.png"
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("predictor", help="predictor folder (cvml export) or pose run directory")
     parser.add_argument("image", help="8-bit RGB image (PNG, JPEG)")
-    parser.add_argument("--box", action="append", default=[], metavar="X,Y,W,H",
-                        help="object box in px (repeatable; each needs an --obj-id, in order)")
-    parser.add_argument("--obj-id", action="append", type=int, default=[], metavar="N",
-                        help="object id of the matching --box (one id for all boxes is fine)")
-    parser.add_argument("--detections", metavar="DETS_JSON",
-                        help="BOP detections file (scene_id, image_id, category_id, bbox, score)")
+    parser.add_argument(
+        "--box",
+        action="append",
+        default=[],
+        metavar="X,Y,W,H",
+        help="object box in px (repeatable; each needs an --obj-id, in order)",
+    )
+    parser.add_argument(
+        "--obj-id",
+        action="append",
+        type=int,
+        default=[],
+        metavar="N",
+        help="object id of the matching --box (one id for all boxes is fine)",
+    )
+    parser.add_argument(
+        "--detections", metavar="DETS_JSON", help="BOP detections file (scene_id, image_id, category_id, bbox, score)"
+    )
     parser.add_argument("--scene-id", type=int, help="keep the detections (and camera) of this scene")
     parser.add_argument("--im-id", type=int, help="keep the detections (and camera entry) of this image")
-    parser.add_argument("--skip-unknown-objects", action="store_true",
-                        help="drop detections of objects the predictor does not hold (else an error)")
-    parser.add_argument("--camera", metavar="CAMERA_JSON",
-                        help="camera JSON: cam_K (9 numbers), K, fx/fy/cx/cy, or a scene_camera.json with --im-id")
+    parser.add_argument(
+        "--skip-unknown-objects",
+        action="store_true",
+        help="drop detections of objects the predictor does not hold (else an error)",
+    )
+    parser.add_argument(
+        "--camera",
+        metavar="CAMERA_JSON",
+        help="camera JSON: cam_K (9 numbers), K, fx/fy/cx/cy, or a scene_camera.json with --im-id",
+    )
     for name in ("fx", "fy", "cx", "cy"):
         parser.add_argument(f"--{name}", type=float, help=f"camera {name} in px (instead of --camera)")
-    parser.add_argument("--readout", choices=("cvml", "codebook"), default="cvml",
-                        help="rotation read-out: the rotation MLP (default) or AAE's codebook")
-    parser.add_argument("--backend", choices=("model", "exported"), default="model",
-                        help="run the networks with the model code (default) or the jax.export artifacts")
+    parser.add_argument(
+        "--readout",
+        choices=("cvml", "codebook"),
+        default="cvml",
+        help="rotation read-out: the rotation MLP (default) or AAE's codebook",
+    )
+    parser.add_argument(
+        "--backend",
+        choices=("model", "exported"),
+        default="model",
+        help="run the networks with the model code (default) or the jax.export artifacts",
+    )
     parser.add_argument("--out", required=True, help="poses JSON to write")
     parser.add_argument("--overlay", metavar="PNG", help="also write the image with the poses drawn")
 
@@ -112,9 +141,14 @@ def run(args: argparse.Namespace) -> int:
     predictor = pred.load_predictor(args.predictor, backend=args.backend)
     boxes, obj_ids, scores = _detections(args, predictor.objects)
     R, t = pred.estimate_poses(predictor, image, boxes, K, obj_ids, readout=args.readout)
-    record = {"image": str(Path(args.image)), "predictor": str(Path(args.predictor)), "readout": args.readout,
-              "K": K.tolist(), "units": {"t": "mm", "box": "px [x, y, w, h]", "R": "row-major cam_R_m2c"},
-              "poses": pred.poses_record(R, t, obj_ids, boxes, scores)}
+    record = {
+        "image": str(Path(args.image)),
+        "predictor": str(Path(args.predictor)),
+        "readout": args.readout,
+        "K": K.tolist(),
+        "units": {"t": "mm", "box": "px [x, y, w, h]", "R": "row-major cam_R_m2c"},
+        "poses": pred.poses_record(R, t, obj_ids, boxes, scores),
+    }
     atomic.write_json(args.out, record, layout="bop")
     if args.overlay:
         atomic.write_png(args.overlay, pred.draw_overlay(predictor, image, R, t, K, obj_ids))

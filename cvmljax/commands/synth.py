@@ -1,4 +1,5 @@
 """`cvml synth`: generate the synthetic BOP dataset (data_prep.synth; renders with pyrender)."""
+
 from __future__ import annotations
 
 import argparse
@@ -9,20 +10,36 @@ EXAMPLE = "cvml synth data/synth --preset demo --seed 0 --workers 2"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out_root", metavar="OUT_ROOT", help="dataset root to write (a re-run completes it)")
-    parser.add_argument("--preset", default="demo", choices=("tiny", "demo", "medium", "bench", "full"),
-                        help="how much to generate: tiny (tests, seconds), demo (default, 400 training "
-                             "images, a minute), medium (1200), bench (3700, three copies of each object "
-                             "per image), full (6000)")
+    parser.add_argument(
+        "--preset",
+        default="demo",
+        choices=("tiny", "demo", "medium", "bench", "full"),
+        help="how much to generate: tiny (tests, seconds), demo (default, 400 training "
+        "images, a minute), medium (1200), bench (3700, three copies of each object "
+        "per image), full (6000)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="master seed; the same seed gives the same dataset")
     parser.add_argument("--workers", type=int, default=1, help="rendering processes (each owns one renderer)")
-    parser.add_argument("--models", metavar="DIR", default=None,
-                        help="a BOP models folder to use instead of the built-in objects "
-                             "(e.g. ../shared/data/lmo/models); copied into OUT_ROOT/models and models_eval")
-    parser.add_argument("--objects", nargs="+", default=None, metavar="OBJ",
-                        help="subset: built-in names (figure mug plate crate bottle drill) or, with --models, obj_ids")
-    parser.add_argument("--pose-distribution", default="upright", choices=("upright", "uniform"),
-                        help="upright: standing on a support, camera above (LineMod-like; default); "
-                             "uniform: uniform SO(3) rotations")
+    parser.add_argument(
+        "--models",
+        metavar="DIR",
+        default=None,
+        help="a BOP models folder to use instead of the built-in objects "
+        "(e.g. ../shared/data/lmo/models); copied into OUT_ROOT/models and models_eval",
+    )
+    parser.add_argument(
+        "--objects",
+        nargs="+",
+        default=None,
+        metavar="OBJ",
+        help="subset: built-in names (figure mug plate crate bottle drill) or, with --models, obj_ids",
+    )
+    parser.add_argument(
+        "--pose-distribution",
+        default="upright",
+        choices=("upright", "uniform"),
+        help="upright: standing on a support, camera above (LineMod-like; default); uniform: uniform SO(3) rotations",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -30,8 +47,14 @@ def run(args: argparse.Namespace) -> int:
     from data_prep import synth  # imports pyrender: only when this command runs
 
     summary = synth.generate(
-        args.out_root, preset=args.preset, seed=args.seed, workers=args.workers, models_dir=args.models,
-        objects=args.objects, pose_distribution=args.pose_distribution, progress=not args.no_progress,
+        args.out_root,
+        preset=args.preset,
+        seed=args.seed,
+        workers=args.workers,
+        models_dir=args.models,
+        objects=args.objects,
+        pose_distribution=args.pose_distribution,
+        progress=not args.no_progress,
     )
     print(synth.format_summary(summary))
     return 0

@@ -1,4 +1,5 @@
 """`cvml train-heads`: fit the pose heads (rotation MLP, centre MLP, depth KNN, codebook) of a run."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -10,17 +11,37 @@ EXAMPLE = "cvml train-heads runs/lm --preset paper --symmetry-aware"
 
 def add_arguments(parser) -> None:
     parser.add_argument("run_dir", metavar="RUN_DIR", help="pose run with training latents (cvml encode)")
-    parser.add_argument("--obj", dest="obj_ids", type=int, action="append", default=None,
-                        help="object id (repeatable; default every object of the run)")
-    parser.add_argument("--preset", choices=("paper", "demo", "tiny"), default="paper",
-                        help="heads schedule: paper (docs/method.md, Heads and KNN), demo (patience and cap cut for a "
-                             "few hundred latents) or tiny (seconds, tests)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
-                        help="override a HeadsConfig field, e.g. max_epochs=20000 (repeatable)")
-    parser.add_argument("--symmetry-aware", action="store_true",
-                        help="rotation loss = min over the object's symmetries (ours; off = the paper)")
-    parser.add_argument("--train-split", default=None,
-                        help="latents split to train on (default: the run's one training split)")
+    parser.add_argument(
+        "--obj",
+        dest="obj_ids",
+        type=int,
+        action="append",
+        default=None,
+        help="object id (repeatable; default every object of the run)",
+    )
+    parser.add_argument(
+        "--preset",
+        choices=("paper", "demo", "tiny"),
+        default="paper",
+        help="heads schedule: paper (docs/method.md, Heads and KNN), demo (patience and cap cut for a "
+        "few hundred latents) or tiny (seconds, tests)",
+    )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a HeadsConfig field, e.g. max_epochs=20000 (repeatable)",
+    )
+    parser.add_argument(
+        "--symmetry-aware",
+        action="store_true",
+        help="rotation loss = min over the object's symmetries (ours; off = the paper)",
+    )
+    parser.add_argument(
+        "--train-split", default=None, help="latents split to train on (default: the run's one training split)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the MLP initialisations")
     parser.add_argument("--force", action="store_true", help="refit even when the heads are current")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -63,12 +84,21 @@ def run(args) -> int:
     if not obj_ids:
         raise ValueError(f"{args.run_dir}: no objects in this run (run cvml encode first)")
     for obj_id in obj_ids:
-        folder = pipeline.train_heads(args.run_dir, obj_id, cfg, train_split=args.train_split, seed=args.seed,
-                                      progress=not args.no_progress, force=args.force)
+        folder = pipeline.train_heads(
+            args.run_dir,
+            obj_id,
+            cfg,
+            train_split=args.train_split,
+            seed=args.seed,
+            progress=not args.no_progress,
+            force=args.force,
+        )
         summary = json.loads((folder / "heads_config.json").read_text())
-        print(f"train-heads: obj {obj_id}: {summary['n_train']} train / {summary['n_val']} val latents; "
-              f"rotation val L1 {summary['rotation']['best_val_loss']:.4f} "
-              f"(epoch {summary['rotation']['best_epoch'] + 1}), centre val L1 "
-              f"{summary['centre']['best_val_loss']:.2f} px, KNN K = {summary['knn']['k']} -> {folder}",
-              flush=True)
+        print(
+            f"train-heads: obj {obj_id}: {summary['n_train']} train / {summary['n_val']} val latents; "
+            f"rotation val L1 {summary['rotation']['best_val_loss']:.4f} "
+            f"(epoch {summary['rotation']['best_epoch'] + 1}), centre val L1 "
+            f"{summary['centre']['best_val_loss']:.2f} px, KNN K = {summary['knn']['k']} -> {folder}",
+            flush=True,
+        )
     return 0
