@@ -30,12 +30,12 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from cvmljax import bop, evaluate, geometry, learning_curve, pipeline  # noqa: E402
+from cvmljax import bop, evaluate, geometry, learning_curve, pipeline, readout  # noqa: E402
 
 
 def _features(kind: str, lat: pipeline.Latents, rot_scale: float) -> np.ndarray:
     m = lat.meta
-    full = pipeline.knn_features(lat.mu, m["crop_box"], m["crop_scale"])
+    full = readout.knn_features(lat.mu, m["crop_box"], m["crop_scale"])
     box = full[:, -3:]
     if kind == "latent":
         return full
@@ -68,7 +68,7 @@ def ceiling(run_dir: Path, obj_id: int, sizes, splits, seed: int = 0) -> dict:
         f_train = _features(kind, train_lat, rot_scale)
         f_tests = {s: _features(kind, t, rot_scale) for s, t in tests.items()}
         for _, tr, va in subsets:
-            model, _, K_train = pipeline.fit_depth(f_train, train_lat.meta, tr, va)
+            model, _, K_train = readout.fit_depth(f_train, train_lat.meta, tr, va)
             for s, t in tests.items():
                 tm = t.meta
                 t_z = model.predict(f_tests[s]) * geometry.depth_camera_ratio(tm["K"], K_train)

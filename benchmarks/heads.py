@@ -33,7 +33,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
-from cvmljax import atomic, geometry, heads  # noqa: E402
+from cvmljax import atomic, geometry, heads, readout  # noqa: E402
 
 MIN_PAPER_EPOCHS = 14 * 1001 + 1000  # 14 halvings of the lr, then the stop patience
 
@@ -48,7 +48,7 @@ def synthetic_latents(n: int, seed: int = 0):
     xy = rng.uniform(0, 480, size=(n, 2))
     boxes = np.concatenate([xy, wh], axis=1).astype(np.float32)
     centre = (xy + wh * (0.5 + 0.2 * np.tanh(mu[:, :2]))).astype(np.float32)
-    return mu.astype(np.float32), R, heads.centre_features(mu, boxes), centre
+    return mu.astype(np.float32), R, readout.centre_features(mu, boxes), centre
 
 
 def _cpu_s() -> float:

@@ -145,6 +145,7 @@ def _jpeg_images(lmo: Path, out: Path):
     import cv2
 
     from cvmljax import bop
+    from cvmljax.images import read_rgb
 
     dataset = bop.load_dataset(lmo, "test")
     table = bop.gt_table(dataset)
@@ -156,7 +157,7 @@ def _jpeg_images(lmo: Path, out: Path):
             continue
         dst = out / f"{scene_id:06d}_{im_id:06d}.jpg"
         if not dst.exists():
-            cv2.imwrite(str(dst), cv2.imread(str(src)), [cv2.IMWRITE_JPEG_QUALITY, 95])
+            cv2.imwrite(str(dst), read_rgb(src)[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
         if box[2] > 0 and box[3] > 0:
             paths.append(str(dst))
             boxes.append(box.astype(np.float64))

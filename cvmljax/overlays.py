@@ -122,7 +122,7 @@ def crop_sheet(
 ) -> np.ndarray:
     """A labelled grid of crops (rows of `crops`) with GT and read-out boxes, upscaled `scale` x.
 
-    poses: cvmljax.pipeline.SplitPoses whose rows match `crops` (latents are in shard row order).
+    poses: cvmljax.readout.SplitPoses whose rows match `crops` (latents are in shard row order).
     The crop is upscaled first (default: to about 128 px) and the boxes drawn at that size, so
     thin lines stay legible on small crops.
     """
@@ -163,7 +163,7 @@ def write_split_overlays(
 ) -> list[Path]:
     """Crop sheets (one per object) and full-image overlays (a seeded sample of images) as PNGs.
 
-    poses_list: cvmljax.pipeline.SplitPoses, one per object of one split; their info names the
+    poses_list: cvmljax.readout.SplitPoses, one per object of one split; their info names the
     shard folder (crops) and the dataset root and split (images, read with cv2).
     Returns the written paths. Images missing from the dataset are skipped.
     """
