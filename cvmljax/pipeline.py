@@ -27,9 +27,16 @@ import numpy as np
 from cvmljax import atomic, batches, checkpoint, codebook, encode, heads, knn, readout, shards, stages, train
 from cvmljax.readout import READOUTS, Heads, SplitPoses
 
-# TEMP: cvmljax/demo.py (being rewritten on main) reaches these (and the stages imported above)
-# as pipeline.*; after the merge it imports cvmljax.stages and this line goes.
-from cvmljax.stages import STAGE_SUFFIX, fingerprint, sha256_file, sha256_tree, stage_is_current, write_stage  # noqa: F401, E402
+# TEMP: cvmljax/demo.py (being rewritten on main) reaches these as pipeline.*; after the merge it
+# imports cvmljax.stages and this import goes.
+from cvmljax.stages import (  # noqa: F401
+    STAGE_SUFFIX,
+    fingerprint,
+    sha256_file,
+    sha256_tree,
+    stage_is_current,
+    write_stage,
+)
 
 RUN_JSON = "run.json"
 _LATENTS_VERSION = 1
@@ -146,7 +153,11 @@ def _ae_fingerprint(run_dir, obj_id: int, which: str) -> dict:
             f"{folder}: no trained autoencoder (config.json and checkpoints/{which}); "
             f"train it first (cvml train-ae SHARD_DIR --out {folder})"
         )
-    return {"config": sha256_file(folder / "config.json"), "checkpoint": sha256_tree(ckpt), "which": which}
+    return {
+        "config": stages.sha256_file(folder / "config.json"),
+        "checkpoint": stages.sha256_tree(ckpt),
+        "which": which,
+    }
 
 
 def ae_config_of(run_dir, obj_id: int):
@@ -206,7 +217,7 @@ def encode_split(
     shard_dir = Path(shard_dir)
     out = latents_path(run_dir, obj_id, split_name)
     data = shards.open_shards(shard_dir)
-    manifest_digest = sha256_file(shard_dir / shards.MANIFEST)
+    manifest_digest = stages.sha256_file(shard_dir / shards.MANIFEST)
     record = {
         "stage": "encode",
         "version": _LATENTS_VERSION,
@@ -215,7 +226,7 @@ def encode_split(
         "shards": manifest_digest,
         "ae": _ae_fingerprint(run_dir, obj_id, which),
     }
-    if not force and stage_is_current(out, record):
+    if not force and stages.stage_is_current(out, record):
         return out
     objs = np.unique(data.meta["obj_id"])
     if objs.tolist() != [int(obj_id)]:
@@ -251,7 +262,7 @@ def encode_split(
     }
     atomic.write_json(_info_path(out), info)
     encode.save_latents(out, mu, arrays)
-    write_stage(out, record)
+    stages.write_stage(out, record)
     update_run(
         run_dir,
         objects=sorted(set(read_run(run_dir).get("objects", [])) | {int(obj_id)}),
@@ -366,12 +377,12 @@ def train_heads(
         "version": _HEADS_VERSION,
         "obj_id": int(obj_id),
         "split": split,
-        "latents": sha256_file(lat_path),
+        "latents": stages.sha256_file(lat_path),
         "heads": heads.config_dict(heads_cfg),
         "seed": int(seed),
     }
     marker = folder / "heads_config.json"
-    if not force and stage_is_current(marker, record) and all((folder / f).is_file() for f in HEADS_FILES):
+    if not force and stages.stage_is_current(marker, record) and all((folder / f).is_file() for f in HEADS_FILES):
         return folder
     lat = load_latents(run_dir, obj_id, split)
     if lat.is_val is None:
@@ -419,7 +430,7 @@ def train_heads(
         "knn": {"k": fit.depth.k, "k_max": len(knn_errors), "val_translation_mae_mm": knn_errors.tolist()},
     }
     atomic.write_json(marker, summary)
-    write_stage(marker, record)
+    stages.write_stage(marker, record)
     return folder
 
 
@@ -465,12 +476,14 @@ def predict_split(run_dir, obj_id: int, split: str, *, seed: int = 0, force: boo
         "version": _POSES_VERSION,
         "obj_id": int(obj_id),
         "split": split,
-        "latents": sha256_file(lat_path),
+        "latents": stages.sha256_file(lat_path),
         "seed": int(seed),
-        "heads": sha256_file(stages.stage_path(marker)) if stages.stage_path(marker).is_file() else sha256_file(marker),
+        "heads": stages.sha256_file(stages.stage_path(marker))
+        if stages.stage_path(marker).is_file()
+        else stages.sha256_file(marker),
     }
     latents = load_latents(run_dir, obj_id, split)
-    if not force and stage_is_current(out, record):
+    if not force and stages.stage_is_current(out, record):
         z = load_npz(out, "poses")
         R = {name: z[f"R_{name}"] for name in READOUTS}
         return SplitPoses(obj_id=int(obj_id), split=split, R=R, t=z["t"], meta=latents.meta, info=latents.info)
@@ -485,7 +498,7 @@ def predict_split(run_dir, obj_id: int, split: str, *, seed: int = 0, force: boo
             "inst_idx": latents.meta["inst_idx"],
         },
     )
-    write_stage(out, record)
+    stages.write_stage(out, record)
     return poses
 
 

@@ -34,12 +34,11 @@ from flax import nnx, struct
 from jax.sharding import Mesh
 
 from cvmljax import augment, checkpoint, losses, models
-
-# TEMP: cvmljax/demo.py (being rewritten on main) reaches Subset as train.Subset; after the
-# merge it imports cvmljax.batches and this line goes.
 from cvmljax.batches import (
     BatchFeeder,
-    Subset,  # noqa: F401, E402
+    # TEMP: cvmljax/demo.py (being rewritten on main) reaches Subset as train.Subset; after the
+    # merge it imports cvmljax.batches and this name goes.
+    Subset,  # noqa: F401
     TrainDataError,
     check_data,
     epoch_batches,
