@@ -281,6 +281,8 @@ def drill() -> ProceduralObject:
 BUILDERS = {"figure": figure, "mug": mug, "plate": plate, "crate": crate, "bottle": bottle, "drill": drill}
 
 
+GENUS_FILE = "objects_genus.json"  # models/ side file of the built-in objects: {obj_id: {"name", "genus"}}
+
 def builtin_objects(names: Sequence[str] | None = None) -> list[ProceduralObject]:
     """The built-in objects (all, or those named), in obj_id order."""
     names = list(BUILDERS) if names is None else list(names)
@@ -377,7 +379,7 @@ def write_models(root: str | Path, objects: Sequence[ProceduralObject]) -> dict[
             atomic.write_bytes(folder / f"obj_{o.obj_id:06d}.ply", ply_bytes(mesh))
         bop.write_models_info(folder / "models_info.json", info)
     bop.write_json_atomic(
-        root / "models" / "objects_genus.json", {str(o.obj_id): {"name": o.name, "genus": o.genus} for o in objects}
+        root / "models" / GENUS_FILE, {str(o.obj_id): {"name": o.name, "genus": o.genus} for o in objects}
     )
     return info
 

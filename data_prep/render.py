@@ -18,6 +18,7 @@ Mesa's llvmpipe, which pays for a light loop even when it runs zero times.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -163,6 +164,15 @@ class Extra:
 
 
 @dataclass(frozen=True)
+class Material:
+    """A scene render's surface of one object: vertex colours times tint, pyrender's PBR factors."""
+
+    tint: tuple[float, float, float] = (1.0, 1.0, 1.0)  # multiplies the vertex colours
+    metallic: float = 0.2  # pyrender's default for vertex-coloured meshes
+    roughness: float = 0.8  # the same
+
+
+@dataclass(frozen=True)
 class ObjectMask:
     """An object rendered alone, on a canvas large enough to hold all of it."""
 
@@ -180,12 +190,40 @@ class SceneRender:
     masks_visib: np.ndarray  # NxHxW bool: the object's pixels not hidden by anything else
 
 
+def srgb_vertex_colours(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """A copy whose vertex colours are decoded from sRGB to linear (see Renderer.render_scene)."""
+    out = mesh.copy()
+    rgba = np.asarray(mesh.visual.vertex_colors, np.float64) / 255.0
+    c = rgba[:, :3]
+    rgba[:, :3] = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    out.visual.vertex_colors = np.round(rgba * 255.0).astype(np.uint8)
+    return out
+
+
+@contextlib.contextmanager
+def _materials(renderer: "Renderer", materials: Mapping[int, Material], srgb: bool):
+    """Sets the cached meshes' material factors for one render and restores them afterwards."""
+    saved = []
+    try:
+        for obj_id, material in materials.items():
+            for primitive in renderer._mesh(obj_id, srgb).primitives:
+                m = primitive.material
+                saved.append((m, np.array(m.baseColorFactor), m.metallicFactor, m.roughnessFactor))
+                m.baseColorFactor = np.array([*material.tint, 1.0])
+                m.metallicFactor = float(material.metallic)
+                m.roughnessFactor = float(material.roughness)
+        yield
+    finally:
+        for m, colour, metallic, roughness in saved:
+            m.baseColorFactor, m.metallicFactor, m.roughnessFactor = colour, metallic, roughness
+
+
 class Renderer:
     """Renders the objects of `meshes` ({obj_id: PlyMesh or trimesh}, mm); one per process."""
 
     def __init__(self, meshes: Mapping[int, object]):
         self._trimeshes = {int(k): as_trimesh(v) for k, v in meshes.items()}
-        self._meshes: dict[int, pyrender.Mesh] = {}
+        self._meshes: dict[tuple[int, bool], pyrender.Mesh] = {}  # (obj_id, srgb) -> uploaded mesh
         self._vertices = {k: np.asarray(m.vertices, np.float64) for k, m in self._trimeshes.items()}
 
     @classmethod
@@ -205,22 +243,28 @@ class Renderer:
     def vertices(self, obj_id: int) -> np.ndarray:
         return self._vertices[obj_id]
 
-    def _mesh(self, obj_id: int) -> pyrender.Mesh:
+    def trimesh(self, obj_id: int) -> trimesh.Trimesh:
+        return self._trimeshes[obj_id]
+
+    def _mesh(self, obj_id: int, srgb: bool = False) -> pyrender.Mesh:
         if obj_id not in self._trimeshes:
             raise KeyError(f"object {obj_id} not loaded in this Renderer (has {self.obj_ids})")
-        if obj_id not in self._meshes:
-            self._meshes[obj_id] = pyrender.Mesh.from_trimesh(self._trimeshes[obj_id], smooth=True)
-        return self._meshes[obj_id]
+        if (obj_id, srgb) not in self._meshes:
+            mesh = self._trimeshes[obj_id]
+            if srgb:
+                mesh = srgb_vertex_colours(mesh)
+            self._meshes[(obj_id, srgb)] = pyrender.Mesh.from_trimesh(mesh, smooth=True)
+        return self._meshes[(obj_id, srgb)]
 
-    def _add_objects(self, scene: pyrender.Scene, posed: Sequence[tuple[int, np.ndarray]]) -> None:
+    def _add_objects(self, scene: pyrender.Scene, posed: Sequence[tuple[int, np.ndarray]], srgb: bool = False) -> None:
         """Add the posed objects [(obj_id, 4x4 model-to-camera)] to scene, plus every other cached
         mesh hidden: pyrender unbinds (and later re-uploads) any mesh missing from a scene."""
-        wanted = {obj_id for obj_id, _ in posed}
+        wanted = {(obj_id, srgb) for obj_id, _ in posed}
         for obj_id, pose_c in posed:
-            scene.add(self._mesh(obj_id), pose=CV_TO_GL @ pose_c)
-        for obj_id, mesh in self._meshes.items():
-            mesh.is_visible = obj_id in wanted
-            if obj_id not in wanted:
+            scene.add(self._mesh(obj_id, srgb), pose=CV_TO_GL @ pose_c)
+        for key, mesh in self._meshes.items():
+            mesh.is_visible = key in wanted
+            if key not in wanted:
                 scene.add(mesh, pose=np.eye(4))
 
     def render_target(self, obj_id: int, cam_R_m2c, cam_t_m2c, K, width: int, height: int, *,
@@ -286,6 +330,8 @@ class Renderer:
         lights: Sequence[Light],
         ambient: Sequence[float] = (0.2, 0.2, 0.2),
         extras: Sequence[Extra] = (),
+        materials: Mapping[int, Material] | None = None,
+        srgb_colours: bool = False,
         stock_shader: bool = False,
     ) -> SceneRender:
         """A scene of annotated objects [(obj_id, cam_R_m2c, cam_t_m2c mm)] and unannotated extras.
@@ -293,10 +339,19 @@ class Renderer:
         rgb and depth see everything; each object also gets its alone-render (mask, bbox_obj,
         px_count_all) and its visible mask (alone depth == scene depth within 1 mm). Scenes lit by
         directional lights only are drawn with the directional-only shader (same pixels as
-        pyrender's, stock_shader=True draws with pyrender's).
+        pyrender's, stock_shader=True draws with pyrender's). materials: {obj_id: Material} for
+        this render only (the cached meshes get their own material back afterwards, so targets
+        never see it). srgb_colours: read the objects' vertex colours as sRGB, as photographs and
+        textures are (pyrender takes vertex colours as linear and gamma-encodes its output, which
+        turns a captured colour paler: (150, 55, 56) lit at 1 comes out (201, 120, 122)).
         """
+        with _materials(self, materials or {}, srgb_colours):
+            return self._render_scene(objects, K, width, height, lights, ambient, extras, srgb_colours,
+                                      stock_shader)
+
+    def _render_scene(self, objects, K, width, height, lights, ambient, extras, srgb, stock_shader) -> SceneRender:
         scene = _OrderedScene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=np.asarray(ambient, np.float64))
-        self._add_objects(scene, [(obj_id, pose_matrix(R, t)) for obj_id, R, t in objects])
+        self._add_objects(scene, [(obj_id, pose_matrix(R, t)) for obj_id, R, t in objects], srgb)
         for extra in extras:
             scene.add(pyrender.Mesh.from_trimesh(extra.mesh, smooth=False), pose=CV_TO_GL @ extra.pose_c)
         for light in lights:

@@ -48,11 +48,18 @@ import cv2
 import numpy as np
 
 from cvmljax import bop
+from data_prep import layouts, rooms
 from data_prep import objects as objects_lib
-from data_prep.render import Extra, Light, Renderer, mask_bbox
+from data_prep.layouts import HEIGHT, TRAIN_DEPTH_MM, WIDTH
+from data_prep.photos import PhotoBank
+from data_prep.render import Light, Renderer, as_trimesh, mask_bbox, srgb_vertex_colours
 
-GENERATOR_VERSION = 1
-WIDTH, HEIGHT = 640, 480
+# Version 1 is the "plane" recipe (unchanged since); version 2 made "room" the default for
+# upright training scenes. A dataset records its version and recipe in synth_config.json.
+GENERATOR_VERSION = 2
+PLANE_GENERATOR_VERSION = 1
+SCENE_RECIPES = ("plane", *rooms.RECIPES)
+DEFAULT_SCENE_RECIPE = "room"
 K_LINEMOD = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 # The test camera differs slightly (focal +2 %, principal point moved): part of the domain gap.
 K_TEST = np.array([[583.9, 0.0, 319.4], [0.0, 585.0, 245.3], [0.0, 0.0, 1.0]])
@@ -61,7 +68,6 @@ JPEG_QUALITY = 95
 VISIB_MIN = 0.1  # BOP19: a target instance is at least 10 % visible
 SPLITS = ("train_pbr", "test", "test_lmo")
 LMO_SCENE_ID = 2  # as the real LM-O test scene
-TRAIN_DEPTH_MM = (400.0, 1500.0)  # camera distance of the training objects (their t_z)
 TARGETS_FILES = {"test_lmo": "test_targets_bop19.json", "test": "test_targets_lm.json"}
 POSE_DISTRIBUTIONS = ("upright", "uniform")
 
@@ -112,300 +118,16 @@ class SceneJob:
     objects_per_image: tuple[int, int]
     obj_ids: tuple[int, ...]
     instances_per_object: int = 1
+    scene_recipe: str = "plane"  # training scenes: "plane" (generator version 1) or a rooms.RECIPES name
+    backgrounds: str | None = None  # photo bank folder of the room recipes (None: the default bank)
+    distractor_models: tuple[str, ...] = ()  # .ply files of other objects, shown unannotated in rooms
 
-
-# ------------------------------------------------------------------------------ geometry helpers
-
-
-def _rot_z(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _random_rotation(rng: np.random.Generator) -> np.ndarray:
-    """Uniform on SO(3): a normalised Gaussian quaternion."""
-    w, x, y, z = (q := rng.normal(size=4)) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def _look_at(cam_pos_w: np.ndarray, target_w: np.ndarray, roll: float) -> np.ndarray:
-    """4x4 world-to-camera (OpenCV axes) for a camera at cam_pos_w looking at target_w, world z up."""
-    z = target_w - cam_pos_w
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x = x / np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = _rot_z(roll) @ np.stack([x, y, z])  # roll turns the camera about its optical axis
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ cam_pos_w
-    return T
-
-
-def _direction_pose(direction_c: np.ndarray) -> np.ndarray:
-    """4x4 whose +z axis is direction_c (a directional light shining that way)."""
-    z = direction_c / np.linalg.norm(direction_c)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-    return T
-
-
-def _project(K: np.ndarray, p_c: np.ndarray) -> np.ndarray:
-    return (K[:2, :2] @ (p_c[:2] / p_c[2])) + K[:2, 2]
-
-
-# ---------------------------------------------------------------------- procedural appearance
-
-
-def _value_noise(rng: np.random.Generator, height: int, width: int, octaves: int = 4) -> np.ndarray:
-    """Smooth multi-octave noise in [0, 1], HxW float32."""
-    out = np.zeros((height, width), np.float32)
-    total = 0.0
-    for o in range(octaves):
-        cells = 2 ** (o + 2)
-        grid = rng.random((cells + 1, cells + 1)).astype(np.float32)
-        out += cv2.resize(grid, (width, height), interpolation=cv2.INTER_CUBIC) / 2**o
-        total += 1.0 / 2**o
-    return np.clip(out / total, 0.0, 1.0)
-
-
-def random_texture(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
-    """A random procedural image (noise, gradient, stripes, checker, clutter), uint8 HxWx3."""
-    kind = rng.integers(5)
-    c0, c1 = rng.uniform(0, 255, size=(2, 3)).astype(np.float32)
-    if kind == 0:  # coloured noise
-        t = _value_noise(rng, height, width)[..., None]
-    elif kind == 1:  # linear gradient
-        a = rng.uniform(0, 2 * np.pi)
-        yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
-        t = (np.cos(a) * xx / width + np.sin(a) * yy / height)
-        t = ((t - t.min()) / (np.ptp(t) + 1e-6))[..., None]
-    elif kind == 2:  # stripes
-        a = rng.uniform(0, np.pi)
-        period = rng.uniform(8, 60)
-        yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
-        t = (0.5 + 0.5 * np.sin((np.cos(a) * xx + np.sin(a) * yy) * 2 * np.pi / period))[..., None]
-    elif kind == 3:  # checker
-        cell = int(rng.integers(10, 60))
-        yy, xx = np.mgrid[0:height, 0:width]
-        t = (((yy // cell) + (xx // cell)) % 2).astype(np.float32)[..., None]
-    else:  # clutter of rectangles and circles over noise
-        t = _value_noise(rng, height, width)[..., None]
-    img = c0 * (1 - t) + c1 * t
-    if kind == 4:
-        img = np.ascontiguousarray(img)
-        for _ in range(int(rng.integers(8, 25))):
-            colour = tuple(float(c) for c in rng.uniform(0, 255, 3))
-            x, y = int(rng.integers(width)), int(rng.integers(height))
-            if rng.random() < 0.5:
-                w, h = int(rng.integers(10, width // 3)), int(rng.integers(10, height // 3))
-                cv2.rectangle(img, (x, y), (x + w, y + h), colour, -1)
-            else:
-                cv2.circle(img, (x, y), int(rng.integers(5, height // 6)), colour, -1)
-    # Fine grain so no background is perfectly flat.
-    img = img + rng.normal(0, 4, size=(height, width, 1)).astype(np.float32)
-    return np.clip(img, 0, 255).astype(np.uint8)
-
-
-def _distractor(rng: np.random.Generator):
-    """A random primitive (box, sphere, cylinder, cone, capsule, torus), 25-130 mm, coloured."""
-    import trimesh
-
-    size = rng.uniform(25, 130)
-    kind = rng.integers(6)
-    if kind == 0:
-        mesh = trimesh.creation.box(extents=size * rng.uniform(0.3, 1.0, 3))
-    elif kind == 1:
-        mesh = trimesh.creation.icosphere(subdivisions=2, radius=size / 2)
-    elif kind == 2:
-        mesh = trimesh.creation.cylinder(radius=size * rng.uniform(0.15, 0.5), height=size, sections=24)
-    elif kind == 3:
-        mesh = trimesh.creation.cone(radius=size * rng.uniform(0.2, 0.5), height=size, sections=24)
-    elif kind == 4:
-        mesh = trimesh.creation.capsule(height=size * 0.6, radius=size * rng.uniform(0.1, 0.3))
-    else:
-        mesh = trimesh.creation.torus(size * 0.35, size * rng.uniform(0.05, 0.15), 24, 12)
-    mesh.apply_translation(-mesh.bounds.mean(axis=0))
-    base = rng.uniform(0, 255, 3)
-    colours = np.clip(base + rng.normal(0, 20, (len(mesh.vertices), 3)), 0, 255).astype(np.uint8)
-    mesh.visual.vertex_colors = np.concatenate([colours, np.full((len(colours), 1), 255, np.uint8)], axis=1)
-    return mesh
-
-
-def _support_plane(rng: np.random.Generator, half_size_mm: float):
-    """A textured square in the world z = 0 plane, facing +z."""
-    import trimesh
-    from PIL import Image
-
-    h = half_size_mm
-    vertices = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
-    faces = np.array([[0, 1, 2], [0, 2, 3]])
-    uv = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
-    image = Image.fromarray(random_texture(rng, 256, 256))
-    visual = trimesh.visual.TextureVisuals(uv=uv, image=image)
-    return trimesh.Trimesh(vertices, faces, visual=visual, process=False)
-
-
-def _lights(rng: np.random.Generator, R_w2c: np.ndarray | None, n_range=(1, 3), intensity=(1.5, 6.0)):
-    """Random directional lights from above the support (or from the camera side when floating)."""
-    lights = []
-    for _ in range(int(rng.integers(n_range[0], n_range[1] + 1))):
-        if R_w2c is not None:
-            elev, azim = rng.uniform(np.deg2rad(20), np.deg2rad(90)), rng.uniform(0, 2 * np.pi)
-            towards_w = -np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)])
-            direction_c = R_w2c @ towards_w
-        else:
-            direction_c = np.array([rng.uniform(-0.8, 0.8), rng.uniform(-0.8, 0.8), 1.0])
-        colour = tuple(float(c) for c in rng.uniform(0.7, 1.0, 3))
-        lights.append(Light("directional", colour, float(rng.uniform(*intensity)), _direction_pose(direction_c)))
-    return lights
-
-
-# -------------------------------------------------------------------------------- scene layouts
-
-
-@dataclass(frozen=True)
-class _Layout:
-    """Posed objects and extras of one image, all in the camera frame."""
-
-    objects: list  # [(obj_id, cam_R_m2c, cam_t_m2c)]
-    extras: list  # [render.Extra]
-    R_w2c: np.ndarray | None  # world-to-camera rotation (upright scenes), for the lights
-
-
-class _ObjectGeometry:
-    """Per-object numbers the layouts need (mm): footprint radius, base height, bounding radius."""
-
-    def __init__(self, vertices_Nx3: np.ndarray):
-        self.radius_xy = float(np.linalg.norm(vertices_Nx3[:, :2], axis=1).max())
-        self.min_z = float(vertices_Nx3[:, 2].min())
-        self.radius = float(np.linalg.norm(vertices_Nx3, axis=1).max())
-
-
-def _scatter(rng, radii: Sequence[float], spread: float, gap: float) -> list:
-    """Non-overlapping disc centres (mm) for discs of these radii, packed around the origin.
-
-    Each disc tries 30 spots within `spread`; where none is free the square grows by 20 %, so
-    every disc gets a spot and small spreads give tight, mutually occluding clusters."""
-    placed: list = []
-    for r in radii:
-        s = spread
-        while True:
-            spots = rng.uniform(-s, s, (30, 2))
-            free = [p for p in spots if all(np.linalg.norm(p - q) >= r + rq + gap for q, rq in placed)]
-            if free:
-                placed.append((free[0], r))
-                break
-            s *= 1.2
-    return [p for p, _ in placed]
-
-
-def _in_view(K: np.ndarray, p_c: np.ndarray, margin_px: float, depth_mm) -> bool:
-    """The centre projects inside the image (margin kept) and its depth t_z lies in depth_mm."""
-    if not depth_mm[0] <= p_c[2] <= depth_mm[1]:
-        return False
-    u, v = _project(K, p_c)
-    return margin_px <= u <= WIDTH - margin_px and margin_px <= v <= HEIGHT - margin_px
-
-
-def _upright_layout(rng, geo: dict, obj_ids, K, *, distance, elevation_deg, n_distractors, spread_factor,
-                    gap_mm, occluders_in_front: bool, distractors_behind: bool, margin_px,
-                    object_depth=TRAIN_DEPTH_MM) -> _Layout:
-    """Objects standing on a support plane (model z up), seen by a look-at camera `distance` mm
-    from the cluster's centre; objects out of view or with t_z outside object_depth are left out."""
-    d = rng.uniform(*distance)
-    spread = spread_factor * d * HEIGHT / (2 * K[1, 1])
-    radii = [geo[o].radius_xy for o in obj_ids]
-    spots = _scatter(rng, radii, spread, gap_mm)
-    yaws = rng.uniform(0, 2 * np.pi, len(obj_ids))
-    if rng.random() < 0.07:  # a few views from below the support, as in LineMod
-        elev = np.deg2rad(rng.uniform(-15, 0))
-    else:  # u^1.3: somewhat more low views, where objects hide each other
-        lo, hi = elevation_deg
-        elev = np.deg2rad(lo + (hi - lo) * rng.random() ** 1.3)
-    azim = rng.uniform(0, 2 * np.pi)
-    roll = np.deg2rad(np.clip(rng.normal(0, 4), -12, 12))
-    target = np.array([*rng.normal(0, 0.1 * spread, 2), rng.uniform(0, 60)])
-    view = np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)])
-    T_w2c = _look_at(target + d * view, target, roll)
-
-    objects = []
-    for obj_id, spot, yaw in zip(obj_ids, spots, yaws):
-        T_m2w = np.eye(4)
-        T_m2w[:3, :3] = _rot_z(yaw)
-        T_m2w[:3, 3] = [spot[0], spot[1], -geo[obj_id].min_z + 0.5]
-        T_m2c = T_w2c @ T_m2w
-        centre_c = T_m2c[:3, 3]
-        if _in_view(K, centre_c, margin_px, object_depth):
-            objects.append((obj_id, T_m2c[:3, :3].copy(), T_m2c[:3, 3].copy()))
-
-    extras = [Extra(_support_plane(rng, 1200.0), T_w2c)]
-    # Distractors stand on the support, never inside an object or each other: in front of the
-    # cluster (towards the camera: they occlude), behind it (clutter that hides nothing), or around.
-    towards_cam = view[:2] / (np.linalg.norm(view[:2]) + 1e-9)
-    side = np.array([-towards_cam[1], towards_cam[0]])
-    cluster = max(np.linalg.norm(p) + r for p, r in zip(spots, radii)) if spots else 0.0
-    footprints = [(p, r) for p, r in zip(spots, radii)]
-    for _ in range(n_distractors):
-        mesh = _distractor(rng)
-        r = float(np.linalg.norm(mesh.vertices[:, :2], axis=1).max())
-        for _try in range(10):
-            if occluders_in_front:
-                along, across = rng.uniform(0.3 * cluster, cluster + 150.0), rng.uniform(-cluster, cluster)
-            elif distractors_behind:
-                along, across = -rng.uniform(cluster + r + 20.0, cluster + r + 300.0), rng.uniform(-cluster, cluster)
-            else:
-                along, across = rng.uniform(-cluster - 200.0, cluster + 200.0, 2)
-            p = along * towards_cam + across * side
-            if all(np.linalg.norm(p - q) >= r + rq + 2.0 for q, rq in footprints):
-                break
-        else:
-            continue
-        footprints.append((p, r))
-        T = np.eye(4)
-        T[:3, :3] = _rot_z(rng.uniform(0, 2 * np.pi))
-        T[:3, 3] = [p[0], p[1], -mesh.bounds[0, 2] + 0.5]
-        extras.append(Extra(mesh, T_w2c @ T))
-    return _Layout(objects, extras, T_w2c[:3, :3])
-
-
-def _uniform_layout(rng, geo: dict, obj_ids, K, *, distance, n_distractors, margin_px) -> _Layout:
-    """Uniform SO(3) rotations floating in the view, no support; bounding spheres kept apart."""
-    def sample_position(radius):
-        z = rng.uniform(*distance)
-        u = rng.uniform(margin_px, WIDTH - margin_px)
-        v = rng.uniform(margin_px, HEIGHT - margin_px)
-        return np.array([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z])
-
-    placed: list = []
-    objects = []
-    for obj_id in obj_ids:
-        r = geo[obj_id].radius
-        for _ in range(100):
-            p = sample_position(r)
-            if all(np.linalg.norm(p - q) >= r + rq for q, rq in placed):
-                placed.append((p, r))
-                objects.append((obj_id, _random_rotation(rng), p))
-                break
-    extras = []
-    for _ in range(n_distractors):
-        mesh = _distractor(rng)
-        r = float(np.linalg.norm(mesh.vertices, axis=1).max())
-        p = sample_position(r)
-        if all(np.linalg.norm(p - q) >= r + rq for q, rq in placed):
-            placed.append((p, r))
-            T = np.eye(4)
-            T[:3, :3] = _random_rotation(rng)
-            T[:3, 3] = p
-            extras.append(Extra(mesh, T))
-    return _Layout(objects, extras, None)
+    @property
+    def room(self) -> rooms.RoomRecipe | None:
+        """The room recipe of this scene's images, None where the plane recipe draws them."""
+        if self.split != "train_pbr" or self.pose_distribution != "upright":
+            return None
+        return rooms.RECIPES.get(self.scene_recipe)
 
 
 # ----------------------------------------------------------------------------- one scene
@@ -420,37 +142,40 @@ def _sensor(rng, rgb: np.ndarray, depth_mm: np.ndarray) -> tuple[np.ndarray, np.
     return np.clip(np.round(img), 0, 255).astype(np.uint8), noisy_depth.astype(np.float32)
 
 
-def _image_layout(rng, job: SceneJob, geo: dict, K: np.ndarray) -> _Layout:
+def _image_layout(rng, job: SceneJob, geo: dict, K: np.ndarray, scenery=None) -> layouts.Layout:
     """One image's layout; test images hold all their objects (redrawn, up to 20 times, until none
     falls out of view), training images keep the objects that landed in view."""
     for _ in range(20):
-        layout, wanted = _draw_layout(rng, job, geo, K)
+        layout, wanted = _draw_layout(rng, job, geo, K, scenery)
         if job.split == "train_pbr" or len(layout.objects) == wanted:
             return layout
     raise SynthError(f"{job.split} scene {job.scene_id}: could not fit {wanted} objects in view in 20 tries")
 
 
-def _draw_layout(rng, job: SceneJob, geo: dict, K: np.ndarray) -> tuple[_Layout, int]:
+def _draw_layout(rng, job: SceneJob, geo: dict, K: np.ndarray, scenery=None) -> tuple[layouts.Layout, int]:
     ids = np.array(job.obj_ids)
     if job.split == "train_pbr":
         lo, hi = job.objects_per_image
         n = int(rng.integers(min(lo, len(ids)), min(hi, len(ids)) + 1))
         chosen = [int(i) for i in rng.choice(ids, n, replace=False) for _ in range(job.instances_per_object)]
         n = len(chosen)
+        if job.room is not None:
+            bank, pool = scenery if scenery is not None else (None, [])
+            return rooms.room_layout(rng, geo, chosen, K, bank=bank if job.room.photos else None, pool=pool), n
         n_distractors = int(rng.integers(0, 5))
         if job.pose_distribution == "uniform":
-            return _uniform_layout(rng, geo, chosen, K, distance=TRAIN_DEPTH_MM, n_distractors=n_distractors,
+            return layouts.uniform_layout(rng, geo, chosen, K, distance=TRAIN_DEPTH_MM, n_distractors=n_distractors,
                                    margin_px=20), n
-        return _upright_layout(
+        return layouts.upright_layout(
             rng, geo, chosen, K, distance=TRAIN_DEPTH_MM, elevation_deg=(0, 89), n_distractors=n_distractors,
             spread_factor=0.15, gap_mm=2.0, occluders_in_front=rng.random() < 0.6, distractors_behind=False,
             margin_px=20,
         ), n
     if job.split == "test":  # LineMod-like: the target (obj_id = scene_id) alone near the centre
         if job.pose_distribution == "uniform":
-            return _uniform_layout(rng, geo, [job.scene_id], K, distance=(500, 1200),
+            return layouts.uniform_layout(rng, geo, [job.scene_id], K, distance=(500, 1200),
                                    n_distractors=int(rng.integers(1, 4)), margin_px=120), 1
-        return _upright_layout(
+        return layouts.upright_layout(
             rng, geo, [job.scene_id], K, distance=(500, 1200), elevation_deg=(5, 85),
             n_distractors=int(rng.integers(2, 6)), spread_factor=0.05, gap_mm=0.0,
             occluders_in_front=False, distractors_behind=True, margin_px=100,
@@ -458,8 +183,8 @@ def _draw_layout(rng, job: SceneJob, geo: dict, K: np.ndarray) -> tuple[_Layout,
     # LM-O-like: every object, a tight cluster, occluders in front
     chosen = [int(i) for i in rng.permutation(ids)]
     if job.pose_distribution == "uniform":
-        return _uniform_layout(rng, geo, chosen, K, distance=(600, 1100), n_distractors=6, margin_px=40), len(chosen)
-    return _upright_layout(
+        return layouts.uniform_layout(rng, geo, chosen, K, distance=(600, 1100), n_distractors=6, margin_px=40), len(chosen)
+    return layouts.upright_layout(
         rng, geo, chosen, K, distance=(750, 1150), elevation_deg=(10, 45), n_distractors=int(rng.integers(5, 9)),
         spread_factor=0.1, gap_mm=0.0, occluders_in_front=True, distractors_behind=False, margin_px=30,
     ), len(chosen)
@@ -501,29 +226,40 @@ def _render_scene(job: SceneJob, renderer, split_dir: Path, final: Path) -> dict
 
     split_index = SPLITS.index(job.split)
     rng = np.random.default_rng(np.random.SeedSequence([job.seed, split_index, job.scene_id]))
-    geo = {o: _ObjectGeometry(renderer.vertices(o)) for o in job.obj_ids}
+    geo = {o: layouts.ObjectGeometry(renderer.vertices(o)) for o in job.obj_ids}
     K = K_LINEMOD if job.split == "train_pbr" else K_TEST
+    room = job.room
+    scenery = _worker_scenery(job, renderer) if room is not None else None
     cameras, gts, infos = {}, {}, {}
     for im_id in range(job.n_images):
-        layout = _image_layout(rng, job, geo, K)
-        if job.split == "test":
+        layout = _image_layout(rng, job, geo, K, scenery)
+        materials, quality = None, JPEG_QUALITY
+        if room is not None and room.lighting:
+            ambient, lights = rooms.room_lights(rng, layout.R_w2c)
+            materials = rooms.random_materials(rng, [o for o, _, _ in layout.objects])
+        elif job.split == "test":
             ambient = (0.35, 0.35, 0.35)
-            lights = _lights(rng, layout.R_w2c, (1, 1), (2.0, 4.0))
+            lights = layouts.plane_lights(rng, layout.R_w2c, (1, 1), (2.0, 4.0))
         else:
             ambient = tuple([float(rng.uniform(0.05, 0.35))] * 3)
-            lights = _lights(rng, layout.R_w2c)
+            lights = layouts.plane_lights(rng, layout.R_w2c)
         # The camera's own light, weak: keeps objects facing it from being black.
             lights.append(Light("directional", (1.0, 1.0, 1.0), float(rng.uniform(0.5, 2.0)), np.eye(4)))
         rendered = renderer.render_scene(layout.objects, K, WIDTH, HEIGHT, lights=lights, ambient=ambient,
-                                         extras=layout.extras)
-        background = random_texture(rng, HEIGHT, WIDTH)
+                                         extras=layout.extras, materials=materials, srgb_colours=room is not None)
+        if room is not None:
+            background = rooms.background(rng, scenery[0] if room.photos else None)
+        else:
+            background = layouts.random_texture(rng, HEIGHT, WIDTH)
         rgb = np.where((rendered.depth > 0)[..., None], rendered.rgb, background)
         depth = rendered.depth
         if job.split != "train_pbr":
             rgb, depth = _sensor(rng, rgb, depth)
+        elif room is not None and room.camera_effects:
+            rgb, quality = rooms.camera_effects(rng, rgb)
         depth_units = np.clip(np.round(depth / DEPTH_SCALE), 0, 65535).astype(np.uint16)
         if not cv2.imwrite(str(tmp / "rgb" / f"{im_id:06d}.jpg"), rgb[..., ::-1],
-                           [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]):
+                           [cv2.IMWRITE_JPEG_QUALITY, quality]):
             raise OSError(f"{tmp}: cannot write rgb image {im_id}")
         _write_png(tmp / "depth" / f"{im_id:06d}.png", depth_units)
         valid = depth_units > 0
@@ -564,6 +300,24 @@ def _scene_counts(job: SceneJob, scene_dir: Path, skipped: bool) -> dict:
 
 
 _RENDERERS: dict = {}
+_SCENERY: dict = {}
+
+
+def _worker_scenery(job: SceneJob, renderer: Renderer) -> tuple[PhotoBank, list]:
+    """This process's (photo bank, distractor meshes) of a room-recipe job, loaded once.
+
+    Distractors: the job's distractor_models (other meshes of the source models folder) and the
+    built-in procedural objects that are not being trained on (all six for someone else's meshes)."""
+    builtin = (Path(job.root) / "models" / objects_lib.GENUS_FILE).is_file()
+    key = (job.backgrounds, job.distractor_models, job.obj_ids if builtin else None)
+    if key not in _SCENERY:
+        _SCENERY.clear()
+        bank = PhotoBank.default() if job.backgrounds is None else PhotoBank.from_dir(job.backgrounds)
+        pool = [as_trimesh(bop.load_ply(Path(p))) for p in job.distractor_models]
+        pool += [o.mesh for o in objects_lib.builtin_objects() if not (builtin and o.obj_id in job.obj_ids)]
+        pool = [srgb_vertex_colours(m) for m in pool]
+        _SCENERY[key] = (bank, pool)
+    return _SCENERY[key]
 
 
 def _worker_renderer(models_dir: Path) -> Renderer:
@@ -606,11 +360,14 @@ def _resolve_objects(objects: Sequence[str] | None, models_dir: Path | None) -> 
     return None, tuple(wanted)
 
 
-def plan_jobs(root: Path, preset: SynthPreset, seed: int, pose_distribution: str, obj_ids: tuple) -> list[SceneJob]:
+def plan_jobs(root: Path, preset: SynthPreset, seed: int, pose_distribution: str, obj_ids: tuple, *,
+              scene_recipe: str = "plane", backgrounds: str | None = None,
+              distractor_models: tuple[str, ...] = ()) -> list[SceneJob]:
     """Every scene of the dataset, in a fixed order."""
     common = dict(root=str(root), seed=seed, pose_distribution=pose_distribution,
                   objects_per_image=preset.objects_per_image, obj_ids=obj_ids,
-                  instances_per_object=preset.instances_per_object)
+                  instances_per_object=preset.instances_per_object, scene_recipe=scene_recipe,
+                  backgrounds=backgrounds, distractor_models=distractor_models)
     jobs = [SceneJob(split="train_pbr", scene_id=s, n_images=preset.images_per_scene, **common)
             for s in range(preset.train_scenes)]
     jobs += [SceneJob(split="test", scene_id=o, n_images=preset.test_images_per_object, **common) for o in obj_ids]
@@ -638,6 +395,13 @@ def _check_config(root: Path, config: dict) -> None:
         old = json.loads(path.read_text())
         if old != config:
             diff = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k))
+            if old.get("generator_version") != config.get("generator_version"):
+                raise SynthError(
+                    f"{root}: holds a dataset of generator version {old.get('generator_version')} (scene recipe "
+                    f"{old.get('scene_recipe', 'plane')!r}), this request is version {config['generator_version']} "
+                    f"({config.get('scene_recipe', 'plane')!r}); pass --scene-recipe "
+                    f"{old.get('scene_recipe', 'plane')} to complete it, or use another OUT_ROOT"
+                )
             raise SynthError(
                 f"{root}: holds a dataset generated with other settings ({', '.join(diff)} differ, see "
                 f"{path.name}); use another OUT_ROOT or delete it"
@@ -655,6 +419,8 @@ def generate(
     models_dir: str | Path | None = None,
     objects: Sequence[str] | None = None,
     pose_distribution: str = "upright",
+    scene_recipe: str = DEFAULT_SCENE_RECIPE,
+    backgrounds: str | Path | None = None,
     progress: bool = True,
 ) -> dict:
     """Generate (or complete) the synthetic BOP dataset at out_root; return a summary.
@@ -668,6 +434,14 @@ def generate(
         raise SynthError(f"--pose-distribution {pose_distribution!r}: expected one of {list(POSE_DISTRIBUTIONS)}")
     if workers < 1:
         raise SynthError(f"--workers {workers}: expected >= 1")
+    if scene_recipe not in SCENE_RECIPES:
+        raise SynthError(f"--scene-recipe {scene_recipe!r}: expected one of {list(SCENE_RECIPES)}")
+    if backgrounds is not None:
+        backgrounds = str(Path(backgrounds).resolve())
+        if scene_recipe == "plane":
+            raise SynthError("--backgrounds: only the room recipes use a photo bank; --scene-recipe is 'plane'")
+    if scene_recipe != "plane":  # a bad bank fails here, in one line, not in a worker
+        PhotoBank.default() if backgrounds is None else PhotoBank.from_dir(backgrounds)
     start = time.perf_counter()
     root = Path(out_root)
     spec = PRESETS[preset]
@@ -676,10 +450,18 @@ def generate(
     if spec.instances_per_object == 1:  # as before the field existed: earlier datasets still match
         del preset_fields["instances_per_object"]
     config = {
-        "generator_version": GENERATOR_VERSION, "preset": preset_fields, "seed": int(seed),
+        "generator_version": PLANE_GENERATOR_VERSION if scene_recipe == "plane" else GENERATOR_VERSION,
+        "preset": preset_fields, "seed": int(seed),
         "pose_distribution": pose_distribution, "obj_ids": list(obj_ids),
         "models": "built-in" if models_dir is None else str(Path(models_dir).resolve()),
     }
+    distractor_models: tuple[str, ...] = ()
+    if scene_recipe != "plane":  # a version 1 dataset has neither key: it still matches "plane"
+        config["scene_recipe"] = scene_recipe
+        config["backgrounds"] = "default" if backgrounds is None else backgrounds
+        if models_dir is not None:
+            others = sorted(set(bop.load_models_info(Path(models_dir) / "models_info.json")) - set(obj_ids))
+            distractor_models = tuple(str((Path(models_dir) / f"obj_{o:06d}.ply").resolve()) for o in others)
     root.mkdir(parents=True, exist_ok=True)
     _check_config(root, config)
     if built is not None:
@@ -693,7 +475,8 @@ def generate(
     for split in SPLITS:
         (root / split).mkdir(exist_ok=True)
 
-    jobs = plan_jobs(root, spec, int(seed), pose_distribution, obj_ids)
+    jobs = plan_jobs(root, spec, int(seed), pose_distribution, obj_ids, scene_recipe=scene_recipe,
+                     backgrounds=backgrounds, distractor_models=distractor_models)
     results = _run_jobs(jobs, workers, progress)
     for split in TARGETS_FILES:
         _write_targets(root, split)
