@@ -11,6 +11,7 @@ import typing
 from dataclasses import dataclass, field
 
 ARCHS = ("base", "resnet18", "resnet34", "aae")
+AUGMENT_PRESETS = ("paper", "real")  # cvmljax.augment (the reference's) and cvmljax.augment_real
 DTYPES = ("float32", "bfloat16")
 
 
@@ -58,6 +59,7 @@ class TrainConfig:
     augment: bool = True  # online input augmentation (ColorJitter, blur, affine)
     augment_prob: float = 0.3  # probability of each augmentation, per sample
     random_erasing: bool = False  # RandomErasing after the others (tried and dropped by the paper)
+    augment_preset: str = "paper"  # "paper": the reference's three at augment_prob; "real": augment_real's list
     plateau_factor: float = 0.5  # lr multiplier when the validation loss plateaus
     plateau_patience: int = 30  # epochs without relative improvement before reducing the lr
     plateau_threshold: float = 1e-4  # relative improvement that counts as better
@@ -68,6 +70,10 @@ class TrainConfig:
     val_fraction: float = 0.1  # share of the crops held out for validation
     recon_grid_every: int = 5  # epochs between reconstruction-grid PNGs (0 = never)
     checkpoint_every_steps: int = 500  # steps between mid-epoch 'latest' checkpoints (0 = epoch ends only)
+
+    def __post_init__(self):
+        if self.augment_preset not in AUGMENT_PRESETS:
+            raise ConfigError(f"train.augment_preset: expected one of {AUGMENT_PRESETS}, got {self.augment_preset!r}")
 
 
 @dataclass(frozen=True)

@@ -60,6 +60,7 @@ class DemoPreset:
     overlays: bool = True
     notes: tuple[str, ...] = field(default=())
     learning_curve: tuple[int, ...] = ()  # heads refitted on this many crops per object (cvmljax.learning_curve)
+    scene_recipe: str = "room"  # data_prep.synth scene recipe of the training images
 
 
 def _tiny_ae() -> ae_config.AEConfig:
@@ -309,11 +310,14 @@ def _object_names(root: Path) -> dict[int, str]:
 
 
 def run_demo(out="runs/demo", *, preset: str = "demo", seed: int = 0, workers: int | None = None,
-             real_lmo=None, progress: bool = True, echo: Callable[[str], None] = print) -> dict:
+             real_lmo=None, scene_recipe: str | None = None, overrides: tuple[str, ...] = (),
+             progress: bool = True, echo: Callable[[str], None] = print) -> dict:
     """Run (or finish, or reuse) the whole demo under `out`; returns the summary dict.
 
     real_lmo: a BOP LM-O root (e.g. ../shared/data/lmo): train on synthetic renders of its meshes
     and evaluate on its real test images with GT boxes, instead of the synthetic test splits.
+    scene_recipe: the synthetic training scenes (None: the preset's); overrides: autoencoder
+    config overrides ("train.augment_preset=real") on top of the preset's.
     """
     import os
 
@@ -327,7 +331,7 @@ def run_demo(out="runs/demo", *, preset: str = "demo", seed: int = 0, workers: i
     workers = workers or os.cpu_count() or 1
     t0 = time.perf_counter()
     log = StageLog(echo)
-    ae_cfg = ae_config.with_overrides(p.ae(), f"train.seed={seed}")
+    ae_cfg = ae_config.with_overrides(p.ae(), f"train.seed={seed}", *overrides)
     heads_cfg = p.heads()
     size = ae_cfg.model.image_size
 
@@ -342,7 +346,8 @@ def run_demo(out="runs/demo", *, preset: str = "demo", seed: int = 0, workers: i
         data_root = out / "dataset_lmo_meshes"
     start = time.perf_counter()
     summary = synth.generate(data_root, preset=p.synth_preset, seed=seed, workers=workers,
-                             models_dir=models_dir, objects=p.synth_objects, progress=progress)
+                             models_dir=models_dir, objects=p.synth_objects,
+                             scene_recipe=scene_recipe or p.scene_recipe, progress=progress)
     obj_ids = sorted(int(o) for o in summary["splits"]["train_pbr"]["instances"])
     log.done("synth", time.perf_counter() - start, summary["rendered"] == 0,
              f"{summary['splits']['train_pbr']['images']} train_pbr images, objects {obj_ids}")

@@ -56,7 +56,7 @@ import optax
 from flax import nnx, struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from cvmljax import augment, losses, models
+from cvmljax import augment, augment_real, losses, models
 from cvmljax.config import AEConfig, TrainConfig
 from cvmljax.plateau import PlateauConfig, PlateauState, at_floor, plateau_step
 
@@ -179,7 +179,9 @@ def make_train_step(graphdef: nnx.GraphDef, cfg: AEConfig, mesh: Mesh) -> Callab
         augment_key, noise_key = jax.random.split(key)
         crops = to_unit_float(batch["crops"])
         targets = to_unit_float(batch["targets"])
-        if train.augment:
+        if train.augment and train.augment_preset == "real":
+            crops = augment_real.augment_batch(augment_key, crops)
+        elif train.augment:
             crops = augment.augment_batch(augment_key, crops, prob=train.augment_prob,
                                           random_erasing=train.random_erasing)
 

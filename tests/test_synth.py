@@ -113,7 +113,7 @@ def test_same_seed_same_bytes_and_resume(tiny_dataset, tmp_path):
 
 def test_another_seed_gives_another_scene(tiny_dataset, tmp_path):
     job = synth.plan_jobs(tmp_path, synth.PRESETS["tiny"], 1, "upright", (1, 2, 3, 4, 5, 6))[0]
-    from data_prep import objects
+    from data_prep import layouts, objects
 
     objects.write_models(tmp_path, objects.builtin_objects())
     (tmp_path / "train_pbr").mkdir()
@@ -136,7 +136,7 @@ def test_pose_distributions(tiny_dataset, tmp_path):
     # upright: every object stands on the one support, so their z axes are parallel.
     upright = bop.load_scene_gt(tiny_dataset / "train_pbr" / "000000" / "scene_gt.json")
     assert _largest_up_spread_deg(upright) < 1e-3
-    from data_prep import objects
+    from data_prep import layouts, objects
 
     objects.write_models(tmp_path, objects.builtin_objects(["mug", "plate"]))
     (tmp_path / "train_pbr").mkdir()
@@ -219,9 +219,9 @@ def test_cli_presets_are_the_generators():
 
 def test_training_objects_depth_in_range():
     """Every training object's t_z lies in 400-1500 mm, also at the cluster's edge (layouts only)."""
-    from data_prep import objects
+    from data_prep import layouts, objects
 
-    geo = {i + 1: synth._ObjectGeometry(np.asarray(o.mesh.vertices))
+    geo = {i + 1: layouts.ObjectGeometry(np.asarray(o.mesh.vertices))
            for i, o in enumerate(objects.builtin_objects())}
     job = synth.plan_jobs(Path("unused"), synth.PRESETS["demo"], 0, "upright", tuple(geo))[0]
     rng = np.random.default_rng(0)

@@ -16,6 +16,13 @@ def add_arguments(parser) -> None:
                         help="train on renders of this LM-O root's meshes, evaluate on its real test images")
     parser.add_argument("--seed", type=int, default=0, help="seed of every stage (data, training, heads)")
     parser.add_argument("--workers", type=int, default=None, help="processes for synth and prep (default all cores)")
+    parser.add_argument("--scene-recipe", default=None, metavar="NAME",
+                        help="training scenes of the synthetic data: room (default: photo-textured rooms, "
+                             "random lights, camera effects), plane (generator version 1), or one of the room "
+                             "recipe's ablations (room_procedural, room_plain_light, room_no_camera_effects)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="autoencoder config override on top of the preset, e.g. train.augment_preset=real "
+                             "(repeatable)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -24,5 +31,5 @@ def run(args) -> int:
 
     out = args.out or ("runs/demo_lmo" if args.real_lmo else "runs/demo")
     demo.run_demo(out, preset=args.preset, seed=args.seed, workers=args.workers, real_lmo=args.real_lmo,
-                  progress=not args.no_progress)
+                  scene_recipe=args.scene_recipe, overrides=tuple(args.overrides), progress=not args.no_progress)
     return 0

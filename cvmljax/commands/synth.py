@@ -23,6 +23,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pose-distribution", default="upright", choices=("upright", "uniform"),
                         help="upright: standing on a support, camera above (LineMod-like; default); "
                              "uniform: uniform SO(3) rotations")
+    parser.add_argument("--scene-recipe", default="room",
+                        choices=("room", "plane", "room_procedural", "room_plain_light", "room_no_camera_effects"),
+                        help="upright training scenes: room (default; photo-textured room, distractors, random "
+                             "light colour and materials, camera effects, JPEG 70-95), plane (generator version 1: "
+                             "one procedural plane), or the room with one part turned off (for ablations)")
+    parser.add_argument("--backgrounds", metavar="DIR", default=None,
+                        help="photo bank of the room recipes: any folder of JPG/PNG photographs (e.g. VOC's "
+                             "JPEGImages); default: the public-domain / CC0 photos that ship with scikit-image "
+                             "and scikit-learn")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -31,7 +40,8 @@ def run(args: argparse.Namespace) -> int:
 
     summary = synth.generate(
         args.out_root, preset=args.preset, seed=args.seed, workers=args.workers, models_dir=args.models,
-        objects=args.objects, pose_distribution=args.pose_distribution, progress=not args.no_progress,
+        objects=args.objects, pose_distribution=args.pose_distribution, scene_recipe=args.scene_recipe,
+        backgrounds=args.backgrounds, progress=not args.no_progress,
     )
     print(synth.format_summary(summary))
     return 0
