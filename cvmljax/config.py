@@ -109,6 +109,13 @@ def bench(arch: str = "base") -> AEConfig:
         cfg.train, max_epochs=16, plateau_patience=2, early_stop_patience=4, recon_grid_every=2))
 
 
+def lmo(arch: str = "base") -> AEConfig:
+    """The demo's net for real images (the demo's lmo preset): the "real" augmentation preset,
+    trained on ~2,000 room-recipe crops per object for 30 epochs at most."""
+    cfg = demo(arch)
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, augment_preset="real"))
+
+
 def tiny(arch: str = "base") -> AEConfig:
     """The smallest config that runs every code path: 32x32, width 1/16, n = 8 (tests)."""
     return AEConfig(
@@ -118,7 +125,7 @@ def tiny(arch: str = "base") -> AEConfig:
     )
 
 
-PRESETS = {"paper": paper, "demo": demo, "bench": bench, "tiny": tiny}
+PRESETS = {"paper": paper, "demo": demo, "bench": bench, "lmo": lmo, "tiny": tiny}
 
 
 def _parse_value(text: str, kind, where: str):

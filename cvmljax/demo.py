@@ -83,6 +83,12 @@ PRESETS = {
                         learning_curve=(100, 300, 1000, 3000),
                         notes=("10,000+ crops per object for two objects; the learning curve refits the "
                                "heads on subsets of one autoencoder's training latents.",)),
+    # Real LM-O (`--real-lmo`): all 8 objects on ~2,000 room-recipe crops each, the real-image
+    # augmentation; about an hour on 2 CPU cores (see the README for the stage times).
+    "lmo": DemoPreset("lmo", synth_preset="lmo", ae=ae_config.lmo, heads=heads_lib.demo,
+                      multi_max_epochs=1, tsne_per_object=150,
+                      notes=("Trained only on renders of the LM-O meshes (room recipe), evaluated on real "
+                             "LM-O images with ground-truth boxes.",)),
     "tiny": DemoPreset("tiny", synth_preset="tiny", ae=_tiny_ae, heads=heads_lib.tiny,
                        multi_max_epochs=1, tsne_per_object=20, overlays=False, learning_curve=(3,)),
 }

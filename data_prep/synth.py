@@ -98,6 +98,10 @@ PRESETS = {
                           test_images_per_object=20, test_lmo_scenes=1),
     "full": SynthPreset("full", train_scenes=60, images_per_scene=100, objects_per_image=(3, 6),
                         test_images_per_object=200, test_lmo_scenes=2),
+    # The real-LM-O preset: twice medium's images with 5-8 of the objects in each (BOP's LM PBR
+    # images hold every object): ~2,000 training instances per object; small synthetic test splits.
+    "lmo": SynthPreset("lmo", train_scenes=96, images_per_scene=25, objects_per_image=(5, 8),
+                       test_images_per_object=10, test_lmo_scenes=1),
     # The demo's bench preset: 10,000+ crops for each of two objects from 3,700 images (three
     # copies of each object per image), 200 LineMod-like and 100 LM-O-like test images per object.
     "bench": SynthPreset("bench", train_scenes=74, images_per_scene=50, objects_per_image=(2, 2),

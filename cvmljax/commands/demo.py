@@ -8,8 +8,10 @@ EXAMPLE = "cvml demo --out runs/demo        # or: cvml demo --real-lmo ../shared
 def add_arguments(parser) -> None:
     parser.add_argument("--out", default=None, metavar="DIR",
                         help="where everything goes (default runs/demo, or runs/demo_lmo with --real-lmo)")
-    parser.add_argument("--preset", choices=("demo", "medium", "bench", "tiny"), default="demo",
-                        help="demo: 4 objects, ~7 minutes on a 2-core CPU; medium: 3x the training images, "
+    parser.add_argument("--preset", choices=("demo", "medium", "lmo", "bench", "tiny"), default=None,
+                        help="demo (default): 4 objects, ~7 minutes on a 2-core CPU; lmo (default with "
+                             "--real-lmo): the 8 LM-O objects, ~2,000 room-recipe crops each, real-image "
+                             "augmentation; medium: 3x the demo's training images, "
                              "every object (22 minutes for LM-O's 8); bench: 2 objects with 10,000+ crops each "
                              "and a learning curve (47 minutes); tiny: seconds, smoke test")
     parser.add_argument("--real-lmo", metavar="LMO_ROOT", default=None,
@@ -30,6 +32,7 @@ def run(args) -> int:
     from cvmljax import demo
 
     out = args.out or ("runs/demo_lmo" if args.real_lmo else "runs/demo")
-    demo.run_demo(out, preset=args.preset, seed=args.seed, workers=args.workers, real_lmo=args.real_lmo,
+    preset = args.preset or ("lmo" if args.real_lmo else "demo")
+    demo.run_demo(out, preset=preset, seed=args.seed, workers=args.workers, real_lmo=args.real_lmo,
                   scene_recipe=args.scene_recipe, overrides=tuple(args.overrides), progress=not args.no_progress)
     return 0

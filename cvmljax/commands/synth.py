@@ -9,9 +9,9 @@ EXAMPLE = "cvml synth data/synth --preset demo --seed 0 --workers 2"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out_root", metavar="OUT_ROOT", help="dataset root to write (a re-run completes it)")
-    parser.add_argument("--preset", default="demo", choices=("tiny", "demo", "medium", "bench", "full"),
+    parser.add_argument("--preset", default="demo", choices=("tiny", "demo", "medium", "lmo", "bench", "full"),
                         help="how much to generate: tiny (tests, seconds), demo (default, 400 training "
-                             "images, a minute), medium (1200), bench (3700, three copies of each object "
+                             "images, a minute), medium (1200), lmo (2400, 5-8 objects each), bench (3700, three copies of each object "
                              "per image), full (6000)")
     parser.add_argument("--seed", type=int, default=0, help="master seed; the same seed gives the same dataset")
     parser.add_argument("--workers", type=int, default=1, help="rendering processes (each owns one renderer)")

@@ -13,8 +13,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("shard_dirs", nargs="+", metavar="SHARD_DIR",
                         help="finished shard folders (several: one AE over all their objects)")
     parser.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory to write")
-    parser.add_argument("--preset", choices=("demo", "paper", "tiny"), default=None,
-                        help="config preset (default: demo; with --resume: the run's own config)")
+    parser.add_argument("--preset", choices=("demo", "paper", "bench", "lmo", "tiny"), default=None,
+                        help="config preset (default: demo; with --resume: the run's own config); lmo: the "
+                             "demo's net with the real-image augmentation (augment_real)")
     parser.add_argument("--arch", choices=("base", "resnet18", "resnet34", "aae"), default=None,
                         help="autoencoder architecture (default: the preset's, CVML-base)")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
