@@ -37,6 +37,7 @@ from cvmljax import heads as heads_lib
 from cvmljax import atomic, pipeline, shards
 
 SYNTH_DATASET = "dataset"
+TWIN_DATASET = "twin_lmo"  # with --real-lmo: the synthetic twin of its test split (data_prep.twin)
 SHARDS = "shards"
 MULTI_AE = Path("multi") / "ae"
 _AE_STAGE = "demo_stage.json"  # in an AE run directory: what it was trained from
@@ -242,7 +243,7 @@ def _export_and_predict(log: StageLog, out: Path, obj_ids, test_sets: dict, seed
     log.done("export predictor", time.perf_counter() - start, reused, f"-> {folder}")
 
     start = time.perf_counter()
-    root, split, _ = list(test_sets.values())[-1]
+    root, split = test_sets["lmo_real" if "lmo_real" in test_sets else list(test_sets)[-1]][:2]
     dataset = bop.load_dataset(root, split)
     table = bop.gt_table(dataset)
     scene_id, im_id = _first_image_on_disk(dataset, table)
@@ -362,17 +363,29 @@ def run_demo(out="runs/demo", *, preset: str = "demo", seed: int = 0, workers: i
     dataset = "synth"
     train_dirs = _prep(log, data_root, "train_pbr", obj_ids, out, size, workers, None, dataset, progress)
     if real_lmo is None:
-        test_sets = {"test": (data_root, "test", str(data_root / synth.TARGETS_FILES["test"])),
-                     "test_lmo": (data_root, "test_lmo", str(data_root / synth.TARGETS_FILES["test_lmo"]))}
+        test_sets = {"test": (data_root, "test", str(data_root / synth.TARGETS_FILES["test"]), dataset),
+                     "test_lmo": (data_root, "test_lmo", str(data_root / synth.TARGETS_FILES["test_lmo"]), dataset)}
     else:
         targets, kept, listed = present_targets(real_lmo, "test", real_lmo / "test_targets_bop19.json",
                                                 out / "lmo_targets_present.json")
         echo(f"[demo] real LM-O: {kept} of the {listed} BOP19 target instances are in images on disk: "
              f"evaluating on those ({targets})")
-        test_sets = {"lmo_real": (real_lmo, "test", str(targets))}
+        # The twin: the same images' ground truth re-rendered by the training recipe, scored on the
+        # same targets, separates the domain gap (real vs twin) from the pose and occlusion gap.
+        from data_prep import twin
+
+        twin_root = out / TWIN_DATASET
+        start = time.perf_counter()
+        recipe = scene_recipe or p.scene_recipe
+        made = twin.generate_twin(twin_root, real_lmo, split="test", seed=seed, workers=workers,
+                                  scene_recipe=recipe if recipe != "plane" else synth.DEFAULT_SCENE_RECIPE,
+                                  progress=progress)
+        log.done("twin of the real test split", time.perf_counter() - start, made["rendered"] == 0,
+                 f"{twin_root}")
+        test_sets = {"lmo_real": (real_lmo, "test", str(targets), "lmo"),
+                     "lmo_twin": (twin_root, "test", str(targets), "lmo_twin")}
     test_dirs = {}
-    for name, (root, split, targets) in test_sets.items():
-        ds = "lmo" if real_lmo is not None else dataset
+    for name, (root, split, targets, ds) in test_sets.items():
         folders = _prep(log, root, split, obj_ids, out, size, workers, targets, ds, progress)
         test_dirs[name] = dict(zip(obj_ids, folders))
 
@@ -471,8 +484,9 @@ def summary_line(result: dict) -> str:
     ap = result["ap_adds"]
     if result.get("real_lmo"):
         real = ap["lmo_real"]
+        twin = f"lmo_twin_cvml={ap['lmo_twin']['cvml']:.4f} " if "lmo_twin" in ap else ""
         return (f"demo summary: lmo_real_cvml={real['cvml']:.4f} lmo_real_codebook={real['codebook']:.4f} "
-                f"lmo_real_chance={real['chance']:.4f} minutes={result['minutes']:.1f}")
+                f"lmo_real_chance={real['chance']:.4f} {twin}minutes={result['minutes']:.1f}")
     return (f"demo summary: lm_cvml={ap['test']['cvml']:.4f} lm_codebook={ap['test']['codebook']:.4f} "
             f"lmo_cvml={ap['test_lmo']['cvml']:.4f} lmo_codebook={ap['test_lmo']['codebook']:.4f} "
             f"lm_chance={ap['test']['chance']:.4f} minutes={result['minutes']:.1f}")
@@ -486,7 +500,8 @@ def _report_md(out: Path, p: DemoPreset, result: dict, reports: dict, names: dic
              "## Results (ADD(S) accuracy at 10 % of the diameter, %; GT boxes)", ""]
     titles = {"test": "LineMod-like synthetic test split (one object per image, clutter behind)",
               "test_lmo": "LM-O-like synthetic test split (every object, tight clusters, occluders)",
-              "lmo_real": "real LM-O test images (GT boxes)"}
+              "lmo_real": "real LM-O test images (GT boxes)",
+              "lmo_twin": "the synthetic twin of the real LM-O test images (same poses, room recipe)"}
     for split, report in reports.items():
         lines += [f"### {titles.get(split, split)}", "", "```", table(report, names), "```", "",
                   f"Full report: [eval/{split}/report.md](eval/{split}/report.md)", ""]

@@ -156,6 +156,33 @@ def room_layout(rng, geo: dict, obj_ids, K, *, bank: PhotoBank | None, pool: lis
     return Layout(objects, extras, T_w2c[:3, :3])
 
 
+def twin_layout(rng, geo: dict, poses, *, bank: PhotoBank | None, pool: list) -> Layout:
+    """A room around objects at given camera-frame poses [(obj_id, cam_R_m2c, cam_t_m2c)] (a real
+    test image's ground truth): the floor is the plane through the lowest object base, normal to
+    the objects' mean model +z (BOP's LineMod objects stand upright: model z up); distractors
+    stand behind the objects as seen from the camera, so they hide none of them."""
+    up = np.mean([R[:, 2] for _, R, _ in poses], axis=0)
+    up = up / np.linalg.norm(up)
+    floor_h = min(float((t + R @ np.array([0.0, 0.0, geo[o].min_z])) @ up) for o, R, t in poses)
+    centroid = np.mean([t for _, _, t in poses], axis=0)
+    origin_c = centroid - (centroid @ up - floor_h) * up  # the world origin: on the floor under the objects
+    x = np.array([1.0, 0.0, 0.0]) - up[0] * up
+    x = x / np.linalg.norm(x)
+    R_w2c = np.stack([x, np.cross(up, x), up], axis=1)  # columns: world axes in the camera frame
+    T_w2c = np.eye(4)
+    T_w2c[:3, :3], T_w2c[:3, 3] = R_w2c, origin_c
+    spots = [(R_w2c.T @ (t - origin_c))[:2] for _, _, t in poses]
+    radii = [geo[o].radius_xy for o, _, _ in poses]
+    cam_w = R_w2c.T @ -origin_c
+    view = cam_w / np.linalg.norm(cam_w)
+    extras = [Extra(mesh, T_w2c) for mesh in room_meshes(rng, bank)]
+    makers = [lambda: distractor(rng, bank, pool)] * int(rng.integers(3, 10))
+    for mesh, pose_w in layouts.place_distractors(rng, makers, spots, radii, view, in_front=False, behind=True):
+        extras.append(Extra(mesh, T_w2c @ pose_w))
+    objects = [(int(o), np.asarray(R, np.float64), np.asarray(t, np.float64)) for o, R, t in poses]
+    return Layout(objects, extras, R_w2c)
+
+
 def room_lights(rng, R_w2c: np.ndarray) -> tuple[tuple[float, float, float], list[Light]]:
     """(ambient, lights): the emissive ceiling as ambient plus a light from above, one light of
     random colour (0.5-1 per channel, as the recipe's point light) from a random point above the
@@ -196,6 +223,6 @@ def camera_effects(rng, rgb_HxWx3: np.ndarray) -> tuple[np.ndarray, int]:
     return np.clip(np.round(img), 0, 255).astype(np.uint8), quality
 
 
-def background(rng, bank: PhotoBank | None) -> np.ndarray:
+def background(rng, bank: PhotoBank | None, height: int = HEIGHT, width: int = WIDTH) -> np.ndarray:
     """What shows where nothing was drawn (rare in a room: above the walls)."""
-    return bank.patch(rng, HEIGHT, WIDTH) if bank is not None else layouts.random_texture(rng, HEIGHT, WIDTH)
+    return bank.patch(rng, height, width) if bank is not None else layouts.random_texture(rng, height, width)

@@ -210,7 +210,7 @@ def render_scene_job(job: SceneJob, renderer=None) -> dict:
     if final.is_dir():
         return _scene_counts(job, final, skipped=True)
     if renderer is None:
-        renderer = _worker_renderer(Path(job.root) / "models")
+        renderer = worker_renderer(Path(job.root) / "models")
     # OpenCV's threaded filters may split rows differently from run to run, and float sums in
     # another order can flip a rounded pixel: one thread keeps the images bit-identical.
     cv_threads = cv2.getNumThreads()
@@ -237,58 +237,86 @@ def _render_scene(job: SceneJob, renderer, split_dir: Path, final: Path) -> dict
     cameras, gts, infos = {}, {}, {}
     for im_id in range(job.n_images):
         layout = _image_layout(rng, job, geo, K, scenery)
-        materials, quality = None, JPEG_QUALITY
-        if room is not None and room.lighting:
-            ambient, lights = rooms.room_lights(rng, layout.R_w2c)
-            materials = rooms.random_materials(rng, [o for o, _, _ in layout.objects])
-        elif job.split == "test":
-            ambient = (0.35, 0.35, 0.35)
-            lights = layouts.plane_lights(rng, layout.R_w2c, (1, 1), (2.0, 4.0))
-        else:
-            ambient = tuple([float(rng.uniform(0.05, 0.35))] * 3)
-            lights = layouts.plane_lights(rng, layout.R_w2c)
-        # The camera's own light, weak: keeps objects facing it from being black.
-            lights.append(Light("directional", (1.0, 1.0, 1.0), float(rng.uniform(0.5, 2.0)), np.eye(4)))
-        rendered = renderer.render_scene(layout.objects, K, WIDTH, HEIGHT, lights=lights, ambient=ambient,
-                                         extras=layout.extras, materials=materials, srgb_colours=room is not None)
         if room is not None:
-            background = rooms.background(rng, scenery[0] if room.photos else None)
+            rgb, depth, quality, rendered = render_room_image(rng, renderer, layout, K, WIDTH, HEIGHT, room,
+                                                              scenery[0])
         else:
-            background = layouts.random_texture(rng, HEIGHT, WIDTH)
-        rgb = np.where((rendered.depth > 0)[..., None], rendered.rgb, background)
-        depth = rendered.depth
-        if job.split != "train_pbr":
-            rgb, depth = _sensor(rng, rgb, depth)
-        elif room is not None and room.camera_effects:
-            rgb, quality = rooms.camera_effects(rng, rgb)
-        depth_units = np.clip(np.round(depth / DEPTH_SCALE), 0, 65535).astype(np.uint16)
-        if not cv2.imwrite(str(tmp / "rgb" / f"{im_id:06d}.jpg"), rgb[..., ::-1],
-                           [cv2.IMWRITE_JPEG_QUALITY, quality]):
-            raise OSError(f"{tmp}: cannot write rgb image {im_id}")
-        _write_png(tmp / "depth" / f"{im_id:06d}.png", depth_units)
-        valid = depth_units > 0
-        gts[im_id], infos[im_id] = [], []
-        for inst, ((obj_id, R, t), alone, visib) in enumerate(
-            zip(layout.objects, rendered.objects, rendered.masks_visib)
-        ):
-            _write_png(tmp / "mask" / f"{im_id:06d}_{inst:06d}.png", alone.mask.astype(np.uint8) * 255)
-            _write_png(tmp / "mask_visib" / f"{im_id:06d}_{inst:06d}.png", visib.astype(np.uint8) * 255)
-            px_visib = int(visib.sum())
-            gts[im_id].append(bop.GtPose(obj_id=int(obj_id), cam_R_m2c=R, cam_t_m2c=t))
-            infos[im_id].append(bop.GtInfo(
-                bbox_obj=np.array(alone.bbox_obj, np.int64),
-                bbox_visib=np.array(mask_bbox(visib), np.int64),
-                px_count_all=alone.px_count_all,
-                px_count_visib=px_visib,
-                px_count_valid=int((alone.mask & valid).sum()),
-                visib_fract=px_visib / alone.px_count_all if alone.px_count_all else 0.0,
-            ))
+            rgb, depth, rendered = _render_plane_image(rng, renderer, layout, K, job.split)
+            quality = JPEG_QUALITY
+        gts[im_id], infos[im_id] = write_image(tmp, im_id, rgb, depth, quality, layout.objects, rendered)
         cameras[im_id] = bop.SceneCamera(K=K, depth_scale=DEPTH_SCALE)
     bop.write_scene_camera(tmp / "scene_camera.json", cameras)
     bop.write_scene_gt(tmp / "scene_gt.json", gts)
     bop.write_scene_gt_info(tmp / "scene_gt_info.json", infos)
     os.rename(tmp, final)
     return _scene_counts(job, final, skipped=False)
+
+
+def _render_plane_image(rng, renderer, layout, K, split: str):
+    """Generator version 1: plane-recipe lights, a procedural background, test-camera effects."""
+    if split == "test":
+        ambient = (0.35, 0.35, 0.35)
+        lights = layouts.plane_lights(rng, layout.R_w2c, (1, 1), (2.0, 4.0))
+    else:
+        ambient = tuple([float(rng.uniform(0.05, 0.35))] * 3)
+        lights = layouts.plane_lights(rng, layout.R_w2c)
+        # The camera's own light, weak: keeps objects facing it from being black.
+        lights.append(Light("directional", (1.0, 1.0, 1.0), float(rng.uniform(0.5, 2.0)), np.eye(4)))
+    rendered = renderer.render_scene(layout.objects, K, WIDTH, HEIGHT, lights=lights, ambient=ambient,
+                                     extras=layout.extras)
+    background = layouts.random_texture(rng, HEIGHT, WIDTH)
+    rgb = np.where((rendered.depth > 0)[..., None], rendered.rgb, background)
+    depth = rendered.depth
+    if split != "train_pbr":
+        rgb, depth = _sensor(rng, rgb, depth)
+    return rgb, depth, rendered
+
+
+def render_room_image(rng, renderer, layout, K, width: int, height: int, room: rooms.RoomRecipe, bank):
+    """(rgb, depth mm, JPEG quality, SceneRender) of a room-recipe image: its lights and materials
+    (or the plane recipe's lights where room.lighting is off), photo or procedural background,
+    camera effects."""
+    materials = None
+    if room.lighting:
+        ambient, lights = rooms.room_lights(rng, layout.R_w2c)
+        materials = rooms.random_materials(rng, [o for o, _, _ in layout.objects])
+    else:
+        ambient = tuple([float(rng.uniform(0.05, 0.35))] * 3)
+        lights = layouts.plane_lights(rng, layout.R_w2c)
+        lights.append(Light("directional", (1.0, 1.0, 1.0), float(rng.uniform(0.5, 2.0)), np.eye(4)))
+    rendered = renderer.render_scene(layout.objects, K, width, height, lights=lights, ambient=ambient,
+                                     extras=layout.extras, materials=materials, srgb_colours=True)
+    background = rooms.background(rng, bank if room.photos else None, height, width)
+    rgb = np.where((rendered.depth > 0)[..., None], rendered.rgb, background)
+    quality = JPEG_QUALITY
+    if room.camera_effects:
+        rgb, quality = rooms.camera_effects(rng, rgb)
+    return rgb, rendered.depth, quality, rendered
+
+
+def write_image(scene_tmp: Path, im_id: int, rgb, depth_mm, quality: int, objects, rendered) -> tuple[list, list]:
+    """Write one image's rgb (JPEG), depth (uint16 PNG), mask and mask_visib PNGs into a scene folder
+    being filled; return its scene_gt and scene_gt_info records."""
+    depth_units = np.clip(np.round(depth_mm / DEPTH_SCALE), 0, 65535).astype(np.uint16)
+    if not cv2.imwrite(str(scene_tmp / "rgb" / f"{im_id:06d}.jpg"), rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality]):
+        raise OSError(f"{scene_tmp}: cannot write rgb image {im_id}")
+    _write_png(scene_tmp / "depth" / f"{im_id:06d}.png", depth_units)
+    valid = depth_units > 0
+    gts, infos = [], []
+    for inst, ((obj_id, R, t), alone, visib) in enumerate(zip(objects, rendered.objects, rendered.masks_visib)):
+        _write_png(scene_tmp / "mask" / f"{im_id:06d}_{inst:06d}.png", alone.mask.astype(np.uint8) * 255)
+        _write_png(scene_tmp / "mask_visib" / f"{im_id:06d}_{inst:06d}.png", visib.astype(np.uint8) * 255)
+        px_visib = int(visib.sum())
+        gts.append(bop.GtPose(obj_id=int(obj_id), cam_R_m2c=R, cam_t_m2c=t))
+        infos.append(bop.GtInfo(
+            bbox_obj=np.array(alone.bbox_obj, np.int64),
+            bbox_visib=np.array(mask_bbox(visib), np.int64),
+            px_count_all=alone.px_count_all,
+            px_count_visib=px_visib,
+            px_count_valid=int((alone.mask & valid).sum()),
+            visib_fract=px_visib / alone.px_count_all if alone.px_count_all else 0.0,
+        ))
+    return gts, infos
 
 
 def _scene_counts(job: SceneJob, scene_dir: Path, skipped: bool) -> dict:
@@ -324,7 +352,7 @@ def _worker_scenery(job: SceneJob, renderer: Renderer) -> tuple[PhotoBank, list]
     return _SCENERY[key]
 
 
-def _worker_renderer(models_dir: Path) -> Renderer:
+def worker_renderer(models_dir: Path) -> Renderer:
     """This process's Renderer for a models folder (one per worker process and folder).
 
     Keyed by the folder and its files' sizes and times, so a folder rewritten with other meshes

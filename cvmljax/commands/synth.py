@@ -4,7 +4,8 @@ from __future__ import annotations
 import argparse
 
 HELP = "generate a synthetic BOP dataset (train_pbr, LineMod-like test, LM-O-like test_lmo), deterministic from a seed"
-EXAMPLE = "cvml synth data/synth --preset demo --seed 0 --workers 2"
+EXAMPLE = ("cvml synth data/synth --preset demo --seed 0 --workers 2\n"
+           "  cvml synth data/lmo_twin --twin ../shared/data/lmo --split test")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,12 +33,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="photo bank of the room recipes: any folder of JPG/PNG photographs (e.g. VOC's "
                              "JPEGImages); default: the public-domain / CC0 photos that ship with scikit-image "
                              "and scikit-learn")
+    parser.add_argument("--twin", metavar="ROOT", default=None,
+                        help="instead of a dataset: the synthetic twin of ROOT's --split (a BOP dataset root, "
+                             "e.g. ../shared/data/lmo): every image's annotated objects at their ground-truth "
+                             "poses, K and ids, re-rendered in a room of --scene-recipe")
+    parser.add_argument("--split", default="test", help="with --twin: the split of ROOT to re-render (default test)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
     from data_prep import synth  # imports pyrender: only when this command runs
 
+    if args.twin is not None:
+        from data_prep import twin
+
+        made = twin.generate_twin(args.out_root, args.twin, split=args.split, seed=args.seed, workers=args.workers,
+                                  scene_recipe=args.scene_recipe, backgrounds=args.backgrounds,
+                                  progress=not args.no_progress)
+        print(f"twin of {made['source']}/{made['split']} -> {made['root']}: {made['scenes']} scenes "
+              f"({made['rendered']} rendered), {made['seconds']:.1f} s")
+        return 0
     summary = synth.generate(
         args.out_root, preset=args.preset, seed=args.seed, workers=args.workers, models_dir=args.models,
         objects=args.objects, pose_distribution=args.pose_distribution, scene_recipe=args.scene_recipe,
