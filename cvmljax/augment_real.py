@@ -11,7 +11,7 @@ In order, each step drawn per sample:
    x0.3-2.0 (0.5), contrast 0.2-3.0 (0.3), saturation 0-3 (0.3), per-channel gain 0.6-1.4 (0.5),
    per-channel offset +-25/255 (0.5), sharpness 0-4 (0.3, PIL's blend with a 3x3 smoothing),
    Gaussian blur sigma 0-1.5 px at 64 px, scaled with the side (0.4), grey blend 0-1 (0.3),
-   Gaussian noise sigma 0-12/255 (0.3).
+   Gaussian noise sigma 0-12/255 (0.3; each sample reads its own window of one noise field).
 The ranges follow GDRNPP's imgaug list, narrowed where it reaches far outside what a camera
 gives (its contrast to 50, brightness to 6). `paper` stays as the reference's in augment.py.
 """
@@ -64,7 +64,7 @@ class RealParams(NamedTuple):
     sigma: jax.Array  # (B,) px, 0 where off
     grey: jax.Array  # (B,) blend weight of the grey image, 0 where off
     noise_sigma: jax.Array  # (B,) 0 where off
-    noise_key: jax.Array  # (B,) keys
+    noise_offset: jax.Array  # (B, 2) int: where the sample's S x S window starts in the batch's noise field
 
 
 def _boxes(key, shape, side: int, area):
@@ -111,7 +111,7 @@ def sample_params(key: jax.Array, batch: int, side: int, *, prob_scale: float = 
         sigma=jnp.where(on(P_BLUR), unif(0.0, BLUR_SIGMA_64 * side / 64.0), 0.0),
         grey=jnp.where(on(P_GREY), unif(*GREY), 0.0),
         noise_sigma=jnp.where(on(P_NOISE), unif(0.0, NOISE_SIGMA), 0.0),
-        noise_key=jax.random.split(next(ks), batch),
+        noise_offset=jax.random.randint(next(ks), (batch, 2), 0, side + 1),
     )
 
 
@@ -160,7 +160,7 @@ def _sharpness(x, factor):
     return jnp.clip(smooth + factor * (x - smooth), 0.0, 1.0)
 
 
-def _apply_one(x, other, p: RealParams):
+def _apply_one(x, other, noise_field, p: RealParams):
     side = x.shape[0]
     x = jnp.where(p.window, _window(x, p.shift_xy, p.scale), x)
     x = jnp.where(p.paste & _in_box(side, p.paste_box)[:, :, None], other, x)
@@ -175,15 +175,21 @@ def _apply_one(x, other, p: RealParams):
     x = jnp.where(p.sharpness != 1.0, _sharpness(x, p.sharpness), x)
     x = _blur(x, p.sigma)
     x = (1.0 - p.grey) * x + p.grey * _gray(x)
-    x = x + p.noise_sigma * jax.random.normal(p.noise_key, x.shape)
+    noise = jax.lax.dynamic_slice(noise_field, (p.noise_offset[0], p.noise_offset[1], 0), x.shape)
+    x = x + p.noise_sigma * noise
     return jnp.clip(x, 0.0, 1.0)
 
 
 @jax.jit
-def apply_params(images_BxSxSx3: jax.Array, params: RealParams) -> jax.Array:
-    """Applies per-sample parameters; a sample's pasted patch comes from the next sample of the batch."""
+def apply_params(images_BxSxSx3: jax.Array, params: RealParams, noise_field_2Sx2Sx3: jax.Array | None = None):
+    """Applies per-sample parameters; a sample's pasted patch comes from the next sample of the
+    batch, its noise from its own window of one 2S x 2S standard normal field per batch (drawing
+    B x S x S x 3 normals cost more than the rest of the augmentation together)."""
     x = images_BxSxSx3.astype(jnp.float32)
-    return jax.vmap(_apply_one)(x, jnp.roll(x, 1, axis=0), params)
+    side = x.shape[1]
+    if noise_field_2Sx2Sx3 is None:
+        noise_field_2Sx2Sx3 = jnp.zeros((2 * side, 2 * side, 3), jnp.float32)
+    return jax.vmap(_apply_one, in_axes=(0, 0, None, 0))(x, jnp.roll(x, 1, axis=0), noise_field_2Sx2Sx3, params)
 
 
 def augment_batch(key: jax.Array, images_BxSxSx3: jax.Array, *, prob_scale: float = 1.0) -> jax.Array:
@@ -191,4 +197,6 @@ def augment_batch(key: jax.Array, images_BxSxSx3: jax.Array, *, prob_scale: floa
     batch, side = images_BxSxSx3.shape[0], images_BxSxSx3.shape[1]
     if images_BxSxSx3.shape[2] != side:
         raise ValueError(f"augment_real.augment_batch: expected square images BxSxSx3, got {images_BxSxSx3.shape}")
-    return apply_params(images_BxSxSx3, sample_params(key, batch, side, prob_scale=prob_scale))
+    k_params, k_noise = jax.random.split(key)
+    noise = jax.random.normal(k_noise, (2 * side, 2 * side, 3), jnp.float32)
+    return apply_params(images_BxSxSx3, sample_params(k_params, batch, side, prob_scale=prob_scale), noise)

@@ -471,7 +471,11 @@ def run_demo(out="runs/demo", *, preset: str = "demo", seed: int = 0, workers: i
 
 def _summary(preset: str, reports: dict, study: dict, log: StageLog, minutes: float, real_lmo) -> dict:
     ap = {split: r["linemod"]["mean"]["ap_adds"] for split, r in reports.items()}
-    out = {"preset": preset, "minutes": round(minutes, 2), "ap_adds": ap, "stages": log.rows,
+    rot = {split: r["linemod"]["mean"]["rotation_error_deg_median"] for split, r in reports.items()}
+    mspd = {split: {k: v["bop19_average_recall_mspd"] for k, v in r["bop19"]["scores"].items()}
+            for split, r in reports.items() if r.get("bop19")}
+    out = {"preset": preset, "minutes": round(minutes, 2), "ap_adds": ap, "rotation_median_deg": rot,
+           "ar_mspd": mspd, "stages": log.rows,
            "tsne": study, "real_lmo": None if real_lmo is None else str(real_lmo)}
     out["bop19"] = {split: {r: {k: s[k] for k in ("bop19_average_recall_mssd", "bop19_average_recall_mspd")}
                             for r, s in rep["bop19"]["scores"].items()}
@@ -480,16 +484,25 @@ def _summary(preset: str, reports: dict, study: dict, log: StageLog, minutes: fl
 
 
 def summary_line(result: dict) -> str:
-    """The machine-readable last line (mean ADD(S) accuracies in 0..1 and the wall time)."""
-    ap = result["ap_adds"]
+    """The machine-readable last line: mean ADD(S) accuracies (0..1), then the median rotation
+    errors (degrees) and BOP19 AR_MSPD of every read-out (CVML, codebook, chance), the wall time."""
+    ap, rot, mspd = result["ap_adds"], result.get("rotation_median_deg", {}), result.get("ar_mspd", {})
     if result.get("real_lmo"):
-        real = ap["lmo_real"]
-        twin = f"lmo_twin_cvml={ap['lmo_twin']['cvml']:.4f} " if "lmo_twin" in ap else ""
-        return (f"demo summary: lmo_real_cvml={real['cvml']:.4f} lmo_real_codebook={real['codebook']:.4f} "
-                f"lmo_real_chance={real['chance']:.4f} {twin}minutes={result['minutes']:.1f}")
-    return (f"demo summary: lm_cvml={ap['test']['cvml']:.4f} lm_codebook={ap['test']['codebook']:.4f} "
-            f"lmo_cvml={ap['test_lmo']['cvml']:.4f} lmo_codebook={ap['test_lmo']['codebook']:.4f} "
-            f"lm_chance={ap['test']['chance']:.4f} minutes={result['minutes']:.1f}")
+        splits = {"lmo_real": "lmo_real", "lmo_twin": "lmo_twin"}
+        head = [f"lmo_real_{r}={ap['lmo_real'][r]:.4f}" for r in ("cvml", "codebook", "chance")]
+        if "lmo_twin" in ap:
+            head.append(f"lmo_twin_cvml={ap['lmo_twin']['cvml']:.4f}")
+    else:
+        splits = {"test": "lm", "test_lmo": "lmo"}
+        head = [f"lm_cvml={ap['test']['cvml']:.4f}", f"lm_codebook={ap['test']['codebook']:.4f}",
+                f"lmo_cvml={ap['test_lmo']['cvml']:.4f}", f"lmo_codebook={ap['test_lmo']['codebook']:.4f}",
+                f"lm_chance={ap['test']['chance']:.4f}"]
+    tail = []
+    for split, key in splits.items():
+        for name, values, fmt in (("rot", rot, ".1f"), ("mspd", mspd, ".3f")):
+            tail += [f"{key}_{name}_{r}={values[split][r]:{fmt}}" for r in ("cvml", "codebook", "chance")
+                     if split in values and values[split].get(r) is not None]
+    return "demo summary: " + " ".join(head + tail + [f"minutes={result['minutes']:.1f}"])
 
 
 def _report_md(out: Path, p: DemoPreset, result: dict, reports: dict, names: dict, study: dict,

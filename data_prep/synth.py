@@ -92,8 +92,10 @@ class SynthPreset:
 PRESETS = {
     "tiny": SynthPreset("tiny", train_scenes=2, images_per_scene=3, objects_per_image=(4, 6),
                         test_images_per_object=2, test_lmo_scenes=1),
+    # 100 test crops per object on each test split: one crop is one point, not ten (rendering and
+    # scoring them costs seconds).
     "demo": SynthPreset("demo", train_scenes=16, images_per_scene=25, objects_per_image=(3, 6),
-                        test_images_per_object=10, test_lmo_scenes=1),
+                        test_images_per_object=100, test_lmo_scenes=4),
     "medium": SynthPreset("medium", train_scenes=48, images_per_scene=25, objects_per_image=(3, 6),
                           test_images_per_object=20, test_lmo_scenes=1),
     "full": SynthPreset("full", train_scenes=60, images_per_scene=100, objects_per_image=(3, 6),

@@ -11,7 +11,9 @@ import pytest
 from cvmljax import cli, demo
 
 SUMMARY = re.compile(r"^demo summary: lm_cvml=(\S+) lm_codebook=(\S+) lmo_cvml=(\S+) lmo_codebook=(\S+) "
-                     r"lm_chance=(\S+) minutes=(\S+)$")
+                     r"lm_chance=(\S+) (?:\S+=\S+ )*minutes=(\S+)$")
+EXTRA_KEYS = [f"{split}_{name}_{r}" for split in ("lm", "lmo") for name in ("rot", "mspd")
+              for r in ("cvml", "codebook", "chance")]
 
 
 @pytest.fixture(scope="module")
@@ -40,6 +42,10 @@ def test_demo_writes_reports_and_a_summary_line(demo_runs):
     assert match, first[-1]
     values = [float(v) for v in match.groups()]
     assert all(0.0 <= v <= 1.0 for v in values[:5])
+    extra = dict(item.split("=") for item in first[-1].split()[2:])
+    assert all(key in extra for key in EXTRA_KEYS), sorted(extra)
+    assert all(0.0 <= float(extra[k]) <= 180.0 for k in EXTRA_KEYS if "_rot_" in k)
+    assert all(0.0 <= float(extra[k]) <= 1.0 for k in EXTRA_KEYS if "_mspd_" in k)
     summary = json.loads((out / "summary.json").read_text())
     assert values[0] == pytest.approx(summary["ap_adds"]["test"]["cvml"], abs=1e-4)
     for name in ("report.md", "tsne.png", "predict_overlay.png", "predictor/predictor.json",
