@@ -16,6 +16,7 @@ Formulas follow torchvision's tensor functional ops on float images in [0, 1]:
   fraction U[0.02, 0.33], log-uniform aspect in [0.3, 3.3], value 0, up to 10 attempts to fit
   the box in the image (none fitting -> no erasing).
 """
+
 from __future__ import annotations
 
 import functools
@@ -72,17 +73,24 @@ def _erase_boxes(key, batch: int, side: int):
     top = jnp.floor(jax.random.uniform(k_i, shape) * (side - h + 1)).astype(jnp.int32)
     left = jnp.floor(jax.random.uniform(k_j, shape) * (side - w + 1)).astype(jnp.int32)
     first = jnp.argmax(fits, axis=1)
-    pick = lambda a: jnp.take_along_axis(a, first[:, None], axis=1)[:, 0]
+
+    def pick(a):
+        return jnp.take_along_axis(a, first[:, None], axis=1)[:, 0]
+
     box = jnp.stack([pick(top), pick(left), pick(h), pick(w)], axis=1)
     return jnp.any(fits, axis=1), box
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2), static_argnames=("random_erasing",))
-def sample_params(key: jax.Array, batch: int, side: int, *, prob: float = 0.3,
-                  random_erasing: bool = False, erasing_prob: float = 0.5) -> AugmentParams:
+def sample_params(
+    key: jax.Array, batch: int, side: int, *, prob: float = 0.3, random_erasing: bool = False, erasing_prob: float = 0.5
+) -> AugmentParams:
     """Draws every sample's augmentation parameters for a batch of `side` x `side` images."""
     keys = jax.random.split(key, 12)
-    apply = lambda k, p: jax.random.uniform(k, (batch,)) < p
+
+    def apply(k, p):
+        return jax.random.uniform(k, (batch,)) < p
+
     max_shift = TRANSLATE_FRACTION * side
     erase_fits, erase_box = _erase_boxes(keys[11], batch, side)
     return AugmentParams(
@@ -128,8 +136,8 @@ def _gaussian_blur(x_HxWx3, sigma):
     taps = taps / jnp.sum(taps)
     h, w, _ = x_HxWx3.shape
     padded = jnp.pad(x_HxWx3, ((half, half), (half, half), (0, 0)), mode="reflect")
-    rows = sum(taps[k] * padded[k:k + h] for k in range(BLUR_KERNEL))
-    return sum(taps[k] * rows[:, k:k + w] for k in range(BLUR_KERNEL))
+    rows = sum(taps[k] * padded[k : k + h] for k in range(BLUR_KERNEL))
+    return sum(taps[k] * rows[:, k : k + w] for k in range(BLUR_KERNEL))
 
 
 def _resample_matrix(side, shift, scale):
@@ -171,12 +179,17 @@ def apply_params(images_BxSxSx3: jax.Array, params: AugmentParams) -> jax.Array:
     return jax.vmap(_apply_one)(images_BxSxSx3.astype(jnp.float32), params)
 
 
-def augment_batch(key: jax.Array, images_BxSxSx3: jax.Array, *, prob: float = 0.3,
-                  random_erasing: bool = False, erasing_prob: float = 0.5) -> jax.Array:
+def augment_batch(
+    key: jax.Array,
+    images_BxSxSx3: jax.Array,
+    *,
+    prob: float = 0.3,
+    random_erasing: bool = False,
+    erasing_prob: float = 0.5,
+) -> jax.Array:
     """Augmented copies of float images in [0, 1] (jittable; prob and flags may be static)."""
     batch, side = images_BxSxSx3.shape[0], images_BxSxSx3.shape[1]
     if images_BxSxSx3.shape[2] != side:
         raise ValueError(f"augment_batch: expected square images BxSxSx3, got {images_BxSxSx3.shape}")
-    params = sample_params(key, batch, side, prob=prob, random_erasing=random_erasing,
-                           erasing_prob=erasing_prob)
+    params = sample_params(key, batch, side, prob=prob, random_erasing=random_erasing, erasing_prob=erasing_prob)
     return apply_params(images_BxSxSx3, params)

@@ -737,11 +737,6 @@ def _write_json(path, raw: Any) -> None:
     atomic.write_json(path, raw, layout="bop")
 
 
-# TEMP: data_prep/synth.py (being rewritten on main) calls bop.write_json_atomic; after the merge it
-# calls atomic.write_json(path, obj, layout="bop") and this line goes.
-write_json_atomic = _write_json
-
-
 def _flat(values: Any) -> list:
     return np.asarray(values).reshape(-1).tolist()
 

@@ -27,17 +27,6 @@ import numpy as np
 from cvmljax import atomic, batches, checkpoint, codebook, encode, heads, knn, readout, shards, stages, train
 from cvmljax.readout import READOUTS, Heads, SplitPoses
 
-# TEMP: cvmljax/demo.py (being rewritten on main) reaches these as pipeline.*; after the merge it
-# imports cvmljax.stages and this import goes.
-from cvmljax.stages import (  # noqa: F401
-    STAGE_SUFFIX,
-    fingerprint,
-    sha256_file,
-    sha256_tree,
-    stage_is_current,
-    write_stage,
-)
-
 RUN_JSON = "run.json"
 _LATENTS_VERSION = 1
 _HEADS_VERSION = 1

@@ -21,15 +21,10 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 
-from cvmljax import atomic, codebook, crop, export, geometry, images
+from cvmljax import codebook, crop, export, geometry
 from cvmljax.network import ObjectPredictor, Predictor, PredictorError, check_K
 from cvmljax.overlays import draw_box
 from cvmljax.readout import METHOD_READOUTS, crop_scale, knn_features, nearest_rotation, translation
-
-# TEMP: cvmljax/demo.py (being rewritten on main) calls pred.read_image and pred.write_png;
-# after the merge it calls images.read_rgb and atomic.write_png and these two lines go.
-read_image = images.read_rgb
-write_png = atomic.write_png
 
 # Padded batch sizes of the jitted network; larger inputs run in chunks of the last one.
 BUCKETS = (1, 8, 32, 128)

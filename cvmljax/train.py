@@ -33,12 +33,9 @@ import optax
 from flax import nnx, struct
 from jax.sharding import Mesh
 
-from cvmljax import augment, checkpoint, losses, models
+from cvmljax import augment, augment_real, checkpoint, losses, models
 from cvmljax.batches import (
     BatchFeeder,
-    # TEMP: cvmljax/demo.py (being rewritten on main) reaches Subset as train.Subset; after the
-    # merge it imports cvmljax.batches and this name goes.
-    Subset,  # noqa: F401
     TrainDataError,
     check_data,
     epoch_batches,
@@ -127,7 +124,9 @@ def make_train_step(graphdef: nnx.GraphDef, cfg: AEConfig, mesh: Mesh) -> Callab
         augment_key, noise_key = jax.random.split(key)
         crops = to_unit_float(batch["crops"])
         targets = to_unit_float(batch["targets"])
-        if train.augment:
+        if train.augment and train.augment_preset == "real":
+            crops = augment_real.augment_batch(augment_key, crops)
+        elif train.augment:
             crops = augment.augment_batch(
                 augment_key, crops, prob=train.augment_prob, random_erasing=train.random_erasing
             )

@@ -10,7 +10,8 @@ import trimesh
 
 from cvmljax import bop
 from cvmljax.geometry import project_points
-from data_prep.render import Extra, Light, Renderer
+from data_prep.render import Renderer
+from data_prep.scene import Extra, Light
 
 K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 W, H = 640, 480

@@ -236,9 +236,9 @@ def test_cli_presets_are_the_generators():
 
 def test_training_objects_depth_in_range():
     """Every training object's t_z lies in 400-1500 mm, also at the cluster's edge (layouts only)."""
-    from data_prep import objects
+    from data_prep import layouts, objects
 
-    geo = {i + 1: synth._ObjectGeometry(np.asarray(o.mesh.vertices)) for i, o in enumerate(objects.builtin_objects())}
+    geo = {i + 1: layouts.ObjectGeometry(np.asarray(o.mesh.vertices)) for i, o in enumerate(objects.builtin_objects())}
     job = synth.plan_jobs(Path("unused"), synth.PRESETS["demo"], 0, "upright", tuple(geo))[0]
     rng = np.random.default_rng(0)
     depths = np.array(

@@ -15,9 +15,11 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument(
         "--preset",
-        choices=("demo", "medium", "bench", "tiny"),
-        default="demo",
-        help="demo: 4 objects, ~7 minutes on a 2-core CPU; medium: 3x the training images, "
+        choices=("demo", "medium", "lmo", "bench", "tiny"),
+        default=None,
+        help="demo (default): 4 objects, ~7 minutes on a 2-core CPU; lmo (default with "
+        "--real-lmo): the 8 LM-O objects, ~2,000 room-recipe crops each, real-image "
+        "augmentation; medium: 3x the demo's training images, "
         "every object (22 minutes for LM-O's 8); bench: 2 objects with 10,000+ crops each "
         "and a learning curve (47 minutes); tiny: seconds, smoke test",
     )
@@ -29,6 +31,22 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of every stage (data, training, heads)")
     parser.add_argument("--workers", type=int, default=None, help="processes for synth and prep (default all cores)")
+    parser.add_argument(
+        "--scene-recipe",
+        default=None,
+        metavar="NAME",
+        help="training scenes of the synthetic data: room (default: photo-textured rooms, "
+        "random lights, camera effects), plane (generator version 1), or one of the room "
+        "recipe's ablations (room_procedural, room_plain_light, room_no_camera_effects)",
+    )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="autoencoder config override on top of the preset, e.g. train.augment_preset=real (repeatable)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -36,12 +54,15 @@ def run(args) -> int:
     from cvmljax import demo
 
     out = args.out or ("runs/demo_lmo" if args.real_lmo else "runs/demo")
+    preset = args.preset or ("lmo" if args.real_lmo else "demo")
     demo.run_demo(
         out,
-        preset=args.preset,
+        preset=preset,
         seed=args.seed,
         workers=args.workers,
         real_lmo=args.real_lmo,
+        scene_recipe=args.scene_recipe,
+        overrides=tuple(args.overrides),
         progress=not args.no_progress,
     )
     return 0

@@ -23,9 +23,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory to write")
     parser.add_argument(
         "--preset",
-        choices=("demo", "paper", "tiny"),
+        choices=("demo", "paper", "bench", "lmo", "tiny"),
         default=None,
-        help="config preset (default: demo; with --resume: the run's own config)",
+        help="config preset (default: demo; with --resume: the run's own config); lmo: the "
+        "demo's net with the real-image augmentation (augment_real)",
     )
     parser.add_argument(
         "--arch", choices=config.ARCHS, default=None, help="autoencoder architecture (default: the preset's, CVML-base)"
