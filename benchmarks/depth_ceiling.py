@@ -13,7 +13,11 @@ the depth read-out leaves any rotation read-out (cvml or codebook) with. Three f
   latent   [mu, w, h, s]: the method's own features (docs/method.md, Heads and KNN: unscaled, as the reference);
   box      [w, h, s]: the box alone;
   oracle   [c R_gt, w, h, s]: a perfect orientation code in place of mu (c makes its distances
-           the size of mu's), what the best possible autoencoder would give the KNN.
+           the size of mu's), what the best possible autoencoder would give the KNN;
+  scaled   a size-corrected estimate (not the method's): the 10 nearest training crops in
+           standardised mu alone, each neighbour's t_z times its box diagonal over the query's,
+           inverse-distance weighted: depth from "same view, other size" instead of a neighbour
+           at the same depth.
 
 Prints a table per split, then `depth_ceiling SPLIT latent=A box=B oracle=C` for the largest n
 (mean over objects, 0..1).
@@ -42,6 +46,9 @@ def _features(kind: str, lat: pipeline.Latents, rot_scale: float) -> np.ndarray:
     if kind == "box":
         return box
     return np.concatenate([rot_scale * m["cam_R_m2c"].reshape(len(lat), 9), box], axis=1)
+
+
+KINDS = ("latent", "box", "oracle", "scaled")
 
 
 def _typical_distance(x: np.ndarray, rng, pairs: int = 2000) -> float:
@@ -76,7 +83,32 @@ def ceiling(run_dir: Path, obj_id: int, sizes, splits, seed: int = 0) -> dict:
                 t_est = geometry.translation_from_centre_depth(c_gt, t_z, tm["K"])
                 err = np.linalg.norm(t_est - tm["cam_t_m2c"], axis=1)
                 out["splits"].setdefault(s, {}).setdefault(kind, []).append(float(np.mean(err < 0.1 * info.diameter)))
+    for _, tr, _va in subsets:
+        K_train = readout._reference_camera(train_lat.meta["K"][tr])
+        for s, t in tests.items():
+            tm = t.meta
+            t_z = _scaled_depth(train_lat, tr, t, K_train) * geometry.depth_camera_ratio(tm["K"], K_train)
+            c_gt = geometry.centre_from_translation(tm["cam_t_m2c"], tm["K"])
+            err = np.linalg.norm(geometry.translation_from_centre_depth(c_gt, t_z, tm["K"]) - tm["cam_t_m2c"], axis=1)
+            out["splits"][s].setdefault("scaled", []).append(float(np.mean(err < 0.1 * info.diameter)))
     return out
+
+
+def _scaled_depth(train_lat, rows, test_lat, K_train, k: int = 10) -> np.ndarray:
+    """t_z (N,) in the training camera: neighbours in standardised mu, their t_z times their box
+    diagonal over the query's, inverse-distance weighted."""
+    m = train_lat.meta
+    z_ref = m["cam_t_m2c"][rows, 2] / geometry.depth_camera_ratio(m["K"][rows], K_train)
+    diag = np.hypot(m["crop_box"][rows, 2], m["crop_box"][rows, 3])
+    sd = train_lat.mu[rows].std(axis=0) + 1e-6
+    a, b = train_lat.mu[rows] / sd, test_lat.mu / sd
+    d2 = (b * b).sum(1)[:, None] + (a * a).sum(1)[None, :] - 2.0 * b @ a.T
+    k = min(k, len(a))
+    idx = np.argpartition(d2, k - 1, axis=1)[:, :k]
+    dist = np.sqrt(np.maximum(np.take_along_axis(d2, idx, axis=1), 0.0))
+    w = 1.0 / (dist + 1e-6)
+    q_diag = np.hypot(test_lat.meta["crop_box"][:, 2], test_lat.meta["crop_box"][:, 3])
+    return (w * z_ref[idx] * diag[idx] / q_diag[:, None]).sum(1) / w.sum(1)
 
 
 def main(argv=None) -> int:
@@ -93,14 +125,14 @@ def main(argv=None) -> int:
             f"\n{s}: share of test instances with the translation error under 10 % of the diameter "
             f"(GT rotation and centre, KNN depth)"
         )
-        print(f"{'object':>7}{'crops':>8}{'latent':>9}{'box':>9}{'oracle':>9}")
+        print(f"{'object':>7}{'crops':>8}{'latent':>9}{'box':>9}{'oracle':>9}{'scaled':>9}")
         for o, r in results.items():
             for i, n in enumerate(r["sizes"]):
                 row = r["splits"][s]
-                print(f"{o:>7}{n:>8}{row['latent'][i]:>9.3f}{row['box'][i]:>9.3f}{row['oracle'][i]:>9.3f}")
+                print(f"{o:>7}{n:>8}" + "".join(f"{row[k][i]:>9.3f}" for k in KINDS))
     for s in splits:
-        last = {k: np.mean([r["splits"][s][k][-1] for r in results.values()]) for k in ("latent", "box", "oracle")}
-        print(f"depth_ceiling {s} latent={last['latent']:.3f} box={last['box']:.3f} oracle={last['oracle']:.3f}")
+        last = {k: np.mean([r["splits"][s][k][-1] for r in results.values()]) for k in KINDS}
+        print(f"depth_ceiling {s} " + " ".join(f"{k}={last[k]:.3f}" for k in KINDS))
     return 0
 
 
