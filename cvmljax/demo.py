@@ -143,6 +143,7 @@ PRESETS = {
         heads=heads_lib.tiny,
         multi_max_epochs=1,
         tsne_per_object=20,
+        synth_objects=("figure", "mug", "plate", "crate"),  # every object in every room image: >= 4 crops each
         overlays=False,
         learning_curve=(3,),
     ),

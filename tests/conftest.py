@@ -30,9 +30,11 @@ def lmo_root() -> Path:
 def tiny_dataset(tmp_path_factory) -> Path:
     """A synthetic BOP dataset root (tiny preset, seed 0: 6 built-in objects; train_pbr, test
     (LineMod-like, scene_id = obj_id) and test_lmo (LM-O-like, targets in
-    test_targets_bop19.json)), generated once per session by data_prep.synth."""
+    test_targets_bop19.json)), generated once per session by data_prep.synth. The plane recipe
+    (generator version 1) keeps the counts the pose-run tests were written for; the room recipe
+    has its own tests (test_rooms, test_synth, test_demo)."""
     from data_prep import synth
 
     root = tmp_path_factory.mktemp("tiny_dataset") / "synth"
-    synth.generate(root, preset="tiny", seed=0, workers=1, progress=False)
+    synth.generate(root, preset="tiny", seed=0, workers=1, scene_recipe="plane", progress=False)
     return root

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import sys
@@ -106,14 +107,14 @@ def test_targets_files(tiny_dataset):
 
 def test_same_seed_same_bytes_and_resume(tiny_dataset, tmp_path):
     again = tmp_path / "again"
-    synth.generate(again, preset="tiny", seed=0, progress=False)
+    synth.generate(again, preset="tiny", seed=0, scene_recipe="plane", progress=False)
     first, second = _files(tiny_dataset), _files(again)
     assert first.keys() == second.keys()
     assert [k for k in first if first[k] != second[k]] == []
     # Resume: a deleted scene and a stale half-written one are redone, identically.
     shutil.rmtree(again / "train_pbr" / "000001")
     (again / "train_pbr" / ".tmp_000001_999").mkdir()
-    summary = synth.generate(again, preset="tiny", seed=0, progress=False)
+    summary = synth.generate(again, preset="tiny", seed=0, scene_recipe="plane", progress=False)
     assert (
         summary["rendered"] == 1
         and summary["skipped"]
@@ -186,7 +187,7 @@ def test_several_instances_of_an_object_per_image(tmp_path):
 
 def test_settings_mismatch_and_bad_inputs(tiny_dataset, tmp_path):
     with pytest.raises(synth.SynthError, match="other settings"):
-        synth.generate(tiny_dataset, preset="tiny", seed=1, progress=False)
+        synth.generate(tiny_dataset, preset="tiny", seed=1, scene_recipe="plane", progress=False)
     with pytest.raises(synth.SynthError, match="--preset"):
         synth.generate(tmp_path, preset="huge")
     with pytest.raises(synth.SynthError, match="--pose-distribution"):
@@ -247,3 +248,35 @@ def test_training_objects_depth_in_range():
     assert len(depths) > 400
     assert depths.min() >= 400.0 and depths.max() <= 1500.0
     assert depths.min() < 450.0 and depths.max() > 1400.0  # the range is used, not just its middle
+
+
+def _digests(root: Path) -> dict:
+    import hashlib
+
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and p.name != "synth_config.json"
+    }
+
+
+def test_room_recipe_is_deterministic_across_workers_and_refuses_another_version(tmp_path):
+    """The room recipe (the default): same seed, same bytes with 1 or 2 workers; a dataset of
+    generator version 2 is not completed as version 1 (the plane recipe), and the error says how."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    synth.generate(a, preset="tiny", seed=3, workers=1, objects=["figure", "mug"], progress=False)
+    synth.generate(b, preset="tiny", seed=3, workers=2, objects=["figure", "mug"], progress=False)
+    assert _digests(a) == _digests(b)
+    config = json.loads((a / "synth_config.json").read_text())
+    assert config["generator_version"] == synth.GENERATOR_VERSION and config["scene_recipe"] == "room"
+    with pytest.raises(synth.SynthError, match="generator version 2.*--scene-recipe room"):
+        synth.generate(a, preset="tiny", seed=3, objects=["figure", "mug"], scene_recipe="plane", progress=False)
+
+
+def test_unknown_recipe_and_bad_photo_bank_are_one_line_errors(tmp_path):
+    from data_prep.photos import PhotoBankError
+
+    with pytest.raises(synth.SynthError, match="--scene-recipe 'marble'"):
+        synth.generate(tmp_path / "x", preset="tiny", scene_recipe="marble", progress=False)
+    with pytest.raises(PhotoBankError, match="no .jpg"):
+        synth.generate(tmp_path / "y", preset="tiny", backgrounds=tmp_path, progress=False)
