@@ -1,7 +1,7 @@
 """Images per second of one full autoencoder training step (forward, ELBO, backward, AdamW).
 
 Times cvmljax.train's own jitted step (augmentation off by default, as the PyTorch reference
-has none; --augment to include it) for each architecture, prints a table with the FLOPs per
+has none; --augment [--augment-preset real] to include it) for each architecture, prints a table with the FLOPs per
 image and the fraction of the device's peak, and, when TORCH_REFERENCE_PYTHON names a Python
 with torch, runs ../shared/bench/torch_reference.py on the same configurations right after
 and prints `ratio_vs_torch ARCH SIZE BATCH X` (JAX images/s over PyTorch images/s).
@@ -232,6 +232,12 @@ def main(argv=None) -> int:
     p.add_argument("--plain-decoder", action="store_true", help="upsample + 5x5 conv, not the fast form")
     p.add_argument("--dtype", default="float32", choices=config_lib.DTYPES, help="compute dtype")
     p.add_argument("--augment", action="store_true", help="include the input augmentation in the step")
+    p.add_argument(
+        "--augment-preset",
+        default="paper",
+        choices=config_lib.AUGMENT_PRESETS,
+        help="with --augment: the paper's three transforms or the real-image list (augment_real)",
+    )
     p.add_argument("--warmup", type=int, default=2, help="untimed steps, the first compiles (default 2)")
     p.add_argument("--steps", type=int, default=5, help="timed steps; the median is reported (default 5)")
     p.add_argument(
@@ -250,6 +256,7 @@ def main(argv=None) -> int:
             cfg.train,
             batch_size=batch,
             augment=a.augment,
+            augment_preset=a.augment_preset,
             kl_weight=0.0 if model.arch == "aae" else cfg.train.kl_weight,
         )
         return dataclasses.replace(cfg, model=model, train=train)
