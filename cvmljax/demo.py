@@ -314,6 +314,23 @@ def table(report: dict, names: dict | None = None) -> str:
     return "\n".join(lines)
 
 
+def _showcase(out: Path, obj_ids, split: str, names: dict, seed: int, per_object: int = 3) -> Path:
+    """out/showcase.png: for a few test crops per object, the input, its reconstruction and the
+    pose boxes of both read-outs (cvmljax.overlays.showcase_sheet)."""
+    entries = []
+    for obj_id in obj_ids:
+        poses = pipeline.predict_split(out, obj_id, split, seed=seed)
+        crops = shards.open_shards(poses.info["shard_dir"]).crops
+        info = bop.load_models_info(evaluate.models_dir_for(Path(poses.info["source_root"])) / "models_info.json")
+        rows = overlays.sample_rows(len(poses), per_object, seed)
+        model, _ = train.load_autoencoder(pipeline.ae_dir(out, obj_id))
+        recon = model(np.asarray(crops[rows], np.float32) / 255.0, train=False, noise_key=None)[0]
+        recon = np.clip(np.round(np.asarray(recon, np.float32) * 255.0), 0, 255).astype(np.uint8)
+        label = names.get(int(obj_id)) or f"obj {obj_id}"
+        entries += [(label, crops[i], recon[k], poses, int(i), info[obj_id]) for k, i in enumerate(rows)]
+    return atomic.write_png(out / "showcase.png", overlays.showcase_sheet(entries))
+
+
 def _export_and_predict(log: StageLog, out: Path, obj_ids, test_sets: dict, seed: int) -> dict:
     """cvml export of the run, then load_predictor + estimate_poses on the first image of the last
     test split with its GT boxes: the API path, with an overlay PNG (GT green, estimate blue)."""
@@ -554,6 +571,16 @@ def run_demo(
             f"report {pipeline.eval_dir(out, split) / 'report.md'}",
         )
 
+    showcase_split = "lmo_real" if "lmo_real" in test_dirs else "test"
+    start = time.perf_counter()  # redrawn each run, as the evaluation: seconds
+    sheet = _showcase(out, obj_ids, showcase_split, names, seed)
+    log.done(
+        "showcase",
+        time.perf_counter() - start,
+        False,
+        f"inputs, reconstructions and poses of {showcase_split} crops -> {sheet}",
+    )
+
     curve = None
     if p.learning_curve:
         curve = _timed_stage(
@@ -675,6 +702,11 @@ def _report_md(
 ) -> str:
     lines = [
         f"# cvmljax demo ({p.name} preset)",
+        "",
+        "![inputs, reconstructions and poses](showcase.png)",
+        "",
+        "Per object, test crops the autoencoder never saw: the input, its reconstruction (the clean "
+        "render it learned to produce) and the input with the GT box (green) and both read-outs' boxes.",
         "",
         f"Wall time {result['minutes']:.1f} min. Dataset {synth_summary['root']} "
         f"(synth preset {synth_summary['preset']}). " + " ".join(p.notes),

@@ -151,6 +151,24 @@ def image_overlay(image_rgb, entries, readouts=("cvml", "codebook")) -> np.ndarr
     return np.concatenate([legend(readouts, out.shape[1]), out], axis=0)
 
 
+def showcase_sheet(entries, readouts=("cvml", "codebook"), size: int = 128) -> np.ndarray:
+    """One sheet that shows the method working: per entry (label, crop, reconstruction, poses,
+    row, info) three tiles, the input crop, the autoencoder's reconstruction of it and the crop
+    with the GT and read-out boxes, upscaled to `size` px; entries in rows of up to three."""
+    tiles = []
+    for label, crop_img, recon, poses, i, info in entries:
+        scale = max(1, size // int(crop_img.shape[0]))
+        up = lambda a: cv2.resize(np.asarray(a, np.uint8), None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)  # noqa: E731
+        m = poses.meta
+        estimates = [(poses.R[r][i], poses.t[i], READOUT_COLOURS[r]) for r in readouts]
+        boxes = crop_overlay(
+            up(crop_img), m["crop_window"][i], m["K"][i], info, (m["cam_R_m2c"][i], m["cam_t_m2c"][i]), estimates
+        )
+        tiles += [_label(up(crop_img), f"{label}: input"), _label(up(recon), "reconstruction"), _label(boxes, "poses")]
+    sheet = grid(tiles, cols=3 * min(3, max(1, len(entries))))
+    return np.concatenate([legend(readouts, sheet.shape[1]), sheet], axis=0)
+
+
 def write_split_overlays(
     out_dir,
     poses_list,

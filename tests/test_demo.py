@@ -62,10 +62,12 @@ def test_demo_writes_reports_and_a_summary_line(demo_runs):
         "obj_000001/ae/curves.png",
         "obj_000001/heads/curves.png",
         "learning_curve.png",
+        "showcase.png",
     ):
         assert (out / name).is_file(), name
     report = (out / "report.md").read_text()
     assert "AP(ADD(S))" in report and "BOP19 AR_MSSD" in report and "## Learning curve" in report
+    assert report.splitlines()[2] == "![inputs, reconstructions and poses](showcase.png)"
     # the tiny preset's curve: heads on 3 crops per object, then the run's own heads on all of them
     curve = summary["learning_curve"]
     assert curve["sizes"][0] == 3 and curve["sizes"][-1] > 3
@@ -83,7 +85,7 @@ def test_demo_writes_reports_and_a_summary_line(demo_runs):
 def test_demo_rerun_reuses_every_finished_stage(demo_runs):
     out, (first, second) = demo_runs
     rows = json.loads((out / "summary.json").read_text())["stages"]
-    reusable = [r for r in rows if not r["stage"].startswith(("evaluate", "t-SNE", "predict one"))]
+    reusable = [r for r in rows if not r["stage"].startswith(("evaluate", "t-SNE", "predict one", "showcase"))]
     assert reusable and all(r["reused"] for r in reusable), [r["stage"] for r in reusable if not r["reused"]]
     # the same poses, hence the same figures, from the reused stages
     assert first[-1].rsplit(" minutes=", 1)[0] == second[-1].rsplit(" minutes=", 1)[0]
