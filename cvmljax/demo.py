@@ -123,7 +123,7 @@ PRESETS = {
         ),
     ),
     # Real LM-O (`--real-lmo`): all 8 objects on ~2,000 room-recipe crops each, the real-image
-    # augmentation; about an hour on 2 CPU cores (see the README for the stage times).
+    # augmentation; 110 minutes of running on 2 CPU cores that other runs shared (README: stage times).
     "lmo": DemoPreset(
         "lmo",
         synth_preset="lmo",
