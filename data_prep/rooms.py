@@ -130,6 +130,17 @@ def camera_pose(rng, target_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return layouts.look_at(target_w + d * view, target_w, roll), view
 
 
+def _room_extras(rng, T_w2c, bank: PhotoBank | None, pool: list, spots, radii, view, *, behind: bool) -> list:
+    """The room's floor and walls, then 3-9 distractors standing on the floor: behind the objects
+    (the twin: they hide none of its annotated objects), else in front of them 70 % of the time."""
+    extras = [Extra(mesh, T_w2c) for mesh in room_meshes(rng, bank)]
+    makers = [lambda: distractor(rng, bank, pool)] * int(rng.integers(3, 10))
+    in_front = not behind and rng.random() < 0.7
+    for mesh, pose_w in layouts.place_distractors(rng, makers, spots, radii, view, in_front=in_front, behind=behind):
+        extras.append(Extra(mesh, T_w2c @ pose_w))
+    return extras
+
+
 def room_layout(rng, geo: dict, obj_ids, K, *, bank: PhotoBank | None, pool: list, margin_px: float = 20) -> Layout:
     """Objects upright on the room's floor, distractors around and in front, the camera above.
 
@@ -152,10 +163,7 @@ def room_layout(rng, geo: dict, obj_ids, K, *, bank: PhotoBank | None, pool: lis
         if layouts.in_view(K, T_m2c[:3, 3], margin_px, TRAIN_DEPTH_MM):
             objects.append((obj_id, T_m2c[:3, :3].copy(), T_m2c[:3, 3].copy()))
 
-    extras = [Extra(mesh, T_w2c) for mesh in room_meshes(rng, bank)]
-    makers = [lambda: distractor(rng, bank, pool)] * int(rng.integers(3, 10))
-    for mesh, pose_w in layouts.place_distractors(rng, makers, spots, radii, view, in_front=rng.random() < 0.7):
-        extras.append(Extra(mesh, T_w2c @ pose_w))
+    extras = _room_extras(rng, T_w2c, bank, pool, spots, radii, view, behind=False)
     return Layout(objects, extras, T_w2c[:3, :3])
 
 
@@ -178,10 +186,7 @@ def twin_layout(rng, geo: dict, poses, *, bank: PhotoBank | None, pool: list) ->
     radii = [geo[o].radius_xy for o, _, _ in poses]
     cam_w = R_w2c.T @ -origin_c
     view = cam_w / np.linalg.norm(cam_w)
-    extras = [Extra(mesh, T_w2c) for mesh in room_meshes(rng, bank)]
-    makers = [lambda: distractor(rng, bank, pool)] * int(rng.integers(3, 10))
-    for mesh, pose_w in layouts.place_distractors(rng, makers, spots, radii, view, in_front=False, behind=True):
-        extras.append(Extra(mesh, T_w2c @ pose_w))
+    extras = _room_extras(rng, T_w2c, bank, pool, spots, radii, view, behind=True)
     objects = [(int(o), np.asarray(R, np.float64), np.asarray(t, np.float64)) for o, R, t in poses]
     return Layout(objects, extras, R_w2c)
 

@@ -306,7 +306,7 @@ def _render_scene(job: SceneJob, renderer, split_dir: Path, final: Path) -> dict
     geo = {o: layouts.ObjectGeometry(renderer.vertices(o)) for o in job.obj_ids}
     K = K_LINEMOD if job.split == "train_pbr" else K_TEST
     room = job.room
-    scenery = _worker_scenery(job, renderer) if room is not None else None
+    scenery = _job_scenery(job) if room is not None else None
     cameras, gts, infos = {}, {}, {}
     for im_id in range(job.n_images):
         layout = _image_layout(rng, job, geo, K, scenery)
@@ -324,16 +324,22 @@ def _render_scene(job: SceneJob, renderer, split_dir: Path, final: Path) -> dict
     return _scene_counts(job, final, skipped=False)
 
 
+def _plane_training_lights(rng, R_w2c) -> tuple[tuple, list]:
+    """(ambient, lights) of a plane-recipe training image (also the room_plain_light recipe's)."""
+    ambient = tuple([float(rng.uniform(0.05, 0.35))] * 3)
+    lights = layouts.plane_lights(rng, R_w2c)
+    # The camera's own light, weak: keeps objects facing it from being black.
+    lights.append(Light("directional", (1.0, 1.0, 1.0), float(rng.uniform(0.5, 2.0)), np.eye(4)))
+    return ambient, lights
+
+
 def _render_plane_image(rng, renderer, layout, K, split: str):
     """Generator version 1: plane-recipe lights, a procedural background, test-camera effects."""
     if split == "test":
         ambient = (0.35, 0.35, 0.35)
         lights = layouts.plane_lights(rng, layout.R_w2c, (1, 1), (2.0, 4.0))
     else:
-        ambient = tuple([float(rng.uniform(0.05, 0.35))] * 3)
-        lights = layouts.plane_lights(rng, layout.R_w2c)
-        # The camera's own light, weak: keeps objects facing it from being black.
-        lights.append(Light("directional", (1.0, 1.0, 1.0), float(rng.uniform(0.5, 2.0)), np.eye(4)))
+        ambient, lights = _plane_training_lights(rng, layout.R_w2c)
     rendered = renderer.render_scene(
         layout.objects, K, WIDTH, HEIGHT, lights=lights, ambient=ambient, extras=layout.extras
     )
@@ -354,9 +360,7 @@ def render_room_image(rng, renderer, layout, K, width: int, height: int, room: r
         ambient, lights = rooms.room_lights(rng, layout.R_w2c)
         materials = rooms.random_materials(rng, [o for o, _, _ in layout.objects])
     else:
-        ambient = tuple([float(rng.uniform(0.05, 0.35))] * 3)
-        lights = layouts.plane_lights(rng, layout.R_w2c)
-        lights.append(Light("directional", (1.0, 1.0, 1.0), float(rng.uniform(0.5, 2.0)), np.eye(4)))
+        ambient, lights = _plane_training_lights(rng, layout.R_w2c)
     rendered = renderer.render_scene(
         layout.objects,
         K,
@@ -427,21 +431,29 @@ _RENDERERS: dict = {}
 _SCENERY: dict = {}
 
 
-def _worker_scenery(job: SceneJob, renderer: Renderer) -> tuple[PhotoBank, list]:
-    """This process's (photo bank, distractor meshes) of a room-recipe job, loaded once.
+def worker_scenery(
+    backgrounds: str | None, distractor_models: tuple[str, ...] = (), skip_builtin: tuple[int, ...] = ()
+) -> tuple[PhotoBank, list]:
+    """This process's (photo bank, distractor meshes) of the room recipes, loaded once per setting.
 
-    Distractors: the job's distractor_models (other meshes of the source models folder) and the
-    built-in procedural objects that are not being trained on (all six for someone else's meshes)."""
-    builtin = (Path(job.root) / "models" / objects_lib.GENUS_FILE).is_file()
-    key = (job.backgrounds, job.distractor_models, job.obj_ids if builtin else None)
+    Distractors: the .ply files of distractor_models (other meshes of the source models folder)
+    and the built-in procedural objects whose obj_id is not in skip_builtin, vertex colours read
+    as sRGB like the objects'."""
+    key = (backgrounds, tuple(distractor_models), tuple(skip_builtin))
     if key not in _SCENERY:
         _SCENERY.clear()
-        bank = PhotoBank.default() if job.backgrounds is None else PhotoBank.from_dir(job.backgrounds)
-        pool = [as_trimesh(bop.load_ply(Path(p))) for p in job.distractor_models]
-        pool += [o.mesh for o in objects_lib.builtin_objects() if not (builtin and o.obj_id in job.obj_ids)]
-        pool = [srgb_vertex_colours(m) for m in pool]
-        _SCENERY[key] = (bank, pool)
+        bank = PhotoBank.default() if backgrounds is None else PhotoBank.from_dir(backgrounds)
+        pool = [as_trimesh(bop.load_ply(Path(p))) for p in distractor_models]
+        pool += [o.mesh for o in objects_lib.builtin_objects() if o.obj_id not in skip_builtin]
+        _SCENERY[key] = (bank, [srgb_vertex_colours(m) for m in pool])
     return _SCENERY[key]
+
+
+def _job_scenery(job: SceneJob) -> tuple[PhotoBank, list]:
+    """A training job's scenery: built-in objects being trained on are no distractors (all six
+    are, for someone else's meshes)."""
+    builtin = (Path(job.root) / "models" / objects_lib.GENUS_FILE).is_file()
+    return worker_scenery(job.backgrounds, job.distractor_models, job.obj_ids if builtin else ())
 
 
 def worker_renderer(models_dir: Path) -> Renderer:
@@ -641,7 +653,8 @@ def generate(
         backgrounds=backgrounds,
         distractor_models=distractor_models,
     )
-    results = _run_jobs(jobs, workers, progress)
+    results = run_jobs(render_scene_job, jobs, workers, progress, "synth scenes")
+    results.sort(key=lambda r: (SPLITS.index(r["split"]), r["scene_id"]))
     for split in TARGETS_FILES:
         _write_targets(root, split)
 
@@ -668,25 +681,27 @@ def generate(
     }
 
 
-def _run_jobs(jobs: list[SceneJob], workers: int, progress: bool) -> list[dict]:
+def run_jobs(fn, jobs: list, workers: int, progress: bool, desc: str) -> list:
+    """fn(job) for every job, in `workers` spawned processes (one job or one worker: here), with
+    a progress bar; results in completion order. fn must be a module-level function."""
     from tqdm import tqdm
 
-    bar = tqdm(total=len(jobs), desc="synth scenes", unit="scene", disable=not progress)
+    bar = tqdm(total=len(jobs), desc=desc, unit="scene", disable=not progress)
     results = []
-    if workers == 1:
+    if workers == 1 or len(jobs) == 1:
         for job in jobs:
-            results.append(render_scene_job(job))
+            results.append(fn(job))
             bar.update()
     else:
         import multiprocessing
 
         # spawn: a fresh interpreter per worker, so no GL or thread state is inherited by fork.
         with multiprocessing.get_context("spawn").Pool(workers) as pool:
-            for result in pool.imap_unordered(render_scene_job, jobs):
+            for result in pool.imap_unordered(fn, jobs):
                 results.append(result)
                 bar.update()
     bar.close()
-    return sorted(results, key=lambda r: (SPLITS.index(r["split"]), r["scene_id"]))
+    return results
 
 
 def format_summary(summary: dict) -> str:

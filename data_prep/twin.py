@@ -31,7 +31,6 @@ from cvmljax import atomic, bop
 from data_prep import layouts, rooms, synth
 from data_prep import objects as objects_lib
 from data_prep.photos import PhotoBank
-from data_prep.render import as_trimesh, srgb_vertex_colours
 
 TWIN_VERSION = 1
 TWIN_SPLIT_INDEX = 7  # seeds twin scenes apart from synth's splits (0, 1, 2)
@@ -67,19 +66,6 @@ def _image_size(source: Path) -> tuple[int, int]:
         raise TwinError(f"{camera}: expected integer 'width' and 'height'") from None
 
 
-_SCENERY: dict = {}
-
-
-def _scenery(job: TwinJob, renderer):
-    key = (job.backgrounds, job.out_root)
-    if key not in _SCENERY:
-        _SCENERY.clear()
-        bank = PhotoBank.default() if job.backgrounds is None else PhotoBank.from_dir(job.backgrounds)
-        pool = [srgb_vertex_colours(as_trimesh(o.mesh)) for o in objects_lib.builtin_objects()]
-        _SCENERY[key] = (bank, pool)
-    return _SCENERY[key]
-
-
 def render_twin_scene(job: TwinJob) -> dict:
     """Render one scene of the twin (temporary folder, then rename); a finished one is skipped."""
     source = Path(job.source_scene)
@@ -107,7 +93,7 @@ def _render(job: TwinJob, renderer, source: Path, final: Path) -> dict:
     if missing:
         raise TwinError(f"{source / 'scene_camera.json'}: no camera for image(s) {missing[:5]}")
     room = rooms.RECIPES[job.scene_recipe]
-    bank, pool = _scenery(job, renderer)
+    bank, pool = synth.worker_scenery(job.backgrounds)
     geo = {o: layouts.ObjectGeometry(renderer.vertices(o)) for o in renderer.obj_ids}
     rng = np.random.default_rng(np.random.SeedSequence([job.seed, TWIN_SPLIT_INDEX, int(source.name)]))
     if job.image_ids is not None:
@@ -148,8 +134,6 @@ def generate_twin(
 ) -> dict:
     """Render (or complete) the twin of source_root/split under out_root; return a summary.
     image_ids: only these images of each scene (tests; None: all)."""
-    from tqdm import tqdm
-
     start = time.perf_counter()
     source, out = Path(source_root).resolve(), Path(out_root)
     if scene_recipe not in rooms.RECIPES:
@@ -186,20 +170,7 @@ def generate_twin(
     jobs = [
         TwinJob(str(out), str(p), split, int(seed), width, height, scene_recipe, backgrounds, image_ids) for p in scenes
     ]
-    bar = tqdm(total=len(jobs), desc="twin scenes", unit="scene", disable=not progress)
-    results = []
-    if workers == 1 or len(jobs) == 1:
-        for job in jobs:
-            results.append(render_twin_scene(job))
-            bar.update()
-    else:
-        import multiprocessing
-
-        with multiprocessing.get_context("spawn").Pool(workers) as pool:
-            for result in pool.imap_unordered(render_twin_scene, jobs):
-                results.append(result)
-                bar.update()
-    bar.close()
+    results = synth.run_jobs(render_twin_scene, jobs, workers, progress, "twin scenes")
     return {
         "root": str(out),
         "source": str(source),
