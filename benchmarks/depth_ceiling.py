@@ -14,12 +14,12 @@ the depth read-out leaves any rotation read-out (cvml or codebook) with. Three f
   box      [w, h, s]: the box alone;
   oracle   [c R_gt, w, h, s]: a perfect orientation code in place of mu (c makes its distances
            the size of mu's), what the best possible autoencoder would give the KNN;
-  scaled   a size-corrected estimate (not the method's): the 10 nearest training crops in
-           standardised mu alone, each neighbour's t_z times its box diagonal over the query's,
-           inverse-distance weighted: depth from "same view, other size" instead of a neighbour
-           at the same depth.
+  size_ratio  the size-ratio read-out (`train-heads --set depth_readout=size_ratio`,
+           cvmljax.readout.predict_depth): neighbours in [standardised mu, log(w / h)], each
+           neighbour's t_z times its box diagonal over the query's: depth from "same view,
+           other size" instead of a neighbour at the same depth.
 
-Prints a table per split, then `depth_ceiling SPLIT latent=A box=B oracle=C` for the largest n
+Prints a table per split, then `depth_ceiling SPLIT latent=A box=B oracle=C size_ratio=D` for the largest n
 (mean over objects, 0..1).
 """
 
@@ -48,7 +48,7 @@ def _features(kind: str, lat: pipeline.Latents, rot_scale: float) -> np.ndarray:
     return np.concatenate([rot_scale * m["cam_R_m2c"].reshape(len(lat), 9), box], axis=1)
 
 
-KINDS = ("latent", "box", "oracle", "scaled")
+KINDS = ("latent", "box", "oracle", "size_ratio")
 
 
 def _typical_distance(x: np.ndarray, rng, pairs: int = 2000) -> float:
@@ -71,44 +71,25 @@ def ceiling(run_dir: Path, obj_id: int, sizes, splits, seed: int = 0) -> dict:
     subsets = list(learning_curve.nested_subsets(train_lat, sizes, seed, obj_id))
     subsets.append((int((~train_lat.is_val).sum()), ~train_lat.is_val, train_lat.is_val))
     out = {"sizes": [n for n, _, _ in subsets], "splits": {}}
-    for kind in ("latent", "box", "oracle"):
-        f_train = _features(kind, train_lat, rot_scale)
-        f_tests = {s: _features(kind, t, rot_scale) for s, t in tests.items()}
+    for kind in KINDS:
+        f_train = None if kind == "size_ratio" else _features(kind, train_lat, rot_scale)
         for _, tr, va in subsets:
-            model, _, K_train = readout.fit_depth(f_train, train_lat.meta, tr, va)
+            if kind == "size_ratio":
+                model, _, K_train = readout.fit_depth(train_lat.mu, train_lat.meta, tr, va, "size_ratio")
+            else:
+                model, _, K_train = readout.fit_depth_on(f_train, train_lat.meta, tr, va)
             for s, t in tests.items():
                 tm = t.meta
-                t_z = model.predict(f_tests[s]) * geometry.depth_camera_ratio(tm["K"], K_train)
+                if kind == "size_ratio":
+                    t_z = readout.predict_depth(model, t.mu, tm["crop_box"], tm["crop_scale"])
+                else:
+                    t_z = model.predict(_features(kind, t, rot_scale))
+                t_z = t_z * geometry.depth_camera_ratio(tm["K"], K_train)
                 c_gt = geometry.centre_from_translation(tm["cam_t_m2c"], tm["K"])
                 t_est = geometry.translation_from_centre_depth(c_gt, t_z, tm["K"])
                 err = np.linalg.norm(t_est - tm["cam_t_m2c"], axis=1)
                 out["splits"].setdefault(s, {}).setdefault(kind, []).append(float(np.mean(err < 0.1 * info.diameter)))
-    for _, tr, _va in subsets:
-        K_train = readout._reference_camera(train_lat.meta["K"][tr])
-        for s, t in tests.items():
-            tm = t.meta
-            t_z = _scaled_depth(train_lat, tr, t, K_train) * geometry.depth_camera_ratio(tm["K"], K_train)
-            c_gt = geometry.centre_from_translation(tm["cam_t_m2c"], tm["K"])
-            err = np.linalg.norm(geometry.translation_from_centre_depth(c_gt, t_z, tm["K"]) - tm["cam_t_m2c"], axis=1)
-            out["splits"][s].setdefault("scaled", []).append(float(np.mean(err < 0.1 * info.diameter)))
     return out
-
-
-def _scaled_depth(train_lat, rows, test_lat, K_train, k: int = 10) -> np.ndarray:
-    """t_z (N,) in the training camera: neighbours in standardised mu, their t_z times their box
-    diagonal over the query's, inverse-distance weighted."""
-    m = train_lat.meta
-    z_ref = m["cam_t_m2c"][rows, 2] / geometry.depth_camera_ratio(m["K"][rows], K_train)
-    diag = np.hypot(m["crop_box"][rows, 2], m["crop_box"][rows, 3])
-    sd = train_lat.mu[rows].std(axis=0) + 1e-6
-    a, b = train_lat.mu[rows] / sd, test_lat.mu / sd
-    d2 = (b * b).sum(1)[:, None] + (a * a).sum(1)[None, :] - 2.0 * b @ a.T
-    k = min(k, len(a))
-    idx = np.argpartition(d2, k - 1, axis=1)[:, :k]
-    dist = np.sqrt(np.maximum(np.take_along_axis(d2, idx, axis=1), 0.0))
-    w = 1.0 / (dist + 1e-6)
-    q_diag = np.hypot(test_lat.meta["crop_box"][:, 2], test_lat.meta["crop_box"][:, 3])
-    return (w * z_ref[idx] * diag[idx] / q_diag[:, None]).sum(1) / w.sum(1)
 
 
 def main(argv=None) -> int:
@@ -125,11 +106,11 @@ def main(argv=None) -> int:
             f"\n{s}: share of test instances with the translation error under 10 % of the diameter "
             f"(GT rotation and centre, KNN depth)"
         )
-        print(f"{'object':>7}{'crops':>8}{'latent':>9}{'box':>9}{'oracle':>9}{'scaled':>9}")
+        print(f"{'object':>7}{'crops':>8}" + "".join(f"{k:>11}" for k in KINDS))
         for o, r in results.items():
             for i, n in enumerate(r["sizes"]):
                 row = r["splits"][s]
-                print(f"{o:>7}{n:>8}" + "".join(f"{row[k][i]:>9.3f}" for k in KINDS))
+                print(f"{o:>7}{n:>8}" + "".join(f"{row[k][i]:>11.3f}" for k in KINDS))
     for s in splits:
         last = {k: np.mean([r["splits"][s][k][-1] for r in results.values()]) for k in KINDS}
         print(f"depth_ceiling {s} " + " ".join(f"{k}={last[k]:.3f}" for k in KINDS))

@@ -90,7 +90,7 @@ def bench_arch(arch: str, image_size: int, knn_points: int, repeats: int, batch:
     part_crop = median_seconds(lambda: pred.cut_crops(image, box, image_size), repeats)
     part_net = median_seconds(lambda: pred.run_network(obj, crop1, box), repeats)
     part_knn = median_seconds(
-        lambda: obj.depth.predict(readout.knn_features(mu1, box, readout.crop_scale(box, image_size))), repeats
+        lambda: readout.predict_depth(obj.depth, mu1, box, readout.crop_scale(box, image_size)), repeats
     )
     batched = median_seconds(
         lambda: pred.estimate_poses(predictor, image, boxes, K, np.ones(batch, np.int64)), batch_repeats, warmup=1

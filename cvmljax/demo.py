@@ -81,17 +81,23 @@ class DemoPreset:
     scene_recipe: str = "room"  # data_prep.synth scene recipe of the training images
 
 
+def _demo_ae() -> ae_config.AEConfig:
+    # The demo's ~750 crops per object for 14 epochs cost what ~310 did for 30: in 15 minutes
+    # more crops beat more epochs, for the heads and codebook (they read the training latents) most.
+    return ae_config.with_overrides(ae_config.demo(), "train.max_epochs=14")
+
+
 def _tiny_ae() -> ae_config.AEConfig:
     return ae_config.with_overrides(ae_config.tiny(), "train.max_epochs=2", "train.batch_size=2")
 
 
 PRESETS = {
     # Four objects (genus 0, 1 and 2, and the discretely symmetric crate), as the paper's latent
-    # study: within 15 CPU minutes, fewer objects with more crops each (~350) beat six with ~220.
+    # study: within 15 CPU minutes, fewer objects with more crops each (~750) beat six with fewer.
     "demo": DemoPreset(
         "demo",
         synth_preset="demo",
-        ae=ae_config.demo,
+        ae=_demo_ae,
         heads=heads_lib.demo,
         multi_max_epochs=5,
         tsne_per_object=150,
@@ -305,7 +311,8 @@ def table(report: dict, names: dict | None = None) -> str:
             + "".join(f"{b['scores'][r]['bop19_average_recall_mspd']:>15.4f}" for r in readouts)
         )
     lines.append(
-        f"{'rot. err. median (deg)':<28}" + "".join(f"{m['rotation_error_deg_median'][r]:>15.1f}" for r in readouts)
+        f"{'rot. err. median (deg, sym)':<28}"
+        + "".join(f"{m['rotation_error_deg_median'][r]:>15.1f}" for r in readouts)
     )
     lines.append(
         f"translation error median {m['translation_error_mm_median']:.1f} mm, shared by every read-out "
@@ -374,7 +381,10 @@ def _export_and_predict(log: StageLog, out: Path, obj_ids, test_sets: dict, seed
         gt = (table["cam_R_m2c"][rows][i], table["cam_t_m2c"][rows][i])
         picture = overlays.draw_poses(picture, info, K, gt, [(R[i], t[i], (40, 110, 255))], thickness=2)
     png = atomic.write_png(out / "predict_overlay.png", picture)
-    rot_err = metrics.rotation_error_deg(R, table["cam_R_m2c"][rows])
+    R_gt = table["cam_R_m2c"][rows]
+    rot_err = np.array(
+        [metrics.symmetric_rotation_error_deg(R[i], R_gt[i], infos[int(o)])[0] for i, o in enumerate(ids.tolist())]
+    )
     t_err = metrics.translation_error_mm(t, table["cam_t_m2c"][rows])
     log.done(
         "predict one image",
@@ -440,8 +450,9 @@ def run_demo(
 
     real_lmo: a BOP LM-O root (e.g. ../shared/data/lmo): train on synthetic renders of its meshes
     and evaluate on its real test images with GT boxes, instead of the synthetic test splits.
-    scene_recipe: the synthetic training scenes (None: the preset's); overrides: autoencoder
-    config overrides ("train.augment_preset=real") on top of the preset's.
+    scene_recipe: the synthetic training scenes (None: the preset's); overrides: config overrides
+    on top of the preset's, of the autoencoder ("train.augment_preset=real") or, prefixed
+    "heads.", of the read-outs ("heads.depth_readout=size_ratio").
     """
     import os
 
@@ -455,8 +466,13 @@ def run_demo(
     workers = workers or os.cpu_count() or 1
     t0 = time.perf_counter()
     log = StageLog(echo)
-    ae_cfg = ae_config.with_overrides(p.ae(), f"train.seed={seed}", *overrides)
-    heads_cfg = p.heads()
+    heads_items = [o.removeprefix("heads.") for o in overrides if o.startswith("heads.")]
+    ae_items = [o for o in overrides if not o.startswith("heads.")]
+    ae_cfg = ae_config.with_overrides(p.ae(), f"train.seed={seed}", *ae_items)
+    try:
+        heads_cfg = heads_lib.with_overrides(p.heads(), *heads_items)
+    except heads_lib.HeadsError as err:
+        raise DemoError(str(err)) from None
     size = ae_cfg.model.image_size
 
     # 1. data

@@ -91,7 +91,7 @@ def linemod_report(
                 models_info, model_points, np.full(len(p), o), p.R[r], p.t, R_gt, t_gt, threshold=threshold
             )
             err = error_fn(pts, p.R[r], p.t, R_gt, t_gt)
-            rot = metrics.rotation_error_deg(p.R[r], R_gt)
+            rot = metrics.symmetric_rotation_error_deg(p.R[r], R_gt, info)
             entry["accuracy"][r] = lm.accuracy[o] / 100.0
             entry["add_error_mm_median"][r] = _median(err)
             entry["rotation_error_deg_median"][r] = _median(rot)
@@ -184,7 +184,7 @@ def markdown(report: dict) -> str:
         "",
         "| object | metric | N | "
         + " | ".join(READOUT_TITLES[r] for r in readouts)
-        + " | rot. err. median (deg) CVML / codebook | t err. median (mm) |",
+        + " | rot. err. median (deg, up to symmetry) CVML / codebook | t err. median (mm) |",
         "|---|---|---:|" + "---:|" * len(readouts) + "---:|---:|",
     ]
     for o, e in lm["objects"].items():
@@ -209,7 +209,7 @@ def markdown(report: dict) -> str:
     )
     lines += [
         "",
-        "Median over all instances: rotation error (deg) "
+        "Median over all instances: rotation error (deg, up to the object's symmetries) "
         + ", ".join(f"{READOUT_TITLES[r]} {_num(m['rotation_error_deg_median'][r])}" for r in readouts)
         + f"; translation error {_num(m['translation_error_mm_median'])} mm.",
     ]

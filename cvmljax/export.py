@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cvmljax import bop, codebook, knn, network, pipeline, stages, train
+from cvmljax import bop, codebook, knn, network, pipeline, readout, stages, train
 from cvmljax.config import ModelConfig
 from cvmljax.network import ModelBox, ObjectPredictor, Predictor, PredictorError
 
@@ -86,6 +86,7 @@ def _object_record(obj: ObjectPredictor) -> dict:
         "latent_dim": obj.model_config.latent_dim,
         "K_train": np.asarray(obj.K_train, np.float64).tolist(),
         "knn_k": int(obj.depth.k),
+        "knn_readout": obj.depth.readout,
         "knn_train_points": int(len(obj.depth.targets)),
         "rotation_sizes": list(network.head_sizes(obj.weights["rotation"])),
         "centre_sizes": list(network.head_sizes(obj.weights["centre"])),
@@ -317,11 +318,13 @@ def load_exported(folder, backend: str = "model") -> Predictor:
         w = weights[_obj_key(obj_id)]
         network.check_weights(w, model_cfg, f"{where} object {obj_id}")
         depth = knn.KnnDepthModel.load(folder / entry["files"]["knn"])
-        if depth.k != entry["knn_k"] or depth.features.shape[1] != model_cfg.latent_dim + 3:
+        kind = entry.get("knn_readout", "reference")  # predictors exported before size_ratio existed
+        expected = (entry["knn_k"], readout.depth_feature_count(kind, model_cfg.latent_dim), kind)
+        if (depth.k, depth.features.shape[1], depth.readout) != expected:
             raise PredictorFormatError(
                 f"{folder / entry['files']['knn']}: k {depth.k} / {depth.features.shape[1]} "
-                f"features, {PREDICTOR_JSON} expects k {entry['knn_k']} / "
-                f"{model_cfg.latent_dim + 3}"
+                f"features / read-out {depth.readout!r}, {PREDICTOR_JSON} expects k {expected[0]} / "
+                f"{expected[1]} / {expected[2]!r}"
             )
         book = None
         if entry["files"].get("codebook"):

@@ -23,6 +23,7 @@ import dataclasses
 import functools
 import json
 import math
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -34,6 +35,7 @@ import optax
 
 from cvmljax import atomic
 from cvmljax.geometry import rot6d_to_matrix
+from cvmljax.knn import DEPTH_READOUTS
 
 ROTATION_SIZES = (128, 64, 32, 16, 6)
 CENTRE_SIZES = (133, 64, 32, 16, 8, 2)
@@ -62,6 +64,7 @@ class HeadsConfig:
     epochs_per_chunk: int = 1000  # epochs per jitted call; only sets progress-bar granularity
     standardize_inputs: bool = False  # z-score inputs with training stats (ours; reference: raw)
     symmetry_aware: bool = False  # rotation loss = min over the object's symmetries (ours; off = paper)
+    depth_readout: str = "reference"  # the depth KNN's kind, cvmljax.knn.DEPTH_READOUTS (reference = paper)
 
     def __post_init__(self):
         for name in ("plateau_patience", "early_stop_patience", "max_epochs", "epochs_per_chunk"):
@@ -69,6 +72,8 @@ class HeadsConfig:
                 raise HeadsError(f"HeadsConfig.{name}: expected a positive integer, got {getattr(self, name)}")
         if not 0.0 < self.plateau_factor < 1.0:
             raise HeadsError(f"HeadsConfig.plateau_factor: expected 0 < factor < 1, got {self.plateau_factor}")
+        if self.depth_readout not in DEPTH_READOUTS:
+            raise HeadsError(f"HeadsConfig.depth_readout: expected one of {DEPTH_READOUTS}, got {self.depth_readout!r}")
         if not 0.0 < self.lr_floor <= self.learning_rate:
             raise HeadsError(f"HeadsConfig.lr_floor: expected 0 < floor <= learning_rate, got {self.lr_floor}")
 
@@ -497,6 +502,33 @@ def load_head(path) -> tuple[MLPHead, dict]:
             raise
         raise HeadsError(f"{path}: cannot read head file ({err})") from err
     return head, meta
+
+
+_TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
+
+
+def with_overrides(cfg: HeadsConfig, *items: str) -> HeadsConfig:
+    """cfg with FIELD=VALUE overrides ("depth_readout=size_ratio", "max_epochs=20000"), each
+    value parsed as its field's type; an unknown field or a bad value is a one-line HeadsError."""
+    hints = typing.get_type_hints(HeadsConfig)
+    changes = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        name, text = name.strip(), text.strip()
+        if not sep or name not in hints:
+            known = ", ".join(f.name for f in dataclasses.fields(HeadsConfig))
+            raise HeadsError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {known}")
+        kind = hints[name]
+        try:
+            if kind is bool:
+                if text.lower() not in _TRUE + _FALSE:
+                    raise ValueError
+                changes[name] = text.lower() in _TRUE
+            else:
+                changes[name] = kind(text)
+        except ValueError:
+            raise HeadsError(f"--set {item!r}: {name} expects a value of type {kind.__name__}") from None
+    return dataclasses.replace(cfg, **changes)
 
 
 def config_dict(cfg: HeadsConfig) -> dict:

@@ -33,7 +33,12 @@ from cvmljax.geometry import translation_from_centre_depth
 
 # The reference's search range for K (mlp_t.py: range(1, 20)).
 K_MAX = 19
-_FORMAT_VERSION = 1
+# What a depth KNN regresses (cvmljax.readout defines the features and targets of each):
+#   reference   the paper's: features [mu, w, h, s] as they are, target t_z;
+#   size_ratio  ours: features [mu / mu_scale, aspect], target t_z * box diagonal, so that a
+#               neighbour of the same view at another distance gives the right depth.
+DEPTH_READOUTS = ("reference", "size_ratio")
+_FORMAT_VERSION = 2  # 2 added readout and mu_scale; version-1 files are "reference" models
 
 
 class KnnError(ValueError):
@@ -303,24 +308,40 @@ def select_k(
 
 @dataclass(frozen=True)
 class KnnDepthModel:
-    """A fitted depth KNN: the training features (N, 131) = [mu, w, h, s], their depths t_z
-    (N,) in mm (training camera) and the chosen K. Saved as a plain .npz (no pickle)."""
+    """A fitted depth KNN: the training features (N, F), their targets (N,) and the chosen K,
+    with what they mean: `readout` (DEPTH_READOUTS; cvmljax.readout.depth_features and
+    predict_depth turn latents and boxes into features and targets into t_z) and `mu_scale`
+    (L,), the latent scaling of a "size_ratio" model. Saved as a plain .npz (no pickle)."""
 
     features: np.ndarray
     targets: np.ndarray
     k: int
+    readout: str = "reference"
+    mu_scale: np.ndarray | None = None
 
     def __post_init__(self):
         features = _as_features(self.features, "KnnDepthModel features")
         targets = _as_targets(self.targets, features.shape[0], "KnnDepthModel targets")
         if not 1 <= int(self.k) <= features.shape[0]:
             raise KnnError(f"KnnDepthModel: k must be in 1..{features.shape[0]}, got {self.k}")
+        if self.readout not in DEPTH_READOUTS:
+            raise KnnError(f"KnnDepthModel readout: expected one of {DEPTH_READOUTS}, got {self.readout!r}")
+        if (self.mu_scale is None) != (self.readout == "reference"):
+            raise KnnError(
+                f"KnnDepthModel: a {self.readout!r} model {'has no' if self.mu_scale is None else 'takes no'} mu_scale"
+            )
+        if self.mu_scale is not None:
+            scale = np.asarray(self.mu_scale, np.float64)
+            if scale.ndim != 1 or not np.all(np.isfinite(scale)) or np.any(scale <= 0):
+                raise KnnError(f"KnnDepthModel mu_scale: expected finite positive (L,) values, got shape {scale.shape}")
+            object.__setattr__(self, "mu_scale", scale)
         object.__setattr__(self, "features", features)
         object.__setattr__(self, "targets", targets)
         object.__setattr__(self, "k", int(self.k))
 
     def predict(self, queries_QxF) -> np.ndarray:
-        """Predicted t_z (Q,) in mm for the training camera (scale by depth_camera_ratio)."""
+        """The distance-weighted mean target (Q,) of each query's K neighbours: t_z in mm (training
+        camera) for "reference"; cvmljax.readout.predict_depth turns either kind into t_z."""
         # The prepared training matrix is built on the first call and kept (a predictor calls
         # this once per image: rebuilding 36,000 x 132 each time was most of its latency).
         index = self.__dict__.get("_index")
@@ -338,6 +359,8 @@ class KnnDepthModel:
                 "features": self.features,
                 "targets": self.targets,
                 "k": np.int64(self.k),
+                "readout": np.array(self.readout),
+                **({} if self.mu_scale is None else {"mu_scale": self.mu_scale}),
                 "format_version": np.int64(_FORMAT_VERSION),
             },
         )
@@ -351,9 +374,18 @@ class KnnDepthModel:
                 missing = {"features", "targets", "k", "format_version"} - set(data.files)
                 if missing:
                     raise KnnError(f"{path}: not a KnnDepthModel file, missing {sorted(missing)}")
-                if int(data["format_version"]) != _FORMAT_VERSION:
-                    raise KnnError(f"{path}: format_version {int(data['format_version'])}, expected {_FORMAT_VERSION}")
-                return cls(features=data["features"], targets=data["targets"], k=int(data["k"]))
+                version = int(data["format_version"])
+                if version not in (1, _FORMAT_VERSION):
+                    raise KnnError(f"{path}: format_version {version}, expected 1 or {_FORMAT_VERSION}")
+                readout = str(data["readout"]) if "readout" in data.files else "reference"
+                mu_scale = data["mu_scale"] if "mu_scale" in data.files else None
+                return cls(
+                    features=data["features"],
+                    targets=data["targets"],
+                    k=int(data["k"]),
+                    readout=readout,
+                    mu_scale=mu_scale,
+                )
         except (OSError, ValueError) as err:
             if isinstance(err, KnnError):
                 raise
@@ -361,11 +393,18 @@ class KnnDepthModel:
 
 
 def fit_depth_knn(
-    train_NxF, depths_N, val_QxF, error_fn: Callable[[np.ndarray], float], k_max: int = K_MAX
+    train_NxF,
+    depths_N,
+    val_QxF,
+    error_fn: Callable[[np.ndarray], float],
+    k_max: int = K_MAX,
+    *,
+    readout: str = "reference",
+    mu_scale=None,
 ) -> tuple[KnnDepthModel, np.ndarray]:
-    """Fit the depth KNN: choose K by `error_fn` on the validation features (see select_k).
+    """Fit the depth KNN: choose K by `error_fn` of the validation predictions (see select_k).
 
     Returns (model, validation errors (k_max,) for K = 1..k_max).
     """
     k, errors = select_k(train_NxF, depths_N, val_QxF, error_fn, k_max)
-    return KnnDepthModel(features=train_NxF, targets=depths_N, k=k), errors
+    return KnnDepthModel(features=train_NxF, targets=depths_N, k=k, readout=readout, mu_scale=mu_scale), errors

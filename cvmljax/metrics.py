@@ -189,6 +189,24 @@ def rotation_error_deg(R_e, R_g) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
+def symmetric_rotation_error_deg(R_e, R_g, model_info: ModelInfo, max_sym_disc_step: float = 0.01) -> np.ndarray:
+    """The rotation error up to the object's symmetries, (P,) degrees: the smallest angle of
+    R_e (R_g R_s)^-1 over its symmetry transformations R_s (symmetry_transformations; the
+    identity alone for an object without symmetries, giving rotation_error_deg). A 2-fold
+    object estimated half a turn off in its symmetry is 0 degrees off, as its MSSD counts it."""
+    R_s, _ = symmetry_transformations(model_info, max_sym_disc_step)
+    if len(R_s) == 1:
+        return rotation_error_deg(R_e, R_g)
+    R_e = np.asarray(R_e, dtype=np.float64).reshape(-1, 3, 3)
+    R_g = np.asarray(R_g, dtype=np.float64).reshape(-1, 3, 3)
+    if R_e.shape != R_g.shape:
+        raise MetricsError(f"symmetric_rotation_error_deg: {R_e.shape} vs {R_g.shape} rotations")
+    # trace(R_e (R_g R_s)^-1) = trace(R_s^T R_g^-1 R_e) = sum_ij R_s[i, j] (R_g^-1 R_e)[i, j]
+    M = np.linalg.inv(R_g) @ R_e
+    cos = 0.5 * (np.einsum("sij,nij->ns", R_s, M).max(axis=1) - 1.0)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
 def translation_error_mm(t_e, t_g) -> np.ndarray:
     """||t_g - t_e|| in mm, (P,): bop_toolkit's `te`."""
     t_e = np.asarray(t_e, dtype=np.float64).reshape(-1, 3)

@@ -24,7 +24,7 @@ import numpy as np
 from cvmljax import codebook, crop, export, geometry
 from cvmljax.network import ObjectPredictor, Predictor, PredictorError, check_K
 from cvmljax.overlays import draw_box
-from cvmljax.readout import METHOD_READOUTS, crop_scale, knn_features, nearest_rotation, translation
+from cvmljax.readout import METHOD_READOUTS, crop_scale, nearest_rotation, predict_depth, translation
 
 # Padded batch sizes of the jitted network; larger inputs run in chunks of the last one.
 BUCKETS = (1, 8, 32, 128)
@@ -144,7 +144,7 @@ def _estimate_object(obj: ObjectPredictor, crops, boxes, K, readout: str):
         R = nearest_rotation(codebook.query_codebook(obj.codebook, mu)[0])
     else:
         R = nearest_rotation(R_gs)
-    depth = obj.depth.predict(knn_features(mu, boxes, crop_scale(boxes, obj.image_size)))
+    depth = predict_depth(obj.depth, mu, boxes, crop_scale(boxes, obj.image_size))
     t = translation(centre, depth, K, obj.K_train)
     if not (np.all(np.isfinite(t)) and np.all(t[:, 2] > 0)):
         raise PredictorError(f"obj_id {obj.obj_id}: non-finite or non-positive depth estimate")

@@ -1,8 +1,9 @@
 """The read-out math shared by training, evaluation and serving: latents + boxes -> poses.
 
 One definition of each: the crop-scale feature s = S / max(w, h), the depth KNN's features
-[mu, w, h, s], the centre MLP's features [mu, x, y, w, h, s], the translation from centre and
-depth (Eq. 5-6 with the test/train camera ratio), the nearest rotation, the baselines' rotations,
+(the reference's [mu, w, h, s] or the size-ratio read-out's) and its depth, the centre MLP's
+features [mu, x, y, w, h, s], the translation from centre and depth (Eq. 5-6 with the
+test/train camera ratio), the nearest rotation, the baselines' rotations,
 fitting the read-outs on latents (`fit_heads`) and applying them (`estimate_poses`), and the
 read-out names (docs/method.md, Heads and KNN).
 """
@@ -52,6 +53,54 @@ def knn_features(mu_NxL, boxes_Nx4, crop_scale_N) -> np.ndarray:
     return np.concatenate(
         [np.asarray(mu_NxL, np.float64), box[:, 2:4], np.asarray(crop_scale_N, np.float64)[:, None]], axis=1
     )
+
+
+# The size-ratio read-out's weight of log(w / h) against the standardised latent (whose pairs lie
+# ~sqrt(2 L) = 16 apart for L = 128): chosen from 0, 10 and 30 on the validation crops of our
+# lmo-preset renders (docs/method.md, Heads and KNN: depth under occlusion), never on test images.
+ASPECT_WEIGHT = 30.0
+
+
+def box_diagonal(boxes_Nx4) -> np.ndarray:
+    """hypot(w, h) (N,) float64 px of boxes [x, y, w, h]: the size the size-ratio depth scales by."""
+    box = np.asarray(boxes_Nx4, np.float64).reshape(-1, 4)
+    return np.hypot(box[:, 2], box[:, 3])
+
+
+def depth_features(readout: str, mu_NxL, boxes_Nx4, crop_scale_N, mu_scale_L=None) -> np.ndarray:
+    """The depth KNN's features (N, F) float64 for a read-out of cvmljax.knn.DEPTH_READOUTS.
+
+    reference: [mu, w, h, s] (knn_features), the paper's; size_ratio: [mu / mu_scale,
+    ASPECT_WEIGHT * log(w / h)], the view alone (the latent and the box's shape, not its size).
+    """
+    if readout == "reference":
+        return knn_features(mu_NxL, boxes_Nx4, crop_scale_N)
+    if readout != "size_ratio":
+        raise ReadoutError(f"depth read-out: expected one of {knn.DEPTH_READOUTS}, got {readout!r}")
+    if mu_scale_L is None:
+        raise ReadoutError("depth read-out 'size_ratio' needs mu_scale (the training latents' std)")
+    box = np.asarray(boxes_Nx4, np.float64).reshape(-1, 4)
+    aspect = np.log(box[:, 2] / box[:, 3])
+    return np.concatenate([np.asarray(mu_NxL, np.float64) / mu_scale_L, ASPECT_WEIGHT * aspect[:, None]], axis=1)
+
+
+def depth_feature_count(readout: str, latent_dim: int) -> int:
+    """How many features depth_features gives for latents of latent_dim numbers."""
+    if readout not in knn.DEPTH_READOUTS:
+        raise ReadoutError(f"depth read-out: expected one of {knn.DEPTH_READOUTS}, got {readout!r}")
+    return int(latent_dim) + (3 if readout == "reference" else 1)
+
+
+def predict_depth(model: knn.KnnDepthModel, mu_NxL, boxes_Nx4, crop_scale_N) -> np.ndarray:
+    """t_z (N,) mm in the training camera from a fitted depth KNN of either read-out.
+
+    size_ratio: the neighbours' t_z * diagonal averaged, over the query's diagonal: a training
+    crop of the same view at another distance still gives the right depth (pinhole: t_z times the
+    projected size is constant for one view), which a neighbour in [mu, w, h, s] needs the same
+    distance for.
+    """
+    pred = model.predict(depth_features(model.readout, mu_NxL, boxes_Nx4, crop_scale_N, model.mu_scale))
+    return pred if model.readout == "reference" else pred / box_diagonal(boxes_Nx4)
 
 
 def centre_features(mu_NxL, boxes_Nx4, crop_size: int = 128) -> np.ndarray:
@@ -166,24 +215,38 @@ def _reference_camera(K_Nx3x3: np.ndarray) -> np.ndarray:
     return np.asarray(K_Nx3x3[0], np.float64)
 
 
-def fit_depth(features_NxF, meta: dict, train_rows, val_rows):
-    """The depth KNN (docs/method.md, Heads and KNN) on features (N, F) of samples with shard
-    metadata `meta`: depths rescaled to the first training camera, K from 1..19 by the
-    validation translation MAE. Returns (cvmljax.knn.KnnDepthModel, validation MAE (mm) per K,
-    K_train 3x3)."""
+def fit_depth(mu_NxL, meta: dict, train_rows, val_rows, readout: str = "reference"):
+    """The depth KNN of a read-out (cvmljax.knn.DEPTH_READOUTS; docs/method.md, Heads and KNN)
+    on latents (N, L) of samples with shard metadata `meta`. Returns as fit_depth_on."""
+    mu = np.asarray(mu_NxL, np.float64)
+    mu_scale = None
+    if readout == "size_ratio":
+        mu_scale = mu[train_rows].std(axis=0) + 1e-6  # no dimension divides by zero
+    features = depth_features(readout, mu, meta["crop_box"], meta["crop_scale"], mu_scale)
+    return fit_depth_on(features, meta, train_rows, val_rows, readout=readout, mu_scale=mu_scale)
+
+
+def fit_depth_on(features_NxF, meta: dict, train_rows, val_rows, *, readout: str = "reference", mu_scale=None):
+    """The depth KNN on given features (N, F) of samples with shard metadata `meta`: depths
+    rescaled to the first training camera (times the crop box's diagonal for "size_ratio"), K
+    from 1..19 by the validation translation MAE. Returns (cvmljax.knn.KnnDepthModel,
+    validation MAE (mm) per K, K_train 3x3)."""
     features = np.asarray(features_NxF)
     K_train = _reference_camera(meta["K"][train_rows])
     ratio = geometry.depth_camera_ratio(meta["K"], K_train)
-    depth_ref = meta["cam_t_m2c"][:, 2] / ratio
+    per_size = box_diagonal(meta["crop_box"]) if readout == "size_ratio" else np.ones(len(features))
+    target = meta["cam_t_m2c"][:, 2] / ratio * per_size
     centres = geometry.centre_from_translation(meta["cam_t_m2c"][val_rows], meta["K"][val_rows])
     mae = knn.translation_mae_fn(centres, meta["K"][val_rows], meta["cam_t_m2c"][val_rows])
     k_max = int(min(knn.K_MAX, len(features[train_rows])))
     model, errors = knn.fit_depth_knn(
         features[train_rows],
-        depth_ref[train_rows],
+        target[train_rows],
         features[val_rows],
-        lambda t_z: mae(t_z * ratio[val_rows]),
+        lambda pred: mae(pred / per_size[val_rows] * ratio[val_rows]),
         k_max=k_max,
+        readout=readout,
+        mu_scale=mu_scale,
     )
     return model, errors, K_train
 
@@ -248,7 +311,7 @@ def fit_heads(
     cen_head, cen_hist = heads.train_centre_head(
         feats[tr], centres[tr], feats[va], centres[va], heads_cfg, key_cen, progress=progress
     )
-    depth_model, knn_errors, K_train = fit_depth(knn_features(lat.mu, m["crop_box"], m["crop_scale"]), m, tr, va)
+    depth_model, knn_errors, K_train = fit_depth(lat.mu, m, tr, va, heads_cfg.depth_readout)
     book = codebook.build_codebook(lat.mu[tr], m["cam_R_m2c"][tr])
     fitted = Heads(
         rotation=rot_head, centre=cen_head, depth=depth_model, codebook=book, K_train=K_train,
@@ -286,7 +349,7 @@ def estimate_poses(latents, fitted: Heads, obj_id: int, split: str, seed: int = 
     R_cvml = nearest_rotation(heads.predict_rotation(fitted.rotation, latents.mu))
     R_book = nearest_rotation(codebook.query_codebook(fitted.codebook, latents.mu)[0])
     centre = heads.predict_centre(fitted.centre, centre_features(latents.mu, m["crop_box"], crop_size=S))
-    depth = fitted.depth.predict(knn_features(latents.mu, m["crop_box"], m["crop_scale"]))
+    depth = predict_depth(fitted.depth, latents.mu, m["crop_box"], m["crop_scale"])
     t = translation(centre, depth, m["K"], fitted.K_train)
     chance_seed = [int(seed), int(obj_id), zlib.crc32(split.encode())]
     R = {

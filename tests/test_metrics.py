@@ -219,3 +219,29 @@ def test_bad_shapes_raise():
         metrics.mssd(np.zeros((10, 2)), np.eye(3), np.zeros(3), np.eye(3), np.zeros(3))
     with pytest.raises(metrics.MetricsError, match="K"):
         metrics.mspd(pts, np.eye(3), np.ones(3), np.eye(3), np.ones(3), np.eye(2))
+
+
+def test_rotation_error_up_to_symmetry():
+    """Half a turn about a 2-fold axis and any turn about a continuous axis are no error; an
+    object without symmetries gets the plain angle; the rest is the smallest angle left."""
+    box = np.array([-10.0, -10.0, -10.0]), np.array([20.0, 20.0, 20.0])
+    flip_z = np.eye(4)
+    flip_z[:3, :3] = Rotation.from_euler("z", 180, degrees=True).as_matrix()
+    two_fold = ModelInfo(1, 30.0, *box, symmetries_discrete=flip_z[None])
+    spinning = ModelInfo(2, 30.0, *box, symmetries_continuous=((np.array([0.0, 0.0, 1.0]), np.zeros(3)),))
+    plain = ModelInfo(3, 30.0, *box)
+    R_g = Rotation.from_euler("xyz", [20, -35, 60], degrees=True).as_matrix()[None]
+    half_turn = R_g @ flip_z[:3, :3]
+    assert metrics.symmetric_rotation_error_deg(half_turn, R_g, two_fold)[0] == pytest.approx(0.0, abs=1e-6)
+    assert metrics.rotation_error_deg(half_turn, R_g)[0] == pytest.approx(180.0, abs=1e-6)
+    off = R_g @ Rotation.from_euler("z", 170, degrees=True).as_matrix()
+    assert metrics.symmetric_rotation_error_deg(off, R_g, two_fold)[0] == pytest.approx(10.0, abs=1e-6)
+    spun = R_g @ Rotation.from_euler("z", 77, degrees=True).as_matrix()
+    assert metrics.symmetric_rotation_error_deg(spun, R_g, spinning)[0] < 0.6  # steps of 2 pi / ceil(pi / 0.01) = 1.14 deg
+    tilted = R_g @ Rotation.from_euler("x", 25, degrees=True).as_matrix()
+    assert metrics.symmetric_rotation_error_deg(tilted, R_g, spinning)[0] == pytest.approx(25.0, abs=0.6)
+    R_e = Rotation.random(5, random_state=1).as_matrix()
+    R_gs = Rotation.random(5, random_state=2).as_matrix()
+    np.testing.assert_array_equal(
+        metrics.symmetric_rotation_error_deg(R_e, R_gs, plain), metrics.rotation_error_deg(R_e, R_gs)
+    )

@@ -76,10 +76,16 @@ def build_run(root: Path) -> Path:
         k_rot, k_cen = jax.random.split(jax.random.key(seed))
         heads.save_head(folder / "rotation.npz", heads.init_mlp(k_rot, (L, 64, 32, 16, 6)))
         heads.save_head(folder / "centre.npz", heads.init_mlp(k_cen, (L + 5, 64, 32, 16, 8, 2)))
-        features = np.concatenate(
-            [rng.normal(size=(60, L)), rng.uniform(20, 60, (60, 2)), rng.uniform(0.5, 1.5, (60, 1))], axis=1
-        )
-        knn.KnnDepthModel(features, rng.uniform(400.0, 1200.0, 60), k=3).save(folder / "knn.npz")
+        if obj_id == 1:  # the reference's depth KNN on [mu, w, h, s]
+            features = np.concatenate(
+                [rng.normal(size=(60, L)), rng.uniform(20, 60, (60, 2)), rng.uniform(0.5, 1.5, (60, 1))], axis=1
+            )
+            depth = knn.KnnDepthModel(features, rng.uniform(400.0, 1200.0, 60), k=3)
+        else:  # the size-ratio read-out on [mu / mu_scale, aspect], targets t_z * diagonal
+            features = np.concatenate([rng.normal(size=(60, L)), rng.normal(0.0, 10.0, (60, 1))], axis=1)
+            scale = rng.uniform(0.5, 2.0, L)
+            depth = knn.KnnDepthModel(features, rng.uniform(2e4, 6e4, 60), k=3, readout="size_ratio", mu_scale=scale)
+        depth.save(folder / "knn.npz")
         codebook.save_codebook(
             folder / "codebook.npz",
             codebook.build_codebook(rng.normal(size=(50, L)), readout.random_rotations(50, seed)),

@@ -45,7 +45,8 @@ def add_arguments(parser) -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="autoencoder config override on top of the preset, e.g. train.augment_preset=real (repeatable)",
+        help="config override on top of the preset (repeatable): the autoencoder's, e.g. "
+        "train.augment_preset=real, or the read-outs' with a heads. prefix, e.g. heads.depth_readout=size_ratio",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 

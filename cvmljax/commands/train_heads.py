@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import typing
 
 HELP = "fit rotation/centre MLPs, the depth KNN and the AAE codebook on a pose run's training latents"
 EXAMPLE = "cvml train-heads runs/lm --preset paper --symmetry-aware"
@@ -50,28 +49,8 @@ def add_arguments(parser) -> None:
 def build_config(args):
     from cvmljax import heads
 
-    cfg = heads.PRESETS[args.preset]()
-    hints = typing.get_type_hints(heads.HeadsConfig)
-    changes = {}
-    for item in args.overrides:
-        name, sep, text = item.partition("=")
-        name = name.strip()
-        if not sep or name not in hints:
-            known = ", ".join(f.name for f in dataclasses.fields(heads.HeadsConfig))
-            raise ValueError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {known}")
-        kind = hints[name]
-        try:
-            if kind is bool:
-                if text.strip().lower() not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
-                    raise ValueError
-                changes[name] = text.strip().lower() in ("1", "true", "yes", "on")
-            else:
-                changes[name] = kind(text)
-        except ValueError:
-            raise ValueError(f"--set {item!r}: {name} expects a value of type {kind.__name__}") from None
-    if args.symmetry_aware:
-        changes["symmetry_aware"] = True
-    return dataclasses.replace(cfg, **changes)
+    cfg = heads.with_overrides(heads.PRESETS[args.preset](), *args.overrides)
+    return dataclasses.replace(cfg, symmetry_aware=True) if args.symmetry_aware else cfg
 
 
 def run(args) -> int:
