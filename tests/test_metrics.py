@@ -237,7 +237,8 @@ def test_rotation_error_up_to_symmetry():
     off = R_g @ Rotation.from_euler("z", 170, degrees=True).as_matrix()
     assert metrics.symmetric_rotation_error_deg(off, R_g, two_fold)[0] == pytest.approx(10.0, abs=1e-6)
     spun = R_g @ Rotation.from_euler("z", 77, degrees=True).as_matrix()
-    assert metrics.symmetric_rotation_error_deg(spun, R_g, spinning)[0] < 0.6  # steps of 2 pi / ceil(pi / 0.01) = 1.14 deg
+    # the continuous symmetry in steps of 2 pi / ceil(pi / 0.01) = 1.14 deg
+    assert metrics.symmetric_rotation_error_deg(spun, R_g, spinning)[0] < 0.6
     tilted = R_g @ Rotation.from_euler("x", 25, degrees=True).as_matrix()
     assert metrics.symmetric_rotation_error_deg(tilted, R_g, spinning)[0] == pytest.approx(25.0, abs=0.6)
     R_e = Rotation.random(5, random_state=1).as_matrix()
