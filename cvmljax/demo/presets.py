@@ -1,0 +1,105 @@
+"""The demo's presets: how big each stage of `cvml demo` is, by name."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from cvmljax import config as ae_config
+from cvmljax import heads as heads_lib
+
+
+class DemoError(ValueError):
+    """A demo that cannot run as asked, in one line."""
+
+
+@dataclass(frozen=True)
+class DemoPreset:
+    """How big each stage of the demo is."""
+
+    name: str
+    synth_preset: str  # data_prep.synth preset
+    ae: Callable[[], ae_config.AEConfig]  # per-object autoencoder
+    heads: Callable[[], heads_lib.HeadsConfig]
+    multi_max_epochs: int  # epochs of the multi-object autoencoder (t-SNE study)
+    tsne_per_object: int  # test latents per object in the t-SNE plot, at most
+    synth_objects: tuple[str, ...] | None = None  # built-in objects (None: all)
+    overlays: bool = True
+    notes: tuple[str, ...] = field(default=())
+    learning_curve: tuple[int, ...] = ()  # heads refitted on this many crops per object (cvmljax.learning_curve)
+    scene_recipe: str = "room"  # data_prep.synth scene recipe of the training images
+
+
+def _demo_ae() -> ae_config.AEConfig:
+    # The demo's ~750 crops per object for 14 epochs cost what ~310 did for 30: in 15 minutes
+    # more crops beat more epochs, for the heads and codebook (they read the training latents) most.
+    return ae_config.with_overrides(ae_config.demo(), "train.max_epochs=14")
+
+
+def _tiny_ae() -> ae_config.AEConfig:
+    return ae_config.with_overrides(ae_config.tiny(), "train.max_epochs=2", "train.batch_size=2")
+
+
+PRESETS = {
+    # Four objects (genus 0, 1 and 2, and the discretely symmetric crate), as the paper's latent
+    # study: within 15 CPU minutes, fewer objects with more crops each (~750) beat six with fewer.
+    "demo": DemoPreset(
+        "demo",
+        synth_preset="demo",
+        ae=_demo_ae,
+        heads=heads_lib.demo,
+        multi_max_epochs=5,
+        tsne_per_object=150,
+        synth_objects=("figure", "mug", "plate", "crate"),
+    ),
+    # Three times the data of "demo" on every object: 22 minutes for the 8 LM-O objects on 2 cores.
+    "medium": DemoPreset(
+        "medium",
+        synth_preset="medium",
+        ae=ae_config.demo,
+        heads=heads_lib.demo,
+        multi_max_epochs=3,
+        tsne_per_object=150,
+    ),
+    # 10,000+ crops for each of two objects (figure and mug), the demo's net trained 16 epochs at
+    # most: the data the paper's read-out comparison needs, within 90 minutes on 2 CPU cores.
+    "bench": DemoPreset(
+        "bench",
+        synth_preset="bench",
+        ae=ae_config.bench,
+        heads=heads_lib.demo,
+        multi_max_epochs=1,
+        tsne_per_object=200,
+        synth_objects=("figure", "mug"),
+        learning_curve=(100, 300, 1000, 3000),
+        notes=(
+            "10,000+ crops per object for two objects; the learning curve refits the "
+            "heads on subsets of one autoencoder's training latents.",
+        ),
+    ),
+    # Real LM-O (`--real-lmo`): all 8 objects on ~2,000 room-recipe crops each, the real-image
+    # augmentation; 110 minutes of running on 2 CPU cores that other runs shared (README: stage times).
+    "lmo": DemoPreset(
+        "lmo",
+        synth_preset="lmo",
+        ae=ae_config.lmo,
+        heads=heads_lib.demo,
+        multi_max_epochs=1,
+        tsne_per_object=150,
+        notes=(
+            "Trained only on renders of the LM-O meshes (room recipe), evaluated on real "
+            "LM-O images with ground-truth boxes.",
+        ),
+    ),
+    "tiny": DemoPreset(
+        "tiny",
+        synth_preset="tiny",
+        ae=_tiny_ae,
+        heads=heads_lib.tiny,
+        multi_max_epochs=1,
+        tsne_per_object=20,
+        synth_objects=("figure", "mug", "plate", "crate"),  # every object in every room image: >= 4 crops each
+        overlays=False,
+        learning_curve=(3,),
+    ),
+}
