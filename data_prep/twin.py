@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from cvmljax import atomic, bop
-from data_prep import layouts, rooms, synth
+from data_prep import layouts, rooms, scene_job, synth
 from data_prep import objects as objects_lib
 from data_prep.photos import PhotoBank
 
@@ -72,7 +72,7 @@ def render_twin_scene(job: TwinJob) -> dict:
     final = Path(job.out_root) / job.split / source.name
     if final.is_dir():
         return {"scene_id": int(source.name), "images": None, "skipped": True}
-    renderer = synth.worker_renderer(Path(job.out_root) / "models")
+    renderer = scene_job.worker_renderer(Path(job.out_root) / "models")
     cv_threads = cv2.getNumThreads()
     cv2.setNumThreads(1)  # bit-identical images, as synth
     try:
@@ -93,7 +93,7 @@ def _render(job: TwinJob, renderer, source: Path, final: Path) -> dict:
     if missing:
         raise TwinError(f"{source / 'scene_camera.json'}: no camera for image(s) {missing[:5]}")
     room = rooms.RECIPES[job.scene_recipe]
-    bank, pool = synth.worker_scenery(job.backgrounds)
+    bank, pool = scene_job.worker_scenery(job.backgrounds)
     geo = {o: layouts.ObjectGeometry(renderer.vertices(o)) for o in renderer.obj_ids}
     rng = np.random.default_rng(np.random.SeedSequence([job.seed, TWIN_SPLIT_INDEX, int(source.name)]))
     if job.image_ids is not None:
@@ -103,10 +103,10 @@ def _render(job: TwinJob, renderer, source: Path, final: Path) -> dict:
         poses = [(p.obj_id, np.asarray(p.cam_R_m2c), np.asarray(p.cam_t_m2c)) for p in gt[im_id]]
         layout = rooms.twin_layout(rng, geo, poses, bank=bank if room.photos else None, pool=pool)
         K = np.asarray(cameras[im_id].K)
-        rgb, depth, quality, rendered = synth.render_room_image(
+        rgb, depth, quality, rendered = scene_job.render_room_image(
             rng, renderer, layout, K, job.width, job.height, room, bank
         )
-        _, infos[im_id] = synth.write_image(tmp, im_id, rgb, depth, quality, layout.objects, rendered)
+        _, infos[im_id] = scene_job.write_image(tmp, im_id, rgb, depth, quality, layout.objects, rendered)
     if job.image_ids is None:
         shutil.copyfile(source / "scene_gt.json", tmp / "scene_gt.json")  # the source's poses, byte for byte
     else:

@@ -237,13 +237,13 @@ def test_cli_presets_are_the_generators():
 
 def test_training_objects_depth_in_range():
     """Every training object's t_z lies in 400-1500 mm, also at the cluster's edge (layouts only)."""
-    from data_prep import layouts, objects
+    from data_prep import layouts, objects, scene_job
 
     geo = {i + 1: layouts.ObjectGeometry(np.asarray(o.mesh.vertices)) for i, o in enumerate(objects.builtin_objects())}
     job = synth.plan_jobs(Path("unused"), synth.PRESETS["demo"], 0, "upright", tuple(geo))[0]
     rng = np.random.default_rng(0)
     depths = np.array(
-        [t[2] for _ in range(150) for _, _, t in synth._image_layout(rng, job, geo, synth.K_LINEMOD).objects]
+        [t[2] for _ in range(150) for _, _, t in scene_job._image_layout(rng, job, geo, synth.K_LINEMOD).objects]
     )
     assert len(depths) > 400
     assert depths.min() >= 400.0 and depths.max() <= 1500.0
