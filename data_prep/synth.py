@@ -93,18 +93,18 @@ PRESETS = {
         test_images_per_object=2,
         test_lmo_scenes=1,
     ),
-    # Two copies of four objects in each training image: ~750 crops per object of the demo's four
-    # from 400 room-recipe images (a room costs more to render than its objects); 100 test crops
-    # per object on each test split: one crop is one point, not ten (rendering and scoring them
-    # costs seconds).
+    # Three copies of three objects in each training image: ~950 crops per object of the demo's
+    # three from 400 room-recipe images (a room costs more to render than its objects); 100 test
+    # crops per object on each test split: one crop is one point, not ten (rendering and scoring
+    # them costs seconds).
     "demo": SynthPreset(
         "demo",
         train_scenes=16,
         images_per_scene=25,
-        objects_per_image=(4, 4),
+        objects_per_image=(3, 3),
         test_images_per_object=100,
         test_lmo_scenes=4,
-        instances_per_object=2,
+        instances_per_object=3,
     ),
     "medium": SynthPreset(
         "medium",
