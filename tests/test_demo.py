@@ -136,3 +136,28 @@ def test_cli_demo_presets_are_the_demo_presets():
     demo_command.add_arguments(parser)
     preset = next(a for a in parser._actions if a.dest == "preset")
     assert sorted(preset.choices) == sorted(demo.PRESETS)
+
+
+def test_the_demo_and_lmo_presets_are_what_the_readme_says():
+    """README "What bin/demo does" and "Real LM-O images" state these settings."""
+    from data_prep import synth
+
+    d = demo.PRESETS["demo"]
+    ae, sp = d.ae(), synth.PRESETS[d.synth_preset]
+    assert d.synth_objects == ("figure", "mug", "plate") and d.scene_recipe == "room"
+    assert (ae.model.image_size, ae.model.width, ae.model.arch, ae.train.max_epochs) == (64, 0.25, "base", 12)
+    assert ae.train.augment_preset == "paper" and d.heads().depth_readout == "size_ratio"
+    assert (sp.train_scenes * sp.images_per_scene, sp.objects_per_image, sp.instances_per_object) == (400, (3, 3), 3)
+    assert (sp.test_images_per_object, sp.test_lmo_scenes * sp.images_per_scene) == (100, 100)
+    lmo = demo.PRESETS["lmo"]
+    ae, sp = lmo.ae(), synth.PRESETS[lmo.synth_preset]
+    assert lmo.synth_objects is None and lmo.scene_recipe == "room"  # every mesh of the LM-O root
+    assert (ae.model.image_size, ae.model.width, ae.train.max_epochs, ae.train.augment_preset) == (64, 0.25, 30, "real")
+    assert lmo.heads().depth_readout == "size_ratio"
+    assert (sp.train_scenes, sp.images_per_scene, sp.objects_per_image) == (96, 25, (5, 8))
+
+
+def test_demo_set_reaches_the_heads_and_refuses_unknown_fields(tmp_path):
+    with pytest.raises(demo.DemoError, match="FIELD one of"):
+        demo.run_demo(tmp_path / "run", preset="tiny", overrides=("heads.depth=1",), progress=False, echo=print)
+    assert not (tmp_path / "run").exists()  # refused before any work

@@ -89,11 +89,6 @@ def run_demo(
     if preset not in PRESETS:
         raise DemoError(f"--preset {preset!r}: expected one of {sorted(PRESETS)}")
     p = PRESETS[preset]
-    out = Path(out)
-    compilation_cache(out / ".jax_cache")
-    workers = workers or os.cpu_count() or 1
-    t0 = time.perf_counter()
-    log = StageLog(echo)
     heads_items = [o.removeprefix("heads.") for o in overrides if o.startswith("heads.")]
     ae_items = [o for o in overrides if not o.startswith("heads.")]
     ae_cfg = ae_config.with_overrides(p.ae(), f"train.seed={seed}", *ae_items)
@@ -101,6 +96,11 @@ def run_demo(
         heads_cfg = heads_lib.with_overrides(p.heads(), *heads_items)
     except heads_lib.HeadsError as err:
         raise DemoError(str(err)) from None
+    out = Path(out)
+    compilation_cache(out / ".jax_cache")
+    workers = workers or os.cpu_count() or 1
+    t0 = time.perf_counter()
+    log = StageLog(echo)
     size = ae_cfg.model.image_size
 
     # 1. data
