@@ -187,7 +187,9 @@ def markdown(report: dict) -> str:
         + " | rot. err. median (deg, up to symmetry) CVML / codebook | t err. median (mm) |",
         "|---|---|---:|" + "---:|" * len(readouts) + "---:|---:|",
     ]
-    for o, e in lm["objects"].items():
+    for o, e in sorted(
+        lm["objects"].items(), key=lambda item: int(item[0])
+    ):  # a report read back from JSON is in string order
         name = metrics.LINEMOD_NAMES.get(int(o), "") if report.get("linemod_names") else ""
         label = f"{name} ({o})" if name else f"obj {o}"
         rot = e["rotation_error_deg_median"]

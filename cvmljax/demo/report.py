@@ -17,7 +17,9 @@ def table(report: dict, names: dict | None = None) -> str:
     readouts = lm["readouts"]
     head = f"{'object':<16}{'metric':<7}{'N':>5}" + "".join(f"{r:>15}" for r in readouts)
     lines = [head, "-" * len(head)]
-    for o, e in lm["objects"].items():
+    for o, e in sorted(
+        lm["objects"].items(), key=lambda item: int(item[0])
+    ):  # a report read back from JSON is in string order
         label = (names or {}).get(int(o)) or f"obj {o}"
         lines.append(
             f"{label:<16}{e['metric']:<7}{e['n']:>5}" + "".join(f"{100 * e['accuracy'][r]:>15.2f}" for r in readouts)
