@@ -125,6 +125,14 @@ def lmo(arch: str = "base") -> AEConfig:
     return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, augment_preset="real"))
 
 
+def lmo_gpu(arch: str = "base") -> AEConfig:
+    """The paper's net for real images on an accelerator (the demo's lmo-gpu preset): 128 px,
+    full width, batch 128, lr 1e-4, the "real" augmentation, 200 epochs at most on ~5,000 crops
+    per object (the paper: 1000 on ~40,000). Not run on this project's CPU machines."""
+    cfg = paper(arch)
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, augment_preset="real", max_epochs=200))
+
+
 def tiny(arch: str = "base") -> AEConfig:
     """The smallest config that runs every code path: 32x32, width 1/16, n = 8 (tests)."""
     return AEConfig(
@@ -133,7 +141,7 @@ def tiny(arch: str = "base") -> AEConfig:
     )
 
 
-PRESETS = {"paper": paper, "demo": demo, "bench": bench, "lmo": lmo, "tiny": tiny}
+PRESETS = {"paper": paper, "demo": demo, "bench": bench, "lmo": lmo, "lmo-gpu": lmo_gpu, "tiny": tiny}
 
 
 def _parse_value(text: str, kind, where: str):

@@ -132,6 +132,16 @@ PRESETS = {
         test_images_per_object=10,
         test_lmo_scenes=1,
     ),
+    # The real-LM-O preset for an accelerator: 3.3x lmo's images, ~5,400 training instances per
+    # object (render it on a many-core machine: ~1 room image per core-second).
+    "lmo-gpu": SynthPreset(
+        "lmo-gpu",
+        train_scenes=320,
+        images_per_scene=25,
+        objects_per_image=(5, 8),
+        test_images_per_object=10,
+        test_lmo_scenes=1,
+    ),
     # The demo's bench preset: 10,000+ crops for each of two objects from 3,700 images (three
     # copies of each object per image), 200 LineMod-like and 100 LM-O-like test images per object.
     "bench": SynthPreset(

@@ -155,6 +155,15 @@ def test_the_demo_and_lmo_presets_are_what_the_readme_says():
     assert (ae.model.image_size, ae.model.width, ae.train.max_epochs, ae.train.augment_preset) == (64, 0.25, 30, "real")
     assert lmo.heads().depth_readout == "size_ratio"
     assert (sp.train_scenes, sp.images_per_scene, sp.objects_per_image) == (96, 25, (5, 8))
+    gpu = demo.PRESETS["lmo-gpu"]
+    ae, sp = gpu.ae(), synth.PRESETS[gpu.synth_preset]
+    assert (ae.model.image_size, ae.model.width, ae.train.max_epochs, ae.train.augment_preset) == (
+        128,
+        1.0,
+        200,
+        "real",
+    )
+    assert (sp.train_scenes * sp.images_per_scene, sp.objects_per_image) == (8000, (5, 8))
 
 
 def test_demo_set_reaches_the_heads_and_refuses_unknown_fields(tmp_path):

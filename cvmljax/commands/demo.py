@@ -15,13 +15,13 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument(
         "--preset",
-        choices=("demo", "medium", "lmo", "bench", "tiny"),
+        choices=("demo", "medium", "lmo", "lmo-gpu", "bench", "tiny"),  # cvmljax.demo.PRESETS (tested)
         default=None,
-        help="demo (default): 4 objects, ~7 minutes on a 2-core CPU; lmo (default with "
-        "--real-lmo): the 8 LM-O objects, ~2,000 room-recipe crops each, real-image "
-        "augmentation; medium: 3x the demo's training images, "
-        "every object (22 minutes for LM-O's 8); bench: 2 objects with 10,000+ crops each "
-        "and a learning curve (47 minutes); tiny: seconds, smoke test",
+        help="demo (default): 3 objects, ~11 minutes on a 2-core CPU; lmo (default with "
+        "--real-lmo): the 8 LM-O objects, ~1,600 room-recipe crops each, real-image "
+        "augmentation, ~2 hours; lmo-gpu: lmo at the paper's 128 px for an accelerator; "
+        "medium: 3x the demo's training images, every object; bench: 2 objects with 10,000+ "
+        "crops each and a learning curve (47 minutes); tiny: seconds, smoke test",
     )
     parser.add_argument(
         "--real-lmo",

@@ -16,7 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--preset",
         default="demo",
-        choices=("tiny", "demo", "medium", "lmo", "bench", "full"),
+        choices=("tiny", "demo", "medium", "lmo", "lmo-gpu", "bench", "full"),  # data_prep.synth.PRESETS (tested)
         help="how much to generate: tiny (tests, seconds), demo (default, 400 training "
         "images, a minute), medium (1200), lmo (2400, 5-8 objects each), bench (3700, three copies of each object "
         "per image), full (6000)",

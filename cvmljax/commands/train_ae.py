@@ -23,10 +23,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory to write")
     parser.add_argument(
         "--preset",
-        choices=("demo", "paper", "bench", "lmo", "tiny"),
+        choices=tuple(config.PRESETS),
         default=None,
         help="config preset (default: demo; with --resume: the run's own config); lmo: the "
-        "demo's net with the real-image augmentation (augment_real)",
+        "demo's net with the real-image augmentation (augment_real); lmo-gpu: the paper's net "
+        "with it",
     )
     parser.add_argument(
         "--arch", choices=config.ARCHS, default=None, help="autoencoder architecture (default: the preset's, CVML-base)"

@@ -100,6 +100,21 @@ PRESETS = {
             "LM-O images with ground-truth boxes.",
         ),
     ),
+    # The lmo preset at the paper's size for a user with a GPU: 128 px full-width CVML-base,
+    # 8,000 training images (~5,400 crops per object), 200 epochs at most. Not run here (no GPU
+    # was lent to this project); synth and prep run on the CPU cores.
+    "lmo-gpu": DemoPreset(
+        "lmo-gpu",
+        synth_preset="lmo-gpu",
+        ae=ae_config.lmo_gpu,
+        heads=_size_ratio_heads,
+        multi_max_epochs=1,
+        tsne_per_object=150,
+        notes=(
+            "The paper's 128 px CVML-base on renders of the LM-O meshes (room recipe), evaluated on "
+            "real LM-O images with ground-truth boxes.",
+        ),
+    ),
     "tiny": DemoPreset(
         "tiny",
         synth_preset="tiny",
