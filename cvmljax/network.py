@@ -68,7 +68,7 @@ class ObjectPredictor:
     model_config: ModelConfig  # the autoencoder's architecture (image_size = crop side S)
     weights: dict  # {"encoder", "batch_stats", "rotation", "centre"}: nested dicts of arrays
     network: Callable  # jitted network(weights, crops_u8, boxes) -> (mu, R, centre)
-    depth: Any  # cvmljax.knn.KnnDepthModel: features [mu, w, h, s], t_z in mm (K_train)
+    depth: Any  # cvmljax.knn.KnnDepthModel of either depth read-out (cvmljax.readout.predict_depth: t_z mm, K_train)
     codebook: Any  # cvmljax.codebook.Codebook or None
     K_train: np.ndarray  # (3, 3) the camera the KNN depths were learnt with
     heads_config: dict  # the run's heads_config.json (provenance)
