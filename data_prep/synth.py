@@ -106,13 +106,15 @@ PRESETS = {
         test_lmo_scenes=4,
         instances_per_object=3,
     ),
+    # The demo's test splits (100 crops per object on each), three times its training images
+    # (each scene is seeded on its own, so the training images do not depend on the test sizes).
     "medium": SynthPreset(
         "medium",
         train_scenes=48,
         images_per_scene=25,
         objects_per_image=(3, 6),
-        test_images_per_object=20,
-        test_lmo_scenes=1,
+        test_images_per_object=100,
+        test_lmo_scenes=4,
     ),
     "full": SynthPreset(
         "full",
