@@ -144,7 +144,9 @@ def tiny(arch: str = "base") -> AEConfig:
 PRESETS = {"paper": paper, "demo": demo, "bench": bench, "lmo": lmo, "lmo-gpu": lmo_gpu, "tiny": tiny}
 
 
-def _parse_value(text: str, kind, where: str):
+def parse_value(text: str, kind, where: str):
+    """`text` as a value of type `kind` (bool: 1/0, true/false, yes/no, on/off; int, float, str), or
+    a ConfigError naming `where`: the one parser of FIELD=VALUE overrides (these and heads')."""
     if kind is bool:
         lowered = text.strip().lower()
         if lowered in ("1", "true", "yes", "on"):
@@ -182,7 +184,7 @@ def with_overrides(cfg: AEConfig, *overrides: str) -> AEConfig:
         if name not in hints:
             known = ", ".join(f.name for f in dataclasses.fields(sub))
             raise ConfigError(f"override {item!r}: unknown field {section}.{name} (known: {known})")
-        changes[section][name] = _parse_value(text.strip(), hints[name], f"{section}.{name}")
+        changes[section][name] = parse_value(text.strip(), hints[name], f"{section}.{name}")
     return dataclasses.replace(
         cfg, **{name: dataclasses.replace(sub, **changes[name]) for name, sub in sections.items()}
     )

@@ -171,6 +171,12 @@ def _num(x, fmt: str = "{:.1f}") -> str:
     return "n/a" if x is None else fmt.format(x)
 
 
+def objects_by_id(linemod: dict) -> list[tuple[str, dict]]:
+    """A linemod report's (obj_id, entry) pairs by obj_id: one read back from JSON has its keys
+    in string order ("10" before "5")."""
+    return sorted(linemod["objects"].items(), key=lambda item: int(item[0]))
+
+
 def markdown(report: dict) -> str:
     """report.md: the LineMod table (read-outs side by side), error medians, BOP19 scores."""
     lm = report["linemod"]
@@ -187,9 +193,7 @@ def markdown(report: dict) -> str:
         + " | rot. err. median (deg, up to symmetry) CVML / codebook | t err. median (mm) |",
         "|---|---|---:|" + "---:|" * len(readouts) + "---:|---:|",
     ]
-    for o, e in sorted(
-        lm["objects"].items(), key=lambda item: int(item[0])
-    ):  # a report read back from JSON is in string order
+    for o, e in objects_by_id(lm):
         name = metrics.LINEMOD_NAMES.get(int(o), "") if report.get("linemod_names") else ""
         label = f"{name} ({o})" if name else f"obj {o}"
         rot = e["rotation_error_deg_median"]

@@ -34,6 +34,7 @@ import numpy as np
 import optax
 
 from cvmljax import atomic
+from cvmljax.config import ConfigError, parse_value
 from cvmljax.geometry import rot6d_to_matrix
 from cvmljax.knn import DEPTH_READOUTS
 
@@ -504,12 +505,10 @@ def load_head(path) -> tuple[MLPHead, dict]:
     return head, meta
 
 
-_TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
-
-
 def with_overrides(cfg: HeadsConfig, *items: str) -> HeadsConfig:
     """cfg with FIELD=VALUE overrides ("depth_readout=size_ratio", "max_epochs=20000"), each
-    value parsed as its field's type; an unknown field or a bad value is a one-line HeadsError."""
+    value parsed as its field's type (cvmljax.config.parse_value); an unknown field or a bad
+    value is a one-line HeadsError."""
     hints = typing.get_type_hints(HeadsConfig)
     changes = {}
     for item in items:
@@ -518,16 +517,10 @@ def with_overrides(cfg: HeadsConfig, *items: str) -> HeadsConfig:
         if not sep or name not in hints:
             known = ", ".join(f.name for f in dataclasses.fields(HeadsConfig))
             raise HeadsError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {known}")
-        kind = hints[name]
         try:
-            if kind is bool:
-                if text.lower() not in _TRUE + _FALSE:
-                    raise ValueError
-                changes[name] = text.lower() in _TRUE
-            else:
-                changes[name] = kind(text)
-        except ValueError:
-            raise HeadsError(f"--set {item!r}: {name} expects a value of type {kind.__name__}") from None
+            changes[name] = parse_value(text, hints[name], name)
+        except ConfigError:
+            raise HeadsError(f"--set {item!r}: {name} expects a value of type {hints[name].__name__}") from None
     return dataclasses.replace(cfg, **changes)
 
 

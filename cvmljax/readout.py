@@ -91,6 +91,11 @@ def depth_feature_count(readout: str, latent_dim: int) -> int:
     return int(latent_dim) + (3 if readout == "reference" else 1)
 
 
+def depth_target_scale(readout: str, boxes_Nx4) -> np.ndarray:
+    """What a depth KNN's target is t_z times (N,): the box diagonal for "size_ratio", 1 for "reference"."""
+    return box_diagonal(boxes_Nx4) if readout == "size_ratio" else np.ones(len(np.asarray(boxes_Nx4).reshape(-1, 4)))
+
+
 def predict_depth(model: knn.KnnDepthModel, mu_NxL, boxes_Nx4, crop_scale_N) -> np.ndarray:
     """t_z (N,) mm in the training camera from a fitted depth KNN of either read-out.
 
@@ -100,7 +105,7 @@ def predict_depth(model: knn.KnnDepthModel, mu_NxL, boxes_Nx4, crop_scale_N) -> 
     distance for.
     """
     pred = model.predict(depth_features(model.readout, mu_NxL, boxes_Nx4, crop_scale_N, model.mu_scale))
-    return pred if model.readout == "reference" else pred / box_diagonal(boxes_Nx4)
+    return pred / depth_target_scale(model.readout, boxes_Nx4)
 
 
 def centre_features(mu_NxL, boxes_Nx4, crop_size: int = 128) -> np.ndarray:
@@ -234,7 +239,7 @@ def fit_depth_on(features_NxF, meta: dict, train_rows, val_rows, *, readout: str
     features = np.asarray(features_NxF)
     K_train = _reference_camera(meta["K"][train_rows])
     ratio = geometry.depth_camera_ratio(meta["K"], K_train)
-    per_size = box_diagonal(meta["crop_box"]) if readout == "size_ratio" else np.ones(len(features))
+    per_size = depth_target_scale(readout, meta["crop_box"])
     target = meta["cam_t_m2c"][:, 2] / ratio * per_size
     centres = geometry.centre_from_translation(meta["cam_t_m2c"][val_rows], meta["K"][val_rows])
     mae = knn.translation_mae_fn(centres, meta["K"][val_rows], meta["cam_t_m2c"][val_rows])

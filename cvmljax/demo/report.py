@@ -4,9 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cvmljax import (
-    learning_curve,
-)
+from cvmljax import evaluate, learning_curve
 from cvmljax.demo.presets import DemoPreset
 from cvmljax.demo.steps import StageLog
 
@@ -17,9 +15,7 @@ def table(report: dict, names: dict | None = None) -> str:
     readouts = lm["readouts"]
     head = f"{'object':<16}{'metric':<7}{'N':>5}" + "".join(f"{r:>15}" for r in readouts)
     lines = [head, "-" * len(head)]
-    for o, e in sorted(
-        lm["objects"].items(), key=lambda item: int(item[0])
-    ):  # a report read back from JSON is in string order
+    for o, e in evaluate.objects_by_id(lm):
         label = (names or {}).get(int(o)) or f"obj {o}"
         lines.append(
             f"{label:<16}{e['metric']:<7}{e['n']:>5}" + "".join(f"{100 * e['accuracy'][r]:>15.2f}" for r in readouts)
