@@ -59,6 +59,15 @@ class Subset:
     def targets(self):
         return None if self.data.targets is None else _IndexedArray(self.data.targets, self.indices)
 
+    @property
+    def masks(self):
+        masks = getattr(self.data, "masks", None)
+        return None if masks is None else _IndexedArray(masks, self.indices)
+
+    @property
+    def backgrounds(self):
+        return getattr(self.data, "backgrounds", None)  # the bank is the folder's, not per crop
+
     def __len__(self) -> int:
         return len(self.indices)
 
@@ -100,14 +109,37 @@ def check_data(data, name: str, image_size: int) -> int:
     return int(data.crops.shape[0])
 
 
+def check_backgrounds(data, name: str, image_size: int):
+    """The masks and photo patches background replacement needs; returns the patches (P, S, S, 3)."""
+    masks, bank = getattr(data, "masks", None), getattr(data, "backgrounds", None)
+    if masks is None or bank is None:
+        lacks = "object masks" if masks is None else "background patches (backgrounds.npy)"
+        raise TrainDataError(
+            f"{name}: train.background_prob > 0 needs shards with {lacks}; shards prepared before "
+            "masks have none: re-run cvml prep with --overwrite (the demo redoes its own)"
+        )
+    if tuple(masks.shape) != (data.crops.shape[0], image_size, image_size) or np.dtype(masks.dtype) != np.uint8:
+        raise TrainDataError(
+            f"{name}.masks: expected uint8 ({data.crops.shape[0]}, {image_size}, {image_size}), "
+            f"got {np.dtype(masks.dtype)} {tuple(masks.shape)}"
+        )
+    if bank.ndim != 4 or tuple(bank.shape[1:]) != (image_size, image_size, 3) or np.dtype(bank.dtype) != np.uint8:
+        raise TrainDataError(
+            f"{name}.backgrounds: expected uint8 (P, {image_size}, {image_size}, 3), "
+            f"got {np.dtype(bank.dtype)} {bank.shape}"
+        )
+    return np.asarray(bank)
+
+
 class BatchFeeder:
     """Host uint8 batches (gathered from memmaps) -> device arrays split along "data".
 
     Each process reads only its own slice of a global batch; jax assembles the global array.
     """
 
-    def __init__(self, data, mesh: Mesh, global_batch: int):
+    def __init__(self, data, mesh: Mesh, global_batch: int, with_masks: bool = False):
         n_dev = mesh.devices.size
+        self.with_masks = with_masks
         if global_batch % n_dev:
             raise ValueError(f"train.batch_size={global_batch}: expected a multiple of the {n_dev} devices")
         self.data, self.global_batch = data, global_batch
@@ -121,10 +153,13 @@ class BatchFeeder:
 
     def batch(self, indices_B: np.ndarray) -> dict:
         local = indices_B[self.local]
-        return {
+        batch = {
             "crops": self._put(np.ascontiguousarray(self.data.crops[local])),
             "targets": self._put(np.ascontiguousarray(self.data.targets[local])),
         }
+        if self.with_masks:
+            batch["masks"] = self._put(np.ascontiguousarray(self.data.masks[local]))
+        return batch
 
     def mask(self, mask_B: np.ndarray) -> jax.Array:
         return self._put(np.ascontiguousarray(mask_B[self.local]))

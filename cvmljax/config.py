@@ -59,6 +59,7 @@ class TrainConfig:
     augment_prob: float = 0.3  # probability of each augmentation, per sample
     random_erasing: bool = False  # RandomErasing after the others (tried and dropped by the paper)
     augment_preset: str = "paper"  # "paper": the reference's three at augment_prob; "real": augment_real's list
+    background_prob: float = 0.0  # per sample: object pasted over a photo patch (cvmljax.background; ours)
     plateau_factor: float = 0.5  # lr multiplier when the validation loss plateaus
     plateau_patience: int = 30  # epochs without relative improvement before reducing the lr
     plateau_threshold: float = 1e-4  # relative improvement that counts as better
@@ -73,6 +74,8 @@ class TrainConfig:
     def __post_init__(self):
         if self.augment_preset not in AUGMENT_PRESETS:
             raise ConfigError(f"train.augment_preset: expected one of {AUGMENT_PRESETS}, got {self.augment_preset!r}")
+        if not 0.0 <= self.background_prob <= 1.0:
+            raise ConfigError(f"train.background_prob: expected a probability in [0, 1], got {self.background_prob}")
 
 
 @dataclass(frozen=True)

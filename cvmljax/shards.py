@@ -5,8 +5,12 @@ One folder per (dataset, split, object, image size), `shard_dir(out, dataset, sp
     plan.json                  what the run will write: arguments, source fingerprint, shard sizes
     shard_00000.crops.npy      uint8 (n, S, S, 3) RGB input crops
     shard_00000.targets.npy    uint8 (n, S, S, 3) clean renders (training splits only)
+    shard_00000.masks.npy      uint8 (n, S, S) the object's visible mask cut like the crop, 0-255
+                               (training splits; optional: older shards have none)
     shard_00000.meta.npz       per-sample metadata arrays (see META_FIELDS), no pickled objects
     shard_00000.json           written last: the shard is finished (count, skips)
+    backgrounds.npy            uint8 (P, S, S, 3) photo patches for background replacement
+                               (cvmljax.background; written with the manifest when every shard has masks)
     manifest.json              written once every shard is finished: the folder is complete
 
 Every file is written under a temporary name and renamed, so a folder holds finished shards
@@ -27,6 +31,7 @@ from cvmljax import atomic
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
+BACKGROUNDS = "backgrounds.npy"
 PLAN = "plan.json"
 TMP_PREFIX = ".tmp-"
 
@@ -97,11 +102,12 @@ def _write_atomic(path: Path, write) -> None:
     atomic.write_with(path, write, tmp_name=tmp_name(path))
 
 
-def write_shard(folder, index: int, crops, targets, meta: dict, record: dict) -> None:
+def write_shard(folder, index: int, crops, targets, meta: dict, record: dict, masks=None) -> None:
     """Write one finished shard: arrays first (each atomic), the JSON record last.
 
     crops, targets: uint8 (n, S, S, 3) (targets may be None); meta: META_FIELDS arrays of
-    length n; record: JSON-serialisable facts about the shard (count, skips) to keep.
+    length n; record: JSON-serialisable facts about the shard (count, skips) to keep;
+    masks: uint8 (n, S, S) visible-object masks or None (the record says which: "has_masks").
     """
     folder = Path(folder)
     stem = shard_stem(index)
@@ -116,9 +122,23 @@ def write_shard(folder, index: int, crops, targets, meta: dict, record: dict) ->
     _write_atomic(folder / f"{stem}.crops.npy", lambda f: np.save(f, np.asarray(crops, np.uint8)))
     if targets is not None:
         _write_atomic(folder / f"{stem}.targets.npy", lambda f: np.save(f, np.asarray(targets, np.uint8)))
+    if masks is not None:
+        masks = np.asarray(masks, np.uint8)
+        if masks.shape != (n, *np.shape(crops)[1:3]):
+            raise ShardFormatError(f"shard {stem}: masks of shape {masks.shape}, expected {(n, *np.shape(crops)[1:3])}")
+        _write_atomic(folder / f"{stem}.masks.npy", lambda f: np.save(f, masks))
     _write_atomic(folder / f"{stem}.meta.npz", lambda f: np.savez(f, **arrays))
     path = folder / f"{stem}.json"
-    atomic.write_json(path, {**record, "index": int(index), "count": int(n)}, tmp_name=tmp_name(path))
+    record = {**record, "index": int(index), "count": int(n), "has_masks": masks is not None}
+    atomic.write_json(path, record, tmp_name=tmp_name(path))
+
+
+def write_backgrounds(folder, patches) -> None:
+    """The folder's photo patches for background replacement, uint8 (P, S, S, 3), atomically."""
+    patches = np.asarray(patches, np.uint8)
+    if patches.ndim != 4 or patches.shape[1] != patches.shape[2] or patches.shape[3] != 3 or not len(patches):
+        raise ShardFormatError(f"{folder}: background patches must be uint8 (P, S, S, 3), got {patches.shape}")
+    _write_atomic(Path(folder) / BACKGROUNDS, lambda f: np.save(f, patches))
 
 
 def shard_finished(folder, index: int, with_targets: bool) -> bool:
@@ -218,13 +238,17 @@ class ShardSet:
 
     crops: LazyArray uint8 (N, S, S, 3); targets: the same or None (test splits);
     meta: META_FIELDS arrays of length N (loaded); manifest: the folder's manifest.json (for a
-    combined set: {"format_version", "image_size", "parts": [manifest, ...]}).
+    combined set: {"format_version", "image_size", "parts": [manifest, ...]}); masks: LazyArray
+    uint8 (N, S, S) or None (test splits, shards made before masks); backgrounds: uint8
+    (P, S, S, 3) photo patches (memory-mapped) or None.
     """
 
     crops: LazyArray
     targets: LazyArray | None
     meta: dict[str, np.ndarray]
     manifest: dict
+    masks: LazyArray | None = None
+    backgrounds: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.crops)
@@ -255,9 +279,21 @@ class ShardSet:
         return np.sort(np.concatenate(train)), np.sort(np.concatenate(val))
 
 
-def _check_part(path: Path, arr: np.ndarray, count: int, size: int) -> None:
-    if arr.shape != (count, size, size, 3) or arr.dtype != np.uint8:
-        raise ShardFormatError(f"{path}: expected uint8 ({count}, {size}, {size}, 3), got {arr.dtype} {arr.shape}")
+def _check_part(path: Path, arr: np.ndarray, count: int, size: int, channels: int | None = 3) -> None:
+    want = (count, size, size) + (() if channels is None else (channels,))
+    if arr.shape != want or arr.dtype != np.uint8:
+        raise ShardFormatError(f"{path}: expected uint8 {want}, got {arr.dtype} {arr.shape}")
+
+
+def _load_backgrounds(folder: Path, manifest: dict, size: int) -> np.ndarray | None:
+    if not manifest.get("backgrounds"):
+        return None
+    path = folder / BACKGROUNDS
+    if not path.is_file():
+        raise ShardFormatError(f"{path}: listed in {MANIFEST} but missing")
+    bank = np.load(path, mmap_mode="r", allow_pickle=False)
+    _check_part(path, bank, int(manifest["backgrounds"]), size)
+    return bank
 
 
 def open_shards(path) -> ShardSet:
@@ -278,7 +314,8 @@ def open_shards(path) -> ShardSet:
         )
     size = int(manifest["image_size"])
     has_targets = bool(manifest["has_targets"])
-    crops, targets, metas = [], [], []
+    has_masks = bool(manifest.get("has_masks", False))  # manifests before masks have no such key
+    crops, targets, masks, metas = [], [], [], []
     for shard in manifest["shards"]:
         stem, count = shard_stem(shard["index"]), int(shard["count"])
         if count == 0:
@@ -291,6 +328,10 @@ def open_shards(path) -> ShardSet:
                 p = folder / f"{stem}.targets.npy"
                 targets.append(np.load(p, mmap_mode="r", allow_pickle=False))
                 _check_part(p, targets[-1], count, size)
+            if has_masks:
+                p = folder / f"{stem}.masks.npy"
+                masks.append(np.load(p, mmap_mode="r", allow_pickle=False))
+                _check_part(p, masks[-1], count, size, channels=None)
             p = folder / f"{stem}.meta.npz"
             with np.load(p, allow_pickle=False) as z:
                 metas.append({name: z[name] for name in META_FIELDS})
@@ -304,7 +345,14 @@ def open_shards(path) -> ShardSet:
     if not crops:
         raise ShardFormatError(f"{folder}: the manifest lists no samples")
     meta = {name: np.concatenate([m[name] for m in metas]) for name in META_FIELDS}
-    return ShardSet(LazyArray(crops), LazyArray(targets) if has_targets else None, meta, manifest)
+    return ShardSet(
+        LazyArray(crops),
+        LazyArray(targets) if has_targets else None,
+        meta,
+        manifest,
+        masks=LazyArray(masks) if has_masks else None,
+        backgrounds=_load_backgrounds(folder, manifest, size),
+    )
 
 
 def combine(sets: list[ShardSet]) -> ShardSet:
@@ -322,4 +370,8 @@ def combine(sets: list[ShardSet]) -> ShardSet:
     meta = {name: np.concatenate([s.meta[name] for s in sets]) for name in META_FIELDS}
     parts = [m for s in sets for m in (s.manifest.get("parts") or [s.manifest])]
     manifest = {"format_version": FORMAT_VERSION, "image_size": sizes.pop(), "parts": parts}
-    return ShardSet(crops, targets, meta, manifest)
+    # Masks and backgrounds only where every part has them: a set is masked everywhere or nowhere.
+    masks = LazyArray([p for s in sets for p in s.masks.parts]) if all(s.masks is not None for s in sets) else None
+    banks = [s.backgrounds for s in sets]
+    backgrounds = np.concatenate(banks) if all(b is not None for b in banks) else None
+    return ShardSet(crops, targets, meta, manifest, masks=masks, backgrounds=backgrounds)

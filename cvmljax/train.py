@@ -33,10 +33,11 @@ import optax
 from flax import nnx, struct
 from jax.sharding import Mesh
 
-from cvmljax import augment, augment_real, checkpoint, losses, models
+from cvmljax import augment, augment_real, background, checkpoint, losses, models
 from cvmljax.batches import (
     BatchFeeder,
     TrainDataError,
+    check_backgrounds,
     check_data,
     epoch_batches,
     validation_loss,
@@ -108,22 +109,33 @@ def to_unit_float(images_uint8: jax.Array) -> jax.Array:
     return images_uint8.astype(jnp.float32) / 255.0
 
 
-def make_train_step(graphdef: nnx.GraphDef, cfg: AEConfig, mesh: Mesh) -> Callable:
+def make_train_step(graphdef: nnx.GraphDef, cfg: AEConfig, mesh: Mesh, backgrounds=None) -> Callable:
     """train_step(state, batch, key) -> (state, metrics), jitted once with the state donated.
 
-    batch: {"crops": uint8 BxSxSx3, "targets": uint8 BxSxSx3} split along "data". key: the run's
+    batch: {"crops": uint8 BxSxSx3, "targets": uint8 BxSxSx3} split along "data", plus "masks"
+    uint8 BxSxS when train.background_prob > 0; backgrounds: its uint8 (P, S, S, 3) photo
+    patches (replicated on the devices, a constant of the step). key: the run's
     base key; the step folds in state.step, so the randomness of step k never depends on how
     the run got there (resume-safe). Augmentation touches the inputs only, never the targets.
     metrics: {"loss", "recon", "kl"} summed over the batch (the reference's per-batch ELBO).
     """
     train, tx = cfg.train, make_optimizer(cfg.train)
     sample = cfg.train.kl_weight > 0  # alpha = 0: a plain autoencoder, z = mu
+    rep, data = replicated(mesh), batch_sharded(mesh)
+    if train.background_prob > 0:
+        if backgrounds is None:
+            raise ValueError("make_train_step: train.background_prob > 0 needs the background patches")
+        backgrounds = jax.device_put(jnp.asarray(backgrounds, jnp.uint8), rep)
 
     def train_step(state: TrainState, batch: dict, key: jax.Array):
         key = jax.random.fold_in(key, state.step)
         augment_key, noise_key = jax.random.split(key)
         crops = to_unit_float(batch["crops"])
         targets = to_unit_float(batch["targets"])
+        if train.background_prob > 0:
+            # Its own key folded from the augmentation's, so runs without it draw exactly as before.
+            bg_key = jax.random.fold_in(augment_key, 0x6B67)
+            crops = background.replace_backgrounds(bg_key, crops, batch["masks"], backgrounds, train.background_prob)
         if train.augment and train.augment_preset == "real":
             crops = augment_real.augment_batch(augment_key, crops)
         elif train.augment:
@@ -147,7 +159,6 @@ def make_train_step(graphdef: nnx.GraphDef, cfg: AEConfig, mesh: Mesh) -> Callab
         metrics = {"loss": loss, "recon": parts["recon"], "kl": parts["kl"]}
         return new_state, metrics
 
-    rep, data = replicated(mesh), batch_sharded(mesh)
     return jax.jit(train_step, in_shardings=(rep, data, rep), out_shardings=(rep, rep), donate_argnums=0)
 
 
@@ -290,10 +301,12 @@ def train_autoencoder(
 
     base_key = jax.random.fold_in(jax.random.key(cfg.train.seed), 1)
     base_key = jax.device_put(base_key, replicated(mesh))
-    train_step = make_train_step(graphdef, cfg, mesh)
+    with_backgrounds = cfg.train.background_prob > 0
+    bank = check_backgrounds(train_data, "train data", S) if with_backgrounds else None
+    train_step = make_train_step(graphdef, cfg, mesh, backgrounds=bank)
     eval_step = make_eval_step(graphdef, mesh)
     reconstruct = make_reconstruct(graphdef)
-    train_feed = BatchFeeder(train_data, mesh, B)
+    train_feed = BatchFeeder(train_data, mesh, B, with_masks=with_backgrounds)
     val_feed = BatchFeeder(val_data, mesh, B)
 
     try:

@@ -42,7 +42,7 @@ class PrepOptions:
 class ObjectPlan:
     obj_id: int
     folder: Path
-    samples: dict[str, np.ndarray]  # META_FIELDS (without the crop/target windows) + image_path
+    samples: dict[str, np.ndarray]  # META_FIELDS (without the crop/target windows) + image_path (+ mask_path)
     shard_counts: list[int]
     dropped_low_visib: int = 0
     skips: Counter = field(default_factory=Counter)
@@ -149,6 +149,17 @@ def _detection_rows(dataset, table, dets, obj_id: int) -> dict[str, np.ndarray]:
     return s
 
 
+def _mask_paths(dataset, samples) -> np.ndarray:
+    """Each training sample's mask_visib PNG ("" where the dataset has none: that shard gets no masks)."""
+    paths = []
+    for scene_id, im_id, inst in zip(samples["scene_id"], samples["im_id"], samples["inst_idx"]):
+        try:
+            paths.append(str(dataset.mask_path(int(scene_id), int(im_id), int(inst), visib=True)))
+        except bop.BopFormatError:
+            paths.append("")
+    return np.array(paths, dtype=object).astype(str)
+
+
 def _take(samples: dict[str, np.ndarray], keep: np.ndarray) -> dict[str, np.ndarray]:
     return {k: v[keep] for k, v in samples.items()}
 
@@ -247,6 +258,8 @@ def plan_dataset(root, split: str, obj_ids, out, options: PrepOptions, name: str
             paths.append(str(path))
         samples = _take(samples, ok)
         samples["image_path"] = np.array(paths, dtype=object)[ok].astype(str)
+        if render:
+            samples["mask_path"] = _mask_paths(dataset, samples)
         if not len(samples["obj_id"]):
             why = ", ".join(f"{k} {v}" for k, v in sorted(plan.skips.items())) or "none found"
             raise PrepError(
@@ -272,6 +285,7 @@ def plan_dataset(root, split: str, obj_ids, out, options: PrepOptions, name: str
             "obj_id": plan.obj_id,
             "image_size": options.image_size,
             "has_targets": render,
+            "with_masks": render,  # training folders cut each crop's mask_visib too (cvmljax.background)
             "source_root": str(root.resolve()),
             "source_fingerprint": fingerprint,
             "arguments": {

@@ -60,7 +60,10 @@ class PrepReport:
         return "\n".join(lines)
 
 
-_COMPARED = ("format_version", "source_fingerprint", "arguments", "samples_digest", "image_size")
+BACKGROUND_PATCHES = 256  # per object folder: 3 MB at 64 px; flips in the train step double them
+BACKGROUND_SEED = 20261216
+# with_masks: folders of a prep before masks (no such key) differ from today's training folders.
+_COMPARED = ("format_version", "source_fingerprint", "arguments", "samples_digest", "image_size", "with_masks")
 
 
 def _prepare_folder(plan: ObjectPlan, record: dict, overwrite: bool) -> None:
@@ -140,6 +143,14 @@ def render_window_target(renderer, obj_id, cam_R_m2c, cam_t_m2c, K, window, size
     return renderer.render_target(obj_id, cam_R_m2c, cam_t_m2c, Kw, size, size)
 
 
+def _cut_mask(path: str, window, size: int) -> np.ndarray:
+    """A 0/255 mask PNG cut and resized exactly like the crop (soft edges where it is scaled)."""
+    mask = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
+    if mask is None:
+        raise crop.CropError(f"cannot read or decode mask {path}")
+    return crop.crop_and_resize(mask[:, :, None], window, size)[:, :, 0]
+
+
 def _make_shard(task: dict) -> dict:
     """Cut, render and write one shard (in a worker); returns its record."""
     folder, index, S = Path(task["folder"]), task["index"], task["image_size"]
@@ -147,6 +158,9 @@ def _make_shard(task: dict) -> dict:
     n = len(samples["obj_id"])
     crops = np.zeros((n, S, S, 3), np.uint8)
     targets = np.zeros((n, S, S, 3), np.uint8) if task["render"] else None
+    mask_paths = samples.get("mask_path")
+    # A shard gets masks only when every sample has one (BOP test splits and some datasets do not).
+    masks = np.zeros((n, S, S), np.uint8) if mask_paths is not None and all(mask_paths) else None
     keep = np.zeros(n, bool)
     skips, examples = Counter(), {}
     cached_path, image = None, None
@@ -174,11 +188,15 @@ def _make_shard(task: dict) -> dict:
                     twin = crop.square_window(samples["bbox_obj"][j])
                 targets[j] = render_window_target(renderer, obj_id, R, t, K, twin, S)
                 samples["target_window"][j] = twin
+            if masks is not None:
+                masks[j] = _cut_mask(mask_paths[j], window, S)
             keep[j] = True
         except crop.CropError as err:
             reason = (
                 "unreadable_image"
                 if image is None
+                else "unreadable_mask"
+                if "mask" in str(err)
                 else "window_outside_image"
                 if "outside" in str(err)
                 else "bad_geometry"
@@ -189,7 +207,15 @@ def _make_shard(task: dict) -> dict:
                 kept.append(f"{where}: {err}")
     meta = {k: samples[k][keep] for k in shards.META_FIELDS}
     record = {"skips": dict(skips), "examples": examples}
-    shards.write_shard(folder, index, crops[keep], None if targets is None else targets[keep], meta, record)
+    shards.write_shard(
+        folder,
+        index,
+        crops[keep],
+        None if targets is None else targets[keep],
+        meta,
+        record,
+        masks=None if masks is None else masks[keep],
+    )
     return {**record, "folder": str(folder), "index": index, "count": int(keep.sum())}
 
 
@@ -210,9 +236,10 @@ def _write_manifest_if_complete(plan: ObjectPlan, record: dict) -> dict:
         "dropped_low_visib": plan.dropped_low_visib,
         "min_visib_fract": record["arguments"]["min_visib_fract"],
     }
-    shard_list, total = [], 0
+    shard_list, total, all_masked = [], 0, True
     for i in done:
         rec = shards.read_json(folder / f"{shards.shard_stem(i)}.json")
+        all_masked &= bool(rec.get("has_masks", False))
         skips.update(rec.get("skips", {}))
         for reason, msgs in rec.get("examples", {}).items():
             kept = examples.setdefault(reason, [])
@@ -221,6 +248,16 @@ def _write_manifest_if_complete(plan: ObjectPlan, record: dict) -> dict:
         total += int(rec["count"])
     status.update(samples=total, skips=dict(skips), examples=examples)
     if status["complete"] and not (folder / shards.MANIFEST).is_file():
+        backgrounds = 0
+        if all_masked and shard_list:
+            from data_prep.photos import PhotoBankError
+
+            # Written before the manifest, so a finished folder never lists a missing bank.
+            try:
+                shards.write_backgrounds(folder, background_patches(plan.obj_id, record["image_size"]))
+                backgrounds = BACKGROUND_PATCHES
+            except PhotoBankError:
+                pass  # no photographs here: the shards keep their masks, background replacement is refused
         manifest = {
             **{k: v for k, v in record.items() if k != "planned_shards"},
             "num_samples": total,
@@ -229,9 +266,21 @@ def _write_manifest_if_complete(plan: ObjectPlan, record: dict) -> dict:
             "skips": dict(skips),
             "skip_examples": examples,
             "shards": shard_list,
+            "has_masks": all_masked and bool(shard_list),
+            "backgrounds": backgrounds,
         }
         atomic.write_json(folder / shards.MANIFEST, manifest, tmp_name=shards.tmp_name(folder / shards.MANIFEST))
     return status
+
+
+def background_patches(obj_id: int, size: int) -> np.ndarray:
+    """BACKGROUND_PATCHES photo patches (uint8 P x S x S x 3) of the default photo bank for one
+    object's folder, seeded by the object id: what cvmljax.background pastes the object over."""
+    from data_prep.photos import PhotoBank
+
+    bank = PhotoBank.default()
+    rng = np.random.default_rng([BACKGROUND_SEED, int(obj_id)])
+    return np.stack([bank.patch(rng, size, size) for _ in range(BACKGROUND_PATCHES)])
 
 
 def _run_tasks(tasks: list[dict], workers: int, init_args: tuple, progress: bool) -> None:

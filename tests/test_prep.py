@@ -167,6 +167,8 @@ def _assert_same(a, b):
 
 
 def test_prep_reads_back_with_right_metadata(tiny_dataset, tmp_path):
+    from data_prep import prep
+
     report = _prep(tiny_dataset, "train_pbr", [2, 5], tmp_path, shard_size=4)
     assert report.complete
     dataset = bop.load_dataset(tiny_dataset, "train_pbr")
@@ -198,6 +200,29 @@ def test_prep_reads_back_with_right_metadata(tiny_dataset, tmp_path):
     assert edge.max(axis=-1).mean() < 0.2 * 255
     train, val = s.split(seed=0)
     assert len(train) + len(val) == len(s) and len(val) >= 1
+    # The visible mask, cut with the crop's window (cvmljax.background pastes the object with it).
+    mask_png = dataset.mask_path(int(s.meta["scene_id"][i]), int(s.meta["im_id"][i]), int(s.meta["inst_idx"][i]))
+    mask = cv2.imread(str(mask_png), cv2.IMREAD_GRAYSCALE)
+    np.testing.assert_array_equal(s.masks[i], crop.crop_and_resize(mask[:, :, None], window, S)[:, :, 0])
+    assert s.masks.shape == (len(s), S, S) and s.manifest["has_masks"]
+    assert s.backgrounds.shape == (prep.BACKGROUND_PATCHES, S, S, 3) and s.backgrounds.std() > 10
+
+
+def test_test_splits_have_no_masks_and_older_folders_are_redone(tiny_dataset, tmp_path):
+    from data_prep import plan
+
+    report = _prep(tiny_dataset, "test", [2], tmp_path)
+    s = shards.open_shards(report.objects[0]["folder"])
+    assert s.masks is None and s.backgrounds is None and not s.manifest["has_masks"]
+    # A training folder of a prep before masks: its plan.json has no with_masks; it is refused
+    # (the demo then redoes it) instead of being reused without masks.
+    _prep(tiny_dataset, "train_pbr", [2], tmp_path)
+    folder = shards.shard_dir(tmp_path, "synth", "train_pbr", 2, S)
+    record = json.loads((folder / shards.PLAN).read_text())
+    del record["with_masks"]
+    (folder / shards.PLAN).write_text(json.dumps(record))
+    with pytest.raises(plan.PrepError, match="with_masks differ.*--overwrite"):
+        _prep(tiny_dataset, "train_pbr", [2], tmp_path)
 
 
 def test_prep_is_deterministic_across_worker_counts(tiny_dataset, tmp_path):

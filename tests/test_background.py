@@ -1,0 +1,153 @@
+"""Background replacement: identity at p = 0, object pixels kept, only the others replaced,
+per-sample draws in range, masks in shards (and old shards without them), the train step's refusal."""
+
+from __future__ import annotations
+
+import json
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cvmljax import atomic, background, batches, config, shards, train
+
+SIDE, P = 16, 5
+
+
+def _inputs(n=6, seed=0):
+    rng = np.random.default_rng(seed)
+    images = rng.uniform(0.0, 1.0, (n, SIDE, SIDE, 3)).astype(np.float32)
+    masks = np.zeros((n, SIDE, SIDE), np.uint8)
+    masks[:, 4:12, 5:11] = 255  # the object
+    masks[:, 4, 5:11] = 128  # a soft edge
+    bank = rng.integers(0, 256, (P, SIDE, SIDE, 3), dtype=np.uint8)
+    return jnp.asarray(images), jnp.asarray(masks), jnp.asarray(bank)
+
+
+def test_probability_zero_is_the_identity():
+    x, m, bank = _inputs()
+    out = background.replace_backgrounds(jax.random.key(1), x, m, bank, 0.0)
+    np.testing.assert_array_equal(np.asarray(out), np.asarray(x))
+
+
+def test_object_pixels_are_kept_and_only_the_others_change():
+    x, m, bank = _inputs()
+    p = background.sample_params(jax.random.key(2), len(x), P, 1.0)
+    out = np.asarray(background.apply_params(x, m.astype(jnp.float32) / 255.0, bank, p))
+    xs, ms, banks = np.asarray(x), np.asarray(m), np.asarray(bank).astype(np.float32) / 255.0
+    for i in range(len(x)):
+        patch = banks[int(p.index[i])]
+        patch = patch[:, ::-1] if bool(p.flip_lr[i]) else patch
+        patch = patch[::-1] if bool(p.flip_ud[i]) else patch
+        obj, bg = ms[i] == 255, ms[i] == 0
+        np.testing.assert_array_equal(out[i][obj], xs[i][obj])
+        np.testing.assert_allclose(out[i][bg], patch[bg], atol=1e-6)
+        edge = ms[i] == 128
+        np.testing.assert_allclose(out[i][edge], (128 / 255) * xs[i][edge] + (127 / 255) * patch[edge], atol=1e-6)
+
+
+def test_parameters_in_range_and_different_per_sample():
+    p = background.sample_params(jax.random.key(3), 4000, P, 0.3)
+    idx = np.asarray(p.index)
+    assert idx.min() == 0 and idx.max() == P - 1
+    assert 0.27 < np.mean(np.asarray(p.replace)) < 0.33
+    assert 0.45 < np.mean(np.asarray(p.flip_lr)) < 0.55 and 0.45 < np.mean(np.asarray(p.flip_ud)) < 0.55
+    x, m, bank = _inputs(8)
+    same = jnp.broadcast_to(x[:1], x.shape)
+    out = np.asarray(background.replace_backgrounds(jax.random.key(4), same, m, jnp.asarray(bank), 1.0))
+    assert len({row.tobytes() for row in out.reshape(8, -1)}) > 1  # samples draw their own patch and flips
+
+
+def test_shapes_are_checked():
+    x, m, bank = _inputs()
+    with pytest.raises(ValueError, match="masks of shape"):
+        background.replace_backgrounds(jax.random.key(0), x, m[:, :8], bank, 0.5)
+    with pytest.raises(ValueError, match="background patches of shape"):
+        background.replace_backgrounds(jax.random.key(0), x, m, bank[:, :8], 0.5)
+    with pytest.raises(config.ConfigError, match="train.background_prob"):
+        config.with_overrides(config.tiny(), "train.background_prob=1.5")
+
+
+def _meta(n):
+    meta = {name: np.zeros((n, *shape), dtype) for name, (shape, dtype) in shards.META_FIELDS.items()}
+    meta["obj_id"][:] = 1
+    return meta
+
+
+def _folder(folder, with_masks: bool, n=(3, 2), size=8):
+    rng = np.random.default_rng(0)
+    masks = []
+    for i, k in enumerate(n):
+        crops = rng.integers(0, 256, (k, size, size, 3), dtype=np.uint8)
+        mask = rng.integers(0, 256, (k, size, size), dtype=np.uint8) if with_masks else None
+        shards.write_shard(folder, i, crops, crops, _meta(k), {}, masks=mask)
+        masks.append(mask)
+    manifest = {
+        "format_version": shards.FORMAT_VERSION,
+        "image_size": size,
+        "has_targets": True,
+        "shards": [{"index": i, "count": k} for i, k in enumerate(n)],
+    }
+    if with_masks:  # what prep writes; a manifest from before masks has neither key
+        shards.write_backgrounds(folder, rng.integers(0, 256, (4, size, size, 3), dtype=np.uint8))
+        manifest.update(has_masks=True, backgrounds=4)
+    atomic.write_json(folder / shards.MANIFEST, manifest, tmp_name=shards.tmp_name(folder / shards.MANIFEST))
+    return np.concatenate(masks) if with_masks else None
+
+
+def test_shards_with_masks_read_back_and_old_ones_still_load(tmp_path):
+    masks = _folder(tmp_path / "new", True)
+    s = shards.open_shards(tmp_path / "new")
+    np.testing.assert_array_equal(np.asarray(s.masks), masks)
+    assert s.backgrounds.shape == (4, 8, 8, 3)
+    assert json.loads((tmp_path / "new" / "shard_00000.json").read_text())["has_masks"] is True
+    assert _folder(tmp_path / "old", False) is None
+    old = shards.open_shards(tmp_path / "old")
+    assert old.masks is None and old.backgrounds is None and len(old) == 5
+    both = shards.combine([s, shards.open_shards(tmp_path / "new")])
+    assert both.masks.shape == (10, 8, 8) and both.backgrounds.shape == (8, 8, 8, 3)
+    assert shards.combine([s, old]).masks is None  # masked everywhere or nowhere
+    (tmp_path / "new" / shards.BACKGROUNDS).unlink()
+    with pytest.raises(shards.ShardFormatError, match="backgrounds.npy: listed in manifest.json but missing"):
+        shards.open_shards(tmp_path / "new")
+
+
+def test_training_with_backgrounds_needs_masked_shards(tmp_path):
+    _folder(tmp_path / "old", False, n=(12,), size=32)
+    old = shards.open_shards(tmp_path / "old")
+    cfg = config.with_overrides(config.tiny(), "train.background_prob=0.5", "train.batch_size=4")
+    with pytest.raises(batches.TrainDataError, match="needs shards with object masks.*--overwrite"):
+        train.train_autoencoder(cfg, old, old, tmp_path / "run")
+    _folder(tmp_path / "new", True, n=(12,), size=32)
+    new = shards.open_shards(tmp_path / "new")
+    result = train.train_autoencoder(
+        cfg, batches.Subset(new, np.arange(8)), batches.Subset(new, np.arange(8, 12)), tmp_path / "run2"
+    )
+    assert result.steps == 2 * 2 and np.isfinite(result.best_val_loss)
+
+
+def test_the_train_step_replaces_backgrounds_of_inputs_only(tmp_path):
+    """Same batch and key: background_prob 1 changes the loss (inputs), while a batch whose masks
+    are all object leaves it as p = 0 does (the targets were never touched)."""
+    from cvmljax.sharding import make_mesh
+
+    cfg0 = config.with_overrides(config.tiny(), "train.augment=false")
+    cfg1 = config.with_overrides(cfg0, "train.background_prob=1.0")
+    mesh = make_mesh()
+    rng = np.random.default_rng(0)
+    crops = rng.integers(0, 256, (8, 32, 32, 3), dtype=np.uint8)
+    bank = rng.integers(0, 256, (3, 32, 32, 3), dtype=np.uint8)
+    data = types.SimpleNamespace(crops=crops, targets=crops[::-1].copy(), masks=np.zeros((8, 32, 32), np.uint8))
+    losses = {}
+    for name, cfg, masks in (("off", cfg0, None), ("bg", cfg1, data.masks), ("all_object", cfg1, data.masks + 255)):
+        graphdef, state = train.init_state(cfg, mesh)
+        step = train.make_train_step(graphdef, cfg, mesh, backgrounds=bank)
+        feed = batches.BatchFeeder(
+            types.SimpleNamespace(crops=crops, targets=data.targets, masks=masks), mesh, 8, masks is not None
+        )
+        _, metrics = step(state, feed.batch(np.arange(8)), jax.random.key(0))
+        losses[name] = float(metrics["loss"])
+    assert losses["bg"] != losses["off"]
+    assert losses["all_object"] == pytest.approx(losses["off"], rel=1e-6)
