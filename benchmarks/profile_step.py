@@ -85,7 +85,7 @@ def main(argv=None) -> int:
     cfg = dataclasses.replace(
         cfg, model=dataclasses.replace(cfg.model, dtype=a.dtype), train=dataclasses.replace(cfg.train, augment=False)
     )  # as train_step.py
-    step, state, data, _, key, _ = train_step.step_on_random_batch(cfg)
+    step, state, data, _, key, _, _ = train_step.step_on_random_batch(cfg)
     size, batch = cfg.model.image_size, cfg.train.batch_size
     compiled = step.lower(state, data, key).compile()
     index = hlo_index(compiled.as_text())

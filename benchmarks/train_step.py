@@ -142,25 +142,31 @@ def cpu_peak_tflops() -> float:
 
 
 def step_on_random_batch(cfg: config_lib.AEConfig):
-    """(jitted step, state, batch on the devices, host batch, key, mesh): random uint8 crops and targets."""
+    """(jitted step, state, batch on the devices, host batch, key, mesh, background patches or None):
+    random uint8 crops and targets (and masks where the config replaces backgrounds)."""
     mesh = train_lib.make_mesh()
     graphdef, state = train_lib.init_state(cfg, mesh)
-    step = train_lib.make_train_step(graphdef, cfg, mesh)
     size, batch = cfg.model.image_size, cfg.train.batch_size
     rng = np.random.default_rng(0)
     host = {k: rng.integers(0, 256, (batch, size, size, 3), dtype=np.uint8) for k in ("crops", "targets")}
-    return step, state, jax.device_put(host, train_lib.batch_sharded(mesh)), host, jax.random.key(0), mesh
+    bank = None
+    if cfg.train.background_prob > 0:  # the object in the middle half, a prep-sized bank of patches
+        host["masks"] = np.zeros((batch, size, size), np.uint8)
+        host["masks"][:, size // 4 : 3 * size // 4, size // 4 : 3 * size // 4] = 255
+        bank = rng.integers(0, 256, (256, size, size, 3), dtype=np.uint8)
+    step = train_lib.make_train_step(graphdef, cfg, mesh, backgrounds=bank)
+    return step, state, jax.device_put(host, train_lib.batch_sharded(mesh)), host, jax.random.key(0), mesh, bank
 
 
 def bench_config(cfg: config_lib.AEConfig, warmup: int, steps: int) -> dict:
     """Times cvmljax.train's step on random uint8 crops and targets; returns the figures."""
-    step, state, data, host, key, mesh = step_on_random_batch(cfg)
+    step, state, data, host, key, mesh, bank = step_on_random_batch(cfg)
     batch = cfg.train.batch_size
 
     def macs_per_image(model_cfg, platform):
         c = dataclasses.replace(cfg, model=model_cfg)
         g, s = nnx.eval_shape(lambda: train_lib.init_state(c))  # shapes only, nothing allocated
-        fn = train_lib.make_train_step(g, c, mesh)
+        fn = train_lib.make_train_step(g, c, mesh, backgrounds=bank)
         return count_macs(jax.make_jaxpr(fn)(s, host, key).jaxpr, platform) / batch
 
     try:
@@ -238,6 +244,12 @@ def main(argv=None) -> int:
         choices=config_lib.AUGMENT_PRESETS,
         help="with --augment: the paper's three transforms or the real-image list (augment_real)",
     )
+    p.add_argument(
+        "--background-prob",
+        type=float,
+        default=0.0,
+        help="include background replacement with this probability (cvmljax.background; default off)",
+    )
     p.add_argument("--warmup", type=int, default=2, help="untimed steps, the first compiles (default 2)")
     p.add_argument("--steps", type=int, default=5, help="timed steps; the median is reported (default 5)")
     p.add_argument(
@@ -257,6 +269,7 @@ def main(argv=None) -> int:
             batch_size=batch,
             augment=a.augment,
             augment_preset=a.augment_preset,
+            background_prob=a.background_prob,
             kl_weight=0.0 if model.arch == "aae" else cfg.train.kl_weight,
         )
         return dataclasses.replace(cfg, model=model, train=train)
