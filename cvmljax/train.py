@@ -279,6 +279,8 @@ def train_autoencoder(
     S = cfg.model.image_size
     n_train = check_data(train_data, "train data", S)
     n_val = check_data(val_data, "validation data", S)
+    with_backgrounds = cfg.train.background_prob > 0
+    bank = check_backgrounds(train_data, "train data", S) if with_backgrounds else None
     B = cfg.train.batch_size
     if n_train < B:
         raise TrainDataError(f"train data: {n_train} crops, fewer than train.batch_size={B}")
@@ -301,8 +303,6 @@ def train_autoencoder(
 
     base_key = jax.random.fold_in(jax.random.key(cfg.train.seed), 1)
     base_key = jax.device_put(base_key, replicated(mesh))
-    with_backgrounds = cfg.train.background_prob > 0
-    bank = check_backgrounds(train_data, "train data", S) if with_backgrounds else None
     train_step = make_train_step(graphdef, cfg, mesh, backgrounds=bank)
     eval_step = make_eval_step(graphdef, mesh)
     reconstruct = make_reconstruct(graphdef)

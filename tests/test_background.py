@@ -114,18 +114,14 @@ def test_shards_with_masks_read_back_and_old_ones_still_load(tmp_path):
         shards.open_shards(tmp_path / "new")
 
 
-def test_training_with_backgrounds_needs_masked_shards(tmp_path):
+def test_training_with_backgrounds_refuses_shards_without_masks(tmp_path):
+    """Refused before anything is written; the demo's changed-config test trains with it end to end."""
     _folder(tmp_path / "old", False, n=(12,), size=32)
     old = shards.open_shards(tmp_path / "old")
     cfg = config.with_overrides(config.tiny(), "train.background_prob=0.5", "train.batch_size=4")
     with pytest.raises(batches.TrainDataError, match="needs shards with object masks.*--overwrite"):
         train.train_autoencoder(cfg, old, old, tmp_path / "run")
-    _folder(tmp_path / "new", True, n=(12,), size=32)
-    new = shards.open_shards(tmp_path / "new")
-    result = train.train_autoencoder(
-        cfg, batches.Subset(new, np.arange(8)), batches.Subset(new, np.arange(8, 12)), tmp_path / "run2"
-    )
-    assert result.steps == 2 * 2 and np.isfinite(result.best_val_loss)
+    assert not (tmp_path / "run").exists()
 
 
 def test_the_train_step_replaces_backgrounds_of_inputs_only(tmp_path):
@@ -140,10 +136,12 @@ def test_the_train_step_replaces_backgrounds_of_inputs_only(tmp_path):
     crops = rng.integers(0, 256, (8, 32, 32, 3), dtype=np.uint8)
     bank = rng.integers(0, 256, (3, 32, 32, 3), dtype=np.uint8)
     data = types.SimpleNamespace(crops=crops, targets=crops[::-1].copy(), masks=np.zeros((8, 32, 32), np.uint8))
-    losses = {}
+    losses, steps = {}, {}
     for name, cfg, masks in (("off", cfg0, None), ("bg", cfg1, data.masks), ("all_object", cfg1, data.masks + 255)):
         graphdef, state = train.init_state(cfg, mesh)
-        step = train.make_train_step(graphdef, cfg, mesh, backgrounds=bank)
+        if cfg not in steps:  # one compilation per config
+            steps[cfg] = train.make_train_step(graphdef, cfg, mesh, backgrounds=bank)
+        step = steps[cfg]
         feed = batches.BatchFeeder(
             types.SimpleNamespace(crops=crops, targets=data.targets, masks=masks), mesh, 8, masks is not None
         )

@@ -9,7 +9,7 @@ import re
 import numpy as np
 import pytest
 
-from cvmljax import cli, demo
+from cvmljax import cli, demo, shards
 
 SUMMARY = re.compile(
     r"^demo summary: lm_cvml=(\S+) lm_codebook=(\S+) lmo_cvml=(\S+) lmo_codebook=(\S+) "
@@ -93,20 +93,24 @@ def test_demo_rerun_reuses_every_finished_stage(demo_runs):
 
 
 def test_demo_changed_config_retrains(demo_runs, monkeypatch):
-    """A different autoencoder config is not silently reused: the AE stage reruns and says so."""
+    """A different autoencoder config is not silently reused: the AE stage reruns and says so.
+    The change turns background replacement on, so this also trains with it end to end (prep's
+    masks and photo patches of the room recipe's training images)."""
     out, _ = demo_runs
-    from cvmljax import config
+    from cvmljax import checkpoint, config
 
     tiny = demo.PRESETS["tiny"]
-    changed = demo.DemoPreset(
-        **{**tiny.__dict__, "ae": lambda: config.with_overrides(tiny.ae(), "train.max_epochs=1", "train.batch_size=2")}
-    )
+    overrides = ("train.max_epochs=1", "train.batch_size=2", "train.background_prob=0.5")
+    changed = demo.DemoPreset(**{**tiny.__dict__, "ae": lambda: config.with_overrides(tiny.ae(), *overrides)})
     monkeypatch.setitem(demo.PRESETS, "tiny", changed)
     lines: list[str] = []
     demo.run_demo(out, preset="tiny", workers=2, progress=False, echo=lines.append)
     assert any("config or data changed" in line for line in lines)
     rows = json.loads((out / "summary.json").read_text())["stages"]
     assert not next(r for r in rows if r["stage"] == "obj 1 autoencoder")["reused"]
+    assert checkpoint.read_config(out / "obj_000001" / "ae").train.background_prob == 0.5
+    masked = shards.open_shards(shards.shard_dir(out / "shards", "synth", "train_pbr", 1, 32))
+    assert masked.masks is not None and masked.backgrounds is not None
 
 
 def test_cli_demo_rejects_unknown_preset(capsys):
