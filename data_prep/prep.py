@@ -222,7 +222,7 @@ def _make_shard(task: dict) -> dict:
 # ---- main side ------------------------------------------------------------------------------
 
 
-def _write_manifest_if_complete(plan: ObjectPlan, record: dict) -> dict:
+def _write_manifest_if_complete(plan: ObjectPlan, record: dict, photos) -> dict:
     """Merge finished shard records into manifest.json once all are there; returns a status."""
     folder = plan.folder
     done = [i for i in range(len(plan.shard_counts)) if shards.shard_finished(folder, i, record["has_targets"])]
@@ -249,15 +249,11 @@ def _write_manifest_if_complete(plan: ObjectPlan, record: dict) -> dict:
     status.update(samples=total, skips=dict(skips), examples=examples)
     if status["complete"] and not (folder / shards.MANIFEST).is_file():
         backgrounds = 0
-        if all_masked and shard_list:
-            from data_prep.photos import PhotoBankError
-
+        bank = photos() if all_masked and shard_list else None
+        if bank is not None:
             # Written before the manifest, so a finished folder never lists a missing bank.
-            try:
-                shards.write_backgrounds(folder, background_patches(plan.obj_id, record["image_size"]))
-                backgrounds = BACKGROUND_PATCHES
-            except PhotoBankError:
-                pass  # no photographs here: the shards keep their masks, background replacement is refused
+            shards.write_backgrounds(folder, background_patches(bank, plan.obj_id, record["image_size"]))
+            backgrounds = BACKGROUND_PATCHES
         manifest = {
             **{k: v for k, v in record.items() if k != "planned_shards"},
             "num_samples": total,
@@ -268,17 +264,40 @@ def _write_manifest_if_complete(plan: ObjectPlan, record: dict) -> dict:
             "shards": shard_list,
             "has_masks": all_masked and bool(shard_list),
             "backgrounds": backgrounds,
+            "backgrounds_source": photos.source if backgrounds else None,
         }
         atomic.write_json(folder / shards.MANIFEST, manifest, tmp_name=shards.tmp_name(folder / shards.MANIFEST))
     return status
 
 
-def background_patches(obj_id: int, size: int) -> np.ndarray:
-    """BACKGROUND_PATCHES photo patches (uint8 P x S x S x 3) of the default photo bank for one
-    object's folder, seeded by the object id: what cvmljax.background pastes the object over."""
-    from data_prep.photos import PhotoBank
+class _Photos:
+    """The photo bank of a prep run, loaded on first use: `--backgrounds DIR`, or the default bank
+    (None where it cannot be built: the shards keep their masks, background replacement is refused)."""
 
-    bank = PhotoBank.default()
+    def __init__(self, folder: str | None):
+        self.source = "default" if folder is None else str(Path(folder).resolve())
+        self.folder, self.bank, self.loaded = folder, None, False
+        if folder is not None:
+            self()  # a bad folder is an error before any work, not after it
+
+    def __call__(self):
+        from data_prep.photos import PhotoBank, PhotoBankError
+
+        if not self.loaded:
+            self.loaded = True
+            if self.folder is not None:
+                self.bank = PhotoBank.from_dir(self.folder)
+            else:
+                try:
+                    self.bank = PhotoBank.default()
+                except PhotoBankError:
+                    self.bank = None
+        return self.bank
+
+
+def background_patches(bank, obj_id: int, size: int) -> np.ndarray:
+    """BACKGROUND_PATCHES photo patches (uint8 P x S x S x 3) of a photo bank for one object's
+    folder, seeded by the object id: what cvmljax.background pastes the object over."""
     rng = np.random.default_rng([BACKGROUND_SEED, int(obj_id)])
     return np.stack([bank.patch(rng, size, size) for _ in range(BACKGROUND_PATCHES)])
 
@@ -334,12 +353,15 @@ def prep_dataset(
     overwrite: bool = False,
     preview: str | None = None,
     progress: bool = False,
+    backgrounds: str | None = None,
 ) -> PrepReport:
     """Prepare shards of (root, split) for each object id (all objects when empty).
 
     Writes <out>/<dataset>/<split>/obj_XXXXXX/s<S>/; see cvmljax.shards for the format.
     workers: processes (default all cores); num_shards / shard_index: run only the shards
-    i with i % num_shards == shard_index (one piece of an array job). Returns a PrepReport.
+    i with i % num_shards == shard_index (one piece of an array job); backgrounds: a folder of
+    photographs for the training folders' background patches (default: the default photo bank;
+    not compared on re-runs: a finished folder keeps its patches). Returns a PrepReport.
     """
     if num_shards < 1 or not 0 <= shard_index < num_shards:
         raise PrepError(f"--shard-index {shard_index} must be in 0..{num_shards - 1}")
@@ -352,6 +374,7 @@ def prep_dataset(
     workers = (os.cpu_count() or 1) if workers is None else int(workers)
     if workers < 1:
         raise PrepError(f"--workers {workers}: expected >= 1")
+    photos = _Photos(backgrounds)
     plans, records = plan_dataset(root, split, obj_ids, out, options, name)
     for plan, record in zip(plans, records):
         _prepare_folder(plan, record, overwrite)
@@ -394,7 +417,7 @@ def prep_dataset(
         for plan in plans:
             stems = [shards.shard_stem(t["index"]) for t in tasks if t["folder"] == str(plan.folder)]
             shards.remove_temporaries(plan.folder, stems)
-    statuses = [_write_manifest_if_complete(p, r) for p, r in zip(plans, records)]
+    statuses = [_write_manifest_if_complete(p, r, photos) for p, r in zip(plans, records)]
     report = PrepReport(statuses, all(s["complete"] for s in statuses))
     if preview and report.complete:
         write_preview(preview, [shards.open_shards(p.folder) for p in plans])

@@ -223,6 +223,19 @@ def test_test_splits_have_no_masks_and_older_folders_are_redone(tiny_dataset, tm
     (folder / shards.PLAN).write_text(json.dumps(record))
     with pytest.raises(plan.PrepError, match="with_masks differ.*--overwrite"):
         _prep(tiny_dataset, "train_pbr", [2], tmp_path)
+    # Redone, with the background patches cut from the user's photographs (here one flat grey one).
+    from data_prep.photos import PhotoBankError
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    cv2.imwrite(str(photos / "grey.png"), np.full((40, 60, 3), 128, np.uint8))
+    _prep(tiny_dataset, "train_pbr", [2], tmp_path, overwrite=True, backgrounds=str(photos))
+    s = shards.open_shards(folder)
+    assert s.manifest["backgrounds_source"] == str(photos.resolve())
+    assert s.backgrounds.reshape(len(s.backgrounds), -1, 3).std(axis=1).max() < 2  # flat patches
+    with pytest.raises(PhotoBankError, match="--backgrounds .*not a folder"):
+        _prep(tiny_dataset, "train_pbr", [2], tmp_path / "other", backgrounds=str(tmp_path / "run"))
+    assert not (tmp_path / "other").exists()  # refused before any work
 
 
 def test_prep_is_deterministic_across_worker_counts(tiny_dataset, tmp_path):

@@ -78,6 +78,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--overwrite", action="store_true", help="replace shards made from another source or other arguments"
     )
+    parser.add_argument(
+        "--backgrounds",
+        default=None,
+        metavar="DIR",
+        help="photographs (JPG/PNG, recursively) for the training folders' background patches "
+        "(train.background_prob); default: the built-in photo bank",
+    )
     parser.add_argument("--preview", default=None, help="write a PNG contact sheet of crops next to targets")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -108,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         preview=args.preview,
         progress=not args.quiet,
+        backgrounds=args.backgrounds,
     )
     print(report.summary())
     if not report.complete:
