@@ -1,9 +1,9 @@
 """Background replacement: identity at p = 0, object pixels kept, only the others replaced,
-per-sample draws in range, masks in shards (and old shards without them), the train step's refusal."""
+per-sample draws in range, the train step's refusal and its inputs-only change (shards with masks:
+tests/test_shards.py; prep's masks and patches: tests/test_prep.py)."""
 
 from __future__ import annotations
 
-import json
 import types
 
 import jax
@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cvmljax import atomic, background, batches, config, shards, train
+from cvmljax import background, batches, config, train
 
 SIDE, P = 16, 5
 
@@ -70,54 +70,11 @@ def test_shapes_are_checked():
         config.with_overrides(config.tiny(), "train.background_prob=1.5")
 
 
-def _meta(n):
-    meta = {name: np.zeros((n, *shape), dtype) for name, (shape, dtype) in shards.META_FIELDS.items()}
-    meta["obj_id"][:] = 1
-    return meta
-
-
-def _folder(folder, with_masks: bool, n=(3, 2), size=8):
-    rng = np.random.default_rng(0)
-    masks = []
-    for i, k in enumerate(n):
-        crops = rng.integers(0, 256, (k, size, size, 3), dtype=np.uint8)
-        mask = rng.integers(0, 256, (k, size, size), dtype=np.uint8) if with_masks else None
-        shards.write_shard(folder, i, crops, crops, _meta(k), {}, masks=mask)
-        masks.append(mask)
-    manifest = {
-        "format_version": shards.FORMAT_VERSION,
-        "image_size": size,
-        "has_targets": True,
-        "shards": [{"index": i, "count": k} for i, k in enumerate(n)],
-    }
-    if with_masks:  # what prep writes; a manifest from before masks has neither key
-        shards.write_backgrounds(folder, rng.integers(0, 256, (4, size, size, 3), dtype=np.uint8))
-        manifest.update(has_masks=True, backgrounds=4)
-    atomic.write_json(folder / shards.MANIFEST, manifest, tmp_name=shards.tmp_name(folder / shards.MANIFEST))
-    return np.concatenate(masks) if with_masks else None
-
-
-def test_shards_with_masks_read_back_and_old_ones_still_load(tmp_path):
-    masks = _folder(tmp_path / "new", True)
-    s = shards.open_shards(tmp_path / "new")
-    np.testing.assert_array_equal(np.asarray(s.masks), masks)
-    assert s.backgrounds.shape == (4, 8, 8, 3)
-    assert json.loads((tmp_path / "new" / "shard_00000.json").read_text())["has_masks"] is True
-    assert _folder(tmp_path / "old", False) is None
-    old = shards.open_shards(tmp_path / "old")
-    assert old.masks is None and old.backgrounds is None and len(old) == 5
-    both = shards.combine([s, shards.open_shards(tmp_path / "new")])
-    assert both.masks.shape == (10, 8, 8) and both.backgrounds.shape == (8, 8, 8, 3)
-    assert shards.combine([s, old]).masks is None  # masked everywhere or nowhere
-    (tmp_path / "new" / shards.BACKGROUNDS).unlink()
-    with pytest.raises(shards.ShardFormatError, match="backgrounds.npy: listed in manifest.json but missing"):
-        shards.open_shards(tmp_path / "new")
-
-
 def test_training_with_backgrounds_refuses_shards_without_masks(tmp_path):
     """Refused before anything is written; the demo's changed-config test trains with it end to end."""
-    _folder(tmp_path / "old", False, n=(12,), size=32)
-    old = shards.open_shards(tmp_path / "old")
+    rng = np.random.default_rng(0)
+    crops = rng.integers(0, 256, (12, 32, 32, 3), dtype=np.uint8)
+    old = types.SimpleNamespace(crops=crops, targets=crops, masks=None, backgrounds=None)  # as shards before masks
     cfg = config.with_overrides(config.tiny(), "train.background_prob=0.5", "train.batch_size=4")
     with pytest.raises(batches.TrainDataError, match="needs shards with object masks.*--overwrite"):
         train.train_autoencoder(cfg, old, old, tmp_path / "run")

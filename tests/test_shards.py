@@ -20,17 +20,21 @@ def _meta(n, obj_id, start=0):
     return meta
 
 
-def _write_folder(folder, obj_id, counts, size=8, with_targets=True, seed=0):
-    """A shard folder written the way prep writes one: shards, then the manifest."""
+def _write_folder(folder, obj_id, counts, size=8, with_targets=True, seed=0, with_masks=False):
+    """A shard folder written the way prep writes one: shards, then the manifest; with_masks:
+    also masks and 4 background patches (a manifest from before masks has neither key).
+    Returns (crops, targets, masks), None where absent."""
     folder.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
-    crops_all, targets_all, start = [], [], 0
+    crops_all, targets_all, masks_all, start = [], [], [], 0
     for i, n in enumerate(counts):
         crops = rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8)
         targets = rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8) if with_targets else None
-        shards.write_shard(folder, i, crops, targets, _meta(n, obj_id, start), {"skips": {}})
+        masks = rng.integers(0, 256, (n, size, size), dtype=np.uint8) if with_masks else None
+        shards.write_shard(folder, i, crops, targets, _meta(n, obj_id, start), {"skips": {}}, masks=masks)
         crops_all.append(crops)
         targets_all.append(targets)
+        masks_all.append(masks)
         start += n
     manifest = {
         "format_version": shards.FORMAT_VERSION,
@@ -39,14 +43,18 @@ def _write_folder(folder, obj_id, counts, size=8, with_targets=True, seed=0):
         "obj_id": obj_id,
         "shards": [{"index": i, "count": n} for i, n in enumerate(counts)],
     }
+    if with_masks:
+        shards.write_backgrounds(folder, rng.integers(0, 256, (4, size, size, 3), dtype=np.uint8))
+        manifest.update(has_masks=True, backgrounds=4)
     atomic.write_json(folder / shards.MANIFEST, manifest, tmp_name=shards.tmp_name(folder / shards.MANIFEST))
     crops = np.concatenate(crops_all)
     targets = np.concatenate(targets_all) if with_targets else None
-    return crops, targets
+    masks = np.concatenate(masks_all) if with_masks else None
+    return crops, targets, masks
 
 
 def test_read_back_is_memory_mapped_and_exact(tmp_path):
-    crops, targets = _write_folder(tmp_path / "a", 1, [5, 5, 3])
+    crops, targets, _ = _write_folder(tmp_path / "a", 1, [5, 5, 3])
     s = shards.open_shards(tmp_path / "a")
     assert len(s) == 13 and s.crops.shape == (13, 8, 8, 3) and s.image_size == 8
     assert all(isinstance(p, np.memmap) for p in s.crops.parts + s.targets.parts)
@@ -58,7 +66,7 @@ def test_read_back_is_memory_mapped_and_exact(tmp_path):
 
 
 def test_lazy_indexing_matches_numpy(tmp_path):
-    crops, _ = _write_folder(tmp_path / "a", 1, [4, 4, 2], with_targets=False)
+    crops, _, _ = _write_folder(tmp_path / "a", 1, [4, 4, 2], with_targets=False)
     lazy = shards.open_shards(tmp_path / "a").crops
     idx = np.array([9, 0, 4, 3, 9, -1])
     np.testing.assert_array_equal(lazy[idx], crops[idx])
@@ -151,3 +159,20 @@ def test_find_shard_dirs(tmp_path):
     assert shards.find_shard_dirs(tmp_path, "lm", "train_pbr", 8, obj_ids=[5]) == found[1:]
     with pytest.raises(shards.ShardFormatError, match="obj_000007"):
         shards.find_shard_dirs(tmp_path, "lm", "train_pbr", 8, obj_ids=[7])
+
+
+def test_shards_with_masks_read_back_and_old_ones_still_load(tmp_path):
+    _, _, masks = _write_folder(tmp_path / "new", 1, [3, 2], with_masks=True)
+    s = shards.open_shards(tmp_path / "new")
+    np.testing.assert_array_equal(np.asarray(s.masks), masks)
+    assert s.backgrounds.shape == (4, 8, 8, 3)
+    assert json.loads((tmp_path / "new" / "shard_00000.json").read_text())["has_masks"] is True
+    assert _write_folder(tmp_path / "old", 1, [3, 2])[2] is None
+    old = shards.open_shards(tmp_path / "old")
+    assert old.masks is None and old.backgrounds is None and len(old) == 5
+    both = shards.combine([s, shards.open_shards(tmp_path / "new")])
+    assert both.masks.shape == (10, 8, 8) and both.backgrounds.shape == (8, 8, 8, 3)
+    assert shards.combine([s, old]).masks is None  # masked everywhere or nowhere
+    (tmp_path / "new" / shards.BACKGROUNDS).unlink()
+    with pytest.raises(shards.ShardFormatError, match="backgrounds.npy: listed in manifest.json but missing"):
+        shards.open_shards(tmp_path / "new")
