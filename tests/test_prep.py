@@ -287,12 +287,21 @@ def test_array_job_pieces_merge_into_one_manifest(tiny_dataset, tmp_path):
         _prep(tiny_dataset, "train_pbr", [5], out, num_shards=2, shard_index=0, overwrite=True)
 
 
-def _children_when(pid, folder, timeout=120.0):
-    """Wait until the first shard of a run is written; return the run's worker processes."""
+def _workers_when(pid, folder, timeout=120.0):
+    """Wait until the first shard of a run is written; return the run's pool workers. Other
+    children may come and go meanwhile (a library's short-lived helper process, already a
+    zombie when listed): those are skipped, not read."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if list(folder.glob("shard_*.json")):
-            return psutil.Process(pid).children(recursive=True)
+            workers = []
+            for child in psutil.Process(pid).children(recursive=True):
+                try:
+                    if "spawn_main" in " ".join(child.cmdline()):
+                        workers.append(child)
+                except (psutil.ZombieProcess, psutil.NoSuchProcess):
+                    continue
+            return workers
         time.sleep(0.02)
     raise AssertionError(f"no shard written in {folder} within {timeout} s")
 
@@ -328,7 +337,7 @@ def test_resume_after_a_real_interruption(tiny_dataset, tmp_path, how):
         text=True,
     )
     folder = shards.shard_dir(out, "synth", "train_pbr", 2, S)
-    workers = [c for c in _children_when(proc.pid, folder) if "spawn_main" in " ".join(c.cmdline())]
+    workers = _workers_when(proc.pid, folder)
     if how == "kill_worker":
         os.kill(workers[-1].pid, signal.SIGKILL)
     else:
