@@ -37,6 +37,12 @@ METRICS_NAME = "metrics.jsonl"
 RESUMABLE_CHANGES = ("train.max_epochs",)
 
 
+def resumable_changes(cfg: AEConfig) -> tuple[str, ...]:
+    """RESUMABLE_CHANGES for cfg's schedule: the cosine one's lr of every epoch depends on
+    max_epochs, so there a changed max_epochs is another run."""
+    return RESUMABLE_CHANGES if cfg.train.lr_schedule == "plateau" else ()
+
+
 class RunDirError(ValueError):
     """A run directory that cannot be used as asked (exists, or holds another config)."""
 
@@ -97,14 +103,14 @@ class RunDir:
         """Creates a run directory, or reopens one to resume with the same config.
 
         Without resume, a directory that already holds a run is refused. With resume, the
-        saved config must equal cfg except in RESUMABLE_CHANGES; a directory without a run
+        saved config must equal cfg except in resumable_changes(cfg); a directory without a run
         yet starts fresh.
         """
         run_dir = Path(run_dir)
         config_path = run_dir / CONFIG_NAME
         if resume and config_path.is_file():
             saved = read_config(run_dir)
-            diff = [d for d in _config_differences(saved, cfg) if d not in RESUMABLE_CHANGES]
+            diff = [d for d in _config_differences(saved, cfg) if d not in resumable_changes(cfg)]
             if diff:
                 raise RunDirError(
                     f"{config_path}: the run was started with a different config ({', '.join(diff)}); "

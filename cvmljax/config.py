@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 ARCHS = ("base", "resnet18", "resnet34", "aae")
 AUGMENT_PRESETS = ("paper", "real")  # cvmljax.augment (the reference's) and cvmljax.augment_real
+LR_SCHEDULES = ("plateau", "cosine")  # cvmljax.plateau (the reference's) and cvmljax.train.cosine_lr (ours)
 DTYPES = ("float32", "bfloat16")
 
 
@@ -60,6 +61,7 @@ class TrainConfig:
     random_erasing: bool = False  # RandomErasing after the others (tried and dropped by the paper)
     augment_preset: str = "paper"  # "paper": the reference's three at augment_prob; "real": augment_real's list
     background_prob: float = 0.0  # per sample: object pasted over a photo patch (cvmljax.background; ours)
+    lr_schedule: str = "plateau"  # "plateau": the reference's; "cosine": per epoch to lr_floor at max_epochs (ours)
     plateau_factor: float = 0.5  # lr multiplier when the validation loss plateaus
     plateau_patience: int = 30  # epochs without relative improvement before reducing the lr
     plateau_threshold: float = 1e-4  # relative improvement that counts as better
@@ -74,6 +76,8 @@ class TrainConfig:
     def __post_init__(self):
         if self.augment_preset not in AUGMENT_PRESETS:
             raise ConfigError(f"train.augment_preset: expected one of {AUGMENT_PRESETS}, got {self.augment_preset!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"train.lr_schedule: expected one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if not 0.0 <= self.background_prob <= 1.0:
             raise ConfigError(f"train.background_prob: expected a probability in [0, 1], got {self.background_prob}")
 

@@ -10,8 +10,9 @@
 Batches come from cvmljax.batches, the mesh from cvmljax.sharding. Schedule: PyTorch's
 ReduceLROnPlateau on the per-epoch validation loss (cvmljax.plateau), then early stopping once
 the lr is at its floor and train.early_stop_patience epochs pass without a new best, at most
-train.max_epochs epochs; the best checkpoint holds the weights of the epoch with the lowest
-validation loss. Reported losses are per crop: the reference's per-batch sums (docs/method.md,
+train.max_epochs epochs (train.lr_schedule="cosine" instead anneals the lr per epoch to its floor
+at max_epochs and runs them all); the best checkpoint holds the weights of the epoch with the
+lowest validation loss. Reported losses are per crop: the reference's per-batch sums (docs/method.md,
 Training and augmentation) summed over the epoch and divided by the number of crops seen;
 ReduceLROnPlateau's relative test is scale-invariant, so this does not change the schedule.
 """
@@ -212,6 +213,19 @@ def plateau_config(train: TrainConfig) -> PlateauConfig:
     )
 
 
+def cosine_lr(train: TrainConfig, epoch: int) -> float:
+    """The lr of `epoch` (0-based) under train.lr_schedule="cosine": half a cosine per epoch
+    from train.learning_rate at epoch 0 down to train.lr_floor at train.max_epochs (PyTorch's
+    CosineAnnealingLR stepped once per epoch, T_max = max_epochs, eta_min = lr_floor)."""
+    floor, top = train.lr_floor, train.learning_rate
+    return floor + (top - floor) * 0.5 * (1.0 + math.cos(math.pi * epoch / train.max_epochs))
+
+
+def epoch_lr(train: TrainConfig, epoch: int, plateau: PlateauState) -> float:
+    """The lr that epoch `epoch` trains with: the plateau controller's, or the cosine schedule's."""
+    return cosine_lr(train, epoch) if train.lr_schedule == "cosine" else plateau.lr
+
+
 def should_stop_early(plateau: PlateauState, pcfg: PlateauConfig, epochs_since_best: int, patience: int) -> bool:
     """The reference's stop: the lr is at its floor and `patience` epochs passed without a new
     best validation loss (a new best is strict, `val < best`, as for keeping the best weights;
@@ -376,7 +390,7 @@ def _epochs(
         return finish(host["stop_reason"])
     host["stop_reason"] = None
 
-    state = set_learning_rate(state, host["plateau"]["lr"], mesh)
+    state = set_learning_rate(state, epoch_lr(cfg.train, host["epoch"], PlateauState(**host["plateau"])), mesh)
     while host["epoch"] < cfg.train.max_epochs:
         epoch = host["epoch"]
         order = epoch_batches(n_train, B, cfg.train.seed, epoch)
@@ -435,8 +449,9 @@ def _epochs(
         epoch_seconds = host["epoch_seconds"] + time.perf_counter() - t0
 
         val_loss = validation_loss(eval_step, state, val_feed, n_val)
-        lr_used = host["plateau"]["lr"]
+        lr_used = epoch_lr(cfg.train, epoch, PlateauState(**host["plateau"]))
         plateau = plateau_step(PlateauState(**host["plateau"]), val_loss, pcfg)
+        next_lr = epoch_lr(cfg.train, epoch + 1, plateau)
         improved = val_loss < host["best_val_loss"]
         done = (epoch + 1) * steps_per_epoch
         if improved:
@@ -448,7 +463,7 @@ def _epochs(
             "epoch": epoch,
             "step": done,
             "lr": lr_used,
-            "next_lr": plateau.lr,
+            "next_lr": next_lr,
             "train_loss": sums["loss"] / n_seen,
             "train_recon": sums["recon"] / n_seen,
             "train_kl": sums["kl"] / n_seen,
@@ -458,7 +473,9 @@ def _epochs(
             "time": time.time(),
         }
         reason = None
-        if should_stop_early(plateau, pcfg, host["epochs_since_best"], cfg.train.early_stop_patience):
+        # The cosine schedule runs its max_epochs: the plateau controller only keeps its books.
+        plateau_stops = cfg.train.lr_schedule == "plateau"
+        if plateau_stops and should_stop_early(plateau, pcfg, host["epochs_since_best"], cfg.train.early_stop_patience):
             reason = "early_stop"
         elif epoch + 1 >= cfg.train.max_epochs:
             reason = "max_epochs"
@@ -478,7 +495,7 @@ def _epochs(
             run.save_best(done, state, host)
         else:
             run.save_latest(done, state, host)
-        state = set_learning_rate(state, plateau.lr, mesh)
+        state = set_learning_rate(state, next_lr, mesh)
         last_epoch = reason is not None or (max_steps is not None and done >= max_steps)
         if jax.process_index() == 0 and (last_epoch or time.perf_counter() - last_plot >= 20.0):
             # matplotlib takes ~0.5 s a figure: at most one every 20 s, and the final one

@@ -94,13 +94,13 @@ def test_demo_rerun_reuses_every_finished_stage(demo_runs):
 
 def test_demo_changed_config_retrains(demo_runs, monkeypatch):
     """A different autoencoder config is not silently reused: the AE stage reruns and says so.
-    The change turns background replacement on, so this also trains with it end to end (prep's
-    masks and photo patches of the room recipe's training images)."""
+    The change turns background replacement and the cosine schedule on, so this also trains with
+    them end to end (prep's masks and photo patches of the room recipe's training images)."""
     out, _ = demo_runs
     from cvmljax import checkpoint, config
 
     tiny = demo.PRESETS["tiny"]
-    overrides = ("train.max_epochs=1", "train.batch_size=2", "train.background_prob=0.5")
+    overrides = ("train.max_epochs=1", "train.batch_size=2", "train.background_prob=0.5", "train.lr_schedule=cosine")
     changed = demo.DemoPreset(**{**tiny.__dict__, "ae": lambda: config.with_overrides(tiny.ae(), *overrides)})
     monkeypatch.setitem(demo.PRESETS, "tiny", changed)
     lines: list[str] = []
@@ -108,9 +108,65 @@ def test_demo_changed_config_retrains(demo_runs, monkeypatch):
     assert any("config or data changed" in line for line in lines)
     rows = json.loads((out / "summary.json").read_text())["stages"]
     assert not next(r for r in rows if r["stage"] == "obj 1 autoencoder")["reused"]
-    assert checkpoint.read_config(out / "obj_000001" / "ae").train.background_prob == 0.5
+    trained = checkpoint.read_config(out / "obj_000001" / "ae").train
+    assert trained.background_prob == 0.5 and trained.lr_schedule == "cosine"
     masked = shards.open_shards(shards.shard_dir(out / "shards", "synth", "train_pbr", 1, 32))
     assert masked.masks is not None and masked.backgrounds is not None
+
+
+def _ae_stage_after(tmp_path, before_cfg, after_cfg, before_record_edit=None):
+    """Runs the demo's AE stage for after_cfg on a folder whose stage record says before_cfg;
+    returns (whether the folder survived until training, the stage's lines)."""
+    import types
+
+    from cvmljax import atomic, stages
+    from cvmljax.demo import steps
+
+    run_dir = tmp_path / "ae"
+    run_dir.mkdir(parents=True)
+    (run_dir / "metrics.jsonl").write_text("{}\n")
+    record = steps._ae_record(before_cfg, [])
+    if before_record_edit:
+        before_record_edit(record)
+    atomic.write_json(run_dir / steps._AE_STAGE, {"fingerprint": stages.fingerprint(record), "inputs": record})
+    kept = []
+
+    def train_fn():
+        kept.append((run_dir / "metrics.jsonl").is_file())
+        return types.SimpleNamespace(stop_reason="max_epochs", epochs_completed=1, best_val_loss=1.0, best_epoch=0)
+
+    lines: list[str] = []
+    steps.train_ae_stage(steps.StageLog(echo=lines.append), "ae", run_dir, after_cfg, [], False, train_fn)
+    return kept[0], lines
+
+
+def test_ae_stage_keeps_runs_of_the_same_config_and_continues_longer_ones(tmp_path):
+    from cvmljax import config
+
+    cfg = config.with_overrides(config.demo(), "train.max_epochs=12")
+
+    def older(record):  # a run recorded before background_prob and lr_schedule existed
+        del record["config"]["train"]["background_prob"], record["config"]["train"]["lr_schedule"]
+
+    kept, lines = _ae_stage_after(tmp_path / "a", cfg, cfg, older)
+    assert kept and not any("afresh" in ln or "continuing" in ln for ln in lines)
+    # More epochs of the plateau schedule: continued, not retrained (the resume is exact).
+    longer = config.with_overrides(cfg, "train.max_epochs=20")
+    kept, lines = _ae_stage_after(tmp_path / "b", cfg, longer, older)
+    assert kept and any("train.max_epochs 12 -> 20: continuing" in ln for ln in lines)
+    # Fewer epochs, another field, or a cosine schedule (its lr depends on max_epochs): afresh.
+    for name, after, before in [
+        ("c", config.with_overrides(cfg, "train.max_epochs=8"), cfg),
+        ("d", config.with_overrides(longer, "train.kl_weight=0.5"), cfg),
+        (
+            "e",
+            config.with_overrides(longer, "train.lr_schedule=cosine"),
+            config.with_overrides(cfg, "train.lr_schedule=cosine"),
+        ),
+        ("f", config.with_overrides(cfg, "train.background_prob=0.5"), cfg),
+    ]:
+        kept, lines = _ae_stage_after(tmp_path / name, before, after)
+        assert not kept and any("training afresh" in ln for ln in lines), name
 
 
 def test_cli_demo_rejects_unknown_preset(capsys):

@@ -132,6 +132,48 @@ def test_plateau_paper_numbers_reach_the_floor():
     assert state.lr == pytest.approx(1e-4 / 64) and not at_floor(state, cfg)
 
 
+def test_cosine_schedule_is_pytorchs_cosine_annealing_per_epoch():
+    t = config.TrainConfig(learning_rate=1e-3, lr_floor=1e-6, max_epochs=12, lr_schedule="cosine")
+    lrs = [train.cosine_lr(t, e) for e in range(13)]
+    assert lrs[0] == pytest.approx(1e-3) and lrs[12] == pytest.approx(1e-6)
+    assert lrs[6] == pytest.approx((1e-3 + 1e-6) / 2)
+    assert all(a > b for a, b in zip(lrs, lrs[1:]))
+    # torch.optim.lr_scheduler.CosineAnnealingLR's closed form, eta_min + (base - eta_min) (1 + cos(pi e / T)) / 2
+    assert lrs[3] == pytest.approx(1e-6 + (1e-3 - 1e-6) * (1 + np.cos(np.pi * 3 / 12)) / 2)
+    # The plateau schedule's lr is the controller's, whatever the epoch.
+    plateau = dataclasses.replace(t, lr_schedule="plateau")
+    assert train.epoch_lr(plateau, 7, PlateauState(lr=2.5e-4)) == 2.5e-4
+    assert train.epoch_lr(t, 7, PlateauState(lr=2.5e-4)) == pytest.approx(lrs[7])
+    with pytest.raises(config.ConfigError, match="train.lr_schedule"):
+        config.TrainConfig(lr_schedule="step")
+
+
+def test_cosine_schedule_trains_every_epoch_at_its_lr(tmp_path):
+    # Patience 0: the plateau controller would cut the lr after any epoch without a new best, and
+    # stop at its floor; under the cosine schedule every epoch trains at the scheduled lr.
+    cfg = tiny_cfg(max_epochs=3, lr_schedule="cosine", learning_rate=3e-3, plateau_patience=0, early_stop_patience=0)
+    tr, va = blob_data()
+    result = train.train_autoencoder(cfg, tr, va, tmp_path / "run")
+    assert result.stop_reason == "max_epochs" and result.epochs_completed == 3
+    lines = _metrics(tmp_path / "run")
+    assert [ln["lr"] for ln in lines] == pytest.approx([train.cosine_lr(cfg.train, e) for e in range(3)])
+    assert [ln["next_lr"] for ln in lines] == pytest.approx([train.cosine_lr(cfg.train, e) for e in range(1, 4)])
+
+
+def test_a_cosine_run_resumes_only_with_its_own_max_epochs(tmp_path):
+    # The plateau schedule ignores max_epochs until the end, so a resume may raise it; the cosine
+    # schedule's every lr depends on it.
+    for schedule, refused in (("plateau", False), ("cosine", True)):
+        cfg = tiny_cfg(lr_schedule=schedule)
+        RunDir.open(tmp_path / schedule, cfg, resume=False).close()
+        longer = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_epochs=5))
+        if refused:
+            with pytest.raises(RunDirError, match="train.max_epochs"):
+                RunDir.open(tmp_path / schedule, longer, resume=True)
+        else:
+            RunDir.open(tmp_path / schedule, longer, resume=True).close()
+
+
 # ---------------------------------------------------------------- batches, steps
 
 
