@@ -30,6 +30,7 @@ from data_prep.plan import (
     mesh_path,
     plan_dataset,
 )
+from data_prep.workers import end_with_parent
 
 
 @dataclass
@@ -99,6 +100,7 @@ _WORKER: dict = {}
 
 def _worker_init(models_dir: str, obj_ids: list[int], render: bool, pool: bool) -> None:
     if pool:
+        end_with_parent()
         # One process per core already: Mesa's llvmpipe rasterising in the calling thread and
         # single-threaded OpenCV avoid oversubscribing the cores.
         os.environ.setdefault("LP_NUM_THREADS", "0")

@@ -59,6 +59,7 @@ from data_prep.scene_job import (
     SynthError,
     render_scene_job,
 )
+from data_prep.workers import end_with_parent
 
 # Version 1 is the "plane" recipe (unchanged since); version 2 made "room" the default for
 # upright training scenes. A dataset records its version and recipe in synth_config.json.
@@ -384,7 +385,7 @@ def run_jobs(fn, jobs: list, workers: int, progress: bool, desc: str) -> list:
         import multiprocessing
 
         # spawn: a fresh interpreter per worker, so no GL or thread state is inherited by fork.
-        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        with multiprocessing.get_context("spawn").Pool(workers, initializer=end_with_parent) as pool:
             for result in pool.imap_unordered(fn, jobs):
                 results.append(result)
                 bar.update()
