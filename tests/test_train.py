@@ -151,7 +151,7 @@ def test_cosine_schedule_is_pytorchs_cosine_annealing_per_epoch():
 def test_cosine_schedule_trains_every_epoch_at_its_lr(tmp_path):
     # Patience 0: the plateau controller would cut the lr after any epoch without a new best, and
     # stop at its floor; under the cosine schedule every epoch trains at the scheduled lr.
-    cfg = tiny_cfg(max_epochs=3, lr_schedule="cosine", learning_rate=3e-3, plateau_patience=0, early_stop_patience=0)
+    cfg = tiny_cfg(max_epochs=3, lr_schedule="cosine", plateau_patience=0, early_stop_patience=0)
     tr, va = blob_data()
     result = train.train_autoencoder(cfg, tr, va, tmp_path / "run")
     assert result.stop_reason == "max_epochs" and result.epochs_completed == 3
