@@ -310,40 +310,46 @@ def _workers_when(pid, folder, timeout=120.0):
 def test_resume_after_a_real_interruption(tiny_dataset, tmp_path, how):
     full = tmp_path / "full"
     _prep(tiny_dataset, "train_pbr", [2, 5], full, shard_size=1)
-    out = tmp_path / "cut"
-    cmd = [
-        sys.executable,
-        "-m",
-        "cvmljax.cli",
-        "prep",
-        str(tiny_dataset),
-        "--obj-ids",
-        "2",
-        "5",
-        "--out",
-        str(out),
-        "--shard-size",
-        "1",
-        "--workers",
-        "2",
-        "--quiet",
-    ]
-    proc = subprocess.Popen(
-        cmd,
-        cwd=Path(__file__).resolve().parents[1],
-        start_new_session=True,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    folder = shards.shard_dir(out, "synth", "train_pbr", 2, S)
-    workers = _workers_when(proc.pid, folder)
-    if how == "kill_worker":
-        os.kill(workers[-1].pid, signal.SIGKILL)
-    else:
-        os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C sends
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode != 0
+    # The kill must land while shards are left to make (9 of them, ~0.3 s each): on a loaded
+    # machine the last ones can be done before it does, and the run then rightly succeeds. Such
+    # an attempt is repeated; a run that ignored a dead worker would succeed every time.
+    for attempt in range(3):
+        out = tmp_path / f"cut{attempt}"
+        cmd = [
+            sys.executable,
+            "-m",
+            "cvmljax.cli",
+            "prep",
+            str(tiny_dataset),
+            "--obj-ids",
+            "2",
+            "5",
+            "--out",
+            str(out),
+            "--shard-size",
+            "1",
+            "--workers",
+            "2",
+            "--quiet",
+        ]
+        proc = subprocess.Popen(
+            cmd,
+            cwd=Path(__file__).resolve().parents[1],
+            start_new_session=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        folder = shards.shard_dir(out, "synth", "train_pbr", 2, S)
+        workers = _workers_when(proc.pid, folder)
+        if how == "kill_worker":
+            os.kill(workers[-1].pid, signal.SIGKILL)
+        else:
+            os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C sends
+        _, err = proc.communicate(timeout=120)
+        if proc.returncode != 0:
+            break
+    assert proc.returncode != 0, f"{attempt + 1} runs finished despite the interruption"
     assert "error" in err or "interrupted" in err
     objects = [shards.shard_dir(out, "synth", "train_pbr", o, S) for o in (2, 5)]
     assert not any((f / shards.MANIFEST).exists() for f in objects), "the run should be cut short"
