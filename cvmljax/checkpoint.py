@@ -75,7 +75,8 @@ def looks_like_run(run_dir) -> bool:
     return (run_dir / CONFIG_NAME).exists() or (run_dir / "checkpoints").exists()
 
 
-def _config_differences(a: AEConfig, b: AEConfig) -> list[str]:
+def config_differences(a: AEConfig, b: AEConfig) -> list[str]:
+    """The fields ("section.key") in which a and b differ."""
     flat_a, flat_b = config_to_dict(a), config_to_dict(b)
     return [f"{s}.{k}" for s in flat_a for k in flat_a[s] if flat_a[s][k] != flat_b[s].get(k)]
 
@@ -110,7 +111,7 @@ class RunDir:
         config_path = run_dir / CONFIG_NAME
         if resume and config_path.is_file():
             saved = read_config(run_dir)
-            diff = [d for d in _config_differences(saved, cfg) if d not in resumable_changes(cfg)]
+            diff = [d for d in config_differences(saved, cfg) if d not in resumable_changes(cfg)]
             if diff:
                 raise RunDirError(
                     f"{config_path}: the run was started with a different config ({', '.join(diff)}); "

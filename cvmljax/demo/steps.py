@@ -117,11 +117,6 @@ def prep_split(
     return folders
 
 
-# Config fields added after runs were made, with the value that trains exactly as those runs did:
-# a field at that value, or missing, compares equal, so a run folder from before it stays current.
-_ADDED_FIELDS = (("train", "background_prob", 0.0), ("train", "lr_schedule", "plateau"))
-
-
 def _ae_record(cfg, shard_dirs) -> dict:
     return {
         "config": dataclasses.asdict(cfg),
@@ -129,17 +124,24 @@ def _ae_record(cfg, shard_dirs) -> dict:
     }
 
 
-def _comparable(record: dict, max_epochs: int | None = None) -> str:
-    """The fingerprint of an AE stage record without the added fields at their old value (and
-    with train.max_epochs replaced, when given)."""
-    record = json.loads(json.dumps(record, default=str))
-    train_cfg = record["config"]["train"]
-    for section, key, old_value in _ADDED_FIELDS:
-        if record["config"][section].get(key, old_value) == old_value:
-            record["config"][section].pop(key, None)
-    if max_epochs is not None:
-        train_cfg["max_epochs"] = max_epochs
-    return stages.fingerprint(record)
+def _ae_stage_change(before: dict | None, record: dict, cfg) -> str:
+    """How the run in the folder (its stage record `before`) stands to `record`: "same";
+    "longer" when only a smaller train.max_epochs differs and checkpoint.resumable_changes lets
+    the run continue (the resume then ends where a fresh run would); else "other". The recorded
+    config is read as a run's config.json is (checkpoint.config_from_dict): fields added since
+    take their defaults, which train as before, so older run folders stay current."""
+    try:
+        old = checkpoint.config_from_dict(before["config"])
+        same_data = before["shards"] == record["shards"]
+    except (KeyError, TypeError, ValueError):
+        return "other"
+    diff = checkpoint.config_differences(old, cfg)
+    if not same_data:
+        return "other"
+    if not diff:
+        return "same"
+    more_epochs = diff == ["train.max_epochs"] and old.train.max_epochs < cfg.train.max_epochs
+    return "longer" if more_epochs and "train.max_epochs" in checkpoint.resumable_changes(cfg) else "other"
 
 
 def train_ae_stage(
@@ -151,14 +153,13 @@ def train_ae_stage(
     if run_dir.exists():
         try:
             before = json.loads(marker.read_text())["inputs"]
-            same = _comparable(before) == _comparable(record)
         except (OSError, ValueError, KeyError, TypeError):
-            before, same = None, False
-        longer = not same and _only_more_epochs(before, record, cfg)
-        if longer:
+            before = None
+        change = _ae_stage_change(before, record, cfg)
+        if change == "longer":
             old = before["config"]["train"]["max_epochs"]
             log.echo(f"[demo] {stage}: train.max_epochs {old} -> {cfg.train.max_epochs}: continuing {run_dir}")
-        elif not same:
+        elif change == "other":
             log.echo(f"[demo] {stage}: config or data changed since {run_dir} was trained: training afresh")
             shutil.rmtree(run_dir)
     epochs_before = _epochs_logged(run_dir)
@@ -174,19 +175,6 @@ def train_ae_stage(
         f"{result.best_val_loss:.1f} per crop (epoch {result.best_epoch + 1})",
     )
     return result
-
-
-def _only_more_epochs(before: dict | None, record: dict, cfg) -> bool:
-    """True when the run in the folder (its stage record `before`) differs from `record` only in
-    a smaller train.max_epochs, and continuing it ends exactly where a fresh run would
-    (checkpoint.resumable_changes: the plateau schedule; train_autoencoder's resume is exact)."""
-    if before is None or "train.max_epochs" not in checkpoint.resumable_changes(cfg):
-        return False
-    try:
-        old_epochs = int(before["config"]["train"]["max_epochs"])
-        return old_epochs < cfg.train.max_epochs and _comparable(before, cfg.train.max_epochs) == _comparable(record)
-    except (KeyError, TypeError, ValueError):
-        return False
 
 
 def _epochs_logged(run_dir: Path) -> int:
