@@ -287,6 +287,11 @@ def test_array_job_pieces_merge_into_one_manifest(tiny_dataset, tmp_path):
         _prep(tiny_dataset, "train_pbr", [5], out, num_shards=2, shard_index=0, overwrite=True)
 
 
+def _cli_prep(root, *args) -> list[str]:
+    """The command line of `cvml prep ROOT ARGS...` as a subprocess runs it."""
+    return [sys.executable, "-m", "cvmljax.cli", "prep", str(root), *map(str, args)]
+
+
 def _workers_when(pid, folder, timeout=120.0):
     """Wait until the first shard of a run is written; return the run's pool workers. Other
     children may come and go meanwhile (a library's short-lived helper process, already a
@@ -315,23 +320,9 @@ def test_resume_after_a_real_interruption(tiny_dataset, tmp_path, how):
     # an attempt is repeated; a run that ignored a dead worker would succeed every time.
     for attempt in range(3):
         out = tmp_path / f"cut{attempt}"
-        cmd = [
-            sys.executable,
-            "-m",
-            "cvmljax.cli",
-            "prep",
-            str(tiny_dataset),
-            "--obj-ids",
-            "2",
-            "5",
-            "--out",
-            str(out),
-            "--shard-size",
-            "1",
-            "--workers",
-            "2",
-            "--quiet",
-        ]
+        cmd = _cli_prep(
+            tiny_dataset, "--obj-ids", "2", "5", "--out", out, "--shard-size", "1", "--workers", "2", "--quiet"
+        )
         proc = subprocess.Popen(
             cmd,
             cwd=Path(__file__).resolve().parents[1],
@@ -468,24 +459,20 @@ def test_detections_keep_the_best_box_per_object(tiny_dataset, tmp_path):
 
 def test_cli_prep_with_preview(tiny_dataset, tmp_path):
     preview = tmp_path / "sheet.png"
-    cmd = [
-        sys.executable,
-        "-m",
-        "cvmljax.cli",
-        "prep",
-        str(tiny_dataset),
+    cmd = _cli_prep(
+        tiny_dataset,
         "--obj-ids",
         "1",
         "--size",
         "64",
         "--out",
-        str(tmp_path / "out"),
+        tmp_path / "out",
         "--workers",
         "1",
         "--quiet",
         "--preview",
-        str(preview),
-    ]
+        preview,
+    )
     run = subprocess.run(cmd, cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
     assert "samples" in run.stdout
