@@ -2,11 +2,12 @@
 
 Layout of RUN_DIR:
   config.json               the AEConfig of the run (written once, atomically)
-  checkpoints/latest/<step> the two newest "latest" checkpoints (every N steps, and the end of
-                            each epoch that sets no new best)
-  checkpoints/best/<step>   the weights of the best validation epoch (one kept); an epoch that
-                            sets a new best is saved here only, so a run resumes from the newer
-                            of latest and best (one orbax save per epoch, not two)
+  checkpoints/latest/<step> the two newest "latest" checkpoints (every N steps, and an epoch's
+                            end once train.checkpoint_every_seconds passed since the last save)
+  checkpoints/best/<step>   the weights of the best validation epoch (one kept); a best epoch is
+                            saved here only, so a run resumes from the newer of latest and best
+                            (one orbax save, not two); one between two saves waits as a device
+                            copy and is written before the next save (cvmljax.train)
   metrics.jsonl             one JSON line per finished epoch
   curves.png, recon/epoch_XXXX.png
 
@@ -33,14 +34,16 @@ from cvmljax.config import AEConfig, ModelConfig, TrainConfig
 
 CONFIG_NAME = "config.json"
 METRICS_NAME = "metrics.jsonl"
-# Fields a resumed run may change without changing the weights it ends with so far.
-RESUMABLE_CHANGES = ("train.max_epochs",)
+# Fields a resumed run may change without changing the weights it ends with so far (the
+# checkpoint cadence only decides how much a kill loses).
+CADENCE_FIELDS = ("train.checkpoint_every_steps", "train.checkpoint_every_seconds")
+RESUMABLE_CHANGES = ("train.max_epochs", *CADENCE_FIELDS)
 
 
 def resumable_changes(cfg: AEConfig) -> tuple[str, ...]:
     """RESUMABLE_CHANGES for cfg's schedule: the cosine one's lr of every epoch depends on
     max_epochs, so there a changed max_epochs is another run."""
-    return RESUMABLE_CHANGES if cfg.train.lr_schedule == "plateau" else ()
+    return RESUMABLE_CHANGES if cfg.train.lr_schedule == "plateau" else CADENCE_FIELDS
 
 
 class RunDirError(ValueError):

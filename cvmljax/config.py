@@ -72,6 +72,9 @@ class TrainConfig:
     val_fraction: float = 0.1  # share of the crops held out for validation
     recon_grid_every: int = 5  # epochs between reconstruction-grid PNGs (0 = never)
     checkpoint_every_steps: int = 500  # steps between mid-epoch 'latest' checkpoints (0 = epoch ends only)
+    # An epoch's end is saved once this long passed since the last save (0 = every epoch end);
+    # the last epoch always is. A kill loses at most this much work: the resume replays it bitwise.
+    checkpoint_every_seconds: float = 30.0
 
     def __post_init__(self):
         if self.augment_preset not in AUGMENT_PRESETS:
@@ -80,6 +83,8 @@ class TrainConfig:
             raise ConfigError(f"train.lr_schedule: expected one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if not 0.0 <= self.background_prob <= 1.0:
             raise ConfigError(f"train.background_prob: expected a probability in [0, 1], got {self.background_prob}")
+        if not self.checkpoint_every_seconds >= 0:
+            raise ConfigError(f"train.checkpoint_every_seconds: expected >= 0, got {self.checkpoint_every_seconds}")
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,7 @@
   make_train_step(...)            train_step(state, batch, key) -> (state, metrics), jitted once
   make_eval_step(...)             eval_step(state, batch, mask) -> summed squared error from mu
   train_autoencoder(cfg, ...)     the loop: plateau lr, early stop, checkpoints, metrics, plots
+  CheckpointCadence               when the loop saves (at most every train.checkpoint_every_seconds)
   load_autoencoder(run_dir)       the trained model of a run directory (cvmljax.checkpoint)
 
 Batches come from cvmljax.batches, the mesh from cvmljax.sharding. Schedule: PyTorch's
@@ -19,6 +20,7 @@ ReduceLROnPlateau's relative test is scale-invariant, so this does not change th
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
@@ -269,6 +271,43 @@ def _fresh_host_state(cfg: AEConfig, n_train: int, n_val: int) -> dict:
     }
 
 
+class CheckpointCadence:
+    """When the epoch loop writes checkpoints. An epoch end is saved once
+    train.checkpoint_every_seconds passed since the last save (the last epoch always is): an
+    orbax save costs ~0.7 s, as much as a whole demo-size epoch's steps. A new best epoch in
+    between is kept as a device copy and written before any later save, so the newest
+    checkpoint on disk never hides an unwritten best; a kill loses at most that much work (the
+    resume replays it bitwise) and an exception still writes the pending best."""
+
+    def __init__(self, run: checkpoint.RunDir, every_seconds: float, clock: Callable[[], float] = time.perf_counter):
+        self.run, self.every_seconds, self.clock = run, every_seconds, clock
+        self.last = clock()
+        self.best = None  # (step, state copy, host copy) of a best epoch not on disk yet
+
+    def flush_best(self) -> None:
+        if self.best is not None:
+            step, state, host = self.best
+            self.best = None
+            self.run.save_best(step, state, host)
+
+    def latest(self, step: int, state: TrainState, host: dict) -> None:
+        self.flush_best()
+        self.run.save_latest(step, state, host)
+        self.last = self.clock()
+
+    def epoch_end(self, step: int, state: TrainState, host: dict, *, improved: bool, force: bool) -> None:
+        due = force or self.clock() - self.last >= self.every_seconds
+        if improved and due:  # a resume takes the newer of best and latest: one save, not two
+            self.best = None  # superseded by this one
+            self.run.save_best(step, state, host)
+            self.last = self.clock()
+        elif improved:
+            # A copy: the state itself is donated to the next step.
+            self.best = (step, jax.tree.map(jnp.copy, state), copy.deepcopy(host))
+        elif due:
+            self.latest(step, state, host)
+
+
 def train_autoencoder(
     cfg: AEConfig,
     train_data,
@@ -322,11 +361,13 @@ def train_autoencoder(
     reconstruct = make_reconstruct(graphdef)
     train_feed = BatchFeeder(train_data, mesh, B, with_masks=with_backgrounds)
     val_feed = BatchFeeder(val_data, mesh, B)
+    saves = CheckpointCadence(run, cfg.train.checkpoint_every_seconds)
 
     try:
         return _epochs(
             cfg,
             run,
+            saves,
             state,
             host,
             history,
@@ -341,6 +382,9 @@ def train_autoencoder(
             progress,
             max_steps,
         )
+    except BaseException:
+        saves.flush_best()  # a divergence or Ctrl-C keeps the best epoch reached
+        raise
     finally:
         run.close()
 
@@ -348,6 +392,7 @@ def train_autoencoder(
 def _epochs(
     cfg,
     run,
+    saves,
     state,
     host,
     history,
@@ -438,7 +483,7 @@ def _epochs(
                 settle()  # never checkpoint a state whose loss was not checked
                 host.update(step_in_epoch=i, epoch_seconds=host["epoch_seconds"] + time.perf_counter() - t0)
                 t0 = time.perf_counter()
-                run.save_latest(done, state, host)
+                saves.latest(done, state, host)
                 if stop_now:
                     if bar is not None:
                         bar.close()
@@ -491,12 +536,9 @@ def _epochs(
         # The metrics line goes first: a resume drops lines of epochs it replays, so a kill
         # between any two of these writes neither loses nor duplicates an epoch.
         run.append_metrics(line)
-        if improved:  # resumes take the newer of best and latest: one save per epoch
-            run.save_best(done, state, host)
-        else:
-            run.save_latest(done, state, host)
-        state = set_learning_rate(state, next_lr, mesh)
         last_epoch = reason is not None or (max_steps is not None and done >= max_steps)
+        saves.epoch_end(done, state, host, improved=improved, force=last_epoch)
+        state = set_learning_rate(state, next_lr, mesh)
         if jax.process_index() == 0 and (last_epoch or time.perf_counter() - last_plot >= 20.0):
             # matplotlib takes ~0.5 s a figure: at most one every 20 s, and the final one
             plots.training_curves(history, run.curves_path)

@@ -145,11 +145,16 @@ def test_ae_stage_keeps_runs_of_the_same_config_and_continues_longer_ones(tmp_pa
 
     cfg = config.with_overrides(config.demo(), "train.max_epochs=12")
 
-    def older(record):  # a run recorded before background_prob and lr_schedule existed
-        del record["config"]["train"]["background_prob"], record["config"]["train"]["lr_schedule"]
+    def older(record):  # a run recorded before background_prob, lr_schedule and the cadence existed
+        for name in ("background_prob", "lr_schedule", "checkpoint_every_seconds"):
+            del record["config"]["train"][name]
 
     kept, lines = _ae_stage_after(tmp_path / "a", cfg, cfg, older)
     assert kept and not any("afresh" in ln or "continuing" in ln for ln in lines)
+    # Another checkpoint cadence trains the same weights: kept.
+    sparse = config.with_overrides(cfg, "train.checkpoint_every_seconds=0")
+    kept, lines = _ae_stage_after(tmp_path / "a2", cfg, sparse)
+    assert kept and not any("afresh" in ln for ln in lines)
     # More epochs of the plateau schedule: continued, not retrained (the resume is exact).
     longer = config.with_overrides(cfg, "train.max_epochs=20")
     kept, lines = _ae_stage_after(tmp_path / "b", cfg, longer, older)

@@ -501,3 +501,82 @@ def test_cli_trains_two_objects_and_writes_the_run(tmp_path, compilation_cache):
     (not_a_run / "keep.txt").write_text("x")
     refused = cvml(str(a), "--out", str(not_a_run), "--overwrite", cache=compilation_cache)
     assert refused.returncode == 2 and (not_a_run / "keep.txt").is_file()
+
+
+# ---------------------------------------------------------------- checkpoint cadence
+
+
+class _RecordingRun:
+    """Stands in for checkpoint.RunDir: records what would be saved, and reads the state."""
+
+    def __init__(self):
+        self.saved = []
+
+    def save_best(self, step, state, host):
+        self.saved.append(("best", step, host["epoch"], float(np.asarray(state["w"]).sum())))
+
+    def save_latest(self, step, state, host):
+        self.saved.append(("latest", step, host["epoch"], float(np.asarray(state["w"]).sum())))
+
+
+def test_checkpoint_cadence_holds_a_best_epoch_until_the_next_save():
+    now = [0.0]
+    run = _RecordingRun()
+    cadence = train.CheckpointCadence(run, every_seconds=10.0, clock=lambda: now[0])
+
+    def epoch_end(t, step, epoch, improved, force=False):
+        now[0] = t
+        state = {"w": jax.numpy.full((3,), float(step))}
+        cadence.epoch_end(step, state, {"epoch": epoch}, improved=improved, force=force)
+        state["w"].delete()  # as the donation to the next step does: the held best must be a copy
+
+    epoch_end(1.0, 4, 1, improved=True)  # not due: held
+    epoch_end(2.0, 8, 2, improved=False)  # not due, nothing new
+    assert run.saved == []
+    now[0] = 3.0
+    cadence.latest(10, {"w": jax.numpy.full((3,), 10.0)}, {"epoch": 2})  # a mid-epoch save: the best first
+    assert run.saved == [("best", 4, 1, 12.0), ("latest", 10, 2, 30.0)]
+    epoch_end(4.0, 12, 3, improved=True)
+    epoch_end(5.0, 16, 4, improved=True)  # supersedes step 12's best
+    epoch_end(12.0, 20, 5, improved=False)  # 9 s since the save at t=3: not due yet
+    assert len(run.saved) == 2
+    epoch_end(13.0, 24, 6, improved=False)  # due: the held best, then this epoch
+    assert run.saved[2:] == [("best", 16, 4, 48.0), ("latest", 24, 6, 72.0)]
+    epoch_end(14.0, 28, 7, improved=True, force=True)  # the last epoch: always saved, best only
+    assert run.saved[4:] == [("best", 28, 7, 84.0)]
+    epoch_end(15.0, 32, 8, improved=True)
+    cadence.flush_best()  # what an exception does
+    cadence.flush_best()
+    assert run.saved[5:] == [("best", 32, 8, 96.0)]
+
+
+def test_sparse_checkpoints_end_with_the_weights_of_per_epoch_ones(tmp_path, monkeypatch):
+    tr, va = blob_data()
+    every = tiny_cfg(max_epochs=3, checkpoint_every_steps=0, checkpoint_every_seconds=0)
+    sparse = tiny_cfg(max_epochs=3, checkpoint_every_steps=0, checkpoint_every_seconds=1e9)
+    a = train.train_autoencoder(every, tr, va, tmp_path / "every")
+    b = train.train_autoencoder(sparse, tr, va, tmp_path / "sparse")
+    assert (a.best_epoch, a.best_val_loss, a.steps) == (b.best_epoch, b.best_val_loss, b.steps)
+    for which in ("latest", "best"):
+        for x, y in zip(_state_leaves(tmp_path / "every", which), _state_leaves(tmp_path / "sparse", which)):
+            np.testing.assert_array_equal(x, y)
+    # Only the last epoch reached the disk in between (a best epoch before it as well).
+    saved = sorted(p.name for p in (tmp_path / "sparse" / "checkpoints").glob("*/*") if p.name.isdigit())
+    assert len(saved) <= 2 and str(b.steps) in saved, saved
+
+    # An exception writes the best epoch it holds: a divergence in epoch 1 keeps epoch 0's weights.
+    real = train._check_finite
+
+    def diverge_in_epoch_1(step, epoch, metrics, last_good):
+        if epoch == 1:
+            raise train.TrainingDivergedError("diverged (test)")
+        return real(step, epoch, metrics, last_good)
+
+    monkeypatch.setattr(train, "_check_finite", diverge_in_epoch_1)
+    with pytest.raises(train.TrainingDivergedError):
+        train.train_autoencoder(sparse, tr, va, tmp_path / "diverged")
+    run = RunDir(tmp_path / "diverged")
+    assert run.best_step() == 4 and run.latest_step() is None  # 4 steps per epoch
+    run.close()
+    leaves = _state_leaves(tmp_path / "diverged", "best")
+    assert all(np.all(np.isfinite(x)) for x in leaves)

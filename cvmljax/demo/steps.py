@@ -125,7 +125,8 @@ def _ae_record(cfg, shard_dirs) -> dict:
 
 
 def _ae_stage_change(before: dict | None, record: dict, cfg) -> str:
-    """How the run in the folder (its stage record `before`) stands to `record`: "same";
+    """How the run in the folder (its stage record `before`) stands to `record`: "same" (the
+    checkpoint cadence, checkpoint.CADENCE_FIELDS, may differ: it does not change the weights);
     "longer" when only a smaller train.max_epochs differs and checkpoint.resumable_changes lets
     the run continue (the resume then ends where a fresh run would); else "other". The recorded
     config is read as a run's config.json is (checkpoint.config_from_dict): fields added since
@@ -135,7 +136,7 @@ def _ae_stage_change(before: dict | None, record: dict, cfg) -> str:
         same_data = before["shards"] == record["shards"]
     except (KeyError, TypeError, ValueError):
         return "other"
-    diff = checkpoint.config_differences(old, cfg)
+    diff = [d for d in checkpoint.config_differences(old, cfg) if d not in checkpoint.CADENCE_FIELDS]
     if not same_data:
         return "other"
     if not diff:
