@@ -13,7 +13,9 @@ from dataclasses import dataclass, field
 
 ARCHS = ("base", "resnet18", "resnet34", "aae")
 AUGMENT_PRESETS = ("paper", "real")  # cvmljax.augment (the reference's) and cvmljax.augment_real
-LR_SCHEDULES = ("plateau", "cosine")  # cvmljax.plateau (the reference's) and cvmljax.train.cosine_lr (ours)
+# cvmljax.plateau (the reference's), and ours in cvmljax.train.scheduled_lr: "cosine" over the whole
+# run, "constant_cosine" constant and then a cosine over the last train.decay_fraction of it.
+LR_SCHEDULES = ("plateau", "cosine", "constant_cosine")
 DTYPES = ("float32", "bfloat16")
 
 
@@ -61,7 +63,8 @@ class TrainConfig:
     random_erasing: bool = False  # RandomErasing after the others (tried and dropped by the paper)
     augment_preset: str = "paper"  # "paper": the reference's three at augment_prob; "real": augment_real's list
     background_prob: float = 0.0  # per sample: object pasted over a photo patch (cvmljax.background; ours)
-    lr_schedule: str = "plateau"  # "plateau": the reference's; "cosine": per epoch to lr_floor at max_epochs (ours)
+    lr_schedule: str = "plateau"  # "plateau": the reference's; "cosine", "constant_cosine": ours (LR_SCHEDULES)
+    decay_fraction: float = 0.2  # constant_cosine: the share of max_epochs (the last ones) that the cosine spans
     plateau_factor: float = 0.5  # lr multiplier when the validation loss plateaus
     plateau_patience: int = 30  # epochs without relative improvement before reducing the lr
     plateau_threshold: float = 1e-4  # relative improvement that counts as better
@@ -83,6 +86,8 @@ class TrainConfig:
             raise ConfigError(f"train.lr_schedule: expected one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if not 0.0 <= self.background_prob <= 1.0:
             raise ConfigError(f"train.background_prob: expected a probability in [0, 1], got {self.background_prob}")
+        if not 0.0 < self.decay_fraction <= 1.0:
+            raise ConfigError(f"train.decay_fraction: expected a fraction in (0, 1], got {self.decay_fraction}")
         if not self.checkpoint_every_seconds >= 0:
             raise ConfigError(f"train.checkpoint_every_seconds: expected >= 0, got {self.checkpoint_every_seconds}")
 

@@ -11,8 +11,8 @@
 Batches come from cvmljax.batches, the mesh from cvmljax.sharding. Schedule: PyTorch's
 ReduceLROnPlateau on the per-epoch validation loss (cvmljax.plateau), then early stopping once
 the lr is at its floor and train.early_stop_patience epochs pass without a new best, at most
-train.max_epochs epochs (train.lr_schedule="cosine" instead anneals the lr per epoch to its floor
-at max_epochs and runs them all); the best checkpoint holds the weights of the epoch with the
+train.max_epochs epochs (train.lr_schedule="cosine" or "constant_cosine" instead anneal the lr per
+epoch to its floor at max_epochs and run them all); the best checkpoint holds the weights of the epoch with the
 lowest validation loss. Reported losses are per crop: the reference's per-batch sums (docs/method.md,
 Training and augmentation) summed over the epoch and divided by the number of crops seen;
 ReduceLROnPlateau's relative test is scale-invariant, so this does not change the schedule.
@@ -219,13 +219,31 @@ def cosine_lr(train: TrainConfig, epoch: int) -> float:
     """The lr of `epoch` (0-based) under train.lr_schedule="cosine": half a cosine per epoch
     from train.learning_rate at epoch 0 down to train.lr_floor at train.max_epochs (PyTorch's
     CosineAnnealingLR stepped once per epoch, T_max = max_epochs, eta_min = lr_floor)."""
+    return _half_cosine(train, epoch, train.max_epochs)
+
+
+def constant_cosine_lr(train: TrainConfig, epoch: int) -> float:
+    """The lr of `epoch` under train.lr_schedule="constant_cosine": train.learning_rate until the
+    last round(decay_fraction * max_epochs) epochs, which anneal it as cosine_lr does over that
+    span (a warmup-free "warmup-stable-decay"): a short run keeps the constant lr's progress and
+    still ends at a small lr, which the plateau controller reaches only once the loss stalls."""
+    span = max(1, min(train.max_epochs, round(train.decay_fraction * train.max_epochs)))
+    start = train.max_epochs - span
+    return train.learning_rate if epoch < start else _half_cosine(train, epoch - start, span)
+
+
+def _half_cosine(train: TrainConfig, epoch: int, span: int) -> float:
     floor, top = train.lr_floor, train.learning_rate
-    return floor + (top - floor) * 0.5 * (1.0 + math.cos(math.pi * epoch / train.max_epochs))
+    return floor + (top - floor) * 0.5 * (1.0 + math.cos(math.pi * epoch / span))
 
 
 def epoch_lr(train: TrainConfig, epoch: int, plateau: PlateauState) -> float:
-    """The lr that epoch `epoch` trains with: the plateau controller's, or the cosine schedule's."""
-    return cosine_lr(train, epoch) if train.lr_schedule == "cosine" else plateau.lr
+    """The lr that epoch `epoch` trains with: the plateau controller's, or the schedule's."""
+    if train.lr_schedule == "cosine":
+        return cosine_lr(train, epoch)
+    if train.lr_schedule == "constant_cosine":
+        return constant_cosine_lr(train, epoch)
+    return plateau.lr
 
 
 def should_stop_early(plateau: PlateauState, pcfg: PlateauConfig, epochs_since_best: int, patience: int) -> bool:
@@ -518,7 +536,7 @@ def _epochs(
             "time": time.time(),
         }
         reason = None
-        # The cosine schedule runs its max_epochs: the plateau controller only keeps its books.
+        # A fixed schedule runs its max_epochs: the plateau controller only keeps its books.
         plateau_stops = cfg.train.lr_schedule == "plateau"
         if plateau_stops and should_stop_early(plateau, pcfg, host["epochs_since_best"], cfg.train.early_stop_patience):
             reason = "early_stop"

@@ -148,22 +148,48 @@ def test_cosine_schedule_is_pytorchs_cosine_annealing_per_epoch():
         config.TrainConfig(lr_schedule="step")
 
 
-def test_cosine_schedule_trains_every_epoch_at_its_lr(tmp_path):
+def test_constant_cosine_holds_the_lr_then_anneals_the_last_epochs():
+    t = config.TrainConfig(
+        learning_rate=1e-3, lr_floor=1e-6, max_epochs=60, lr_schedule="constant_cosine", decay_fraction=0.2
+    )
+    lrs = [train.constant_cosine_lr(t, e) for e in range(61)]
+    assert lrs[:49] == [1e-3] * 49  # epochs 0..48 constant; 12 = 0.2 x 60 epochs anneal
+    twelve = dataclasses.replace(t, max_epochs=12, lr_schedule="cosine")
+    assert lrs[48:] == pytest.approx([train.cosine_lr(twelve, e) for e in range(13)])
+    assert lrs[60] == pytest.approx(1e-6)
+    assert train.epoch_lr(t, 50, PlateauState(lr=2.5e-4)) == pytest.approx(lrs[50])
+    # decay_fraction 1 is the cosine schedule; a tiny one still anneals the last epoch.
+    whole = dataclasses.replace(t, decay_fraction=1.0)
+    assert [train.constant_cosine_lr(whole, e) for e in range(61)] == pytest.approx(
+        [train.cosine_lr(t, e) for e in range(61)]
+    )
+    last = dataclasses.replace(t, decay_fraction=0.001)
+    assert train.constant_cosine_lr(last, 58) == 1e-3 and train.constant_cosine_lr(last, 59) == 1e-3
+    assert train.constant_cosine_lr(last, 60) == pytest.approx(1e-6)
+    for bad in (0.0, 1.5):
+        with pytest.raises(config.ConfigError, match="train.decay_fraction"):
+            config.TrainConfig(decay_fraction=bad)
+
+
+@pytest.mark.parametrize("schedule", ["cosine", "constant_cosine"])
+def test_a_fixed_schedule_trains_every_epoch_at_its_lr(tmp_path, schedule):
     # Patience 0: the plateau controller would cut the lr after any epoch without a new best, and
-    # stop at its floor; under the cosine schedule every epoch trains at the scheduled lr.
-    cfg = tiny_cfg(max_epochs=3, lr_schedule="cosine", plateau_patience=0, early_stop_patience=0)
+    # stop at its floor; under a fixed schedule every epoch trains at the scheduled lr.
+    cfg = tiny_cfg(max_epochs=3, lr_schedule=schedule, plateau_patience=0, early_stop_patience=0, decay_fraction=0.5)
     tr, va = blob_data()
     result = train.train_autoencoder(cfg, tr, va, tmp_path / "run")
     assert result.stop_reason == "max_epochs" and result.epochs_completed == 3
     lines = _metrics(tmp_path / "run")
-    assert [ln["lr"] for ln in lines] == pytest.approx([train.cosine_lr(cfg.train, e) for e in range(3)])
-    assert [ln["next_lr"] for ln in lines] == pytest.approx([train.cosine_lr(cfg.train, e) for e in range(1, 4)])
+    expected = [train.epoch_lr(cfg.train, e, PlateauState(lr=-1.0)) for e in range(4)]
+    assert len(set(expected[:3])) == (3 if schedule == "cosine" else 2)  # constant_cosine: epochs 0 and 1 at the top lr
+    assert [ln["lr"] for ln in lines] == pytest.approx(expected[:3])
+    assert [ln["next_lr"] for ln in lines] == pytest.approx(expected[1:])
 
 
 def test_a_cosine_run_resumes_only_with_its_own_max_epochs(tmp_path):
     # The plateau schedule ignores max_epochs until the end, so a resume may raise it; the cosine
     # schedule's every lr depends on it.
-    for schedule, refused in (("plateau", False), ("cosine", True)):
+    for schedule, refused in (("plateau", False), ("cosine", True), ("constant_cosine", True)):
         cfg = tiny_cfg(lr_schedule=schedule)
         RunDir.open(tmp_path / schedule, cfg, resume=False).close()
         longer = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_epochs=5))

@@ -31,9 +31,13 @@ class DemoPreset:
 
 
 def _demo_ae() -> ae_config.AEConfig:
-    # ~950 crops per object for 12 epochs cost about what ~310 did for 30: within 15 minutes more
-    # crops beat more epochs, for the heads and the codebook (they read the training latents) most.
-    return ae_config.with_overrides(ae_config.demo(), "train.max_epochs=12")
+    # 32 px crops cost 2.5x less per step than 64 px, which buys 60 epochs instead of 12 on the same
+    # ~950 crops per object: every figure of the demo improves (README, Results). The lr stays
+    # constant and anneals over the last 12 epochs: lower validation losses than the plateau
+    # controller (which acts only after ~56 epochs) or a cosine over the whole run.
+    return ae_config.with_overrides(
+        ae_config.demo(), "model.image_size=32", "train.max_epochs=60", "train.lr_schedule=constant_cosine"
+    )
 
 
 def _size_ratio_heads() -> heads_lib.HeadsConfig:
