@@ -41,8 +41,8 @@ RESUMABLE_CHANGES = ("train.max_epochs", *CADENCE_FIELDS)
 
 
 def resumable_changes(cfg: AEConfig) -> tuple[str, ...]:
-    """RESUMABLE_CHANGES for cfg's schedule: the cosine one's lr of every epoch depends on
-    max_epochs, so there a changed max_epochs is another run."""
+    """RESUMABLE_CHANGES for cfg's schedule: under a fixed one (cosine, constant_cosine) every
+    epoch's lr depends on max_epochs, so there a changed max_epochs is another run."""
     return RESUMABLE_CHANGES if cfg.train.lr_schedule == "plateau" else CADENCE_FIELDS
 
 

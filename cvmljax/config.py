@@ -13,8 +13,9 @@ from dataclasses import dataclass, field
 
 ARCHS = ("base", "resnet18", "resnet34", "aae")
 AUGMENT_PRESETS = ("paper", "real")  # cvmljax.augment (the reference's) and cvmljax.augment_real
-# cvmljax.plateau (the reference's), and ours in cvmljax.train.scheduled_lr: "cosine" over the whole
-# run, "constant_cosine" constant and then a cosine over the last train.decay_fraction of it.
+# cvmljax.plateau (the reference's), and ours in cvmljax.train (cosine_lr, constant_cosine_lr):
+# "cosine" over the whole run, "constant_cosine" constant and then a cosine over the last
+# train.decay_fraction of it.
 LR_SCHEDULES = ("plateau", "cosine", "constant_cosine")
 DTYPES = ("float32", "bfloat16")
 

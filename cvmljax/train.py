@@ -11,9 +11,9 @@
 Batches come from cvmljax.batches, the mesh from cvmljax.sharding. Schedule: PyTorch's
 ReduceLROnPlateau on the per-epoch validation loss (cvmljax.plateau), then early stopping once
 the lr is at its floor and train.early_stop_patience epochs pass without a new best, at most
-train.max_epochs epochs (train.lr_schedule="cosine" or "constant_cosine" instead anneal the lr per
-epoch to its floor at max_epochs and run them all); the best checkpoint holds the weights of the epoch with the
-lowest validation loss. Reported losses are per crop: the reference's per-batch sums (docs/method.md,
+train.max_epochs epochs (train.lr_schedule="cosine" or "constant_cosine" instead anneal the lr
+per epoch to its floor at max_epochs and run them all); the best checkpoint holds the weights of
+the epoch with the lowest validation loss. Reported losses are per crop: the reference's per-batch sums (docs/method.md,
 Training and augmentation) summed over the epoch and divided by the number of crops seen;
 ReduceLROnPlateau's relative test is scale-invariant, so this does not change the schedule.
 """
