@@ -154,19 +154,20 @@ def ae_config_of(run_dir, obj_id: int):
     return checkpoint.read_config(ae_dir(run_dir, obj_id))
 
 
-def train_ae(run_dir, obj_id: int, shard_dir, ae_cfg, *, progress: bool = False, max_steps: int | None = None):
-    """Train (or resume, or find finished) the object's autoencoder in RUN_DIR/obj/ae.
-
-    The same train/validation split as `cvml train-ae` (ShardSet.split with the config's seed
-    and val_fraction), so the heads later see the very crops the AE did not train on as
-    validation. Returns cvmljax.train.TrainResult.
-    """
+def _ae_shards(shard_dir, ae_cfg) -> shards.ShardSet:
+    """The shard folder an autoencoder of ae_cfg trains on, refused if its crops are of another size."""
     data = shards.open_shards(shard_dir)
     if data.image_size != ae_cfg.model.image_size:
         raise PipelineError(
             f"{shard_dir}: crops are {data.image_size} px, the AE config has model.image_size={ae_cfg.model.image_size}"
         )
-    train_idx, val_idx = batches.ae_split(data, ae_cfg.train)
+    return data
+
+
+def register_ae(run_dir, obj_id: int, shard_dir, ae_cfg) -> None:
+    """Record the object's autoencoder (its shard folder, architecture, crop size) in run.json,
+    after checking that the shards hold crops of the config's size."""
+    _ae_shards(shard_dir, ae_cfg)
     update_run(
         run_dir,
         objects=sorted(set(read_run(run_dir).get("objects", [])) | {int(obj_id)}),
@@ -178,6 +179,29 @@ def train_ae(run_dir, obj_id: int, shard_dir, ae_cfg, *, progress: bool = False,
             }
         },
     )
+
+
+def train_ae(
+    run_dir,
+    obj_id: int,
+    shard_dir,
+    ae_cfg,
+    *,
+    progress: bool = False,
+    max_steps: int | None = None,
+    register: bool = True,
+):
+    """Train (or resume, or find finished) the object's autoencoder in RUN_DIR/obj/ae.
+
+    The same train/validation split as `cvml train-ae` (ShardSet.split with the config's seed
+    and val_fraction), so the heads later see the very crops the AE did not train on as
+    validation. register=False: run.json already records it (`register_ae`; cvmljax.ae_pool's
+    workers, which must not write run.json side by side). Returns cvmljax.train.TrainResult.
+    """
+    if register:
+        register_ae(run_dir, obj_id, shard_dir, ae_cfg)
+    data = _ae_shards(shard_dir, ae_cfg)
+    train_idx, val_idx = batches.ae_split(data, ae_cfg.train)
     return train.train_autoencoder(
         ae_cfg,
         batches.Subset(data, train_idx),

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from cvmljax import atomic, bop, crop, images, readout, shards
+from cvmljax.workers import end_with_parent
 from data_prep.plan import (
     MAX_EXAMPLES,
     ObjectPlan,
@@ -30,7 +31,6 @@ from data_prep.plan import (
     mesh_path,
     plan_dataset,
 )
-from data_prep.workers import end_with_parent
 
 
 @dataclass

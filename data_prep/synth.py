@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from cvmljax import atomic, bop
+from cvmljax.workers import end_with_parent
 from data_prep import objects as objects_lib
 from data_prep import rooms
 from data_prep.layouts import HEIGHT, WIDTH
@@ -59,7 +60,6 @@ from data_prep.scene_job import (
     SynthError,
     render_scene_job,
 )
-from data_prep.workers import end_with_parent
 
 # Version 1 is the "plane" recipe (unchanged since); version 2 made "room" the default for
 # upright training scenes. A dataset records its version and recipe in synth_config.json.

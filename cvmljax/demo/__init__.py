@@ -31,6 +31,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from cvmljax import (
+    ae_pool,
     atomic,
     batches,
     evaluate,
@@ -50,11 +51,13 @@ from cvmljax.demo.steps import (
     TWIN_DATASET,
     StageLog,
     compilation_cache,
+    end_ae_stage,
     export_and_predict,
     object_names,
     prep_split,
     present_targets,
     showcase,
+    start_ae_stage,
     timed_stage,
     train_ae_stage,
 )
@@ -177,16 +180,19 @@ def run_demo(
     pipeline.update_run(
         out, objects=obj_ids, dataset_root=str(data_root.resolve()), train_split="train_pbr", demo_preset=preset
     )
+    # The autoencoders side by side, one per CPU core (cvmljax.ae_pool), then each object's read-out.
+    epochs_before = {
+        obj_id: start_ae_stage(log, f"obj {obj_id} autoencoder", pipeline.ae_dir(out, obj_id), ae_cfg, [train_dir])
+        for obj_id, train_dir in zip(obj_ids, train_dirs)
+    }
+    train_dir_of = dict(zip(obj_ids, train_dirs))
+
+    def ae_done(obj_id, result, seconds):
+        stage, run_dir = f"obj {obj_id} autoencoder", pipeline.ae_dir(out, obj_id)
+        end_ae_stage(log, stage, run_dir, ae_cfg, [train_dir_of[obj_id]], epochs_before[obj_id], result, seconds)
+
+    ae_pool.train_autoencoders(out, list(zip(obj_ids, train_dirs)), ae_cfg, progress=progress, on_done=ae_done)
     for obj_id, train_dir in zip(obj_ids, train_dirs):
-        train_ae_stage(
-            log,
-            f"obj {obj_id} autoencoder",
-            pipeline.ae_dir(out, obj_id),
-            ae_cfg,
-            [train_dir],
-            progress,
-            lambda: pipeline.train_ae(out, obj_id, train_dir, ae_cfg, progress=progress),
-        )
         splits = {"train_pbr": train_dir, **{name: d[obj_id] for name, d in test_dirs.items()}}
         for split, folder in splits.items():
             timed_stage(

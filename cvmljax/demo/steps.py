@@ -149,6 +149,16 @@ def train_ae_stage(
     log: StageLog, stage: str, run_dir: Path, cfg, shard_dirs, progress: bool, train_fn: Callable[[], object]
 ):
     """Run train_fn (which trains or resumes the AE in run_dir), after wiping a run of another config."""
+    epochs_before = start_ae_stage(log, stage, run_dir, cfg, shard_dirs)
+    start = time.perf_counter()
+    result = train_fn()
+    end_ae_stage(log, stage, run_dir, cfg, shard_dirs, epochs_before, result, time.perf_counter() - start)
+    return result
+
+
+def start_ae_stage(log: StageLog, stage: str, run_dir: Path, cfg, shard_dirs) -> int:
+    """Before an AE stage trains: wipe a run of another config or data (a longer one continues);
+    returns the epochs already logged, for `end_ae_stage`."""
     record = _ae_record(cfg, shard_dirs)
     marker = run_dir / _AE_STAGE
     if run_dir.exists():
@@ -163,19 +173,21 @@ def train_ae_stage(
         elif change == "other":
             log.echo(f"[demo] {stage}: config or data changed since {run_dir} was trained: training afresh")
             shutil.rmtree(run_dir)
-    epochs_before = _epochs_logged(run_dir)
-    start = time.perf_counter()
-    result = train_fn()
-    atomic.write_json(marker, {"fingerprint": stages.fingerprint(record), "inputs": record})
+    return _epochs_logged(run_dir)
+
+
+def end_ae_stage(log: StageLog, stage: str, run_dir: Path, cfg, shard_dirs, epochs_before: int, result, seconds):
+    """After an AE stage trained: its record in run_dir, and its line in the log."""
+    record = _ae_record(cfg, shard_dirs)
+    atomic.write_json(run_dir / _AE_STAGE, {"fingerprint": stages.fingerprint(record), "inputs": record})
     reused = epochs_before == _epochs_logged(run_dir) and result.stop_reason in ("early_stop", "max_epochs")
     log.done(
         stage,
-        time.perf_counter() - start,
+        seconds,
         reused,
         f"{result.stop_reason} after {result.epochs_completed} epochs, best val loss "
         f"{result.best_val_loss:.1f} per crop (epoch {result.best_epoch + 1})",
     )
-    return result
 
 
 def _epochs_logged(run_dir: Path) -> int:
