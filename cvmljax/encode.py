@@ -29,6 +29,20 @@ def _encode_batch(graphdef, state, crops_BxSxSx3):
     return mu.astype(jnp.float32)
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _reconstruct_batch(graphdef, state, crops_BxSxSx3):
+    model = nnx.merge(graphdef, state)
+    return model(crops_BxSxSx3.astype(jnp.float32) / 255.0, train=False, noise_key=None)[0]
+
+
+def reconstruct(model, crops_NxSxSx3: np.ndarray) -> np.ndarray:
+    """The decoder's output from mu of uint8 crops (N, S, S, 3), as uint8 (N, S, S, 3): one
+    jitted call (an eager call of the net compiles each of its ~160 ops, ~4 s on a CPU)."""
+    graphdef, state = nnx.split(model)
+    recon = np.asarray(_reconstruct_batch(graphdef, state, np.asarray(crops_NxSxSx3, np.uint8)), np.float32)
+    return np.clip(np.round(recon * 255.0), 0, 255).astype(np.uint8)
+
+
 def encode_shards(model, crops_NxSxSx3, batch_size: int = 256) -> np.ndarray:
     """Latent means mu (N, L) float32 of uint8 crops (N, S, S, 3), in jitted batches.
 

@@ -37,12 +37,14 @@ finished scenes are skipped on a re-run.
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from cvmljax import atomic, bop
@@ -370,6 +372,14 @@ def generate(
     }
 
 
+def _pool_worker_init() -> None:
+    end_with_parent()
+    # One process per core already: Mesa's llvmpipe rasterising in the calling thread and
+    # single-threaded OpenCV, as prep's workers, instead of two threads each on every core.
+    os.environ.setdefault("LP_NUM_THREADS", "0")
+    cv2.setNumThreads(1)
+
+
 def run_jobs(fn, jobs: list, workers: int, progress: bool, desc: str) -> list:
     """fn(job) for every job, in `workers` spawned processes (one job or one worker: here), with
     a progress bar; results in completion order. fn must be a module-level function."""
@@ -385,7 +395,7 @@ def run_jobs(fn, jobs: list, workers: int, progress: bool, desc: str) -> list:
         import multiprocessing
 
         # spawn: a fresh interpreter per worker, so no GL or thread state is inherited by fork.
-        with multiprocessing.get_context("spawn").Pool(workers, initializer=end_with_parent) as pool:
+        with multiprocessing.get_context("spawn").Pool(workers, initializer=_pool_worker_init) as pool:
             for result in pool.imap_unordered(fn, jobs):
                 results.append(result)
                 bar.update()

@@ -30,7 +30,12 @@ def add_arguments(parser) -> None:
         help="train on renders of this LM-O root's meshes, evaluate on its real test images",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of every stage (data, training, heads)")
-    parser.add_argument("--workers", type=int, default=None, help="processes for synth and prep (default all cores)")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="processes for synth, prep and the autoencoders (default all cores; 1: the autoencoders one by one)",
+    )
     parser.add_argument(
         "--scene-recipe",
         default=None,

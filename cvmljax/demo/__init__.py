@@ -191,7 +191,8 @@ def run_demo(
         stage, run_dir = f"obj {obj_id} autoencoder", pipeline.ae_dir(out, obj_id)
         end_ae_stage(log, stage, run_dir, ae_cfg, [train_dir_of[obj_id]], epochs_before[obj_id], result, seconds)
 
-    ae_pool.train_autoencoders(out, list(zip(obj_ids, train_dirs)), ae_cfg, progress=progress, on_done=ae_done)
+    ae_jobs, cpus = list(zip(obj_ids, train_dirs)), ae_pool.available_cpus()[:workers]  # --workers 1: one by one
+    ae_pool.train_autoencoders(out, ae_jobs, ae_cfg, progress=progress, on_done=ae_done, cpus=cpus)
     for obj_id, train_dir in zip(obj_ids, train_dirs):
         splits = {"train_pbr": train_dir, **{name: d[obj_id] for name, d in test_dirs.items()}}
         for split, folder in splits.items():

@@ -17,6 +17,7 @@ from cvmljax import (
     atomic,
     bop,
     checkpoint,
+    encode,
     evaluate,
     export,
     images,
@@ -213,8 +214,7 @@ def showcase(out: Path, obj_ids, split: str, names: dict, seed: int, per_object:
         info = bop.load_models_info(evaluate.models_dir_for(Path(poses.info["source_root"])) / "models_info.json")
         rows = overlays.sample_rows(len(poses), per_object, seed)
         model, _ = train.load_autoencoder(pipeline.ae_dir(out, obj_id))
-        recon = model(np.asarray(crops[rows], np.float32) / 255.0, train=False, noise_key=None)[0]
-        recon = np.clip(np.round(np.asarray(recon, np.float32) * 255.0), 0, 255).astype(np.uint8)
+        recon = encode.reconstruct(model, crops[rows])
         label = names.get(int(obj_id)) or f"obj {obj_id}"
         entries += [(label, crops[i], recon[k], poses, int(i), info[obj_id]) for k, i in enumerate(rows)]
     return atomic.write_png(out / "showcase.png", overlays.showcase_sheet(entries))
