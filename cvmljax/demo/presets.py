@@ -31,12 +31,13 @@ class DemoPreset:
 
 
 def _demo_ae() -> ae_config.AEConfig:
-    # 32 px crops cost 2.5x less per step than 64 px, which buys 60 epochs instead of 12 on the same
-    # ~950 crops per object: every figure of the demo improves (README, Results). The lr stays
-    # constant and anneals over the last 12 epochs: validation losses a little below the plateau
-    # controller's (which acts only after ~56 epochs) and well below a cosine over the whole run.
+    # 32 px crops cost 2.5x less per step than 64 px, which buys 90 epochs instead of 12 on the same
+    # ~950 crops per object (with the autoencoders side by side, cvmljax.ae_pool): every figure of
+    # the demo improves (README, Results). The lr stays constant and anneals over the last 18
+    # epochs: validation losses a little below the plateau controller's and well below a cosine
+    # over the whole run; they still fall at 90 epochs (60 -> 72 -> 90: 40.0 -> 37.4 -> 34.3 for the figure).
     return ae_config.with_overrides(
-        ae_config.demo(), "model.image_size=32", "train.max_epochs=60", "train.lr_schedule=constant_cosine"
+        ae_config.demo(), "model.image_size=32", "train.max_epochs=90", "train.lr_schedule=constant_cosine"
     )
 
 
