@@ -132,7 +132,8 @@ def train_autoencoders(
             results[obj_id] = pipeline.train_ae(run_dir, obj_id, shard_dir, ae_cfg, register=False)
             bar.update(max(0, _epochs_done(run_dir, obj_id) - before))
             if on_done is not None:
-                on_done(obj_id, results[obj_id], time.perf_counter() - start)
+                with bar.external_write_mode():  # its lines above the bar, not through it
+                    on_done(obj_id, results[obj_id], time.perf_counter() - start)
     finally:
         bar.close()
     return results
@@ -186,7 +187,8 @@ def _run_round(run_dir, batch, layout, ae_cfg, bar, on_done) -> dict[int, train.
                         continue
                     results[obj_id] = _result(run_dir, obj_id, result_path[obj_id], proc.returncode)
                     if on_done is not None:
-                        on_done(obj_id, results[obj_id], time.perf_counter() - started[obj_id])
+                        with bar.external_write_mode():
+                            on_done(obj_id, results[obj_id], time.perf_counter() - started[obj_id])
         finally:
             for proc in procs.values():
                 if proc.poll() is None:

@@ -210,7 +210,7 @@ def test_the_demo_and_lmo_presets_are_what_the_readme_says():
     d = demo.PRESETS["demo"]
     ae, sp = d.ae(), synth.PRESETS[d.synth_preset]
     assert d.synth_objects == ("figure", "mug", "plate") and d.scene_recipe == "room"
-    assert (ae.model.image_size, ae.model.width, ae.model.arch, ae.train.max_epochs) == (32, 0.25, "base", 90)
+    assert (ae.model.image_size, ae.model.width, ae.model.arch, ae.train.max_epochs) == (32, 0.25, "base", 84)
     assert (ae.train.lr_schedule, ae.train.decay_fraction, ae.train.batch_size) == ("constant_cosine", 0.2, 64)
     assert ae.train.augment_preset == "paper" and d.heads().depth_readout == "size_ratio"
     assert (sp.train_scenes * sp.images_per_scene, sp.objects_per_image, sp.instances_per_object) == (400, (3, 3), 3)

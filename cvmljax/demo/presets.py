@@ -31,13 +31,14 @@ class DemoPreset:
 
 
 def _demo_ae() -> ae_config.AEConfig:
-    # 32 px crops cost 2.5x less per step than 64 px, which buys 90 epochs instead of 12 on the same
+    # 32 px crops cost 2.5x less per step than 64 px, which buys 84 epochs instead of 12 on the same
     # ~950 crops per object (with the autoencoders side by side, cvmljax.ae_pool): every figure of
-    # the demo improves (README, Results). The lr stays constant and anneals over the last 18
-    # epochs: validation losses a little below the plateau controller's and well below a cosine
-    # over the whole run; they still fall at 90 epochs (60 -> 72 -> 90: 40.0 -> 37.4 -> 34.3 for the figure).
+    # the demo improves (README, Results). 90 epochs measured 14.8 minutes with setup on 2 cores,
+    # too close to the demo's 15. The lr stays constant and anneals over the last 17 epochs:
+    # validation losses a little below the plateau controller's and well below a cosine over the
+    # whole run; they still fall at 90 epochs (60 -> 72 -> 90: 40.0 -> 37.4 -> 34.3 for the figure).
     return ae_config.with_overrides(
-        ae_config.demo(), "model.image_size=32", "train.max_epochs=90", "train.lr_schedule=constant_cosine"
+        ae_config.demo(), "model.image_size=32", "train.max_epochs=84", "train.lr_schedule=constant_cosine"
     )
 
 
