@@ -30,11 +30,13 @@ directory.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -128,15 +130,39 @@ def train_autoencoders(
             if len(batch) > 1:
                 results.update(_run_round(run_dir, batch, layout, ae_cfg, bar, on_done))
                 continue
-            (obj_id, shard_dir), before, start = batch[0], _epochs_done(run_dir, batch[0][0]), time.perf_counter()
-            results[obj_id] = pipeline.train_ae(run_dir, obj_id, shard_dir, ae_cfg, register=False)
-            bar.update(max(0, _epochs_done(run_dir, obj_id) - before))
+            (obj_id, shard_dir), start = batch[0], time.perf_counter()
+            with _follow(bar, run_dir, obj_id):
+                results[obj_id] = pipeline.train_ae(run_dir, obj_id, shard_dir, ae_cfg, register=False)
             if on_done is not None:
                 with bar.external_write_mode():  # its lines above the bar, not through it
                     on_done(obj_id, results[obj_id], time.perf_counter() - start)
     finally:
         bar.close()
     return results
+
+
+@contextlib.contextmanager
+def _follow(bar, run_dir, obj_id: int):
+    """Moves the bar with the epochs the object's run logs while this process trains it."""
+    stop, seen = threading.Event(), [_epochs_done(run_dir, obj_id)]
+
+    def update():
+        now = _epochs_done(run_dir, obj_id)
+        bar.update(max(0, now - seen[0]))
+        seen[0] = max(seen[0], now)
+
+    def poll():
+        while not stop.wait(_POLL_SECONDS):
+            update()
+        update()  # the epochs logged since the last look
+
+    follower = threading.Thread(target=poll, daemon=True)
+    follower.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        follower.join()
 
 
 def _jax_options() -> dict:

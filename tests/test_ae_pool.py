@@ -83,3 +83,14 @@ def test_a_failing_worker_is_one_line_naming_the_object(tiny_pose_run, tmp_path)
     assert "\n" not in str(err.value)
     with pytest.raises(pipeline.PipelineError, match="crops are 32 px"):  # the parent refuses it first
         ae_pool.train_autoencoders(tmp_path, [(3, shard)], wrong)
+
+
+def test_one_after_another_here_with_a_progress_bar(tiny_pose_run, tmp_path, capsys):  # noqa: F811
+    shard = tiny_pose_run.shard[("train_pbr", tiny_pose_run.obj_id)]
+    done = []
+    results = ae_pool.train_autoencoders(
+        tmp_path, [(5, shard)], ae_config(), parallel=False, progress=True, on_done=lambda o, r, s: done.append(o)
+    )
+    assert done == [5] and results[5].stop_reason == "max_epochs"
+    err = capsys.readouterr().err
+    assert "autoencoders: 100%" in err and "1/1" in err
