@@ -8,7 +8,7 @@ import json
 import jax
 import numpy as np
 import pytest
-from pose_run_fixture import ae_config, tiny_pose_run  # noqa: F401 (a fixture)
+from pose_run_fixture import OBJ, SIZE, ae_config
 
 from cvmljax import ae_pool, pipeline, train
 from cvmljax import config as ae_config_lib
@@ -31,6 +31,17 @@ def test_rounds_give_each_job_its_own_cpus():
             assert len(used) == len(set(used))
 
 
+@pytest.fixture(scope="module")
+def shard(tiny_dataset, tmp_path_factory):
+    """The tiny dataset's training crops of one object (6 instances: 5 train / 1 validation)."""
+    from cvmljax import shards
+    from data_prep import plan, prep
+
+    out = tmp_path_factory.mktemp("ae_pool_shards")
+    prep.prep_dataset(tiny_dataset, "train_pbr", [OBJ], out, plan.PrepOptions(image_size=SIZE), workers=1)
+    return shards.shard_dir(out, tiny_dataset.name, "train_pbr", OBJ, SIZE)
+
+
 def _weights(run_dir, obj_id):
     from flax import nnx
 
@@ -43,8 +54,7 @@ def _two_cpus():
     return cpus[:2] if len(cpus) >= 2 else cpus * 2  # one CPU: both workers on it, same code path
 
 
-def test_side_by_side_workers_train_resume_and_agree(tiny_pose_run, tmp_path):  # noqa: F811
-    shard = tiny_pose_run.shard[("train_pbr", tiny_pose_run.obj_id)]
+def test_side_by_side_workers_train_resume_and_agree(shard, tmp_path):
     cfg = ae_config()
     run = tmp_path / "run"
     done = []
@@ -72,8 +82,7 @@ def test_side_by_side_workers_train_resume_and_agree(tiny_pose_run, tmp_path):  
     assert (pipeline.ae_dir(run, 2) / "metrics.jsonl").read_text() == lines
 
 
-def test_a_failing_worker_is_one_line_naming_the_object(tiny_pose_run, tmp_path):  # noqa: F811
-    shard = tiny_pose_run.shard[("train_pbr", tiny_pose_run.obj_id)]
+def test_a_failing_worker_is_one_line_naming_the_object(shard, tmp_path):
     wrong = ae_config_lib.with_overrides(ae_config(), "model.image_size=64")
     from tqdm import tqdm
 
@@ -85,8 +94,7 @@ def test_a_failing_worker_is_one_line_naming_the_object(tiny_pose_run, tmp_path)
         ae_pool.train_autoencoders(tmp_path, [(3, shard)], wrong)
 
 
-def test_one_after_another_here_with_a_progress_bar(tiny_pose_run, tmp_path, capsys):  # noqa: F811
-    shard = tiny_pose_run.shard[("train_pbr", tiny_pose_run.obj_id)]
+def test_one_after_another_here_with_a_progress_bar(shard, tmp_path, capsys):
     done = []
     results = ae_pool.train_autoencoders(
         tmp_path, [(5, shard)], ae_config(), parallel=False, progress=True, on_done=lambda o, r, s: done.append(o)
