@@ -20,7 +20,13 @@ have="$(cat "$STAMP" 2>/dev/null || true)"
 if [ "$want" != "$have" ] || ! "$VENV/bin/python" -c 'import cvmljax, data_prep' 2>/dev/null; then
     echo "[setup] installing cvmljax and its dependencies into .venv (first run: a few minutes)"
     "$VENV/bin/python" -m pip install --quiet --upgrade pip
-    "$VENV/bin/python" -m pip install --quiet -e "$ROOT[test]"
+    # pip byte-compiles every installed file on one core (~40 s of the ~65 s install on a 2-core
+    # machine); compileall does it on every core (~20 s). Python may not write bytecode itself
+    # (PYTHONDONTWRITEBYTECODE), so it is compiled here. Its exit status is not checked: some
+    # packages ship files of other Python versions that never compile (pip skips them too).
+    "$VENV/bin/python" -m pip install --quiet --no-compile -e "$ROOT[test]"
+    site="$("$VENV/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
+    "$VENV/bin/python" -m compileall -q -j 0 "$site" >/dev/null 2>&1 || true
     echo "$want" > "$STAMP"
 fi
 export PATH="$VENV/bin:$PATH"

@@ -84,16 +84,22 @@ def reconstruction_grid(crops_NxSxSx3, targets_NxSxSx3, recon_NxSxSx3, path, *, 
         raise ValueError(
             f"reconstruction_grid: expected equal non-empty NxSxSx3 arrays, got {[r.shape for _, r in rows]}"
         )
-    fig, axes = plt.subplots(3, n, figsize=(1.4 * n + 0.8, 4.6), squeeze=False)
-    for r, (name, images) in enumerate(rows):
+    # One image in one axes: matplotlib's per-axes setup made a 3 x 8 grid of subplots cost
+    # ~0.8 s, a tenth of a demo autoencoder's time at one grid every 5 epochs.
+    S, gap = rows[0][1].shape[1], 2
+    mosaic = np.ones((3 * S + 2 * gap, n * S + (n - 1) * gap, 3), np.float32)
+    for r, (_, images) in enumerate(rows):
         for c in range(n):
-            ax = axes[r, c]
-            ax.imshow(images[c], interpolation="nearest")
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if c == 0:
-                ax.set_ylabel(name, fontsize=8)
+            y, x = r * (S + gap), c * (S + gap)
+            mosaic[y : y + S, x : x + S] = images[c]
+    fig, ax = plt.subplots(figsize=(1.4 * n + 0.8, 4.6))
+    ax.imshow(mosaic, interpolation="nearest")
+    ax.set_xticks([])
+    ax.set_yticks([(S - 1) / 2 + r * (S + gap) for r in range(3)], [name for name, _ in rows], fontsize=8)
+    ax.tick_params(length=0)
+    for spine in ax.spines.values():
+        spine.set_visible(False)
     if title:
-        fig.suptitle(title, fontsize=9)
+        ax.set_title(title, fontsize=9)
     fig.tight_layout()
     return save_figure_atomic(fig, path)

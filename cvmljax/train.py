@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Callable
@@ -86,11 +87,23 @@ def check_config(cfg: AEConfig) -> None:
         raise ValueError(f"train.kl_weight: expected >= 0, got {cfg.train.kl_weight}")
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _initial_variables(model_cfg, init_key: jax.Array):
+    """The model's initial (params, batch_stats) in one jitted call: the same values as building
+    it eagerly (tests/test_train.py), where eager init compiles one kernel per weight shape
+    (~10 s of a demo autoencoder's start on one core)."""
+    model = models.build_autoencoder(model_cfg, nnx.Rngs(params=init_key))
+    _, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    return params, batch_stats
+
+
 def init_state(cfg: AEConfig, mesh: Mesh | None = None) -> tuple[nnx.GraphDef, TrainState]:
     """The model's graphdef and the initial state from cfg.train.seed (replicated on mesh)."""
     init_key = jax.random.fold_in(jax.random.key(cfg.train.seed), 0)
-    model = models.build_autoencoder(cfg.model, nnx.Rngs(params=init_key))
-    graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    graphdef, _, _ = nnx.split(
+        nnx.eval_shape(lambda: models.build_autoencoder(cfg.model, nnx.Rngs(0))), nnx.Param, nnx.BatchStat
+    )
+    params, batch_stats = _initial_variables(cfg.model, init_key)
     tx = make_optimizer(cfg.train)
     state = TrainState(params=params, batch_stats=batch_stats, opt_state=tx.init(params), step=jnp.zeros((), jnp.int32))
     if mesh is not None:

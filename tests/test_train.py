@@ -210,6 +210,27 @@ def test_epoch_batches_reproducible_sorted_and_dropping_the_rest():
     assert np.all(np.diff(a, axis=1) > 0) and len(np.unique(a)) == 32
 
 
+def test_init_state_equals_building_the_model_eagerly():
+    """The jitted init (one compile, reused in the process) gives the eager build's weights."""
+    from flax import nnx
+
+    from cvmljax import models
+
+    for arch in ("base", "aae"):
+        cfg = dataclasses.replace(config.tiny(arch), train=dataclasses.replace(config.tiny().train, seed=3))
+        graphdef, state = train.init_state(cfg)
+        model = models.build_autoencoder(cfg.model, nnx.Rngs(params=jax.random.fold_in(jax.random.key(3), 0)))
+        eager_graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+        assert graphdef == eager_graphdef
+        for got, want in ((state.params, params), (state.batch_stats, batch_stats)):
+            assert jax.tree.structure(got) == jax.tree.structure(want)
+            assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)))
+        other = train.init_state(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=4)))[1]
+        assert any(
+            not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(other.params), jax.tree.leaves(state.params))
+        )
+
+
 def test_a_few_steps_reduce_the_loss():
     cfg = tiny_cfg(learning_rate=3e-3)
     mesh = sharding.make_mesh()
