@@ -46,6 +46,7 @@ from cvmljax.workers import end_with_parent
 
 ONE_THREAD_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 _POLL_SECONDS = 0.5
+_BAR_LOCK = threading.Lock()
 _RESULT_FIELDS = ("best_val_loss", "best_epoch", "epochs_completed", "steps", "stop_reason", "history")
 
 
@@ -80,11 +81,7 @@ def plan_rounds(n_jobs: int, cpus: Sequence[int]) -> list[list[tuple[int, ...]]]
 
 
 def _epochs_done(run_dir, obj_id: int) -> int:
-    path = pipeline.ae_dir(run_dir, obj_id) / "metrics.jsonl"
-    try:
-        return sum(1 for line in path.read_text().splitlines() if line.strip())
-    except OSError:
-        return 0
+    return checkpoint.epochs_logged(pipeline.ae_dir(run_dir, obj_id))
 
 
 def train_autoencoders(
@@ -143,12 +140,13 @@ def train_autoencoders(
 
 @contextlib.contextmanager
 def _follow(bar, run_dir, obj_id: int):
-    """Moves the bar with the epochs the object's run logs while this process trains it."""
+    """Moves the bar with the epochs the object's run logs while it trains (here or in a worker)."""
     stop, seen = threading.Event(), [_epochs_done(run_dir, obj_id)]
 
     def update():
         now = _epochs_done(run_dir, obj_id)
-        bar.update(max(0, now - seen[0]))
+        with _BAR_LOCK:  # one follower per job of a round, one bar
+            bar.update(max(0, now - seen[0]))
         seen[0] = max(seen[0], now)
 
     def poll():
@@ -186,8 +184,7 @@ def _worker_env(cpus: tuple[int, ...]) -> dict:
 def _run_round(run_dir, batch, layout, ae_cfg, bar, on_done) -> dict[int, train.TrainResult]:
     """The jobs of one round, each in a worker process on its CPUs; their results."""
     procs, started, results = {}, {}, {}
-    seen = {obj_id: _epochs_done(run_dir, obj_id) for obj_id, _ in batch}
-    with tempfile.TemporaryDirectory(prefix="cvmljax-ae-pool-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="cvmljax-ae-pool-") as tmp, contextlib.ExitStack() as following:
         result_path = {obj_id: Path(tmp) / f"obj_{obj_id:06d}.json" for obj_id, _ in batch}
         try:
             for (obj_id, shard_dir), cpus in zip(batch, layout):
@@ -200,15 +197,13 @@ def _run_round(run_dir, batch, layout, ae_cfg, bar, on_done) -> dict[int, train.
                     "jax_options": _jax_options(),
                     "parent_pid": os.getpid(),
                 }
+                following.enter_context(_follow(bar, run_dir, obj_id))
                 args = [sys.executable, "-m", "cvmljax.ae_pool", json.dumps(job), str(result_path[obj_id])]
                 procs[obj_id] = subprocess.Popen(args, env=_worker_env(tuple(cpus)))
                 started[obj_id] = time.perf_counter()
             while len(results) < len(procs):
                 time.sleep(_POLL_SECONDS)
                 for obj_id, proc in procs.items():
-                    now = _epochs_done(run_dir, obj_id)
-                    bar.update(max(0, now - seen[obj_id]))
-                    seen[obj_id] = now
                     if obj_id in results or proc.poll() is None:
                         continue
                     results[obj_id] = _result(run_dir, obj_id, result_path[obj_id], proc.returncode)

@@ -78,6 +78,15 @@ def looks_like_run(run_dir) -> bool:
     return (run_dir / CONFIG_NAME).exists() or (run_dir / "checkpoints").exists()
 
 
+def epochs_logged(run_dir) -> int:
+    """Epochs a run directory's metrics.jsonl holds (its non-empty lines; 0 without the file):
+    how far a run got, also while another process trains it."""
+    try:
+        return sum(1 for line in (Path(run_dir) / METRICS_NAME).read_text().splitlines() if line.strip())
+    except OSError:
+        return 0
+
+
 def config_differences(a: AEConfig, b: AEConfig) -> list[str]:
     """The fields ("section.key") in which a and b differ."""
     flat_a, flat_b = config_to_dict(a), config_to_dict(b)

@@ -96,10 +96,10 @@ PRESETS = {
         test_images_per_object=2,
         test_lmo_scenes=1,
     ),
-    # Three copies of three objects in each training image: ~950 crops per object of the demo's
-    # three from 400 room-recipe images (a room costs more to render than its objects); 100 test
-    # crops per object on each test split: one crop is one point, not ten (rendering and scoring
-    # them costs seconds).
+    # Four copies of each of the demo's two objects in each training image: ~1,300 crops per object
+    # from 400 room-recipe images (a room costs more to render than its objects); 100 test crops
+    # per object on each test split: one crop is one point, not ten (rendering and scoring them
+    # costs seconds).
     "demo": SynthPreset(
         "demo",
         train_scenes=16,
@@ -107,7 +107,7 @@ PRESETS = {
         objects_per_image=(3, 3),
         test_images_per_object=100,
         test_lmo_scenes=4,
-        instances_per_object=3,
+        instances_per_object=4,
     ),
     # The demo's test splits (100 crops per object on each), three times its training images
     # (each scene is seeded on its own, so the training images do not depend on the test sizes).

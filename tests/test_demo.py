@@ -95,7 +95,9 @@ def test_demo_rerun_reuses_every_finished_stage(demo_runs):
 def test_demo_changed_config_retrains(demo_runs, monkeypatch):
     """A different autoencoder config is not silently reused: the AE stage reruns and says so.
     The change turns background replacement and the cosine schedule on, so this also trains with
-    them end to end (prep's masks and photo patches of the room recipe's training images)."""
+    them end to end (prep's masks and photo patches of the room recipe's training images). One
+    worker: the autoencoders one after another in this process (the first run trained them side
+    by side), which compiles their step once instead of once per worker process."""
     out, _ = demo_runs
     from cvmljax import checkpoint, config
 
@@ -104,7 +106,7 @@ def test_demo_changed_config_retrains(demo_runs, monkeypatch):
     changed = demo.DemoPreset(**{**tiny.__dict__, "ae": lambda: config.with_overrides(tiny.ae(), *overrides)})
     monkeypatch.setitem(demo.PRESETS, "tiny", changed)
     lines: list[str] = []
-    demo.run_demo(out, preset="tiny", workers=2, progress=False, echo=lines.append)
+    demo.run_demo(out, preset="tiny", workers=1, progress=False, echo=lines.append)
     assert any("config or data changed" in line for line in lines)
     rows = json.loads((out / "summary.json").read_text())["stages"]
     assert not next(r for r in rows if r["stage"] == "obj 1 autoencoder")["reused"]
@@ -209,11 +211,11 @@ def test_the_demo_and_lmo_presets_are_what_the_readme_says():
 
     d = demo.PRESETS["demo"]
     ae, sp = d.ae(), synth.PRESETS[d.synth_preset]
-    assert d.synth_objects == ("figure", "mug", "plate") and d.scene_recipe == "room"
+    assert d.synth_objects == ("figure", "mug") and d.scene_recipe == "room"
     assert (ae.model.image_size, ae.model.width, ae.model.arch, ae.train.max_epochs) == (32, 0.25, "base", 84)
     assert (ae.train.lr_schedule, ae.train.decay_fraction, ae.train.batch_size) == ("constant_cosine", 0.2, 64)
     assert ae.train.augment_preset == "paper" and d.heads().depth_readout == "size_ratio"
-    assert (sp.train_scenes * sp.images_per_scene, sp.objects_per_image, sp.instances_per_object) == (400, (3, 3), 3)
+    assert (sp.train_scenes * sp.images_per_scene, sp.objects_per_image, sp.instances_per_object) == (400, (3, 3), 4)
     assert (sp.test_images_per_object, sp.test_lmo_scenes * sp.images_per_scene) == (100, 100)
     lmo = demo.PRESETS["lmo"]
     ae, sp = lmo.ae(), synth.PRESETS[lmo.synth_preset]

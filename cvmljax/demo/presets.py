@@ -31,12 +31,10 @@ class DemoPreset:
 
 
 def _demo_ae() -> ae_config.AEConfig:
-    # 32 px crops cost 2.5x less per step than 64 px, which buys 84 epochs instead of 12 on the same
-    # ~950 crops per object (with the autoencoders side by side, cvmljax.ae_pool): every figure of
-    # the demo improves (README, Results). 90 epochs measured 14.8 minutes with setup on 2 cores,
-    # too close to the demo's 15. The lr stays constant and anneals over the last 17 epochs:
-    # validation losses a little below the plateau controller's and well below a cosine over the
-    # whole run; they still fall at 90 epochs (60 -> 72 -> 90: 40.0 -> 37.4 -> 34.3 for the figure).
+    # 32 px crops cost 2.5x less per step than 64 px, which buys 84 epochs instead of 12 (README,
+    # Results). The lr stays constant and anneals over the last 17 epochs: validation losses a
+    # little below the plateau controller's and well below a cosine over the whole run; they still
+    # fall at 90 epochs (60 -> 72 -> 90: 40.0 -> 37.4 -> 34.3 for the figure, three objects then).
     return ae_config.with_overrides(
         ae_config.demo(), "model.image_size=32", "train.max_epochs=84", "train.lr_schedule=constant_cosine"
     )
@@ -53,10 +51,13 @@ def _tiny_ae() -> ae_config.AEConfig:
 
 
 PRESETS = {
-    # Three objects of genus 0, 1 and 2 (figure, mug, plate), as the paper's latent study: within
-    # 15 CPU minutes fewer objects with more crops each beat more objects with fewer. No symmetric
-    # object: random rotations score 35-50 % ADD-S on the crate, which buried the headline (the
-    # medium and bench presets keep it and the bottle).
+    # Two objects of genus 0 and 1 (figure, mug), one autoencoder per CPU core side by side
+    # (cvmljax.ae_pool): a third object (the plate, genus 2) trained after them on both cores, which
+    # took the demo to 16-17 minutes when this shared machine ran slow; its time went to more crops
+    # of these two (four copies per image, ~1,380 each). Within 15 CPU minutes fewer objects with
+    # more crops each beat more objects with fewer. No symmetric object: random rotations score
+    # 35-50 % ADD-S on the crate, which buried the headline (the medium and bench presets keep it
+    # and the bottle).
     "demo": DemoPreset(
         "demo",
         synth_preset="demo",
@@ -64,7 +65,7 @@ PRESETS = {
         heads=_size_ratio_heads,
         multi_max_epochs=3,
         tsne_per_object=150,
-        synth_objects=("figure", "mug", "plate"),
+        synth_objects=("figure", "mug"),
     ),
     # Three times the data of "demo" on every object: 22 minutes for the 8 LM-O objects on 2 cores.
     "medium": DemoPreset(

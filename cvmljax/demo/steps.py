@@ -174,14 +174,14 @@ def start_ae_stage(log: StageLog, stage: str, run_dir: Path, cfg, shard_dirs) ->
         elif change == "other":
             log.echo(f"[demo] {stage}: config or data changed since {run_dir} was trained: training afresh")
             shutil.rmtree(run_dir)
-    return _epochs_logged(run_dir)
+    return checkpoint.epochs_logged(run_dir)
 
 
 def end_ae_stage(log: StageLog, stage: str, run_dir: Path, cfg, shard_dirs, epochs_before: int, result, seconds):
     """After an AE stage trained: its record in run_dir, and its line in the log."""
     record = _ae_record(cfg, shard_dirs)
     atomic.write_json(run_dir / _AE_STAGE, {"fingerprint": stages.fingerprint(record), "inputs": record})
-    reused = epochs_before == _epochs_logged(run_dir) and result.stop_reason in ("early_stop", "max_epochs")
+    reused = epochs_before == checkpoint.epochs_logged(run_dir) and result.stop_reason in ("early_stop", "max_epochs")
     log.done(
         stage,
         seconds,
@@ -189,11 +189,6 @@ def end_ae_stage(log: StageLog, stage: str, run_dir: Path, cfg, shard_dirs, epoc
         f"{result.stop_reason} after {result.epochs_completed} epochs, best val loss "
         f"{result.best_val_loss:.1f} per crop (epoch {result.best_epoch + 1})",
     )
-
-
-def _epochs_logged(run_dir: Path) -> int:
-    path = run_dir / "metrics.jsonl"
-    return sum(1 for ln in path.read_text().splitlines() if ln.strip()) if path.is_file() else 0
 
 
 def timed_stage(log: StageLog, stage: str, outputs: list[Path], fn: Callable[[], object], detail: str = ""):
