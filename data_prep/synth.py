@@ -96,10 +96,11 @@ PRESETS = {
         test_images_per_object=2,
         test_lmo_scenes=1,
     ),
-    # Four copies of each of the demo's two objects in each training image: ~1,300 crops per object
-    # from 400 room-recipe images (a room costs more to render than its objects); 100 test crops
-    # per object on each test split: one crop is one point, not ten (rendering and scoring them
-    # costs seconds).
+    # Four copies of each of the demo's two objects in each training image (objects_per_image
+    # (3, 3) takes every object there is, both): ~1,380 visible crops per object from 400
+    # room-recipe images (a room costs more to render than its objects); 100 test crops per
+    # object on each test split: one crop is one point, not ten (rendering and scoring them costs
+    # seconds).
     "demo": SynthPreset(
         "demo",
         train_scenes=16,

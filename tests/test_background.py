@@ -1,6 +1,7 @@
 """Background replacement: identity at p = 0, object pixels kept, only the others replaced,
-per-sample draws in range, the train step's refusal and its inputs-only change (shards with masks:
-tests/test_shards.py; prep's masks and patches: tests/test_prep.py)."""
+per-sample draws in range, the train step's refusal and its inputs-only change, a whole training
+run on prep's masks and patches (shards with masks: tests/test_shards.py; prep's masks and
+patches: tests/test_prep.py)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cvmljax import background, batches, config, train
+from cvmljax import background, batches, checkpoint, config, pipeline, shards, train
 
 SIDE, P = 16, 5
 
@@ -71,7 +72,7 @@ def test_shapes_are_checked():
 
 
 def test_training_with_backgrounds_refuses_shards_without_masks(tmp_path):
-    """Refused before anything is written; the demo's changed-config test trains with it end to end."""
+    """Refused before anything is written (a whole run with masks: the last test)."""
     rng = np.random.default_rng(0)
     crops = rng.integers(0, 256, (12, 32, 32, 3), dtype=np.uint8)
     old = types.SimpleNamespace(crops=crops, targets=crops, masks=None, backgrounds=None)  # as shards before masks
@@ -106,3 +107,30 @@ def test_the_train_step_replaces_backgrounds_of_inputs_only(tmp_path):
         losses[name] = float(metrics["loss"])
     assert losses["bg"] != losses["off"]
     assert losses["all_object"] == pytest.approx(losses["off"], rel=1e-6)
+
+
+@pytest.fixture(scope="module")
+def masked_shard(tiny_dataset, tmp_path_factory):
+    """Prep's training crops of one object of the tiny (room-recipe) dataset, with their visible
+    masks and the photo-bank patches."""
+    from pose_run_fixture import OBJ, SIZE
+
+    from data_prep import plan, prep
+
+    out = tmp_path_factory.mktemp("masked_shards")
+    prep.prep_dataset(tiny_dataset, "train_pbr", [OBJ], out, plan.PrepOptions(image_size=SIZE), workers=1)
+    return shards.shard_dir(out, tiny_dataset.name, "train_pbr", OBJ, SIZE)
+
+
+def test_an_autoencoder_run_trains_on_preps_masks_and_patches(masked_shard, tmp_path):
+    """The pipeline's run end to end with background replacement (and the cosine schedule): the
+    shards' masks and patches reach the step, the run finishes and records its config."""
+    from pose_run_fixture import OBJ, ae_config
+
+    data = shards.open_shards(masked_shard)
+    assert data.masks is not None and data.backgrounds is not None
+    cfg = config.with_overrides(ae_config(), "train.background_prob=0.5", "train.lr_schedule=cosine")
+    result = pipeline.train_ae(tmp_path, OBJ, masked_shard, cfg)
+    assert result.stop_reason == "max_epochs" and np.isfinite(result.best_val_loss)
+    trained = checkpoint.read_config(pipeline.ae_dir(tmp_path, OBJ)).train
+    assert trained.background_prob == 0.5 and trained.lr_schedule == "cosine"

@@ -9,7 +9,7 @@ import re
 import numpy as np
 import pytest
 
-from cvmljax import cli, demo, shards
+from cvmljax import cli, demo
 
 SUMMARY = re.compile(
     r"^demo summary: lm_cvml=(\S+) lm_codebook=(\S+) lmo_cvml=(\S+) lmo_codebook=(\S+) "
@@ -90,30 +90,6 @@ def test_demo_rerun_reuses_every_finished_stage(demo_runs):
     # the same poses, hence the same figures, from the reused stages
     assert first[-1].rsplit(" minutes=", 1)[0] == second[-1].rsplit(" minutes=", 1)[0]
     assert any("reused" in line for line in second if line.startswith("[demo] obj 1 autoencoder"))
-
-
-def test_demo_changed_config_retrains(demo_runs, monkeypatch):
-    """A different autoencoder config is not silently reused: the AE stage reruns and says so.
-    The change turns background replacement and the cosine schedule on, so this also trains with
-    them end to end (prep's masks and photo patches of the room recipe's training images). One
-    worker: the autoencoders one after another in this process (the first run trained them side
-    by side), which compiles their step once instead of once per worker process."""
-    out, _ = demo_runs
-    from cvmljax import checkpoint, config
-
-    tiny = demo.PRESETS["tiny"]
-    overrides = ("train.max_epochs=1", "train.batch_size=2", "train.background_prob=0.5", "train.lr_schedule=cosine")
-    changed = demo.DemoPreset(**{**tiny.__dict__, "ae": lambda: config.with_overrides(tiny.ae(), *overrides)})
-    monkeypatch.setitem(demo.PRESETS, "tiny", changed)
-    lines: list[str] = []
-    demo.run_demo(out, preset="tiny", workers=1, progress=False, echo=lines.append)
-    assert any("config or data changed" in line for line in lines)
-    rows = json.loads((out / "summary.json").read_text())["stages"]
-    assert not next(r for r in rows if r["stage"] == "obj 1 autoencoder")["reused"]
-    trained = checkpoint.read_config(out / "obj_000001" / "ae").train
-    assert trained.background_prob == 0.5 and trained.lr_schedule == "cosine"
-    masked = shards.open_shards(shards.shard_dir(out / "shards", "synth", "train_pbr", 1, 32))
-    assert masked.masks is not None and masked.backgrounds is not None
 
 
 def _ae_stage_after(tmp_path, before_cfg, after_cfg, before_record_edit=None):
