@@ -38,3 +38,18 @@ def tiny_dataset(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("tiny_dataset") / "synth"
     synth.generate(root, preset="tiny", seed=0, workers=1, scene_recipe="plane", progress=False)
     return root
+
+
+@pytest.fixture(scope="session")
+def train_shard(tiny_dataset, tmp_path_factory) -> Path:
+    """prep's training shard folder of one object of the tiny dataset (pose_run_fixture.OBJ at
+    SIZE px: 6 instances, 5 train / 1 validation), with its visible masks and the photo-bank
+    patches; read-only for the tests that train on it."""
+    from pose_run_fixture import OBJ, SIZE
+
+    from cvmljax import shards
+    from data_prep import plan, prep
+
+    out = tmp_path_factory.mktemp("train_shard")
+    prep.prep_dataset(tiny_dataset, "train_pbr", [OBJ], out, plan.PrepOptions(image_size=SIZE), workers=1)
+    return shards.shard_dir(out, tiny_dataset.name, "train_pbr", OBJ, SIZE)

@@ -8,7 +8,7 @@ import json
 import jax
 import numpy as np
 import pytest
-from pose_run_fixture import OBJ, SIZE, ae_config
+from pose_run_fixture import ae_config
 
 from cvmljax import ae_pool, pipeline, train
 from cvmljax import config as ae_config_lib
@@ -31,17 +31,6 @@ def test_rounds_give_each_job_its_own_cpus():
             assert len(used) == len(set(used))
 
 
-@pytest.fixture(scope="module")
-def shard(tiny_dataset, tmp_path_factory):
-    """The tiny dataset's training crops of one object (6 instances: 5 train / 1 validation)."""
-    from cvmljax import shards
-    from data_prep import plan, prep
-
-    out = tmp_path_factory.mktemp("ae_pool_shards")
-    prep.prep_dataset(tiny_dataset, "train_pbr", [OBJ], out, plan.PrepOptions(image_size=SIZE), workers=1)
-    return shards.shard_dir(out, tiny_dataset.name, "train_pbr", OBJ, SIZE)
-
-
 def _weights(run_dir, obj_id):
     from flax import nnx
 
@@ -54,14 +43,14 @@ def _two_cpus():
     return cpus[:2] if len(cpus) >= 2 else cpus * 2  # one CPU: both workers on it, same code path
 
 
-def test_side_by_side_workers_train_resume_and_agree(shard, tmp_path):
+def test_side_by_side_workers_train_resume_and_agree(train_shard, tmp_path):
     cfg = ae_config()
     run = tmp_path / "run"
     done = []
     # Two objects on the same crops, one per worker process and CPU.
     results = ae_pool.train_autoencoders(
         run,
-        [(2, shard), (7, shard)],
+        [(2, train_shard), (7, train_shard)],
         cfg,
         parallel=True,
         cpus=_two_cpus(),
@@ -77,27 +66,27 @@ def test_side_by_side_workers_train_resume_and_agree(shard, tmp_path):
         np.testing.assert_array_equal(a, b)
     # Finished runs are found, not retrained.
     lines = (pipeline.ae_dir(run, 2) / "metrics.jsonl").read_text()
-    again = ae_pool.train_autoencoders(run, [(2, shard), (7, shard)], cfg, parallel=True, cpus=_two_cpus())
+    again = ae_pool.train_autoencoders(run, [(2, train_shard), (7, train_shard)], cfg, parallel=True, cpus=_two_cpus())
     assert {o: r.stop_reason for o, r in again.items()} == {2: "max_epochs", 7: "max_epochs"}
     assert (pipeline.ae_dir(run, 2) / "metrics.jsonl").read_text() == lines
 
 
-def test_a_failing_worker_is_one_line_naming_the_object(shard, tmp_path):
+def test_a_failing_worker_is_one_line_naming_the_object(train_shard, tmp_path):
     wrong = ae_config_lib.with_overrides(ae_config(), "model.image_size=64")
     from tqdm import tqdm
 
     # Past the parent's own check (register_ae), so that the worker meets the bad config.
     with pytest.raises(ae_pool.AEPoolError, match=r"obj 3 autoencoder .*PipelineError: .*crops are 32 px") as err:
-        ae_pool._run_round(tmp_path, [(3, shard)], [tuple(_two_cpus()[:1])], wrong, tqdm(disable=True), None)
+        ae_pool._run_round(tmp_path, [(3, train_shard)], [tuple(_two_cpus()[:1])], wrong, tqdm(disable=True), None)
     assert "\n" not in str(err.value)
     with pytest.raises(pipeline.PipelineError, match="crops are 32 px"):  # the parent refuses it first
-        ae_pool.train_autoencoders(tmp_path, [(3, shard)], wrong)
+        ae_pool.train_autoencoders(tmp_path, [(3, train_shard)], wrong)
 
 
-def test_one_after_another_here_with_a_progress_bar(shard, tmp_path, capsys):
+def test_one_after_another_here_with_a_progress_bar(train_shard, tmp_path, capsys):
     done = []
     results = ae_pool.train_autoencoders(
-        tmp_path, [(5, shard)], ae_config(), parallel=False, progress=True, on_done=lambda o, r, s: done.append(o)
+        tmp_path, [(5, train_shard)], ae_config(), parallel=False, progress=True, on_done=lambda o, r, s: done.append(o)
     )
     assert done == [5] and results[5].stop_reason == "max_epochs"
     err = capsys.readouterr().err

@@ -109,28 +109,15 @@ def test_the_train_step_replaces_backgrounds_of_inputs_only(tmp_path):
     assert losses["all_object"] == pytest.approx(losses["off"], rel=1e-6)
 
 
-@pytest.fixture(scope="module")
-def masked_shard(tiny_dataset, tmp_path_factory):
-    """Prep's training crops of one object of the tiny (room-recipe) dataset, with their visible
-    masks and the photo-bank patches."""
-    from pose_run_fixture import OBJ, SIZE
-
-    from data_prep import plan, prep
-
-    out = tmp_path_factory.mktemp("masked_shards")
-    prep.prep_dataset(tiny_dataset, "train_pbr", [OBJ], out, plan.PrepOptions(image_size=SIZE), workers=1)
-    return shards.shard_dir(out, tiny_dataset.name, "train_pbr", OBJ, SIZE)
-
-
-def test_an_autoencoder_run_trains_on_preps_masks_and_patches(masked_shard, tmp_path):
+def test_an_autoencoder_run_trains_on_preps_masks_and_patches(train_shard, tmp_path):
     """The pipeline's run end to end with background replacement (and the cosine schedule): the
     shards' masks and patches reach the step, the run finishes and records its config."""
     from pose_run_fixture import OBJ, ae_config
 
-    data = shards.open_shards(masked_shard)
+    data = shards.open_shards(train_shard)
     assert data.masks is not None and data.backgrounds is not None
     cfg = config.with_overrides(ae_config(), "train.background_prob=0.5", "train.lr_schedule=cosine")
-    result = pipeline.train_ae(tmp_path, OBJ, masked_shard, cfg)
+    result = pipeline.train_ae(tmp_path, OBJ, train_shard, cfg)
     assert result.stop_reason == "max_epochs" and np.isfinite(result.best_val_loss)
     trained = checkpoint.read_config(pipeline.ae_dir(tmp_path, OBJ)).train
     assert trained.background_prob == 0.5 and trained.lr_schedule == "cosine"
