@@ -151,7 +151,9 @@ def make_train_step(graphdef: nnx.GraphDef, cfg: AEConfig, mesh: Mesh, backgroun
         if train.background_prob > 0:
             # Its own key folded from the augmentation's, so runs without it draw exactly as before.
             bg_key = jax.random.fold_in(augment_key, 0x6B67)
-            crops = background.replace_backgrounds(bg_key, crops, batch["masks"], backgrounds, train.background_prob)
+            crops = background.replace_backgrounds(
+                bg_key, crops, batch["masks"], backgrounds, train.background_prob, train.background_kind
+            )
         if train.augment and train.augment_preset == "real":
             crops = augment_real.augment_batch(augment_key, crops)
         elif train.augment:
