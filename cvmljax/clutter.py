@@ -2,12 +2,13 @@
 
 Why: on the real LM-O images the crops' surroundings (the desk, the marker board, cables and
 objects we have no meshes for) are far brighter and busier than our rooms' (README, "Real LM-O
-images": the mean grey level around the object ~90 against ~50 in our training crops, its
-spread ~50 against ~20), and an encoder that never saw such surroundings reads them as part of
-the object. Domain randomisation's answer (Tobin et al. 2017; the AAE's and CosyPose's
-"distractors"): surroundings of every brightness, colour and contrast, so that none of them
-carries information. Nothing here is fitted to any test image: colours are uniform over the RGB
-cube (or grey, black to white), sizes and counts span a wide range.
+images", benchmarks/surroundings_gap.py: the grey level around the object 85 against 52 in our
+training crops, its spread within a crop 50 against 21), and swapping the surroundings of a
+real crop for the twin render's lowers the rotation error by a quarter. Domain randomisation's
+answer (Tobin et al. 2017; the AAE's and CosyPose's distractors): surroundings of every
+brightness, colour and contrast, so that none of them carries information. Nothing here is
+fitted to any test image: colours are uniform over the RGB cube (or grey, black to white), sizes
+and counts span a wide range. Measured on the real images it did not close the gap (README).
 
 Per sample (`background_kind = "clutter"`; cvmljax.background does the compositing):
 - the base: the sample's photo patch, or with P_FLAT a flat random colour;
