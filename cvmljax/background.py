@@ -59,8 +59,8 @@ class ClutterDraw(NamedTuple):
     slot: jax.Array  # (B,) int32 which of the C each sample takes (then flipped as its own)
 
 
-# Painting costs 2-5 ms per 64 px patch on this project's 2-core CPU (84 ms for all 64 of a
-# batch, beside a ~1 s step); a batch of 64 shares 16 (each flipped per sample), new every step.
+# Painting costs 2-5 ms per 64 px patch on this project's 2-core CPU (33-84 ms for a batch's 16,
+# beside a ~1 s step): a batch of 64 shares 16 (each flipped per sample), new every step.
 CLUTTER_PER_BATCH = 16
 
 
