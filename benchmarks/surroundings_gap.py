@@ -42,19 +42,12 @@ VARIANTS = ("real", "twin", "real_obj_twin_bg", "twin_obj_real_bg", "real_obj_bl
 READOUTS = ("cvml", "codebook")
 
 
-def _image(folder: Path, im_id: int) -> np.ndarray:
-    for suffix in (".png", ".jpg"):
-        path = folder / f"{im_id:06d}{suffix}"
-        if path.is_file():
-            return images.read_rgb(path)
-    raise SystemExit(f"{folder}: no image {im_id:06d}.png or .jpg")
-
-
-def variants(real_rgb, twin_rgb, mask_visib, window, size: int) -> dict[str, np.ndarray]:
-    """The five uint8 crops of one instance (VARIANTS)."""
+def variants(real_rgb, twin_rgb, mask_visib, window, size: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The five uint8 crops of one instance (VARIANTS) and the mask cut like them (uint8 S x S)."""
     r = crop.crop_and_resize(real_rgb, window, size).astype(np.float32)
     t = crop.crop_and_resize(twin_rgb, window, size).astype(np.float32)
-    m = crop.crop_and_resize(np.repeat(mask_visib[..., None], 3, axis=2), window, size).astype(np.float32) / 255.0
+    mask = crop.crop_and_resize(np.repeat(mask_visib[..., None], 3, axis=2), window, size)
+    m = mask.astype(np.float32) / 255.0
     mixed = {
         "real": r,
         "twin": t,
@@ -62,7 +55,7 @@ def variants(real_rgb, twin_rgb, mask_visib, window, size: int) -> dict[str, np.
         "twin_obj_real_bg": m * t + (1.0 - m) * r,
         "real_obj_black": m * r,
     }
-    return {k: np.clip(np.round(v), 0, 255).astype(np.uint8) for k, v in mixed.items()}
+    return {k: np.clip(np.round(v), 0, 255).astype(np.uint8) for k, v in mixed.items()}, mask[..., 0]
 
 
 def surroundings(crops_NxSxSx3, masks_NxSxS) -> tuple[float, float]:
@@ -78,13 +71,11 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run", type=Path, help="a `cvml demo --real-lmo` run folder")
     p.add_argument("--real-lmo", type=Path, required=True, help="the BOP LM-O root the run was scored on")
-    p.add_argument("--scene", type=int, default=2, help="the LM-O test scene (default 2)")
     a = p.parse_args(argv)
 
     predictor = predictor_lib.load_predictor(a.run)
-    infos = bop.load_models_info(a.real_lmo / "models" / "models_info.json")
-    real_dir = a.real_lmo / "test" / f"{a.scene:06d}"
-    twin_dir = a.run / TWIN_DATASET / "test" / f"{a.scene:06d}"
+    real = bop.load_dataset(a.real_lmo, "test")
+    twin = bop.load_dataset(a.run / TWIN_DATASET, "test")
     errors = {(v, r): [] for v in VARIANTS for r in READOUTS}
     stats = {"real": [], "twin": [], "training": []}
     for obj_id in sorted(predictor.objects):
@@ -94,19 +85,21 @@ def main(argv=None) -> int:
         crops = {v: [] for v in VARIANTS}
         masks = []
         for i in range(len(data.crops)):
-            im_id, inst = int(meta["im_id"][i]), int(meta["inst_idx"][i])
-            mask_path = twin_dir / "mask_visib" / f"{im_id:06d}_{inst:06d}.png"
+            scene, im_id, inst = (int(meta[k][i]) for k in ("scene_id", "im_id", "inst_idx"))
+            mask_path = twin.mask_path(scene, im_id, inst)
             mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
             if mask is None:
-                raise SystemExit(f"{mask_path}: missing; expected the twin's visible mask of this instance")
-            cut = variants(
-                _image(real_dir / "rgb", im_id), _image(twin_dir / "rgb", im_id), mask, meta["crop_window"][i], size
+                raise SystemExit(f"{mask_path}: unreadable; expected the twin's visible mask of this instance")
+            cut, cut_mask = variants(
+                images.read_rgb(real.image_path(scene, im_id)),
+                images.read_rgb(twin.image_path(scene, im_id)),
+                mask,
+                meta["crop_window"][i],
+                size,
             )
             for v in VARIANTS:
                 crops[v].append(cut[v])
-            masks.append(
-                crop.crop_and_resize(np.repeat(mask[..., None], 3, axis=2), meta["crop_window"][i], size)[..., 0]
-            )
+            masks.append(cut_mask)
         for v in ("real", "twin"):
             stats[v].append(surroundings(crops[v], masks))
         train = shards.open_shards(shards.shard_dir(a.run / "shards", "synth", "train_pbr", obj_id, size))
@@ -118,7 +111,7 @@ def main(argv=None) -> int:
                 R, _ = predictor_lib.estimate_from_crops(
                     predictor, np.stack(crops[v]), meta["crop_box"], meta["K"][0], obj_id, readout=r
                 )
-                err = metrics.symmetric_rotation_error_deg(R, meta["cam_R_m2c"], infos[obj_id])
+                err = metrics.symmetric_rotation_error_deg(R, meta["cam_R_m2c"], real.models_info[obj_id])
                 errors[(v, r)].append(err)
     print(f"{a.run}: rotation error up to symmetry over {sum(len(e) for e in errors[VARIANTS[0], 'cvml'])} instances")
     print(f"{'variant':<18}" + "".join(f"{r + ' median':>18}{r + ' <15 deg':>18}" for r in READOUTS))

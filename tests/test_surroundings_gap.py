@@ -19,7 +19,7 @@ def test_variants_take_the_object_from_one_image_and_the_rest_from_the_other():
     twin = np.full((40, 40, 3), 50, np.uint8)
     mask = np.zeros((40, 40), np.uint8)
     mask[:, :20] = 255  # the object is the left half
-    cut = gap.variants(real, twin, mask, (0.0, 0.0, 40.0), 20)  # the whole image, halved
+    cut, cut_mask = gap.variants(real, twin, mask, (0.0, 0.0, 40.0), 20)  # the whole image, halved
     assert set(cut) == set(gap.VARIANTS)
     # Away from the mask's edge and the window's border (bicubic rings where the image ends).
     left, right = (slice(2, 18), slice(2, 9)), (slice(2, 18), slice(11, 18))
@@ -27,6 +27,7 @@ def test_variants_take_the_object_from_one_image_and_the_rest_from_the_other():
     assert np.all(cut["real_obj_twin_bg"][left] == 200) and np.all(cut["real_obj_twin_bg"][right] == 50)
     assert np.all(cut["twin_obj_real_bg"][left] == 50) and np.all(cut["twin_obj_real_bg"][right] == 200)
     assert np.all(cut["real_obj_black"][left] == 200) and np.all(cut["real_obj_black"][right] == 0)
+    assert cut_mask.shape == (20, 20) and np.all(cut_mask[left] == 255) and np.all(cut_mask[right] == 0)
 
 
 def test_surroundings_are_measured_outside_the_mask_only():
