@@ -144,9 +144,13 @@ def bench(arch: str = "base") -> AEConfig:
 
 def lmo(arch: str = "base") -> AEConfig:
     """The demo's net for real images (the demo's lmo preset): the "real" augmentation preset,
-    trained on ~2,000 room-recipe crops per object for 30 epochs at most."""
+    trained on ~1,600 room-recipe crops per object for 45 epochs at most.
+
+    45, not the demo's 30: at 30 epochs the synthetic validation loss was still falling (the ape
+    214.7 -> 194.4 -> 170.1 per crop at 30 / 45 / 60 epochs), and 45 is what fits the preset's
+    120-minute budget on a 2-core CPU with synthesis (README: Real LM-O images, stage times)."""
     cfg = demo(arch)
-    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, augment_preset="real"))
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, augment_preset="real", max_epochs=45))
 
 
 def lmo_gpu(arch: str = "base") -> AEConfig:

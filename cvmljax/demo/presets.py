@@ -93,8 +93,8 @@ PRESETS = {
         ),
     ),
     # Real LM-O (`--real-lmo`): all 8 objects on ~1,600 room-recipe crops each, the real-image
-    # augmentation, the size-ratio depth; 110 minutes of running on 2 CPU cores that other runs
-    # shared (README: stage times).
+    # augmentation, 45 epochs, the size-ratio depth; within 120 minutes on 2 CPU cores from a
+    # clean clone (README, Real LM-O images: stage times).
     "lmo": DemoPreset(
         "lmo",
         synth_preset="lmo",
