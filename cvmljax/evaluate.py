@@ -63,7 +63,7 @@ def linemod_report(
     objects = {}
     all_rot = {r: [] for r in readouts}
     all_add = {r: [] for r in readouts}
-    all_t = []
+    all_t, all_dz, all_dz_rel = [], [], []
     for p in sorted(poses_list, key=lambda q: q.obj_id):
         if len(p) == 0:
             continue
@@ -75,7 +75,13 @@ def linemod_report(
         symmetric = metrics.is_symmetric(info)
         error_fn = metrics.adds if symmetric else metrics.add
         t_err = metrics.translation_error_mm(p.t, t_gt)
+        # The depth's share of t_err, also relative to t_z: ADD within 10 % of a 100-200 mm
+        # diameter at ~1 m needs t_z to 1-2 %, which is what binds AP(ADD(S)) on real images.
+        dz = np.abs(p.t[:, 2] - t_gt[:, 2])
+        dz_rel = dz / np.abs(t_gt[:, 2])
         all_t.append(t_err)
+        all_dz.append(dz)
+        all_dz_rel.append(dz_rel)
         entry = {
             "n": len(p),
             "metric": "ADD-S" if symmetric else "ADD",
@@ -84,7 +90,8 @@ def linemod_report(
             "add_error_mm_median": {},
             "rotation_error_deg_median": {},
             "translation_error_mm_median": _median(t_err),
-            "depth_error_mm_median": _median(np.abs(p.t[:, 2] - t_gt[:, 2])),
+            "depth_error_mm_median": _median(dz),
+            "depth_error_relative_median": _median(dz_rel),
         }
         for r in readouts:
             lm = metrics.evaluate_linemod(
@@ -105,6 +112,8 @@ def linemod_report(
         "rotation_error_deg_median": {r: _median(np.concatenate(all_rot[r])) for r in readouts},
         "add_error_over_diameter_median": {r: _median(np.concatenate(all_add[r])) for r in readouts},
         "translation_error_mm_median": _median(np.concatenate(all_t)),
+        "depth_error_mm_median": _median(np.concatenate(all_dz)),
+        "depth_error_relative_median": _median(np.concatenate(all_dz_rel)),
         "instances": int(sum(e["n"] for e in objects.values())),
         "objects": len(objects),
     }
@@ -190,8 +199,9 @@ def markdown(report: dict) -> str:
         "",
         "| object | metric | N | "
         + " | ".join(READOUT_TITLES[r] for r in readouts)
-        + " | rot. err. median (deg, up to symmetry) CVML / codebook | t err. median (mm) |",
-        "|---|---|---:|" + "---:|" * len(readouts) + "---:|---:|",
+        + " | rot. err. median (deg, up to symmetry) CVML / codebook | t err. median (mm)"
+        + " | t_z err. median (% of t_z) |",
+        "|---|---|---:|" + "---:|" * len(readouts) + "---:|---:|---:|",
     ]
     for o, e in objects_by_id(lm):
         name = metrics.LINEMOD_NAMES.get(int(o), "") if report.get("linemod_names") else ""
@@ -201,7 +211,7 @@ def markdown(report: dict) -> str:
             f"| {label} | {e['metric']} | {e['n']} | "
             + " | ".join(_pct(e["accuracy"][r]) for r in readouts)
             + f" | {_num(rot.get('cvml'))} / {_num(rot.get('codebook'))} | "
-            f"{_num(e['translation_error_mm_median'])} |"
+            f"{_num(e['translation_error_mm_median'])} | {_pct(e.get('depth_error_relative_median'))} |"
         )
     m = lm["mean"]
     lines.append(
@@ -211,13 +221,14 @@ def markdown(report: dict) -> str:
         + " | ".join(f"**{_pct(m['ap_adds'][r])}**" for r in readouts)
         + f" | {_num(m['rotation_error_deg_median'].get('cvml'))} / "
         f"{_num(m['rotation_error_deg_median'].get('codebook'))} | "
-        f"{_num(m['translation_error_mm_median'])} |"
+        f"{_num(m['translation_error_mm_median'])} | {_pct(m.get('depth_error_relative_median'))} |"
     )
     lines += [
         "",
         "Median over all instances: rotation error (deg, up to the object's symmetries) "
         + ", ".join(f"{READOUT_TITLES[r]} {_num(m['rotation_error_deg_median'][r])}" for r in readouts)
-        + f"; translation error {_num(m['translation_error_mm_median'])} mm.",
+        + f"; translation error {_num(m['translation_error_mm_median'])} mm (depth alone "
+        f"{_num(m.get('depth_error_mm_median'))} mm, {_pct(m.get('depth_error_relative_median'))} % of t_z).",
     ]
     b = report.get("bop19")
     lines += ["", "## BOP19"]
