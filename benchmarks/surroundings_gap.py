@@ -46,8 +46,8 @@ def variants(real_rgb, twin_rgb, mask_visib, window, size: int) -> tuple[dict[st
     """The five uint8 crops of one instance (VARIANTS) and the mask cut like them (uint8 S x S)."""
     r = crop.crop_and_resize(real_rgb, window, size).astype(np.float32)
     t = crop.crop_and_resize(twin_rgb, window, size).astype(np.float32)
-    mask = crop.crop_and_resize(np.repeat(mask_visib[..., None], 3, axis=2), window, size)
-    m = mask.astype(np.float32) / 255.0
+    mask = crop.cut_mask(mask_visib, window, size)
+    m = mask[..., None].astype(np.float32) / 255.0
     mixed = {
         "real": r,
         "twin": t,
@@ -55,7 +55,7 @@ def variants(real_rgb, twin_rgb, mask_visib, window, size: int) -> tuple[dict[st
         "twin_obj_real_bg": m * t + (1.0 - m) * r,
         "real_obj_black": m * r,
     }
-    return {k: np.clip(np.round(v), 0, 255).astype(np.uint8) for k, v in mixed.items()}, mask[..., 0]
+    return {k: np.clip(np.round(v), 0, 255).astype(np.uint8) for k, v in mixed.items()}, mask
 
 
 def surroundings(crops_NxSxSx3, masks_NxSxS) -> tuple[float, float]:

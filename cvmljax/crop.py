@@ -87,6 +87,15 @@ def crop_and_resize(image_HxWx3: np.ndarray, window, size: int) -> np.ndarray:
     return out.reshape(size, size, image.shape[2])
 
 
+def cut_mask(mask_HxW: np.ndarray, window, size: int) -> np.ndarray:
+    """A uint8 0/255 mask (H x W) cut and resized exactly like the crop of the same window:
+    uint8 (size, size), soft edges where it is scaled (prep's shard masks, the benchmarks' mixes)."""
+    mask = np.asarray(mask_HxW)
+    if mask.ndim != 2:
+        raise CropError(f"expected an HxW mask, got shape {mask.shape}")
+    return crop_and_resize(mask[:, :, None], window, size)[:, :, 0]
+
+
 def window_intrinsics(K, x0: float, y0: float, side: float, size: int) -> np.ndarray:
     """Intrinsics K' (3, 3) of a size x size camera seeing exactly the window (x0, y0, side) px.
 

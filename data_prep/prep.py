@@ -150,7 +150,7 @@ def _cut_mask(path: str, window, size: int) -> np.ndarray:
     mask = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
     if mask is None:
         raise crop.CropError(f"cannot read or decode mask {path}")
-    return crop.crop_and_resize(mask[:, :, None], window, size)[:, :, 0]
+    return crop.cut_mask(mask, window, size)
 
 
 def _make_shard(task: dict) -> dict:

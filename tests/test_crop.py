@@ -115,3 +115,14 @@ def test_bbox_from_points_round_trips_through_the_window():
     # The window's continuous span [x0 - 0.5, x0 + side - 0.5] is the points' tight span.
     assert (y0 - 0.5, y0 + side - 0.5) == pytest.approx((20.0, 80.0))
     assert x0 - 0.5 + side / 2 == pytest.approx(30.0)
+
+
+def test_a_mask_is_cut_like_a_crop_of_the_same_window():
+    mask = np.zeros((60, 80), np.uint8)
+    mask[10:40, 20:50] = 255
+    window = (12.5, 3.0, 47.0)
+    cut = crop.cut_mask(mask, window, 32)
+    assert cut.shape == (32, 32) and cut.dtype == np.uint8
+    assert np.array_equal(cut, crop.crop_and_resize(np.repeat(mask[:, :, None], 3, axis=2), window, 32)[:, :, 1])
+    with pytest.raises(crop.CropError, match="HxW mask"):
+        crop.cut_mask(mask[:, :, None], window, 32)
