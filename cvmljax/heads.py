@@ -66,6 +66,9 @@ class HeadsConfig:
     standardize_inputs: bool = False  # z-score inputs with training stats (ours; reference: raw)
     symmetry_aware: bool = False  # rotation loss = min over the object's symmetries (ours; off = paper)
     depth_readout: str = "reference"  # the depth KNN's kind, cvmljax.knn.DEPTH_READOUTS (reference = paper)
+    # The rotation MLP and codebook also fit on this many augmented copies of each training crop's
+    # latent (cvmljax.augmented_latents; ours, 0 = the paper's clean latents only).
+    augmented_copies: int = 0
 
     def __post_init__(self):
         for name in ("plateau_patience", "early_stop_patience", "max_epochs", "epochs_per_chunk"):
@@ -73,6 +76,8 @@ class HeadsConfig:
                 raise HeadsError(f"HeadsConfig.{name}: expected a positive integer, got {getattr(self, name)}")
         if not 0.0 < self.plateau_factor < 1.0:
             raise HeadsError(f"HeadsConfig.plateau_factor: expected 0 < factor < 1, got {self.plateau_factor}")
+        if self.augmented_copies < 0:
+            raise HeadsError(f"HeadsConfig.augmented_copies: expected an integer >= 0, got {self.augmented_copies}")
         if self.depth_readout not in DEPTH_READOUTS:
             raise HeadsError(f"HeadsConfig.depth_readout: expected one of {DEPTH_READOUTS}, got {self.depth_readout!r}")
         if not 0.0 < self.lr_floor <= self.learning_rate:

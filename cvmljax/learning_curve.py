@@ -71,8 +71,12 @@ def heads_learning_curve(
             raise pipeline.PipelineError(f"{pipeline.latents_path(run_dir, o, train_split)}: no validation split")
         tests = {s: pipeline.load_latents(run_dir, o, s) for s in test_splits}
         n_full[o] = int((~lat.is_val).sum())
+        augmented = None
+        if heads_cfg.augmented_copies:
+            path = pipeline.encode_augmented(run_dir, o, train_split, heads_cfg.augmented_copies, seed)
+            augmented = pipeline.load_npz(path, "augmented latents")["mu"]
         fits = [
-            (n, readout.fit_heads(lat, tr, va, heads_cfg, obj_id=o, seed=seed).heads)
+            (n, readout.fit_heads(lat, tr, va, heads_cfg, obj_id=o, seed=seed, augmented_mu=augmented).heads)
             for n, tr, va in nested_subsets(lat, sizes, seed, o)
         ]
         fits.append(("all", pipeline.load_heads(run_dir, o)))

@@ -5,6 +5,7 @@ The pose-run layout:
     RUN_DIR/run.json                      objects, dataset root, shard dirs, presets, versions
     RUN_DIR/obj_%06d/ae/                  cvmljax.train run directory of the object's autoencoder
     RUN_DIR/obj_%06d/latents/<split>.npz  mu (N, L) float32 + the shard metadata used downstream
+    RUN_DIR/obj_%06d/latents_augmented/<split>.npz  mu (C, N, L) of C augmented copies (heads option)
     RUN_DIR/obj_%06d/heads/               heads_config.json, rotation.npz, centre.npz, knn.npz,
                                           codebook.npz, history.npz, curves.png
     RUN_DIR/obj_%06d/poses/<split>.npz    the estimated poses of every read-out (this module)
@@ -24,12 +25,26 @@ from pathlib import Path
 
 import numpy as np
 
-from cvmljax import atomic, batches, checkpoint, codebook, encode, heads, knn, readout, shards, stages, train
+from cvmljax import (
+    atomic,
+    augmented_latents,
+    batches,
+    checkpoint,
+    codebook,
+    encode,
+    heads,
+    knn,
+    readout,
+    shards,
+    stages,
+    train,
+)
 from cvmljax.readout import READOUTS, Heads, SplitPoses
 
 RUN_JSON = "run.json"
 _LATENTS_VERSION = 1
 _HEADS_VERSION = 1
+_AUGMENTED_VERSION = 1
 _POSES_VERSION = 1
 
 
@@ -50,6 +65,10 @@ def ae_dir(run_dir, obj_id: int) -> Path:
 
 def latents_path(run_dir, obj_id: int, split: str) -> Path:
     return obj_dir(run_dir, obj_id) / "latents" / f"{split}.npz"
+
+
+def augmented_latents_path(run_dir, obj_id: int, split: str) -> Path:
+    return obj_dir(run_dir, obj_id) / "latents_augmented" / f"{split}.npz"
 
 
 def heads_dir(run_dir, obj_id: int) -> Path:
@@ -314,6 +333,45 @@ def load_latents(run_dir, obj_id: int, split: str) -> Latents:
     return Latents(mu=mu, meta=meta, info=info, is_val=z.get("is_val"))
 
 
+def encode_augmented(run_dir, obj_id: int, split: str, copies: int, seed: int = 0, *, force: bool = False) -> Path:
+    """`copies` augmented versions of every crop of the object's encoded training split, through
+    its frozen autoencoder (cvmljax.augmented_latents: the autoencoder's own training input, the
+    same checkpoint as the latents) -> RUN_DIR/obj/latents_augmented/<split>.npz, "mu" (C, N, L)
+    float32 in the latents' row order. Skipped when current (same shards, checkpoint, copies, seed)."""
+    lat_path = latents_path(run_dir, obj_id, split)
+    if not lat_path.is_file() or not _info_path(lat_path).is_file():
+        raise PipelineError(f"{lat_path}: no latents of split {split!r} (run cvml encode first)")
+    info = json.loads(_info_path(lat_path).read_text())
+    shard_dir = Path(info["shard_dir"])
+    which = info.get("ae_which", "best")
+    out = augmented_latents_path(run_dir, obj_id, split)
+    record = {
+        "stage": "encode_augmented",
+        "version": _AUGMENTED_VERSION,
+        "obj_id": int(obj_id),
+        "split": split,
+        "shards": stages.sha256_file(shard_dir / shards.MANIFEST),
+        "ae": _ae_fingerprint(run_dir, obj_id, which),
+        "copies": int(copies),
+        "seed": int(seed),
+    }
+    if not force and stages.stage_is_current(out, record):
+        return out
+    data = shards.open_shards(shard_dir)
+    model, cfg = train.load_autoencoder(ae_dir(run_dir, obj_id), which=which)
+    with np.load(lat_path, allow_pickle=False) as z:
+        encoded = len(z["row"])
+    if len(data) != encoded:
+        raise PipelineError(f"{shard_dir}: {len(data)} crops, but {lat_path} holds {encoded}; re-encode the split")
+    mu = augmented_latents.augmented_latents(
+        model, cfg.train, data.crops, copies=copies, seed=seed, masks_NxSxS=data.masks, backgrounds=data.backgrounds
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic.write_npz(out, {"mu": mu})
+    stages.write_stage(out, record)
+    return out
+
+
 # ----------------------------------------------------------------------------------- heads
 
 
@@ -385,15 +443,23 @@ def train_heads(
     if not lat_path.is_file():
         raise PipelineError(f"{lat_path}: no training latents; run cvml encode for split {split!r} first")
     folder = heads_dir(run_dir, obj_id)
+    config = heads.config_dict(heads_cfg)
+    if not heads_cfg.augmented_copies:
+        del config["augmented_copies"]  # heads fitted before the option stay current
     record = {
         "stage": "train_heads",
         "version": _HEADS_VERSION,
         "obj_id": int(obj_id),
         "split": split,
         "latents": stages.sha256_file(lat_path),
-        "heads": heads.config_dict(heads_cfg),
+        "heads": config,
         "seed": int(seed),
     }
+    augmented = None
+    if heads_cfg.augmented_copies:
+        aug_path = encode_augmented(run_dir, obj_id, split, heads_cfg.augmented_copies, seed)
+        record["augmented_latents"] = stages.sha256_file(aug_path)
+        augmented = load_npz(aug_path, "augmented latents")["mu"]
     marker = folder / "heads_config.json"
     if not force and stages.stage_is_current(marker, record) and all((folder / f).is_file() for f in HEADS_FILES):
         return folder
@@ -408,7 +474,9 @@ def train_heads(
         raise PipelineError(
             f"{lat_path}: {int(tr.sum())} training and {int(va.sum())} validation latents; both need at least one"
         )
-    fitted = readout.fit_heads(lat, tr, va, heads_cfg, obj_id=obj_id, seed=seed, progress=progress)
+    fitted = readout.fit_heads(
+        lat, tr, va, heads_cfg, obj_id=obj_id, seed=seed, progress=progress, augmented_mu=augmented
+    )
     rot_hist, cen_hist, knn_errors = fitted.rotation_history, fitted.centre_history, fitted.knn_errors
     fit = fitted.heads
 
@@ -433,6 +501,7 @@ def train_heads(
         "seed": int(seed),
         "n_train": int(tr.sum()),
         "n_val": int(va.sum()),
+        "augmented_copies": int(heads_cfg.augmented_copies),
         "image_size": int(lat.info["image_size"]),
         "latent_dim": int(lat.mu.shape[1]),
         "K_train": fit.K_train.tolist(),

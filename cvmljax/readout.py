@@ -278,14 +278,36 @@ def _models_info_for(latents) -> dict:
     return bop.load_models_info(path)
 
 
+def _with_copies(mu_NxL, augmented_CxNxL, rows, *labels):
+    """mu[rows] followed by each augmented copy's rows, and each label array tiled to match."""
+    if augmented_CxNxL is None:
+        return (mu_NxL[rows], *(lab[rows] for lab in labels))
+    copies = len(augmented_CxNxL)
+    x = np.concatenate([mu_NxL[rows]] + [np.asarray(a, mu_NxL.dtype)[rows] for a in augmented_CxNxL])
+    return (x, *(np.concatenate([lab[rows]] * (copies + 1)) for lab in labels))
+
+
 def fit_heads(
-    lat, train_rows, val_rows, heads_cfg, *, obj_id: int, seed: int = 0, progress: bool = False
+    lat,
+    train_rows,
+    val_rows,
+    heads_cfg,
+    *,
+    obj_id: int,
+    seed: int = 0,
+    progress: bool = False,
+    augmented_mu=None,
 ) -> FittedHeads:
     """Fit the rotation MLP, centre MLP, depth KNN and codebook on lat's train_rows (boolean or
     index arrays), selecting by val_rows: arrays in, arrays out (pipeline.train_heads writes them).
 
     lat: latents with .mu (N, L), .meta (shard metadata, cvmljax.shards.META_FIELDS) and .info
     ("image_size"; "source_root" for the symmetries of a symmetry-aware config).
+    augmented_mu: (C, N, L) latents of C augmented copies of lat's crops (cvmljax.augmented_latents),
+    needed when heads_cfg.augmented_copies = C > 0: the rotation MLP trains and early-stops on the
+    clean latents and the copies of the same rows, and the codebook holds both; the centre MLP
+    and the depth KNN read the box too, which the copies' window shifts would contradict, and stay
+    on the clean latents (docs/method.md, Heads and KNN).
     """
     tr = np.zeros(len(lat), bool)
     tr[np.asarray(train_rows)] = True
@@ -298,6 +320,16 @@ def fit_heads(
         )
     m, S = lat.meta, int(lat.info["image_size"])
     _check_fit_meta(m, tr | va)
+    copies = int(getattr(heads_cfg, "augmented_copies", 0))
+    if copies > 0:
+        shape = None if augmented_mu is None else np.shape(augmented_mu)
+        if shape != (copies, len(lat), lat.mu.shape[1]):
+            raise ReadoutError(
+                f"fit_heads: augmented_copies={copies} needs augmented latents of shape "
+                f"{(copies, len(lat), lat.mu.shape[1])}, got {shape}"
+            )
+    else:
+        augmented_mu = None
     symmetries, rot_cfg = None, heads_cfg
     if heads_cfg.symmetry_aware:
         info = _models_info_for(lat).get(int(obj_id))
@@ -307,17 +339,18 @@ def fit_heads(
         if len(symmetries) == 0:  # nothing to be aware of: the plain loss is the same loss
             symmetries, rot_cfg = None, dataclasses.replace(heads_cfg, symmetry_aware=False)
     key_rot, key_cen = jax.random.split(jax.random.key(seed))
+    x_tr, R_tr = _with_copies(lat.mu, augmented_mu, tr, m["cam_R_m2c"])
+    x_va, R_va = _with_copies(lat.mu, augmented_mu, va, m["cam_R_m2c"])
     rot_head, rot_hist = heads.train_rotation_head(
-        lat.mu[tr], m["cam_R_m2c"][tr], lat.mu[va], m["cam_R_m2c"][va], rot_cfg, key_rot,
-        symmetries=symmetries, progress=progress,
-    )  # fmt: skip
+        x_tr, R_tr, x_va, R_va, rot_cfg, key_rot, symmetries=symmetries, progress=progress
+    )
     feats = centre_features(lat.mu, m["crop_box"], crop_size=S)
     centres = geometry.centre_from_translation(m["cam_t_m2c"], m["K"])
     cen_head, cen_hist = heads.train_centre_head(
         feats[tr], centres[tr], feats[va], centres[va], heads_cfg, key_cen, progress=progress
     )
     depth_model, knn_errors, K_train = fit_depth(lat.mu, m, tr, va, heads_cfg.depth_readout)
-    book = codebook.build_codebook(lat.mu[tr], m["cam_R_m2c"][tr])
+    book = codebook.build_codebook(x_tr, R_tr)
     fitted = Heads(
         rotation=rot_head, centre=cen_head, depth=depth_model, codebook=book, K_train=K_train,
         mean_rotation=mean_rotation(m["cam_R_m2c"][tr]), config={},

@@ -125,6 +125,27 @@ def to_unit_float(images_uint8: jax.Array) -> jax.Array:
     return images_uint8.astype(jnp.float32) / 255.0
 
 
+def augment_inputs(train: TrainConfig, key: jax.Array, crops_BxSxSx3: jax.Array, masks_BxSxS=None, backgrounds=None):
+    """What an autoencoder of `train` sees of a batch of float crops in [0, 1]: background
+    replacement (train.background_prob > 0; masks and the photo patches needed) and then the
+    augmentation preset, drawn from `key`. The one definition of the training input, shared by
+    the train step and the heads' augmented latents (cvmljax.augmented_latents). Jittable."""
+    crops = crops_BxSxSx3
+    if train.background_prob > 0:
+        if masks_BxSxS is None or backgrounds is None:
+            raise ValueError("augment_inputs: train.background_prob > 0 needs the masks and the background patches")
+        # Its own key folded from the augmentation's, so runs without it draw exactly as before.
+        bg_key = jax.random.fold_in(key, 0x6B67)
+        crops = background.replace_backgrounds(
+            bg_key, crops, masks_BxSxS, backgrounds, train.background_prob, train.background_kind
+        )
+    if train.augment and train.augment_preset == "real":
+        crops = augment_real.augment_batch(key, crops)
+    elif train.augment:
+        crops = augment.augment_batch(key, crops, prob=train.augment_prob, random_erasing=train.random_erasing)
+    return crops
+
+
 def make_train_step(graphdef: nnx.GraphDef, cfg: AEConfig, mesh: Mesh, backgrounds=None) -> Callable:
     """train_step(state, batch, key) -> (state, metrics), jitted once with the state donated.
 
@@ -146,20 +167,8 @@ def make_train_step(graphdef: nnx.GraphDef, cfg: AEConfig, mesh: Mesh, backgroun
     def train_step(state: TrainState, batch: dict, key: jax.Array):
         key = jax.random.fold_in(key, state.step)
         augment_key, noise_key = jax.random.split(key)
-        crops = to_unit_float(batch["crops"])
+        crops = augment_inputs(train, augment_key, to_unit_float(batch["crops"]), batch.get("masks"), backgrounds)
         targets = to_unit_float(batch["targets"])
-        if train.background_prob > 0:
-            # Its own key folded from the augmentation's, so runs without it draw exactly as before.
-            bg_key = jax.random.fold_in(augment_key, 0x6B67)
-            crops = background.replace_backgrounds(
-                bg_key, crops, batch["masks"], backgrounds, train.background_prob, train.background_kind
-            )
-        if train.augment and train.augment_preset == "real":
-            crops = augment_real.augment_batch(augment_key, crops)
-        elif train.augment:
-            crops = augment.augment_batch(
-                augment_key, crops, prob=train.augment_prob, random_erasing=train.random_erasing
-            )
 
         def loss_fn(params, batch_stats):
             # copy=True: fresh Variables at this trace level, so BatchNorm may update them

@@ -145,6 +145,33 @@ def test_symmetry_aware_heads_on_a_symmetric_object(tiny_pose_run, tmp_path):
     assert summary["symmetry_rotations"] == 1 and summary["heads"]["symmetry_aware"] is True
 
 
+def test_heads_on_augmented_copies(tiny_pose_run, tmp_path):
+    """heads.augmented_copies: the copies are a stage of their own, in the latents' row order."""
+    import shutil
+
+    run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
+    other = tmp_path / "run"
+    shutil.copytree(pipeline.obj_dir(run, o), pipeline.obj_dir(other, o))
+    cfg = dataclasses.replace(tiny_pose_run.heads_cfg, augmented_copies=2, max_epochs=20)
+    folder = pipeline.train_heads(other, o, cfg, train_split="train_pbr")
+    path = pipeline.augmented_latents_path(other, o, "train_pbr")
+    lat = pipeline.load_latents(other, o, "train_pbr")
+    mu = pipeline.load_npz(path, "augmented latents")["mu"]
+    assert mu.shape == (2, len(lat), 128) and mu.dtype == np.float32
+    # The fixture's autoencoder trained without augmentation, so each copy is the clean latent.
+    np.testing.assert_allclose(mu, np.stack([lat.mu, lat.mu]), rtol=1e-5, atol=1e-5)
+    summary = json.loads((folder / "heads_config.json").read_text())
+    assert summary["augmented_copies"] == 2 and summary["heads"]["augmented_copies"] == 2
+    assert pipeline.load_heads(other, o).codebook.latents_NxL.shape[0] == 3 * summary["n_train"]
+    before = _mtimes([path, folder / "rotation.npz"])
+    pipeline.train_heads(other, o, cfg, train_split="train_pbr")
+    assert _mtimes([path, folder / "rotation.npz"]) == before
+    # Another number of copies redoes both.
+    pipeline.train_heads(other, o, dataclasses.replace(cfg, augmented_copies=1), train_split="train_pbr")
+    assert pipeline.load_npz(path, "augmented latents")["mu"].shape[0] == 1
+    assert pipeline.load_heads(other, o).codebook.latents_NxL.shape[0] == 2 * summary["n_train"]
+
+
 def test_stage_errors_name_the_missing_file(tiny_pose_run, tmp_path):
     shard = tiny_pose_run.shard[("test", tiny_pose_run.obj_id)]
     with pytest.raises(pipeline.PipelineError, match="no trained autoencoder"):

@@ -1,0 +1,125 @@
+"""Do read-outs fitted on augmented latents read photographs better? Heads refitted, encoders fixed.
+
+    .venv/bin/python benchmarks/augmented_heads.py runs/lmo [--copies 4] [--splits lmo_real,lmo_twin]
+
+For every object of a pose run, the heads are refitted with `heads.augmented_copies=C`
+(cvmljax.readout.fit_heads: the rotation MLP and the codebook on the clean training latents plus
+C augmented copies of each, drawn by the autoencoder's own training input and encoded by the
+run's frozen autoencoder, cvmljax.augmented_latents; centre MLP and depth KNN as before) with
+the run's heads config and seed, for each C of --copies. The run's own heads are the C = 0 row.
+Every row has the same encoders, so the comparison is paired: no autoencoder is retrained, none
+of the noise of README's "how far AP moves by chance".
+
+Scored on the synthetic validation crops, clean and as 4 augmented copies drawn with another
+seed (the selection figures: no test image involved), and on each test split (AP(ADD(S)),
+BOP19 AR_MSSD / AR_MSPD, median rotation and translation errors), CVML / codebook. The copies
+the heads fit on are written to RUN_DIR/obj_*/latents_augmented/ (cvmljax.pipeline.encode_augmented),
+so a later `cvml train-heads --set augmented_copies=C` on the run reuses them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from cvmljax import atomic, augmented_latents, bop, evaluate, heads, pipeline, readout, shards, train  # noqa: E402
+
+SELECTION_COPIES, SELECTION_SEED = 4, 1_000_003
+VALIDATION = ("synthetic validation", "augmented validation")
+
+
+def _rows(lat: pipeline.Latents, mu_CxNxL: np.ndarray, rows: np.ndarray) -> pipeline.Latents:
+    """The copies' latents of lat's rows `rows`, metadata repeated per copy."""
+    copies = len(mu_CxNxL)
+    return pipeline.Latents(
+        mu=np.concatenate([m[rows] for m in mu_CxNxL]),
+        meta={k: np.concatenate([np.asarray(v)[rows]] * copies) for k, v in lat.meta.items()},
+        info=lat.info,
+        is_val=None,
+    )
+
+
+def _object(run_dir: Path, o: int, copies_list, splits, train_split: str) -> dict:
+    """{(C, split): SplitPoses} for one object."""
+    lat = pipeline.load_latents(run_dir, o, train_split)
+    stored = pipeline.load_heads(run_dir, o)
+    heads_cfg = heads.HeadsConfig(**stored.config["heads"])
+    seed = int(stored.config.get("seed", 0))
+    model, cfg = train.load_autoencoder(pipeline.ae_dir(run_dir, o), which=lat.info.get("ae_which", "best"))
+    data = shards.open_shards(lat.info["shard_dir"])
+    val_rows = np.flatnonzero(lat.is_val)
+    selection = augmented_latents.augmented_latents(
+        model, cfg.train, data.crops, copies=SELECTION_COPIES, seed=SELECTION_SEED,
+        masks_NxSxS=data.masks, backgrounds=data.backgrounds,
+    )  # fmt: skip
+    tests = {VALIDATION[0]: _rows(lat, lat.mu[None], val_rows), VALIDATION[1]: _rows(lat, selection, val_rows)}
+    tests.update({s: pipeline.load_latents(run_dir, o, s) for s in splits})
+    fitted = {0: stored}
+    for c in copies_list:
+        t0 = time.time()
+        path = pipeline.encode_augmented(run_dir, o, train_split, c, seed)
+        t_encode = time.time() - t0
+        cfg_c = dataclasses.replace(heads_cfg, augmented_copies=c)
+        aug = pipeline.load_npz(path, "augmented latents")["mu"]
+        t0 = time.time()
+        fit = readout.fit_heads(lat, ~lat.is_val, lat.is_val, cfg_c, obj_id=o, seed=seed, augmented_mu=aug)
+        fitted[c] = fit.heads
+        print(f"[augmented heads] obj {o}, {c} copies of {len(lat)} crops: encoded in {t_encode:.0f} s, "
+              f"heads in {time.time() - t0:.0f} s (rotation MLP stopped at epoch "
+              f"{fit.rotation_history['best_epoch'] + 1})", flush=True)  # fmt: skip
+    return {
+        (c, s): readout.estimate_poses(test, h, o, s, seed=seed) for c, h in fitted.items() for s, test in tests.items()
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run_dir", type=Path)
+    ap.add_argument("--copies", default="4", help="comma-separated numbers of copies, e.g. 2,4,8")
+    ap.add_argument("--splits", default="lmo_real,lmo_twin")
+    ap.add_argument("--objects", default="", help="comma-separated obj ids (default: the run's)")
+    ap.add_argument("--train-split", default="train_pbr")
+    ap.add_argument("--json", type=Path, help="write the figures here")
+    args = ap.parse_args(argv)
+    copies_list = sorted({int(c) for c in args.copies.split(",") if c})
+    if not copies_list or min(copies_list) < 1:
+        ap.error(f"--copies: expected numbers >= 1, got {args.copies!r}")
+    splits = [s for s in args.splits.split(",") if s]
+    objs = [int(o) for o in args.objects.split(",") if o] or pipeline.run_objects(args.run_dir)
+    poses = {}
+    for o in objs:
+        for key, p in _object(args.run_dir, o, copies_list, splits, args.train_split).items():
+            poses.setdefault(key, []).append(p)
+    out = {}
+    print(f"\n{'split':<22}{'copies':>7}{'AP cvml / book %':>20}{'rot. cvml / book':>19}{'transl.':>9}"
+          f"{'AR_MSSD cvml / book':>22}{'AR_MSPD cvml / book':>22}")  # fmt: skip
+    for s in (*VALIDATION, *splits):
+        root = Path(poses[(0, s)][0].info["source_root"])
+        models_dir = evaluate.models_dir_for(root)
+        info = bop.load_models_info(models_dir / "models_info.json")
+        pts = {o: bop.load_model_points(models_dir, o) for o in objs}
+        for c in (0, *copies_list):
+            lm = evaluate.linemod_report(poses[(c, s)], info, pts, readouts=readout.METHOD_READOUTS)["mean"]
+            b19 = None if s in VALIDATION else evaluate.bop19_report(poses[(c, s)], readouts=readout.METHOD_READOUTS)
+            ar = {r: [b19["scores"][r][k] for k in ("AR_MSSD", "AR_MSPD")] for r in b19["scores"]} if b19 else {}
+            out[f"{s}/{c}"] = {"linemod": lm, "bop19": ar}
+            ap_, rot = lm["ap_adds"], lm["rotation_error_deg_median"]
+            ar_txt = [f"{ar['cvml'][i]:.3f} / {ar['codebook'][i]:.3f}" for i in (0, 1)] if ar else ["-", "-"]
+            print(f"{s:<22}{c:>7}{100 * ap_['cvml']:>10.2f} / {100 * ap_['codebook']:<7.2f}"
+                  f"{rot['cvml']:>9.1f} / {rot['codebook']:<7.1f}{lm['translation_error_mm_median']:>7.1f}"
+                  f"{ar_txt[0]:>22}{ar_txt[1]:>22}")  # fmt: skip
+    if args.json:
+        atomic.write_json(args.json, {"copies": copies_list, "objects": objs, "figures": out})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
