@@ -97,8 +97,26 @@ def run_objects(run_dir) -> list[int]:
     return found
 
 
-def read_run(run_dir) -> dict:
-    """RUN_DIR/run.json as a dict ({} when absent)."""
+def recorded_path(run_dir, path) -> str:
+    """How a run records a path: relative to the run folder when inside it, so that the run can be
+    moved or shared with its shards and datasets; absolute otherwise (a dataset elsewhere)."""
+    p = Path(path).resolve()
+    try:
+        return str(p.relative_to(Path(run_dir).resolve()))
+    except ValueError:
+        return str(p)
+
+
+def resolved_path(run_dir, text: str | None) -> str | None:
+    """A recorded path as an absolute one: relative ones are the run folder's (runs written before
+    paths were recorded relative hold absolute ones, which stay as they are)."""
+    if text is None:
+        return None
+    p = Path(text)
+    return str(p if p.is_absolute() else (Path(run_dir) / p).resolve())
+
+
+def _read_run_json(run_dir) -> dict:
     path = Path(run_dir) / RUN_JSON
     if not path.is_file():
         return {}
@@ -108,6 +126,20 @@ def read_run(run_dir) -> dict:
         raise PipelineError(f"{path}: not valid JSON ({err})") from None
 
 
+def read_run(run_dir) -> dict:
+    """RUN_DIR/run.json as a dict ({} when absent), its recorded paths resolved (resolved_path)."""
+    info = _read_run_json(run_dir)
+    if info.get("dataset_root"):
+        info["dataset_root"] = resolved_path(run_dir, info["dataset_root"])
+    for entry in (info.get("ae") or {}).values():
+        if isinstance(entry, dict) and entry.get("shard_dir"):
+            entry["shard_dir"] = resolved_path(run_dir, entry["shard_dir"])
+    for by_obj in (info.get("shard_dirs") or {}).values():
+        for o, folder in by_obj.items():
+            by_obj[o] = resolved_path(run_dir, folder)
+    return info
+
+
 def update_run(run_dir, **fields) -> dict:
     """Merge fields into RUN_DIR/run.json (dicts merged one level deep), atomically; returns it.
 
@@ -115,7 +147,7 @@ def update_run(run_dir, **fields) -> dict:
     ({split: {obj_id: folder}}), ae_preset, heads_preset; versions is refreshed on every write.
     """
     run_dir = Path(run_dir)
-    info = read_run(run_dir)
+    info = _read_run_json(run_dir)
     for key, value in fields.items():
         if isinstance(value, dict) and isinstance(info.get(key), dict):
             merged = dict(info[key])
@@ -192,7 +224,7 @@ def register_ae(run_dir, obj_id: int, shard_dir, ae_cfg) -> None:
         objects=sorted(set(read_run(run_dir).get("objects", [])) | {int(obj_id)}),
         ae={
             str(int(obj_id)): {
-                "shard_dir": str(Path(shard_dir).resolve()),
+                "shard_dir": recorded_path(run_dir, shard_dir),
                 "arch": ae_cfg.model.arch,
                 "image_size": ae_cfg.model.image_size,
             }
@@ -280,12 +312,12 @@ def encode_split(
     manifest = data.manifest
     info = {
         "split": split_name,
-        "shard_dir": str(shard_dir.resolve()),
+        "shard_dir": recorded_path(run_dir, shard_dir),
         "dataset": manifest.get("dataset"),
         "shard_split": manifest.get("split"),
-        "source_root": manifest.get("source_root"),
+        "source_root": _recorded_or_none(run_dir, manifest.get("source_root")),
         "source_split": (manifest.get("arguments") or {}).get("split", manifest.get("split")),
-        "targets_file": (manifest.get("arguments") or {}).get("targets_file"),
+        "targets_file": _recorded_or_none(run_dir, (manifest.get("arguments") or {}).get("targets_file")),
         "has_targets": data.targets is not None,
         "image_size": data.image_size,
         "latent_dim": int(mu.shape[1]),
@@ -298,7 +330,7 @@ def encode_split(
     update_run(
         run_dir,
         objects=sorted(set(read_run(run_dir).get("objects", [])) | {int(obj_id)}),
-        shard_dirs={split_name: {str(int(obj_id)): str(shard_dir.resolve())}},
+        shard_dirs={split_name: {str(int(obj_id)): recorded_path(run_dir, shard_dir)}},
     )
     return out
 
@@ -320,6 +352,19 @@ def _info_path(latents_npz: Path) -> Path:
     return latents_npz.with_suffix(".json")
 
 
+def _recorded_or_none(run_dir, path) -> str | None:
+    return None if path is None else recorded_path(run_dir, path)
+
+
+_INFO_PATHS = ("shard_dir", "source_root", "targets_file")
+
+
+def read_latents_info(run_dir, obj_id: int, split: str) -> dict:
+    """The latents' info dict (<split>.json beside the npz), its recorded paths resolved."""
+    info = json.loads(_info_path(latents_path(run_dir, obj_id, split)).read_text())
+    return {k: resolved_path(run_dir, v) if k in _INFO_PATHS else v for k, v in info.items()}
+
+
 def load_latents(run_dir, obj_id: int, split: str) -> Latents:
     path = latents_path(run_dir, obj_id, split)
     if not path.is_file() or not _info_path(path).is_file():
@@ -329,7 +374,7 @@ def load_latents(run_dir, obj_id: int, split: str) -> Latents:
     if missing:
         raise PipelineError(f"{path}: not a pose-run latents file, missing {sorted(missing)}")
     meta = {k: z[k] for k in shards.META_FIELDS}
-    info = json.loads(_info_path(path).read_text())
+    info = read_latents_info(run_dir, obj_id, split)
     return Latents(mu=mu, meta=meta, info=info, is_val=z.get("is_val"))
 
 
@@ -341,7 +386,7 @@ def encode_augmented(run_dir, obj_id: int, split: str, copies: int, seed: int = 
     lat_path = latents_path(run_dir, obj_id, split)
     if not lat_path.is_file() or not _info_path(lat_path).is_file():
         raise PipelineError(f"{lat_path}: no latents of split {split!r} (run cvml encode first)")
-    info = json.loads(_info_path(lat_path).read_text())
+    info = read_latents_info(run_dir, obj_id, split)
     shard_dir = Path(info["shard_dir"])
     which = info.get("ae_which", "best")
     out = augmented_latents_path(run_dir, obj_id, split)

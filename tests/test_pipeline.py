@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -170,6 +171,33 @@ def test_heads_on_augmented_copies(tiny_pose_run, tmp_path):
     pipeline.train_heads(other, o, dataclasses.replace(cfg, augmented_copies=1), train_split="train_pbr")
     assert pipeline.load_npz(path, "augmented latents")["mu"].shape[0] == 1
     assert pipeline.load_heads(other, o).codebook.latents_NxL.shape[0] == 2 * summary["n_train"]
+
+
+def test_a_run_with_its_shards_inside_can_be_moved(tiny_pose_run, tmp_path):
+    """Paths inside the run folder are recorded relative to it, so a moved run still evaluates."""
+    import shutil
+
+    from cvmljax import evaluate
+
+    run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
+    first = tmp_path / "first" / "run"
+    shutil.copytree(run, first)
+    for split in ("train_pbr", "test"):
+        inside = first / "shards" / split
+        shutil.copytree(tiny_pose_run.shard[(split, o)], inside)
+        pipeline.encode_split(first, o, inside, split, batch_size=2, force=True)
+    recorded = json.loads(pipeline.latents_path(first, o, "test").with_suffix(".json").read_text())
+    assert recorded["shard_dir"] == "shards/test"  # the dataset outside stays absolute
+    assert Path(recorded["source_root"]).is_absolute()
+    assert json.loads((first / "run.json").read_text())["shard_dirs"]["test"][str(o)] == "shards/test"
+    moved = tmp_path / "elsewhere" / "run"
+    shutil.move(first, moved)
+    assert pipeline.load_latents(moved, o, "test").info["shard_dir"] == str((moved / "shards" / "test").resolve())
+    assert pipeline.read_run(moved)["shard_dirs"]["train_pbr"][str(o)] == str(
+        (moved / "shards" / "train_pbr").resolve()
+    )
+    report = evaluate.evaluate_run(moved, "test", overlays=True, crops_per_object=2, images=1)
+    assert report["linemod"]["mean"]["instances"] > 0 and report["overlays"]
 
 
 def test_stage_errors_name_the_missing_file(tiny_pose_run, tmp_path):

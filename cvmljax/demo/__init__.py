@@ -178,7 +178,11 @@ def run_demo(
 
     # 2. per object: autoencoder -> latents -> heads
     pipeline.update_run(
-        out, objects=obj_ids, dataset_root=str(data_root.resolve()), train_split="train_pbr", demo_preset=preset
+        out,
+        objects=obj_ids,
+        dataset_root=pipeline.recorded_path(out, data_root),
+        train_split="train_pbr",
+        demo_preset=preset,
     )
     # The autoencoders side by side, one per CPU core (cvmljax.ae_pool), then each object's read-out.
     epochs_before = {
