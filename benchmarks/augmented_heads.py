@@ -3,9 +3,9 @@
     .venv/bin/python benchmarks/augmented_heads.py runs/lmo [--copies 4] [--splits lmo_real,lmo_twin]
 
 For every object of a pose run, the heads are refitted with `heads.augmented_copies=C`
-(cvmljax.readout.fit_heads: the rotation MLP and the codebook on the clean training latents plus
-C augmented copies of each, drawn by the autoencoder's own training input and encoded by the
-run's frozen autoencoder, cvmljax.augmented_latents; centre MLP and depth KNN as before) with
+(cvmljax.readout.fit_heads: the rotation MLP on the clean training latents plus C augmented
+copies of each, drawn by the autoencoder's own training input and encoded by the run's frozen
+autoencoder, cvmljax.augmented_latents; codebook, centre MLP and depth KNN as before) with
 the run's heads config and seed, for each C of --copies. The run's own heads are the C = 0 row.
 Every row has the same encoders, so the comparison is paired: no autoencoder is retrained, none
 of the noise of README's "how far AP moves by chance".
@@ -109,7 +109,14 @@ def main(argv=None) -> int:
         for c in (0, *copies_list):
             lm = evaluate.linemod_report(poses[(c, s)], info, pts, readouts=readout.METHOD_READOUTS)["mean"]
             b19 = None if s in VALIDATION else evaluate.bop19_report(poses[(c, s)], readouts=readout.METHOD_READOUTS)
-            ar = {r: [b19["scores"][r][k] for k in ("AR_MSSD", "AR_MSPD")] for r in b19["scores"]} if b19 else {}
+            ar = (
+                {
+                    r: [b19["scores"][r][k] for k in ("bop19_average_recall_mssd", "bop19_average_recall_mspd")]
+                    for r in b19["scores"]
+                }
+                if b19
+                else {}
+            )
             out[f"{s}/{c}"] = {"linemod": lm, "bop19": ar}
             ap_, rot = lm["ap_adds"], lm["rotation_error_deg_median"]
             ar_txt = [f"{ar['cvml'][i]:.3f} / {ar['codebook'][i]:.3f}" for i in (0, 1)] if ar else ["-", "-"]

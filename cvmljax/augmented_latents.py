@@ -3,11 +3,11 @@
 The autoencoder trains on augmented crops against clean targets, so it learns to map a crop with
 a shifted window, an occluder or another exposure close to the clean crop's latent, but not all
 the way: on photographs the latents drift further (README, Real LM-O images). The rotation MLP
-and the codebook are fitted on the clean training latents and never see that drift. These
+is fitted on the clean training latents and never sees that drift. These
 functions encode `copies` augmented versions of every crop through the frozen encoder, each
 drawn by the autoencoder's own training input (cvmljax.train.augment_inputs: the same preset,
 probabilities and background replacement), so that a read-out can be fitted on the clean
-latents and their augmented copies together (docs/method.md, Heads and KNN).
+latents and their augmented copies together (`heads.augmented_copies`; docs/method.md, Heads and KNN).
 
 Arrays in, arrays out; the same seed gives the same copies.
 """

@@ -66,8 +66,8 @@ class HeadsConfig:
     standardize_inputs: bool = False  # z-score inputs with training stats (ours; reference: raw)
     symmetry_aware: bool = False  # rotation loss = min over the object's symmetries (ours; off = paper)
     depth_readout: str = "reference"  # the depth KNN's kind, cvmljax.knn.DEPTH_READOUTS (reference = paper)
-    # The rotation MLP and codebook also fit on this many augmented copies of each training crop's
-    # latent (cvmljax.augmented_latents; ours, 0 = the paper's clean latents only).
+    # The rotation MLP also fits on this many augmented copies of each training crop's latent
+    # (cvmljax.augmented_latents; ours, 0 = the paper's clean latents only).
     augmented_copies: int = 0
 
     def __post_init__(self):

@@ -305,9 +305,8 @@ def fit_heads(
     ("image_size"; "source_root" for the symmetries of a symmetry-aware config).
     augmented_mu: (C, N, L) latents of C augmented copies of lat's crops (cvmljax.augmented_latents),
     needed when heads_cfg.augmented_copies = C > 0: the rotation MLP trains and early-stops on the
-    clean latents and the copies of the same rows, and the codebook holds both; the centre MLP
-    and the depth KNN read the box too, which the copies' window shifts would contradict, and stay
-    on the clean latents (docs/method.md, Heads and KNN).
+    clean latents and the copies of the same rows. The codebook, the centre MLP and the depth KNN
+    stay on the clean latents (docs/method.md, Heads and KNN: why).
     """
     tr = np.zeros(len(lat), bool)
     tr[np.asarray(train_rows)] = True
@@ -350,7 +349,7 @@ def fit_heads(
         feats[tr], centres[tr], feats[va], centres[va], heads_cfg, key_cen, progress=progress
     )
     depth_model, knn_errors, K_train = fit_depth(lat.mu, m, tr, va, heads_cfg.depth_readout)
-    book = codebook.build_codebook(x_tr, R_tr)
+    book = codebook.build_codebook(lat.mu[tr], m["cam_R_m2c"][tr])
     fitted = Heads(
         rotation=rot_head, centre=cen_head, depth=depth_model, codebook=book, K_train=K_train,
         mean_rotation=mean_rotation(m["cam_R_m2c"][tr]), config={},

@@ -318,7 +318,7 @@ def test_fit_heads_trains_both():
 
 
 def test_fit_heads_on_augmented_copies():
-    """augmented_copies: the rotation MLP and the codebook see the copies, centre and depth do not."""
+    """augmented_copies: the rotation MLP sees the copies; the codebook, centre and depth do not."""
     n, n_tr = 120, 100
     meta = fake_meta(n, seed=2)
     mu = np.random.default_rng(2).normal(size=(n, 128)).astype(np.float32)
@@ -332,19 +332,18 @@ def test_fit_heads_on_augmented_copies():
         readout.fit_heads(lat, tr, va, two, obj_id=1, seed=0, augmented_mu=mu[None])
     # Copies equal to the clean latents: the same full-batch mean losses from the same start (the
     # first epochs agree up to float summation order; lr 1e-2 on random targets is chaotic after
-    # that), a codebook of three entries per training row, the same centre MLP and KNN.
+    # that), and the same codebook, centre MLP and KNN as without copies.
     same = readout.fit_heads(lat, tr, va, two, obj_id=1, seed=0, augmented_mu=np.stack([mu, mu]))
     for k in ("train_loss", "val_loss"):
         np.testing.assert_allclose(same.rotation_history[k][:2], clean.rotation_history[k][:2], atol=1e-5)
-    assert same.heads.codebook.latents_NxL.shape == (3 * n_tr, 128)
-    np.testing.assert_allclose(same.heads.codebook.rotations_Nx3x3[2 * n_tr :], meta["cam_R_m2c"][tr], atol=1e-6)
+    np.testing.assert_array_equal(same.heads.codebook.latents_NxL, clean.heads.codebook.latents_NxL)
     for a, b in zip(jax.tree_util.tree_leaves(same.heads.centre), jax.tree_util.tree_leaves(clean.heads.centre)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert same.heads.depth.k == clean.heads.depth.k
-    # Other copies move the rotation MLP and the codebook.
+    # Other copies move the rotation MLP, not the codebook.
     moved = mu + np.random.default_rng(4).normal(scale=0.5, size=mu.shape).astype(np.float32)
     other = readout.fit_heads(lat, tr, va, two, obj_id=1, seed=0, augmented_mu=np.stack([moved, moved]))
-    assert np.abs(other.heads.codebook.latents_NxL[n_tr:] - same.heads.codebook.latents_NxL[n_tr:]).max() > 0.1
+    np.testing.assert_array_equal(other.heads.codebook.latents_NxL, clean.heads.codebook.latents_NxL)
     for k in ("train_loss", "val_loss"):  # the MLP trains and early-stops on them
         assert abs(other.rotation_history[k][0] - clean.rotation_history[k][0]) > 1e-4
     for a, b in zip(jax.tree_util.tree_leaves(other.heads.centre), jax.tree_util.tree_leaves(clean.heads.centre)):

@@ -163,14 +163,14 @@ def test_heads_on_augmented_copies(tiny_pose_run, tmp_path):
     np.testing.assert_allclose(mu, np.stack([lat.mu, lat.mu]), rtol=1e-5, atol=1e-5)
     summary = json.loads((folder / "heads_config.json").read_text())
     assert summary["augmented_copies"] == 2 and summary["heads"]["augmented_copies"] == 2
-    assert pipeline.load_heads(other, o).codebook.latents_NxL.shape[0] == 3 * summary["n_train"]
+    assert pipeline.load_heads(other, o).codebook.latents_NxL.shape[0] == summary["n_train"]  # clean only
     before = _mtimes([path, folder / "rotation.npz"])
     pipeline.train_heads(other, o, cfg, train_split="train_pbr")
     assert _mtimes([path, folder / "rotation.npz"]) == before
     # Another number of copies redoes both.
     pipeline.train_heads(other, o, dataclasses.replace(cfg, augmented_copies=1), train_split="train_pbr")
     assert pipeline.load_npz(path, "augmented latents")["mu"].shape[0] == 1
-    assert pipeline.load_heads(other, o).codebook.latents_NxL.shape[0] == 2 * summary["n_train"]
+    assert json.loads((folder / "heads_config.json").read_text())["augmented_copies"] == 1
 
 
 def test_a_run_with_its_shards_inside_can_be_moved(tiny_pose_run, tmp_path):
