@@ -72,7 +72,9 @@ def test_matches_sklearn_on_continuous_features_with_duplicates(k):
     x, y, queries = _data(np.random.default_rng(k))
     # Exact matches: scikit-learn's expansion leaves ~1e-6 of rounding instead of 0, which
     # gives those neighbours a huge but finite weight; ours gives them exactly the weight rule.
-    _check_against_sklearn(x, y, queries, k, rtol=1e-6)
+    # How large that rounding is depends on the CPU's GEMM kernel: on an AMD EPYC host two
+    # predictions differed by 1.3e-6 relative (under 1e-6 on the hosts before), hence 1e-5.
+    _check_against_sklearn(x, y, queries, k, rtol=1e-5)
 
 
 @pytest.mark.parametrize("k", KS)
