@@ -11,10 +11,12 @@ Every row has the same encoders, so the comparison is paired: no autoencoder is 
 of the noise of README's "how far AP moves by chance".
 
 Scored on the synthetic validation crops, clean and as 4 augmented copies drawn with another
-seed (the selection figures: no test image involved), and on each test split (AP(ADD(S)),
+seed (the selection figures: no test image involved; stored beside the heads' copies, so reused
+by a second invocation), and on each test split (AP(ADD(S)),
 BOP19 AR_MSSD / AR_MSPD, median rotation and translation errors), CVML / codebook. The copies
-the heads fit on are written to RUN_DIR/obj_*/latents_augmented/ (cvmljax.pipeline.encode_augmented),
-so a later `cvml train-heads --set augmented_copies=C` on the run reuses them.
+the heads fit on are written to RUN_DIR/obj_*/latents_augmented/<split>_c<C>_s<seed>.npz
+(cvmljax.pipeline.encode_augmented), so a later `cvml train-heads --set augmented_copies=C` on the
+run reuses them.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from cvmljax import atomic, augmented_latents, bop, evaluate, heads, pipeline, readout, shards, train  # noqa: E402
+from cvmljax import atomic, bop, evaluate, heads, pipeline, readout  # noqa: E402
 
 SELECTION_COPIES, SELECTION_SEED = 4, 1_000_003
 VALIDATION = ("synthetic validation", "augmented validation")
@@ -38,13 +40,8 @@ VALIDATION = ("synthetic validation", "augmented validation")
 
 def _rows(lat: pipeline.Latents, mu_CxNxL: np.ndarray, rows: np.ndarray) -> pipeline.Latents:
     """The copies' latents of lat's rows `rows`, metadata repeated per copy."""
-    copies = len(mu_CxNxL)
-    return pipeline.Latents(
-        mu=np.concatenate([m[rows] for m in mu_CxNxL]),
-        meta={k: np.concatenate([np.asarray(v)[rows]] * copies) for k, v in lat.meta.items()},
-        info=lat.info,
-        is_val=None,
-    )
+    mu, *meta = readout.stack_copies(mu_CxNxL, rows, *lat.meta.values())
+    return pipeline.Latents(mu=mu, meta=dict(zip(lat.meta, meta)), info=lat.info, is_val=None)
 
 
 def _object(run_dir: Path, o: int, copies_list, splits, train_split: str) -> dict:
@@ -53,22 +50,17 @@ def _object(run_dir: Path, o: int, copies_list, splits, train_split: str) -> dic
     stored = pipeline.load_heads(run_dir, o)
     heads_cfg = heads.HeadsConfig(**stored.config["heads"])
     seed = int(stored.config.get("seed", 0))
-    model, cfg = train.load_autoencoder(pipeline.ae_dir(run_dir, o), which=lat.info.get("ae_which", "best"))
-    data = shards.open_shards(lat.info["shard_dir"])
     val_rows = np.flatnonzero(lat.is_val)
-    selection = augmented_latents.augmented_latents(
-        model, cfg.train, data.crops, copies=SELECTION_COPIES, seed=SELECTION_SEED,
-        masks_NxSxS=data.masks, backgrounds=data.backgrounds,
-    )  # fmt: skip
+    # A stage like the heads' copies (another seed), so a second invocation reuses it.
+    _, selection = pipeline.load_augmented(run_dir, o, train_split, SELECTION_COPIES, SELECTION_SEED)
     tests = {VALIDATION[0]: _rows(lat, lat.mu[None], val_rows), VALIDATION[1]: _rows(lat, selection, val_rows)}
     tests.update({s: pipeline.load_latents(run_dir, o, s) for s in splits})
     fitted = {0: stored}
     for c in copies_list:
         t0 = time.time()
-        path = pipeline.encode_augmented(run_dir, o, train_split, c, seed)
+        _, aug = pipeline.load_augmented(run_dir, o, train_split, c, seed)
         t_encode = time.time() - t0
         cfg_c = dataclasses.replace(heads_cfg, augmented_copies=c)
-        aug = pipeline.load_npz(path, "augmented latents")["mu"]
         t0 = time.time()
         fit = readout.fit_heads(lat, ~lat.is_val, lat.is_val, cfg_c, obj_id=o, seed=seed, augmented_mu=aug)
         fitted[c] = fit.heads

@@ -73,8 +73,7 @@ def heads_learning_curve(
         n_full[o] = int((~lat.is_val).sum())
         augmented = None
         if heads_cfg.augmented_copies:
-            path = pipeline.encode_augmented(run_dir, o, train_split, heads_cfg.augmented_copies, seed)
-            augmented = pipeline.load_npz(path, "augmented latents")["mu"]
+            _, augmented = pipeline.load_augmented(run_dir, o, train_split, heads_cfg.augmented_copies, seed)
         fits = [
             (n, readout.fit_heads(lat, tr, va, heads_cfg, obj_id=o, seed=seed, augmented_mu=augmented).heads)
             for n, tr, va in nested_subsets(lat, sizes, seed, o)

@@ -5,7 +5,7 @@ The pose-run layout:
     RUN_DIR/run.json                      objects, dataset root, shard dirs, presets, versions
     RUN_DIR/obj_%06d/ae/                  cvmljax.train run directory of the object's autoencoder
     RUN_DIR/obj_%06d/latents/<split>.npz  mu (N, L) float32 + the shard metadata used downstream
-    RUN_DIR/obj_%06d/latents_augmented/<split>.npz  mu (C, N, L) of C augmented copies (heads option)
+    RUN_DIR/obj_%06d/latents_augmented/<split>_c<C>_s<seed>.npz  mu (C, N, L) of C augmented copies (heads option)
     RUN_DIR/obj_%06d/heads/               heads_config.json, rotation.npz, centre.npz, knn.npz,
                                           codebook.npz, history.npz, curves.png
     RUN_DIR/obj_%06d/poses/<split>.npz    the estimated poses of every read-out (this module)
@@ -67,8 +67,10 @@ def latents_path(run_dir, obj_id: int, split: str) -> Path:
     return obj_dir(run_dir, obj_id) / "latents" / f"{split}.npz"
 
 
-def augmented_latents_path(run_dir, obj_id: int, split: str) -> Path:
-    return obj_dir(run_dir, obj_id) / "latents_augmented" / f"{split}.npz"
+def augmented_latents_path(run_dir, obj_id: int, split: str, copies: int, seed: int) -> Path:
+    """One file per (copies, seed), so heads fitted with another count, or a benchmark's
+    selection copies, never overwrite each other's."""
+    return obj_dir(run_dir, obj_id) / "latents_augmented" / f"{split}_c{int(copies)}_s{int(seed)}.npz"
 
 
 def heads_dir(run_dir, obj_id: int) -> Path:
@@ -381,15 +383,15 @@ def load_latents(run_dir, obj_id: int, split: str) -> Latents:
 def encode_augmented(run_dir, obj_id: int, split: str, copies: int, seed: int = 0, *, force: bool = False) -> Path:
     """`copies` augmented versions of every crop of the object's encoded training split, through
     its frozen autoencoder (cvmljax.augmented_latents: the autoencoder's own training input, the
-    same checkpoint as the latents) -> RUN_DIR/obj/latents_augmented/<split>.npz, "mu" (C, N, L)
-    float32 in the latents' row order. Skipped when current (same shards, checkpoint, copies, seed)."""
+    same checkpoint as the latents) -> RUN_DIR/obj/latents_augmented/<split>_c<C>_s<seed>.npz, "mu"
+    (C, N, L) float32 in the latents' row order. Skipped when current (same shards, checkpoint)."""
     lat_path = latents_path(run_dir, obj_id, split)
     if not lat_path.is_file() or not _info_path(lat_path).is_file():
         raise PipelineError(f"{lat_path}: no latents of split {split!r} (run cvml encode first)")
     info = read_latents_info(run_dir, obj_id, split)
     shard_dir = Path(info["shard_dir"])
     which = info.get("ae_which", "best")
-    out = augmented_latents_path(run_dir, obj_id, split)
+    out = augmented_latents_path(run_dir, obj_id, split, copies, seed)
     record = {
         "stage": "encode_augmented",
         "version": _AUGMENTED_VERSION,
@@ -415,6 +417,12 @@ def encode_augmented(run_dir, obj_id: int, split: str, copies: int, seed: int = 
     atomic.write_npz(out, {"mu": mu})
     stages.write_stage(out, record)
     return out
+
+
+def load_augmented(run_dir, obj_id: int, split: str, copies: int, seed: int = 0) -> tuple[Path, np.ndarray]:
+    """encode_augmented (reused when current), then its mu (C, N, L): what the heads fit on."""
+    path = encode_augmented(run_dir, obj_id, split, copies, seed)
+    return path, load_npz(path, "augmented latents")["mu"]
 
 
 # ----------------------------------------------------------------------------------- heads
@@ -502,9 +510,8 @@ def train_heads(
     }
     augmented = None
     if heads_cfg.augmented_copies:
-        aug_path = encode_augmented(run_dir, obj_id, split, heads_cfg.augmented_copies, seed)
+        aug_path, augmented = load_augmented(run_dir, obj_id, split, heads_cfg.augmented_copies, seed)
         record["augmented_latents"] = stages.sha256_file(aug_path)
-        augmented = load_npz(aug_path, "augmented latents")["mu"]
     marker = folder / "heads_config.json"
     if not force and stages.stage_is_current(marker, record) and all((folder / f).is_file() for f in HEADS_FILES):
         return folder

@@ -278,13 +278,19 @@ def _models_info_for(latents) -> dict:
     return bop.load_models_info(path)
 
 
+def stack_copies(copies_CxNxL, rows, *labels):
+    """Each copy's rows `rows` one after another, (C * n, L), and each label array's rows tiled to
+    match: the one row layout of latents with augmented copies (fit_heads, the benchmarks)."""
+    x = np.concatenate([np.asarray(c)[rows] for c in copies_CxNxL])
+    return (x, *(np.concatenate([np.asarray(lab)[rows]] * len(copies_CxNxL)) for lab in labels))
+
+
 def _with_copies(mu_NxL, augmented_CxNxL, rows, *labels):
     """mu[rows] followed by each augmented copy's rows, and each label array tiled to match."""
     if augmented_CxNxL is None:
         return (mu_NxL[rows], *(lab[rows] for lab in labels))
-    copies = len(augmented_CxNxL)
-    x = np.concatenate([mu_NxL[rows]] + [np.asarray(a, mu_NxL.dtype)[rows] for a in augmented_CxNxL])
-    return (x, *(np.concatenate([lab[rows]] * (copies + 1)) for lab in labels))
+    both = np.concatenate([np.asarray(mu_NxL)[None], np.asarray(augmented_CxNxL, mu_NxL.dtype)])
+    return stack_copies(both, rows, *labels)
 
 
 def fit_heads(
@@ -319,7 +325,7 @@ def fit_heads(
         )
     m, S = lat.meta, int(lat.info["image_size"])
     _check_fit_meta(m, tr | va)
-    copies = int(getattr(heads_cfg, "augmented_copies", 0))
+    copies = int(heads_cfg.augmented_copies)
     if copies > 0:
         shape = None if augmented_mu is None else np.shape(augmented_mu)
         if shape != (copies, len(lat), lat.mu.shape[1]):

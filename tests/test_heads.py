@@ -351,3 +351,16 @@ def test_fit_heads_on_augmented_copies():
     # A negative count is refused where the config is made.
     with pytest.raises(heads.HeadsError, match="augmented_copies"):
         dataclasses.replace(cfg, augmented_copies=-1)
+
+
+def test_stack_copies_layout():
+    """Copy after copy, each with the chosen rows in order; labels tiled the same way."""
+    copies = np.arange(2 * 5 * 3, dtype=np.float32).reshape(2, 5, 3)
+    labels = np.arange(5) * 10
+    x, lab = readout.stack_copies(copies, np.array([4, 1]), labels)
+    np.testing.assert_array_equal(x, np.stack([copies[0, 4], copies[0, 1], copies[1, 4], copies[1, 1]]))
+    np.testing.assert_array_equal(lab, [40, 10, 40, 10])
+    mask = np.array([True, False, True, False, False])  # boolean rows as fit_heads passes them
+    x_clean, lab_clean = readout._with_copies(copies[0], copies[1:], mask, labels)
+    np.testing.assert_array_equal(x_clean, np.stack([copies[0, 0], copies[0, 2], copies[1, 0], copies[1, 2]]))
+    np.testing.assert_array_equal(lab_clean, [0, 20, 0, 20])

@@ -155,7 +155,7 @@ def test_heads_on_augmented_copies(tiny_pose_run, tmp_path):
     shutil.copytree(pipeline.obj_dir(run, o), pipeline.obj_dir(other, o))
     cfg = dataclasses.replace(tiny_pose_run.heads_cfg, augmented_copies=2, max_epochs=20)
     folder = pipeline.train_heads(other, o, cfg, train_split="train_pbr")
-    path = pipeline.augmented_latents_path(other, o, "train_pbr")
+    path = pipeline.augmented_latents_path(other, o, "train_pbr", 2, 0)
     lat = pipeline.load_latents(other, o, "train_pbr")
     mu = pipeline.load_npz(path, "augmented latents")["mu"]
     assert mu.shape == (2, len(lat), 128) and mu.dtype == np.float32
@@ -167,10 +167,16 @@ def test_heads_on_augmented_copies(tiny_pose_run, tmp_path):
     before = _mtimes([path, folder / "rotation.npz"])
     pipeline.train_heads(other, o, cfg, train_split="train_pbr")
     assert _mtimes([path, folder / "rotation.npz"]) == before
-    # Another number of copies redoes both.
+    # Another number of copies is another file (the first one kept) and redoes the heads.
     pipeline.train_heads(other, o, dataclasses.replace(cfg, augmented_copies=1), train_split="train_pbr")
-    assert pipeline.load_npz(path, "augmented latents")["mu"].shape[0] == 1
+    one = pipeline.augmented_latents_path(other, o, "train_pbr", 1, 0)
+    assert pipeline.load_npz(one, "augmented latents")["mu"].shape[0] == 1
+    assert _mtimes([path]) == {path: before[path]}
     assert json.loads((folder / "heads_config.json").read_text())["augmented_copies"] == 1
+    # load_augmented reuses the current file.
+    again, mu_again = pipeline.load_augmented(other, o, "train_pbr", 2, 0)
+    assert again == path and _mtimes([path]) == {path: before[path]}
+    np.testing.assert_array_equal(mu_again, mu)
 
 
 def test_a_run_with_its_shards_inside_can_be_moved(tiny_pose_run, tmp_path):
