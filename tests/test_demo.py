@@ -152,6 +152,35 @@ def test_ae_stage_keeps_runs_of_the_same_config_and_continues_longer_ones(tmp_pa
         assert not kept and any("training afresh" in ln for ln in lines), name
 
 
+def test_ae_stage_stopped_mid_training_resumes_next_time(tmp_path):
+    """A demo stopped while an autoencoder trains leaves its record, so the next one resumes the
+    checkpoint instead of wiping the folder; another config still trains afresh."""
+    import types
+
+    from cvmljax import config
+    from cvmljax.demo import steps
+
+    cfg = config.with_overrides(config.demo(), "train.max_epochs=12")
+    run_dir = tmp_path / "ae"
+
+    def stopped():
+        (run_dir / "metrics.jsonl").write_text("{}\n{}\n")  # two epochs, then the user's Ctrl-C
+        raise KeyboardInterrupt
+
+    lines: list[str] = []
+    log = steps.StageLog(echo=lines.append)
+    with pytest.raises(KeyboardInterrupt):
+        steps.train_ae_stage(log, "ae", run_dir, cfg, [], False, stopped)
+    assert (run_dir / steps._AE_STAGE).is_file()
+    done = types.SimpleNamespace(stop_reason="max_epochs", epochs_completed=12, best_val_loss=1.0, best_epoch=11)
+    assert steps.start_ae_stage(log, "ae", run_dir, cfg, []) == 2  # kept: the resume starts after epoch 2
+    assert (run_dir / "metrics.jsonl").is_file() and not any("afresh" in ln for ln in lines)
+    steps.end_ae_stage(log, "ae", run_dir, cfg, [], 2, done, 1.0)
+    other = config.with_overrides(cfg, "train.kl_weight=0.5")
+    assert steps.start_ae_stage(log, "ae", run_dir, other, []) == 0
+    assert any("training afresh" in ln for ln in lines)
+
+
 def test_cli_demo_rejects_unknown_preset(capsys):
     with pytest.raises(SystemExit):
         cli.main(["demo", "--preset", "huge"])

@@ -158,8 +158,8 @@ def train_ae_stage(
 
 
 def start_ae_stage(log: StageLog, stage: str, run_dir: Path, cfg, shard_dirs) -> int:
-    """Before an AE stage trains: wipe a run of another config or data (a longer one continues);
-    returns the epochs already logged, for `end_ae_stage`."""
+    """Before an AE stage trains: wipe a run of another config or data (a longer one continues),
+    record what the folder now trains from; returns the epochs already logged, for `end_ae_stage`."""
     record = _ae_record(cfg, shard_dirs)
     marker = run_dir / _AE_STAGE
     if run_dir.exists():
@@ -174,6 +174,10 @@ def start_ae_stage(log: StageLog, stage: str, run_dir: Path, cfg, shard_dirs) ->
         elif change == "other":
             log.echo(f"[demo] {stage}: config or data changed since {run_dir} was trained: training afresh")
             shutil.rmtree(run_dir)
+    # Recorded before training too, so a demo stopped mid-training resumes this run's checkpoint
+    # next time instead of wiping it for want of a record.
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic.write_json(marker, {"fingerprint": stages.fingerprint(record), "inputs": record})
     return checkpoint.epochs_logged(run_dir)
 
 
