@@ -1,14 +1,17 @@
 """Do read-outs fitted on augmented latents read photographs better? Heads refitted, encoders fixed.
 
-    .venv/bin/python benchmarks/augmented_heads.py runs/lmo [--copies 4] [--splits lmo_real,lmo_twin]
+    .venv/bin/python benchmarks/augmented_heads.py runs/lmo [--copies 4] [--background-prob 1]
+        [--splits lmo_real,lmo_twin] [--objects 1,5] [--json FILE]
 
 For every object of a pose run, the heads are refitted with `heads.augmented_copies=C`
 (cvmljax.readout.fit_heads: the rotation MLP on the clean training latents plus C augmented
 copies of each, drawn by the autoencoder's own training input and encoded by the run's frozen
 autoencoder, cvmljax.augmented_latents; codebook, centre MLP and depth KNN as before) with
-the run's heads config and seed, for each C of --copies. The run's own heads are the C = 0 row.
-Every row has the same encoders, so the comparison is paired: no autoencoder is retrained, none
-of the noise of README's "how far AP moves by chance".
+the run's heads config and seed, for each C of --copies (with --background-prob P, the copies
+also paste the object over the shards' photo patches with probability P:
+heads.augmented_background_prob). The run's own heads are the C = 0 row. Every row has the same
+encoders, so the comparison is paired: no autoencoder is retrained, none of the noise of README's
+"how far AP moves by chance".
 
 Scored on the synthetic validation crops, clean and as 4 augmented copies drawn with another
 seed (the selection figures: no test image involved; stored beside the heads' copies, so reused
@@ -44,7 +47,7 @@ def _rows(lat: pipeline.Latents, mu_CxNxL: np.ndarray, rows: np.ndarray) -> pipe
     return pipeline.Latents(mu=mu, meta=dict(zip(lat.meta, meta)), info=lat.info, is_val=None)
 
 
-def _object(run_dir: Path, o: int, copies_list, splits, train_split: str) -> dict:
+def _object(run_dir: Path, o: int, copies_list, splits, train_split: str, background_prob: float = 0.0) -> dict:
     """{(C, split): SplitPoses} for one object."""
     lat = pipeline.load_latents(run_dir, o, train_split)
     stored = pipeline.load_heads(run_dir, o)
@@ -58,9 +61,9 @@ def _object(run_dir: Path, o: int, copies_list, splits, train_split: str) -> dic
     fitted = {0: stored}
     for c in copies_list:
         t0 = time.time()
-        _, aug = pipeline.load_augmented(run_dir, o, train_split, c, seed)
+        _, aug = pipeline.load_augmented(run_dir, o, train_split, c, seed, background_prob)
         t_encode = time.time() - t0
-        cfg_c = dataclasses.replace(heads_cfg, augmented_copies=c)
+        cfg_c = dataclasses.replace(heads_cfg, augmented_copies=c, augmented_background_prob=background_prob)
         t0 = time.time()
         fit = readout.fit_heads(lat, ~lat.is_val, lat.is_val, cfg_c, obj_id=o, seed=seed, augmented_mu=aug)
         fitted[c] = fit.heads
@@ -78,6 +81,12 @@ def main(argv=None) -> int:
     ap.add_argument("--copies", default="4", help="comma-separated numbers of copies, e.g. 2,4,8")
     ap.add_argument("--splits", default="lmo_real,lmo_twin")
     ap.add_argument("--objects", default="", help="comma-separated obj ids (default: the run's)")
+    ap.add_argument(
+        "--background-prob",
+        type=float,
+        default=0.0,
+        help="heads.augmented_background_prob of the refits: the copies paste the object over photo patches",
+    )
     ap.add_argument("--train-split", default="train_pbr")
     ap.add_argument("--json", type=Path, help="write the figures here")
     args = ap.parse_args(argv)
@@ -88,7 +97,7 @@ def main(argv=None) -> int:
     objs = [int(o) for o in args.objects.split(",") if o] or pipeline.run_objects(args.run_dir)
     poses = {}
     for o in objs:
-        for key, p in _object(args.run_dir, o, copies_list, splits, args.train_split).items():
+        for key, p in _object(args.run_dir, o, copies_list, splits, args.train_split, args.background_prob).items():
             poses.setdefault(key, []).append(p)
     out = {}
     print(f"\n{'split':<22}{'copies':>7}{'AP cvml / book %':>20}{'rot. cvml / book':>19}{'transl.':>9}"
@@ -116,7 +125,10 @@ def main(argv=None) -> int:
                   f"{rot['cvml']:>9.1f} / {rot['codebook']:<7.1f}{lm['translation_error_mm_median']:>7.1f}"
                   f"{ar_txt[0]:>22}{ar_txt[1]:>22}")  # fmt: skip
     if args.json:
-        atomic.write_json(args.json, {"copies": copies_list, "objects": objs, "figures": out})
+        atomic.write_json(
+            args.json,
+            {"copies": copies_list, "background_prob": args.background_prob, "objects": objs, "figures": out},
+        )
     return 0
 
 

@@ -69,6 +69,10 @@ class HeadsConfig:
     # The rotation MLP also fits on this many augmented copies of each training crop's latent
     # (cvmljax.augmented_latents; ours, 0 = the paper's clean latents only).
     augmented_copies: int = 0
+    # > 0: in those copies the object is pasted over one of the shards' photo patches with this
+    # probability per crop (cvmljax.background), whatever the autoencoder trained with; 0: the
+    # copies are exactly the autoencoder's own training input (ours).
+    augmented_background_prob: float = 0.0
 
     def __post_init__(self):
         for name in ("plateau_patience", "early_stop_patience", "max_epochs", "epochs_per_chunk"):
@@ -78,6 +82,13 @@ class HeadsConfig:
             raise HeadsError(f"HeadsConfig.plateau_factor: expected 0 < factor < 1, got {self.plateau_factor}")
         if self.augmented_copies < 0:
             raise HeadsError(f"HeadsConfig.augmented_copies: expected an integer >= 0, got {self.augmented_copies}")
+        if not 0.0 <= self.augmented_background_prob <= 1.0:
+            raise HeadsError(
+                f"HeadsConfig.augmented_background_prob: expected a probability in [0, 1], "
+                f"got {self.augmented_background_prob}"
+            )
+        if self.augmented_background_prob > 0 and self.augmented_copies == 0:
+            raise HeadsError("HeadsConfig.augmented_background_prob: needs augmented_copies > 0 (the copies it draws)")
         if self.depth_readout not in DEPTH_READOUTS:
             raise HeadsError(f"HeadsConfig.depth_readout: expected one of {DEPTH_READOUTS}, got {self.depth_readout!r}")
         if not 0.0 < self.lr_floor <= self.learning_rate:

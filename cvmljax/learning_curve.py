@@ -73,7 +73,9 @@ def heads_learning_curve(
         n_full[o] = int((~lat.is_val).sum())
         augmented = None
         if heads_cfg.augmented_copies:
-            _, augmented = pipeline.load_augmented(run_dir, o, train_split, heads_cfg.augmented_copies, seed)
+            _, augmented = pipeline.load_augmented(
+                run_dir, o, train_split, heads_cfg.augmented_copies, seed, heads_cfg.augmented_background_prob
+            )
         fits = [
             (n, readout.fit_heads(lat, tr, va, heads_cfg, obj_id=o, seed=seed, augmented_mu=augmented).heads)
             for n, tr, va in nested_subsets(lat, sizes, seed, o)

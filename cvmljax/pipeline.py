@@ -19,6 +19,7 @@ skipped; a changed input or config redoes it. Same inputs and seeds -> the same 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -67,10 +68,11 @@ def latents_path(run_dir, obj_id: int, split: str) -> Path:
     return obj_dir(run_dir, obj_id) / "latents" / f"{split}.npz"
 
 
-def augmented_latents_path(run_dir, obj_id: int, split: str, copies: int, seed: int) -> Path:
-    """One file per (copies, seed), so heads fitted with another count, or a benchmark's
-    selection copies, never overwrite each other's."""
-    return obj_dir(run_dir, obj_id) / "latents_augmented" / f"{split}_c{int(copies)}_s{int(seed)}.npz"
+def augmented_latents_path(run_dir, obj_id: int, split: str, copies: int, seed: int, background_prob=0.0) -> Path:
+    """One file per (copies, seed, background_prob), so heads fitted with another setting, or a
+    benchmark's selection copies, never overwrite each other's."""
+    tail = f"_bg{float(background_prob):g}" if background_prob > 0 else ""
+    return obj_dir(run_dir, obj_id) / "latents_augmented" / f"{split}_c{int(copies)}_s{int(seed)}{tail}.npz"
 
 
 def heads_dir(run_dir, obj_id: int) -> Path:
@@ -380,18 +382,24 @@ def load_latents(run_dir, obj_id: int, split: str) -> Latents:
     return Latents(mu=mu, meta=meta, info=info, is_val=z.get("is_val"))
 
 
-def encode_augmented(run_dir, obj_id: int, split: str, copies: int, seed: int = 0, *, force: bool = False) -> Path:
+def encode_augmented(
+    run_dir, obj_id: int, split: str, copies: int, seed: int = 0, *, background_prob: float = 0.0, force: bool = False
+) -> Path:
     """`copies` augmented versions of every crop of the object's encoded training split, through
     its frozen autoencoder (cvmljax.augmented_latents: the autoencoder's own training input, the
     same checkpoint as the latents) -> RUN_DIR/obj/latents_augmented/<split>_c<C>_s<seed>.npz, "mu"
-    (C, N, L) float32 in the latents' row order. Skipped when current (same shards, checkpoint)."""
+    (C, N, L) float32 in the latents' row order. Skipped when current (same shards, checkpoint).
+
+    background_prob > 0 (heads.augmented_background_prob): the copies also paste the object over the
+    shards' photo patches with that probability per crop, whatever the autoencoder trained with
+    (file ..._bg<p>.npz; the shards need masks, which `cvml prep` writes for training splits)."""
     lat_path = latents_path(run_dir, obj_id, split)
     if not lat_path.is_file() or not _info_path(lat_path).is_file():
         raise PipelineError(f"{lat_path}: no latents of split {split!r} (run cvml encode first)")
     info = read_latents_info(run_dir, obj_id, split)
     shard_dir = Path(info["shard_dir"])
     which = info.get("ae_which", "best")
-    out = augmented_latents_path(run_dir, obj_id, split, copies, seed)
+    out = augmented_latents_path(run_dir, obj_id, split, copies, seed, background_prob)
     record = {
         "stage": "encode_augmented",
         "version": _AUGMENTED_VERSION,
@@ -402,16 +410,26 @@ def encode_augmented(run_dir, obj_id: int, split: str, copies: int, seed: int = 
         "copies": int(copies),
         "seed": int(seed),
     }
+    if background_prob > 0:
+        record["background_prob"] = float(background_prob)
     if not force and stages.stage_is_current(out, record):
         return out
     data = shards.open_shards(shard_dir)
     model, cfg = train.load_autoencoder(ae_dir(run_dir, obj_id), which=which)
+    train_cfg = cfg.train
+    if background_prob > 0:
+        if data.masks is None or data.backgrounds is None:
+            raise PipelineError(
+                f"{shard_dir}: heads.augmented_background_prob needs shards with masks and photo patches "
+                f"(made before masks existed: redo them with cvml prep --overwrite)"
+            )
+        train_cfg = dataclasses.replace(train_cfg, background_prob=float(background_prob))
     with np.load(lat_path, allow_pickle=False) as z:
         encoded = len(z["row"])
     if len(data) != encoded:
         raise PipelineError(f"{shard_dir}: {len(data)} crops, but {lat_path} holds {encoded}; re-encode the split")
     mu = augmented_latents.augmented_latents(
-        model, cfg.train, data.crops, copies=copies, seed=seed, masks_NxSxS=data.masks, backgrounds=data.backgrounds
+        model, train_cfg, data.crops, copies=copies, seed=seed, masks_NxSxS=data.masks, backgrounds=data.backgrounds
     )
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic.write_npz(out, {"mu": mu})
@@ -419,9 +437,11 @@ def encode_augmented(run_dir, obj_id: int, split: str, copies: int, seed: int = 
     return out
 
 
-def load_augmented(run_dir, obj_id: int, split: str, copies: int, seed: int = 0) -> tuple[Path, np.ndarray]:
+def load_augmented(
+    run_dir, obj_id: int, split: str, copies: int, seed: int = 0, background_prob: float = 0.0
+) -> tuple[Path, np.ndarray]:
     """encode_augmented (reused when current), then its mu (C, N, L): what the heads fit on."""
-    path = encode_augmented(run_dir, obj_id, split, copies, seed)
+    path = encode_augmented(run_dir, obj_id, split, copies, seed, background_prob=background_prob)
     return path, load_npz(path, "augmented latents")["mu"]
 
 
@@ -497,8 +517,9 @@ def train_heads(
         raise PipelineError(f"{lat_path}: no training latents; run cvml encode for split {split!r} first")
     folder = heads_dir(run_dir, obj_id)
     config = heads.config_dict(heads_cfg)
-    if not heads_cfg.augmented_copies:
-        del config["augmented_copies"]  # heads fitted before the option stay current
+    for name in ("augmented_copies", "augmented_background_prob"):
+        if not config[name]:
+            del config[name]  # heads fitted before the option stay current
     record = {
         "stage": "train_heads",
         "version": _HEADS_VERSION,
@@ -510,7 +531,9 @@ def train_heads(
     }
     augmented = None
     if heads_cfg.augmented_copies:
-        aug_path, augmented = load_augmented(run_dir, obj_id, split, heads_cfg.augmented_copies, seed)
+        aug_path, augmented = load_augmented(
+            run_dir, obj_id, split, heads_cfg.augmented_copies, seed, heads_cfg.augmented_background_prob
+        )
         record["augmented_latents"] = stages.sha256_file(aug_path)
     marker = folder / "heads_config.json"
     if not force and stages.stage_is_current(marker, record) and all((folder / f).is_file() for f in HEADS_FILES):
@@ -554,6 +577,7 @@ def train_heads(
         "n_train": int(tr.sum()),
         "n_val": int(va.sum()),
         "augmented_copies": int(heads_cfg.augmented_copies),
+        "augmented_background_prob": float(heads_cfg.augmented_background_prob),
         "image_size": int(lat.info["image_size"]),
         "latent_dim": int(lat.mu.shape[1]),
         "K_train": fit.K_train.tolist(),

@@ -348,9 +348,15 @@ def test_fit_heads_on_augmented_copies():
         assert abs(other.rotation_history[k][0] - clean.rotation_history[k][0]) > 1e-4
     for a, b in zip(jax.tree_util.tree_leaves(other.heads.centre), jax.tree_util.tree_leaves(clean.heads.centre)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    # A negative count is refused where the config is made.
+    # A negative count is refused where the config is made, and so are background copies
+    # without copies or a probability outside [0, 1].
     with pytest.raises(heads.HeadsError, match="augmented_copies"):
         dataclasses.replace(cfg, augmented_copies=-1)
+    with pytest.raises(heads.HeadsError, match="needs augmented_copies > 0"):
+        dataclasses.replace(cfg, augmented_background_prob=0.5)
+    with pytest.raises(heads.HeadsError, match=r"augmented_background_prob: expected a probability in \[0, 1\]"):
+        dataclasses.replace(two, augmented_background_prob=1.5)
+    assert dataclasses.replace(two, augmented_background_prob=1.0).augmented_background_prob == 1.0
 
 
 def test_stack_copies_layout():

@@ -177,6 +177,16 @@ def test_heads_on_augmented_copies(tiny_pose_run, tmp_path):
     again, mu_again = pipeline.load_augmented(other, o, "train_pbr", 2, 0)
     assert again == path and _mtimes([path]) == {path: before[path]}
     np.testing.assert_array_equal(mu_again, mu)
+    # Copies over photo patches (heads.augmented_background_prob): a file of their own, latents
+    # that move off the clean ones (the background is all that changed), the record says so.
+    bg_cfg = dataclasses.replace(cfg, augmented_background_prob=1.0)
+    pipeline.train_heads(other, o, bg_cfg, train_split="train_pbr")
+    bg_path = pipeline.augmented_latents_path(other, o, "train_pbr", 2, 0, 1.0)
+    assert bg_path.name == "train_pbr_c2_s0_bg1.npz" and _mtimes([path]) == {path: before[path]}
+    mu_bg = pipeline.load_npz(bg_path, "augmented latents")["mu"]
+    assert mu_bg.shape == mu.shape and np.abs(mu_bg - mu).max() > 1e-3
+    summary = json.loads((folder / "heads_config.json").read_text())
+    assert summary["augmented_background_prob"] == 1.0 and summary["augmented_copies"] == 2
 
 
 def test_a_run_with_its_shards_inside_can_be_moved(tiny_pose_run, tmp_path):
