@@ -46,6 +46,15 @@ def _size_ratio_heads() -> heads_lib.HeadsConfig:
     return heads_lib.with_overrides(heads_lib.demo(), "depth_readout=size_ratio")
 
 
+def _real_image_heads() -> heads_lib.HeadsConfig:
+    # The lmo presets' heads: the size-ratio depth, and the rotation MLP also fitted on 4 augmented
+    # copies of each training crop with the object over a photo patch (docs/method.md, Heads and
+    # KNN). Measured paired on the 8 LM-O objects' 45-epoch autoencoders (README, Real LM-O images):
+    # synthetic validation level (19.1 -> 19.0 degrees), its augmented copies 36.3 -> 30.4, the
+    # real images 41.6 -> 34.9 degrees and AR_MSPD 0.404 -> 0.438; ~1.5 more minutes per object.
+    return heads_lib.with_overrides(_size_ratio_heads(), "augmented_copies=4", "augmented_background_prob=1.0")
+
+
 def _tiny_ae() -> ae_config.AEConfig:
     return ae_config.with_overrides(ae_config.tiny(), "train.max_epochs=2", "train.batch_size=2")
 
@@ -93,13 +102,14 @@ PRESETS = {
         ),
     ),
     # Real LM-O (`--real-lmo`): all 8 objects on ~1,600 room-recipe crops each, the real-image
-    # augmentation, 45 epochs, the size-ratio depth; within 120 minutes on 2 CPU cores from a
-    # clean clone (README, Real LM-O images: stage times).
+    # augmentation, 45 epochs, the size-ratio depth, the rotation MLP on copies over photo patches;
+    # 77 minutes on 2 CPU cores from a clean clone before the copies (+~1.5 per object with them), and
+    # ~2x as long on a slower host (README, Real LM-O images: stage times).
     "lmo": DemoPreset(
         "lmo",
         synth_preset="lmo",
         ae=ae_config.lmo,
-        heads=_size_ratio_heads,
+        heads=_real_image_heads,
         multi_max_epochs=1,
         tsne_per_object=150,
         notes=(
@@ -114,7 +124,7 @@ PRESETS = {
         "lmo-gpu",
         synth_preset="lmo-gpu",
         ae=ae_config.lmo_gpu,
-        heads=_size_ratio_heads,
+        heads=_real_image_heads,
         multi_max_epochs=1,
         tsne_per_object=150,
         notes=(
