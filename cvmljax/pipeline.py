@@ -5,7 +5,7 @@ The pose-run layout:
     RUN_DIR/run.json                      objects, dataset root, shard dirs, presets, versions
     RUN_DIR/obj_%06d/ae/                  cvmljax.train run directory of the object's autoencoder
     RUN_DIR/obj_%06d/latents/<split>.npz  mu (N, L) float32 + the shard metadata used downstream
-    RUN_DIR/obj_%06d/latents_augmented/<split>_c<C>_s<seed>.npz  mu (C, N, L) of C augmented copies (heads option)
+    RUN_DIR/obj_%06d/latents_augmented/<split>_c<C>_s<seed>[_bg<P>].npz  mu (C, N, L) of augmented copies (heads)
     RUN_DIR/obj_%06d/heads/               heads_config.json, rotation.npz, centre.npz, knn.npz,
                                           codebook.npz, history.npz, curves.png
     RUN_DIR/obj_%06d/poses/<split>.npz    the estimated poses of every read-out (this module)
