@@ -175,7 +175,7 @@ def test_ae_stage_stopped_mid_training_resumes_next_time(tmp_path):
     done = types.SimpleNamespace(stop_reason="max_epochs", epochs_completed=12, best_val_loss=1.0, best_epoch=11)
     assert steps.start_ae_stage(log, "ae", run_dir, cfg, []) == 2  # kept: the resume starts after epoch 2
     assert (run_dir / "metrics.jsonl").is_file() and not any("afresh" in ln for ln in lines)
-    steps.end_ae_stage(log, "ae", run_dir, cfg, [], 2, done, 1.0)
+    steps.end_ae_stage(log, "ae", run_dir, 2, done, 1.0)
     other = config.with_overrides(cfg, "train.kl_weight=0.5")
     assert steps.start_ae_stage(log, "ae", run_dir, other, []) == 0
     assert any("training afresh" in ln for ln in lines)

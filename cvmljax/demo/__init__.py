@@ -189,11 +189,10 @@ def run_demo(
         obj_id: start_ae_stage(log, f"obj {obj_id} autoencoder", pipeline.ae_dir(out, obj_id), ae_cfg, [train_dir])
         for obj_id, train_dir in zip(obj_ids, train_dirs)
     }
-    train_dir_of = dict(zip(obj_ids, train_dirs))
 
     def ae_done(obj_id, result, seconds):
         stage, run_dir = f"obj {obj_id} autoencoder", pipeline.ae_dir(out, obj_id)
-        end_ae_stage(log, stage, run_dir, ae_cfg, [train_dir_of[obj_id]], epochs_before[obj_id], result, seconds)
+        end_ae_stage(log, stage, run_dir, epochs_before[obj_id], result, seconds)
 
     ae_jobs, cpus = list(zip(obj_ids, train_dirs)), ae_pool.available_cpus()[:workers]  # --workers 1: one by one
     ae_pool.train_autoencoders(out, ae_jobs, ae_cfg, progress=progress, on_done=ae_done, cpus=cpus)

@@ -153,7 +153,7 @@ def train_ae_stage(
     epochs_before = start_ae_stage(log, stage, run_dir, cfg, shard_dirs)
     start = time.perf_counter()
     result = train_fn()
-    end_ae_stage(log, stage, run_dir, cfg, shard_dirs, epochs_before, result, time.perf_counter() - start)
+    end_ae_stage(log, stage, run_dir, epochs_before, result, time.perf_counter() - start)
     return result
 
 
@@ -174,17 +174,15 @@ def start_ae_stage(log: StageLog, stage: str, run_dir: Path, cfg, shard_dirs) ->
         elif change == "other":
             log.echo(f"[demo] {stage}: config or data changed since {run_dir} was trained: training afresh")
             shutil.rmtree(run_dir)
-    # Recorded before training too, so a demo stopped mid-training resumes this run's checkpoint
-    # next time instead of wiping it for want of a record.
+    # Recorded before training, not after, so a demo stopped mid-training resumes this run's
+    # checkpoint next time instead of wiping it for want of a record.
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic.write_json(marker, {"fingerprint": stages.fingerprint(record), "inputs": record})
     return checkpoint.epochs_logged(run_dir)
 
 
-def end_ae_stage(log: StageLog, stage: str, run_dir: Path, cfg, shard_dirs, epochs_before: int, result, seconds):
-    """After an AE stage trained: its record in run_dir, and its line in the log."""
-    record = _ae_record(cfg, shard_dirs)
-    atomic.write_json(run_dir / _AE_STAGE, {"fingerprint": stages.fingerprint(record), "inputs": record})
+def end_ae_stage(log: StageLog, stage: str, run_dir: Path, epochs_before: int, result, seconds):
+    """After an AE stage trained: its line in the log (`start_ae_stage` wrote the folder's record)."""
     reused = epochs_before == checkpoint.epochs_logged(run_dir) and result.stop_reason in ("early_stop", "max_epochs")
     log.done(
         stage,
