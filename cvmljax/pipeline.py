@@ -440,7 +440,8 @@ def encode_augmented(
 def load_augmented(
     run_dir, obj_id: int, split: str, copies: int, seed: int = 0, background_prob: float = 0.0
 ) -> tuple[Path, np.ndarray]:
-    """encode_augmented (reused when current), then its mu (C, N, L): what the heads fit on."""
+    """encode_augmented (reused when current), then its path and mu (C, N, L), for callers that always
+    fit on them (the learning curve, the benchmarks; train_heads reads them only when it refits)."""
     path = encode_augmented(run_dir, obj_id, split, copies, seed, background_prob=background_prob)
     return path, load_npz(path, "augmented latents")["mu"]
 
@@ -529,15 +530,22 @@ def train_heads(
         "heads": config,
         "seed": int(seed),
     }
-    augmented = None
+    aug_path = None
     if heads_cfg.augmented_copies:
-        aug_path, augmented = load_augmented(
-            run_dir, obj_id, split, heads_cfg.augmented_copies, seed, heads_cfg.augmented_background_prob
+        aug_path = encode_augmented(
+            run_dir,
+            obj_id,
+            split,
+            heads_cfg.augmented_copies,
+            seed,
+            background_prob=heads_cfg.augmented_background_prob,
         )
         record["augmented_latents"] = stages.sha256_file(aug_path)
     marker = folder / "heads_config.json"
     if not force and stages.stage_is_current(marker, record) and all((folder / f).is_file() for f in HEADS_FILES):
         return folder
+    # Read only when the heads are fitted: a current stage needs the copies' digest, not the copies.
+    augmented = None if aug_path is None else load_npz(aug_path, "augmented latents")["mu"]
     lat = load_latents(run_dir, obj_id, split)
     if lat.is_val is None:
         raise PipelineError(

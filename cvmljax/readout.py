@@ -280,7 +280,8 @@ def _models_info_for(latents) -> dict:
 
 def stack_copies(copies_CxNxL, rows, *labels):
     """Each copy's rows `rows` one after another, (C * n, L), and each label array's rows tiled to
-    match: the one row layout of latents with augmented copies (fit_heads, the benchmarks)."""
+    match: the one row layout of latents with augmented copies (fit_heads, the benchmarks).
+    copies_CxNxL: a (C, N, L) array or a sequence of C (N, L) arrays (only the rows are copied)."""
     x = np.concatenate([np.asarray(c)[rows] for c in copies_CxNxL])
     return (x, *(np.concatenate([np.asarray(lab)[rows]] * len(copies_CxNxL)) for lab in labels))
 
@@ -289,8 +290,7 @@ def _with_copies(mu_NxL, augmented_CxNxL, rows, *labels):
     """mu[rows] followed by each augmented copy's rows, and each label array tiled to match."""
     if augmented_CxNxL is None:
         return (mu_NxL[rows], *(lab[rows] for lab in labels))
-    both = np.concatenate([np.asarray(mu_NxL)[None], np.asarray(augmented_CxNxL, mu_NxL.dtype)])
-    return stack_copies(both, rows, *labels)
+    return stack_copies([mu_NxL, *np.asarray(augmented_CxNxL, mu_NxL.dtype)], rows, *labels)
 
 
 def fit_heads(
