@@ -9,7 +9,9 @@ copies of each, drawn by the autoencoder's own training input and encoded by the
 autoencoder, cvmljax.augmented_latents; codebook, centre MLP and depth KNN as before) with
 the run's heads config and seed, for each C of --copies (with --background-prob P, the copies
 also paste the object over the shards' photo patches with probability P:
-heads.augmented_background_prob). The run's own heads are the C = 0 row. Every row has the same
+heads.augmented_background_prob; with --translation, the centre MLP and the depth KNN also fit
+on as many copies that kept their crops' boxes: heads.augmented_translation). The run's own
+heads are the C = 0 row. Every row has the same
 encoders, so the comparison is paired: no autoencoder is retrained, none of the noise of README's
 "how far AP moves by chance".
 
@@ -47,7 +49,9 @@ def _rows(lat: pipeline.Latents, mu_CxNxL: np.ndarray, rows: np.ndarray) -> pipe
     return pipeline.Latents(mu=mu, meta=dict(zip(lat.meta, meta)), info=lat.info, is_val=None)
 
 
-def _object(run_dir: Path, o: int, copies_list, splits, train_split: str, background_prob: float = 0.0) -> dict:
+def _object(
+    run_dir: Path, o: int, copies_list, splits, train_split: str, background_prob: float = 0.0, translation=False
+) -> dict:
     """{(C, split): SplitPoses} for one object."""
     lat = pipeline.load_latents(run_dir, o, train_split)
     stored = pipeline.load_heads(run_dir, o)
@@ -60,12 +64,14 @@ def _object(run_dir: Path, o: int, copies_list, splits, train_split: str, backgr
     tests.update({s: pipeline.load_latents(run_dir, o, s) for s in splits})
     fitted = {0: stored}
     for c in copies_list:
+        cfg_c = dataclasses.replace(
+            heads_cfg, augmented_copies=c, augmented_background_prob=background_prob, augmented_translation=translation
+        )
         t0 = time.time()
-        _, aug = pipeline.load_augmented(run_dir, o, train_split, c, seed, background_prob)
+        copies = pipeline.load_heads_copies(run_dir, o, train_split, cfg_c, seed)
         t_encode = time.time() - t0
-        cfg_c = dataclasses.replace(heads_cfg, augmented_copies=c, augmented_background_prob=background_prob)
         t0 = time.time()
-        fit = readout.fit_heads(lat, ~lat.is_val, lat.is_val, cfg_c, obj_id=o, seed=seed, augmented_mu=aug)
+        fit = readout.fit_heads(lat, ~lat.is_val, lat.is_val, cfg_c, obj_id=o, seed=seed, **copies)
         fitted[c] = fit.heads
         print(f"[augmented heads] obj {o}, {c} copies of {len(lat)} crops: encoded in {t_encode:.0f} s, "
               f"heads in {time.time() - t0:.0f} s (rotation MLP stopped at epoch "
@@ -87,6 +93,11 @@ def main(argv=None) -> int:
         default=0.0,
         help="heads.augmented_background_prob of the refits: the copies paste the object over photo patches",
     )
+    ap.add_argument(
+        "--translation",
+        action="store_true",
+        help="heads.augmented_translation of the refits: the centre MLP and the depth KNN fit on copies too",
+    )
     ap.add_argument("--train-split", default="train_pbr")
     ap.add_argument("--json", type=Path, help="write the figures here")
     args = ap.parse_args(argv)
@@ -97,7 +108,10 @@ def main(argv=None) -> int:
     objs = [int(o) for o in args.objects.split(",") if o] or pipeline.run_objects(args.run_dir)
     poses = {}
     for o in objs:
-        for key, p in _object(args.run_dir, o, copies_list, splits, args.train_split, args.background_prob).items():
+        figures = _object(
+            args.run_dir, o, copies_list, splits, args.train_split, args.background_prob, args.translation
+        )
+        for key, p in figures.items():
             poses.setdefault(key, []).append(p)
     out = {}
     print(f"\n{'split':<22}{'copies':>7}{'AP cvml / book %':>20}{'rot. cvml / book':>19}{'transl.':>9}"
@@ -127,7 +141,13 @@ def main(argv=None) -> int:
     if args.json:
         atomic.write_json(
             args.json,
-            {"copies": copies_list, "background_prob": args.background_prob, "objects": objs, "figures": out},
+            {
+                "copies": copies_list,
+                "background_prob": args.background_prob,
+                "translation": args.translation,
+                "objects": objs,
+                "figures": out,
+            },
         )
     return 0
 

@@ -186,10 +186,15 @@ def augment_batch(
     prob: float = 0.3,
     random_erasing: bool = False,
     erasing_prob: float = 0.5,
+    keep_window: bool = False,
 ) -> jax.Array:
-    """Augmented copies of float images in [0, 1] (jittable; prob and flags may be static)."""
+    """Augmented copies of float images in [0, 1] (jittable; prob and flags may be static).
+    keep_window: no affine step (the window's shift and scale), so each copy still shows its
+    crop's box; the other draws are unchanged."""
     batch, side = images_BxSxSx3.shape[0], images_BxSxSx3.shape[1]
     if images_BxSxSx3.shape[2] != side:
         raise ValueError(f"augment_batch: expected square images BxSxSx3, got {images_BxSxSx3.shape}")
     params = sample_params(key, batch, side, prob=prob, random_erasing=random_erasing, erasing_prob=erasing_prob)
+    if keep_window:
+        params = params._replace(affine=jnp.zeros_like(params.affine))
     return apply_params(images_BxSxSx3, params)

@@ -202,11 +202,17 @@ def apply_params(images_BxSxSx3: jax.Array, params: RealParams, noise_field_2Sx2
     return jax.vmap(_apply_one, in_axes=(0, 0, None, 0))(x, jnp.roll(x, 1, axis=0), noise_field_2Sx2Sx3, params)
 
 
-def augment_batch(key: jax.Array, images_BxSxSx3: jax.Array, *, prob_scale: float = 1.0) -> jax.Array:
-    """Augmented copies of float images in [0, 1] (jittable)."""
+def augment_batch(
+    key: jax.Array, images_BxSxSx3: jax.Array, *, prob_scale: float = 1.0, keep_window: bool = False
+) -> jax.Array:
+    """Augmented copies of float images in [0, 1] (jittable). keep_window: leave out step 1 (the
+    window's shift and scale), so each copy still shows its crop's box; the other draws are unchanged."""
     batch, side = images_BxSxSx3.shape[0], images_BxSxSx3.shape[1]
     if images_BxSxSx3.shape[2] != side:
         raise ValueError(f"augment_real.augment_batch: expected square images BxSxSx3, got {images_BxSxSx3.shape}")
     k_params, k_noise = jax.random.split(key)
     noise = jax.random.normal(k_noise, (2 * side, 2 * side, 3), jnp.float32)
-    return apply_params(images_BxSxSx3, sample_params(k_params, batch, side, prob_scale=prob_scale), noise)
+    params = sample_params(k_params, batch, side, prob_scale=prob_scale)
+    if keep_window:
+        params = params._replace(window=jnp.zeros_like(params.window))
+    return apply_params(images_BxSxSx3, params, noise)

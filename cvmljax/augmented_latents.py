@@ -29,16 +29,28 @@ class AugmentedLatentsError(ValueError):
     """Bad input to augmented_latents, in one line."""
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
-def _augment_encode(graphdef, train_cfg: TrainConfig, state, key, crops_BxSxSx3, masks_BxSxS, backgrounds):
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _augment_encode(
+    graphdef, train_cfg: TrainConfig, keep_window: bool, state, key, crops_BxSxSx3, masks_BxSxS, backgrounds
+):
     model = nnx.merge(graphdef, state)
-    crops = train_lib.augment_inputs(train_cfg, key, train_lib.to_unit_float(crops_BxSxSx3), masks_BxSxS, backgrounds)
+    crops = train_lib.augment_inputs(
+        train_cfg, key, train_lib.to_unit_float(crops_BxSxSx3), masks_BxSxS, backgrounds, keep_window=keep_window
+    )
     mu, _ = model.encode(crops, train=False)
     return mu.astype(jnp.float32)
 
 
 def augmented_latents(
-    model, train_cfg: TrainConfig, crops_NxSxSx3, *, copies: int, seed: int, masks_NxSxS=None, backgrounds=None
+    model,
+    train_cfg: TrainConfig,
+    crops_NxSxSx3,
+    *,
+    copies: int,
+    seed: int,
+    masks_NxSxS=None,
+    backgrounds=None,
+    keep_window: bool = False,
 ) -> np.ndarray:
     """mu (copies, N, L) float32 of `copies` augmented versions of each uint8 crop (N, S, S, 3)
     (a NumPy array or a shards LazyArray, any array indexable by an index array).
@@ -47,7 +59,9 @@ def augmented_latents(
     visits the crops in its own random order in batches of train_cfg.batch_size (the last one
     padded with rows from the start of that order), so a patch pasted from "another crop of the
     batch" comes from a random crop, as in training. masks (N, S, S) uint8 and backgrounds
-    (P, S, S, 3) uint8: needed when train_cfg.background_prob > 0.
+    (P, S, S, 3) uint8: needed when train_cfg.background_prob > 0. keep_window: the preset's window
+    shift and scale left out (train.augment_inputs), so every copy keeps its crop's box: the copies
+    that the heads reading the box (centre MLP, depth KNN) can fit on.
     """
     graphdef, state = model if isinstance(model, tuple) else nnx.split(model)
     crops = crops_NxSxSx3  # rows are read batch by batch: a shards LazyArray is never loaded whole
@@ -74,7 +88,7 @@ def augmented_latents(
             rows = padded[start : start + batch]
             key = jax.random.fold_in(jax.random.fold_in(base, c), b)
             mu = _augment_encode(
-                graphdef, train_cfg, state, key, jnp.asarray(np.asarray(crops[rows], np.uint8)),
+                graphdef, train_cfg, bool(keep_window), state, key, jnp.asarray(np.asarray(crops[rows], np.uint8)),
                 None if masks is None else jnp.asarray(np.asarray(masks[rows], np.uint8)), bank,
             )  # fmt: skip
             mu = np.asarray(mu)

@@ -73,6 +73,10 @@ class HeadsConfig:
     # probability per crop (cvmljax.background), whatever the autoencoder trained with; 0: the
     # copies are exactly the autoencoder's own training input (ours).
     augmented_background_prob: float = 0.0
+    # True: the translation read-outs (the centre MLP and the depth KNN, which read the crop's box)
+    # also fit on as many copies, drawn the same way but with the window's shift and scale left
+    # out, so that every copy keeps its crop's box (ours; False: clean latents only, the paper's).
+    augmented_translation: bool = False
 
     def __post_init__(self):
         for name in ("plateau_patience", "early_stop_patience", "max_epochs", "epochs_per_chunk"):
@@ -89,6 +93,10 @@ class HeadsConfig:
             )
         if self.augmented_background_prob > 0 and self.augmented_copies == 0:
             raise HeadsError("HeadsConfig.augmented_background_prob: needs augmented_copies > 0 (the copies it draws)")
+        if self.augmented_translation and self.augmented_copies == 0:
+            raise HeadsError(
+                "HeadsConfig.augmented_translation: needs augmented_copies > 0 (how many copies to fit on)"
+            )
         if self.depth_readout not in DEPTH_READOUTS:
             raise HeadsError(f"HeadsConfig.depth_readout: expected one of {DEPTH_READOUTS}, got {self.depth_readout!r}")
         if not 0.0 < self.lr_floor <= self.learning_rate:

@@ -71,13 +71,9 @@ def heads_learning_curve(
             raise pipeline.PipelineError(f"{pipeline.latents_path(run_dir, o, train_split)}: no validation split")
         tests = {s: pipeline.load_latents(run_dir, o, s) for s in test_splits}
         n_full[o] = int((~lat.is_val).sum())
-        augmented = None
-        if heads_cfg.augmented_copies:
-            _, augmented = pipeline.load_augmented(
-                run_dir, o, train_split, heads_cfg.augmented_copies, seed, heads_cfg.augmented_background_prob
-            )
+        copies = pipeline.load_heads_copies(run_dir, o, train_split, heads_cfg, seed)
         fits = [
-            (n, readout.fit_heads(lat, tr, va, heads_cfg, obj_id=o, seed=seed, augmented_mu=augmented).heads)
+            (n, readout.fit_heads(lat, tr, va, heads_cfg, obj_id=o, seed=seed, **copies).heads)
             for n, tr, va in nested_subsets(lat, sizes, seed, o)
         ]
         fits.append(("all", pipeline.load_heads(run_dir, o)))

@@ -5,7 +5,7 @@ The pose-run layout:
     RUN_DIR/run.json                      objects, dataset root, shard dirs, presets, versions
     RUN_DIR/obj_%06d/ae/                  cvmljax.train run directory of the object's autoencoder
     RUN_DIR/obj_%06d/latents/<split>.npz  mu (N, L) float32 + the shard metadata used downstream
-    RUN_DIR/obj_%06d/latents_augmented/<split>_c<C>_s<seed>[_bg<P>].npz  mu (C, N, L) of augmented copies (heads)
+    RUN_DIR/obj_%06d/latents_augmented/<split>_c<C>_s<seed>[_bg<P>][_box].npz  mu (C, N, L) of augmented copies (heads)
     RUN_DIR/obj_%06d/heads/               heads_config.json, rotation.npz, centre.npz, knn.npz,
                                           codebook.npz, history.npz, curves.png
     RUN_DIR/obj_%06d/poses/<split>.npz    the estimated poses of every read-out (this module)
@@ -68,10 +68,12 @@ def latents_path(run_dir, obj_id: int, split: str) -> Path:
     return obj_dir(run_dir, obj_id) / "latents" / f"{split}.npz"
 
 
-def augmented_latents_path(run_dir, obj_id: int, split: str, copies: int, seed: int, background_prob=0.0) -> Path:
-    """One file per (copies, seed, background_prob), so heads fitted with another setting, or a
-    benchmark's selection copies, never overwrite each other's."""
-    tail = f"_bg{float(background_prob):g}" if background_prob > 0 else ""
+def augmented_latents_path(
+    run_dir, obj_id: int, split: str, copies: int, seed: int, background_prob=0.0, keep_window: bool = False
+) -> Path:
+    """One file per (copies, seed, background_prob, keep_window), so heads fitted with another
+    setting, or a benchmark's selection copies, never overwrite each other's."""
+    tail = (f"_bg{float(background_prob):g}" if background_prob > 0 else "") + ("_box" if keep_window else "")
     return obj_dir(run_dir, obj_id) / "latents_augmented" / f"{split}_c{int(copies)}_s{int(seed)}{tail}.npz"
 
 
@@ -383,7 +385,15 @@ def load_latents(run_dir, obj_id: int, split: str) -> Latents:
 
 
 def encode_augmented(
-    run_dir, obj_id: int, split: str, copies: int, seed: int = 0, *, background_prob: float = 0.0, force: bool = False
+    run_dir,
+    obj_id: int,
+    split: str,
+    copies: int,
+    seed: int = 0,
+    *,
+    background_prob: float = 0.0,
+    keep_window: bool = False,
+    force: bool = False,
 ) -> Path:
     """`copies` augmented versions of every crop of the object's encoded training split, through
     its frozen autoencoder (cvmljax.augmented_latents: the autoencoder's own training input, the
@@ -392,14 +402,16 @@ def encode_augmented(
 
     background_prob > 0 (heads.augmented_background_prob): the copies also paste the object over the
     shards' photo patches with that probability per crop, whatever the autoencoder trained with
-    (file ..._bg<p>.npz; the shards need masks, which `cvml prep` writes for training splits)."""
+    (file ..._bg<p>.npz; the shards need masks, which `cvml prep` writes for training splits).
+    keep_window (heads.augmented_translation): the preset's window shift and scale are left out, so
+    every copy keeps its crop's box (file ..._box.npz)."""
     lat_path = latents_path(run_dir, obj_id, split)
     if not lat_path.is_file() or not _info_path(lat_path).is_file():
         raise PipelineError(f"{lat_path}: no latents of split {split!r} (run cvml encode first)")
     info = read_latents_info(run_dir, obj_id, split)
     shard_dir = Path(info["shard_dir"])
     which = info.get("ae_which", "best")
-    out = augmented_latents_path(run_dir, obj_id, split, copies, seed, background_prob)
+    out = augmented_latents_path(run_dir, obj_id, split, copies, seed, background_prob, keep_window)
     record = {
         "stage": "encode_augmented",
         "version": _AUGMENTED_VERSION,
@@ -412,6 +424,8 @@ def encode_augmented(
     }
     if background_prob > 0:
         record["background_prob"] = float(background_prob)
+    if keep_window:
+        record["keep_window"] = True
     if not force and stages.stage_is_current(out, record):
         return out
     data = shards.open_shards(shard_dir)
@@ -429,7 +443,14 @@ def encode_augmented(
     if len(data) != encoded:
         raise PipelineError(f"{shard_dir}: {len(data)} crops, but {lat_path} holds {encoded}; re-encode the split")
     mu = augmented_latents.augmented_latents(
-        model, train_cfg, data.crops, copies=copies, seed=seed, masks_NxSxS=data.masks, backgrounds=data.backgrounds
+        model,
+        train_cfg,
+        data.crops,
+        copies=copies,
+        seed=seed,
+        masks_NxSxS=data.masks,
+        backgrounds=data.backgrounds,
+        keep_window=keep_window,
     )
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic.write_npz(out, {"mu": mu})
@@ -438,12 +459,34 @@ def encode_augmented(
 
 
 def load_augmented(
-    run_dir, obj_id: int, split: str, copies: int, seed: int = 0, background_prob: float = 0.0
+    run_dir,
+    obj_id: int,
+    split: str,
+    copies: int,
+    seed: int = 0,
+    background_prob: float = 0.0,
+    keep_window: bool = False,
 ) -> tuple[Path, np.ndarray]:
     """encode_augmented (reused when current), then its path and mu (C, N, L), for callers that always
     fit on them (the learning curve, the benchmarks; train_heads reads them only when it refits)."""
-    path = encode_augmented(run_dir, obj_id, split, copies, seed, background_prob=background_prob)
+    path = encode_augmented(
+        run_dir, obj_id, split, copies, seed, background_prob=background_prob, keep_window=keep_window
+    )
     return path, load_npz(path, "augmented latents")["mu"]
+
+
+def load_heads_copies(run_dir, obj_id: int, split: str, heads_cfg, seed: int = 0) -> dict:
+    """The augmented copies that a heads config fits on, encoded if not current, as fit_heads's keyword
+    arguments: augmented_mu (heads.augmented_copies) and augmented_box_mu (the copies that kept their
+    boxes, heads.augmented_translation); None where the config has none. For the callers that always
+    fit (the learning curve, the benchmarks)."""
+    copies, prob = heads_cfg.augmented_copies, heads_cfg.augmented_background_prob
+    out = {"augmented_mu": None, "augmented_box_mu": None}
+    if copies:
+        out["augmented_mu"] = load_augmented(run_dir, obj_id, split, copies, seed, prob)[1]
+    if copies and heads_cfg.augmented_translation:
+        out["augmented_box_mu"] = load_augmented(run_dir, obj_id, split, copies, seed, prob, keep_window=True)[1]
+    return out
 
 
 # ----------------------------------------------------------------------------------- heads
@@ -518,7 +561,7 @@ def train_heads(
         raise PipelineError(f"{lat_path}: no training latents; run cvml encode for split {split!r} first")
     folder = heads_dir(run_dir, obj_id)
     config = heads.config_dict(heads_cfg)
-    for name in ("augmented_copies", "augmented_background_prob"):
+    for name in ("augmented_copies", "augmented_background_prob", "augmented_translation"):
         if not config[name]:
             del config[name]  # heads fitted before the option stay current
     record = {
@@ -541,11 +584,24 @@ def train_heads(
             background_prob=heads_cfg.augmented_background_prob,
         )
         record["augmented_latents"] = stages.sha256_file(aug_path)
+    box_path = None
+    if heads_cfg.augmented_translation:
+        box_path = encode_augmented(
+            run_dir,
+            obj_id,
+            split,
+            heads_cfg.augmented_copies,
+            seed,
+            background_prob=heads_cfg.augmented_background_prob,
+            keep_window=True,
+        )
+        record["augmented_box_latents"] = stages.sha256_file(box_path)
     marker = folder / "heads_config.json"
     if not force and stages.stage_is_current(marker, record) and all((folder / f).is_file() for f in HEADS_FILES):
         return folder
     # Read only when the heads are fitted: a current stage needs the copies' digest, not the copies.
     augmented = None if aug_path is None else load_npz(aug_path, "augmented latents")["mu"]
+    box_copies = None if box_path is None else load_npz(box_path, "augmented latents")["mu"]
     lat = load_latents(run_dir, obj_id, split)
     if lat.is_val is None:
         raise PipelineError(
@@ -558,7 +614,15 @@ def train_heads(
             f"{lat_path}: {int(tr.sum())} training and {int(va.sum())} validation latents; both need at least one"
         )
     fitted = readout.fit_heads(
-        lat, tr, va, heads_cfg, obj_id=obj_id, seed=seed, progress=progress, augmented_mu=augmented
+        lat,
+        tr,
+        va,
+        heads_cfg,
+        obj_id=obj_id,
+        seed=seed,
+        progress=progress,
+        augmented_mu=augmented,
+        augmented_box_mu=box_copies,
     )
     rot_hist, cen_hist, knn_errors = fitted.rotation_history, fitted.centre_history, fitted.knn_errors
     fit = fitted.heads
@@ -586,6 +650,7 @@ def train_heads(
         "n_val": int(va.sum()),
         "augmented_copies": int(heads_cfg.augmented_copies),
         "augmented_background_prob": float(heads_cfg.augmented_background_prob),
+        "augmented_translation": bool(heads_cfg.augmented_translation),
         "image_size": int(lat.info["image_size"]),
         "latent_dim": int(lat.mu.shape[1]),
         "K_train": fit.K_train.tolist(),

@@ -220,15 +220,35 @@ def _reference_camera(K_Nx3x3: np.ndarray) -> np.ndarray:
     return np.asarray(K_Nx3x3[0], np.float64)
 
 
-def fit_depth(mu_NxL, meta: dict, train_rows, val_rows, readout: str = "reference"):
+def fit_depth(mu_NxL, meta: dict, train_rows, val_rows, readout: str = "reference", copies_CxNxL=None):
     """The depth KNN of a read-out (cvmljax.knn.DEPTH_READOUTS; docs/method.md, Heads and KNN)
-    on latents (N, L) of samples with shard metadata `meta`. Returns as fit_depth_on."""
+    on latents (N, L) of samples with shard metadata `meta`. Returns as fit_depth_on.
+
+    copies_CxNxL: latents of C augmented copies of the same crops that kept their boxes
+    (heads.augmented_translation): the copies of the training rows join the neighbours with their
+    crops' boxes and depths; K is still chosen on the clean validation rows, and mu_scale comes
+    from the clean training latents, so the features of a query do not depend on the copies."""
     mu = np.asarray(mu_NxL, np.float64)
+    tr, va = _row_mask(train_rows, len(mu)), _row_mask(val_rows, len(mu))
     mu_scale = None
     if readout == "size_ratio":
-        mu_scale = mu[train_rows].std(axis=0) + 1e-6  # no dimension divides by zero
-    features = depth_features(readout, mu, meta["crop_box"], meta["crop_scale"], mu_scale)
-    return fit_depth_on(features, meta, train_rows, val_rows, readout=readout, mu_scale=mu_scale)
+        mu_scale = mu[tr].std(axis=0) + 1e-6  # no dimension divides by zero
+    blocks = [mu] if copies_CxNxL is None else [mu, *np.asarray(copies_CxNxL, np.float64)]
+    features = np.concatenate(
+        [depth_features(readout, b, meta["crop_box"], meta["crop_scale"], mu_scale) for b in blocks]
+    )
+    if len(blocks) > 1:
+        meta = {k: np.concatenate([np.asarray(meta[k])] * len(blocks)) for k in _FIT_FIELDS}
+        tr = np.concatenate([tr] * len(blocks))
+        va = np.concatenate([va, np.zeros(len(mu) * (len(blocks) - 1), bool)])
+    return fit_depth_on(features, meta, tr, va, readout=readout, mu_scale=mu_scale)
+
+
+def _row_mask(rows, n: int) -> np.ndarray:
+    """Boolean or index rows as a boolean mask of n rows."""
+    mask = np.zeros(n, bool)
+    mask[np.asarray(rows)] = True
+    return mask
 
 
 def fit_depth_on(features_NxF, meta: dict, train_rows, val_rows, *, readout: str = "reference", mu_scale=None):
@@ -303,6 +323,7 @@ def fit_heads(
     seed: int = 0,
     progress: bool = False,
     augmented_mu=None,
+    augmented_box_mu=None,
 ) -> FittedHeads:
     """Fit the rotation MLP, centre MLP, depth KNN and codebook on lat's train_rows (boolean or
     index arrays), selecting by val_rows: arrays in, arrays out (pipeline.train_heads writes them).
@@ -311,8 +332,11 @@ def fit_heads(
     ("image_size"; "source_root" for the symmetries of a symmetry-aware config).
     augmented_mu: (C, N, L) latents of C augmented copies of lat's crops (cvmljax.augmented_latents),
     needed when heads_cfg.augmented_copies = C > 0: the rotation MLP trains and early-stops on the
-    clean latents and the copies of the same rows. The codebook, the centre MLP and the depth KNN
-    stay on the clean latents (docs/method.md, Heads and KNN: why).
+    clean latents and the copies of the same rows. augmented_box_mu: (C, N, L) latents of C copies
+    drawn without the window's shift and scale, so each keeps its crop's box, needed when
+    heads_cfg.augmented_translation: the centre MLP trains and early-stops on the clean latents and
+    these copies, and the depth KNN holds the copies of the training rows too (fit_depth). The
+    codebook stays on the clean latents (docs/method.md, Heads and KNN: why).
     """
     tr = np.zeros(len(lat), bool)
     tr[np.asarray(train_rows)] = True
@@ -335,6 +359,16 @@ def fit_heads(
             )
     else:
         augmented_mu = None
+    if heads_cfg.augmented_translation:
+        shape = None if augmented_box_mu is None else np.shape(augmented_box_mu)
+        if shape != (copies, len(lat), lat.mu.shape[1]):
+            raise ReadoutError(
+                f"fit_heads: augmented_translation needs latents of {copies} copies that kept their boxes, "
+                f"of shape {(copies, len(lat), lat.mu.shape[1])}, got {shape}"
+            )
+        box_copies = np.asarray(augmented_box_mu, lat.mu.dtype)
+    else:
+        box_copies = None
     symmetries, rot_cfg = None, heads_cfg
     if heads_cfg.symmetry_aware:
         info = _models_info_for(lat).get(int(obj_id))
@@ -349,12 +383,14 @@ def fit_heads(
     rot_head, rot_hist = heads.train_rotation_head(
         x_tr, R_tr, x_va, R_va, rot_cfg, key_rot, symmetries=symmetries, progress=progress
     )
-    feats = centre_features(lat.mu, m["crop_box"], crop_size=S)
+    feats = [
+        centre_features(b, m["crop_box"], crop_size=S) for b in (lat.mu, *([] if box_copies is None else box_copies))
+    ]
     centres = geometry.centre_from_translation(m["cam_t_m2c"], m["K"])
-    cen_head, cen_hist = heads.train_centre_head(
-        feats[tr], centres[tr], feats[va], centres[va], heads_cfg, key_cen, progress=progress
-    )
-    depth_model, knn_errors, K_train = fit_depth(lat.mu, m, tr, va, heads_cfg.depth_readout)
+    f_tr, c_tr = stack_copies(feats, tr, centres)
+    f_va, c_va = stack_copies(feats, va, centres)
+    cen_head, cen_hist = heads.train_centre_head(f_tr, c_tr, f_va, c_va, heads_cfg, key_cen, progress=progress)
+    depth_model, knn_errors, K_train = fit_depth(lat.mu, m, tr, va, heads_cfg.depth_readout, box_copies)
     book = codebook.build_codebook(lat.mu[tr], m["cam_R_m2c"][tr])
     fitted = Heads(
         rotation=rot_head, centre=cen_head, depth=depth_model, codebook=book, K_train=K_train,

@@ -125,11 +125,21 @@ def to_unit_float(images_uint8: jax.Array) -> jax.Array:
     return images_uint8.astype(jnp.float32) / 255.0
 
 
-def augment_inputs(train: TrainConfig, key: jax.Array, crops_BxSxSx3: jax.Array, masks_BxSxS=None, backgrounds=None):
+def augment_inputs(
+    train: TrainConfig,
+    key: jax.Array,
+    crops_BxSxSx3: jax.Array,
+    masks_BxSxS=None,
+    backgrounds=None,
+    *,
+    keep_window: bool = False,
+):
     """What an autoencoder of `train` sees of a batch of float crops in [0, 1]: background
     replacement (train.background_prob > 0; masks and the photo patches needed) and then the
     augmentation preset, drawn from `key`. The one definition of the training input, shared by
-    the train step and the heads' augmented latents (cvmljax.augmented_latents). Jittable."""
+    the train step and the heads' augmented latents (cvmljax.augmented_latents). Jittable.
+    keep_window: the preset's window shift and scale left out, so the crops keep their boxes
+    (the copies that the box-reading heads fit on; never in training)."""
     crops = crops_BxSxSx3
     if train.background_prob > 0:
         if masks_BxSxS is None or backgrounds is None:
@@ -140,9 +150,11 @@ def augment_inputs(train: TrainConfig, key: jax.Array, crops_BxSxSx3: jax.Array,
             bg_key, crops, masks_BxSxS, backgrounds, train.background_prob, train.background_kind
         )
     if train.augment and train.augment_preset == "real":
-        crops = augment_real.augment_batch(key, crops)
+        crops = augment_real.augment_batch(key, crops, keep_window=keep_window)
     elif train.augment:
-        crops = augment.augment_batch(key, crops, prob=train.augment_prob, random_erasing=train.random_erasing)
+        crops = augment.augment_batch(
+            key, crops, prob=train.augment_prob, random_erasing=train.random_erasing, keep_window=keep_window
+        )
     return crops
 
 

@@ -38,6 +38,17 @@ def _params(batch=1, **overrides):
     return augment.AugmentParams(**base)
 
 
+def test_keep_window_leaves_out_only_the_affine_step(images):
+    key = jax.random.key(7)
+    p = sample_params(key, len(images), SIDE, prob=0.8)
+    assert np.asarray(p.affine).any()
+    kept = augment_batch(key, images, prob=0.8, keep_window=True)
+    expected = apply_params(images, p._replace(affine=jnp.zeros_like(p.affine)))
+    np.testing.assert_array_equal(np.asarray(kept), np.asarray(expected))
+    moved = np.asarray(augment_batch(key, images, prob=0.8))
+    np.testing.assert_array_equal(moved[~np.asarray(p.affine)], np.asarray(kept)[~np.asarray(p.affine)])
+
+
 def test_prob_zero_is_identity(images):
     out = augment_batch(jax.random.key(1), images, prob=0.0)
     np.testing.assert_array_equal(np.asarray(out), np.asarray(images))

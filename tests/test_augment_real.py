@@ -66,6 +66,22 @@ def test_window_repeats_edges_instead_of_black():
     np.testing.assert_allclose(np.asarray(augment_real.apply_params(x, p)), 0.5, atol=1e-6)
 
 
+def test_keep_window_leaves_out_only_the_window_step():
+    """keep_window: the same draws as without it, only the window's shift and scale not applied."""
+    x, key = _images(), jax.random.key(6)
+    k_params, k_noise = jax.random.split(key)
+    p = augment_real.sample_params(k_params, len(x), SIDE)
+    assert np.asarray(p.window).any()  # some of this batch's windows move
+    noise = jax.random.normal(k_noise, (2 * SIDE, 2 * SIDE, 3), jnp.float32)
+    expected = augment_real.apply_params(x, p._replace(window=jnp.zeros_like(p.window)), noise)
+    kept = augment_real.augment_batch(key, x, keep_window=True)
+    np.testing.assert_array_equal(np.asarray(kept), np.asarray(expected))
+    moved = np.asarray(augment_real.augment_batch(key, x))
+    window = np.asarray(p.window)
+    np.testing.assert_array_equal(moved[~window], np.asarray(kept)[~window])
+    assert np.all(np.abs(moved[window] - np.asarray(kept)[window]).reshape(window.sum(), -1).max(axis=1) > 0)
+
+
 def test_the_train_step_uses_the_preset_on_inputs_only():
     cfg = config.with_overrides(config.tiny(), "train.augment_preset=real")
     assert cfg.train.augment_preset == "real"

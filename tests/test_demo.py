@@ -228,6 +228,7 @@ def test_the_demo_and_lmo_presets_are_what_the_readme_says():
     assert (ae.model.image_size, ae.model.width, ae.train.max_epochs, ae.train.augment_preset) == (64, 0.25, 45, "real")
     assert lmo.heads().depth_readout == "size_ratio"
     assert (lmo.heads().augmented_copies, lmo.heads().augmented_background_prob) == (4, 1.0)
+    assert lmo.heads().augmented_translation is True
     assert (sp.train_scenes, sp.images_per_scene, sp.objects_per_image) == (96, 25, (5, 8))
     gpu = demo.PRESETS["lmo-gpu"]
     ae, sp = gpu.ae(), synth.PRESETS[gpu.synth_preset]

@@ -359,6 +359,51 @@ def test_fit_heads_on_augmented_copies():
     assert dataclasses.replace(two, augmented_background_prob=1.0).augmented_background_prob == 1.0
 
 
+def test_fit_heads_translation_on_copies_that_kept_their_boxes():
+    """augmented_translation: the centre MLP and the depth KNN fit on the box-keeping copies too;
+    the rotation MLP (its own copies) and the codebook are what they are without it."""
+    n, n_tr = 120, 100
+    meta = fake_meta(n, seed=5)
+    mu = np.random.default_rng(5).normal(size=(n, 128)).astype(np.float32)
+    lat, tr, va = _Latents(mu, meta, {"image_size": 128}), np.arange(n_tr), np.arange(n_tr, n)
+    cfg = dataclasses.replace(heads.tiny(), max_epochs=200, epochs_per_chunk=200, depth_readout="size_ratio")
+    two = dataclasses.replace(cfg, augmented_copies=2)
+    both = dataclasses.replace(two, augmented_translation=True)
+    rot_copies = np.stack([mu + 0.1, mu - 0.1])
+    with pytest.raises(readout.ReadoutError, match=r"copies that kept their boxes, of shape \(2, 120, 128\), got None"):
+        readout.fit_heads(lat, tr, va, both, obj_id=1, seed=0, augmented_mu=rot_copies)
+    with pytest.raises(heads.HeadsError, match="augmented_translation: needs augmented_copies > 0"):
+        dataclasses.replace(cfg, augmented_translation=True)
+    moved = [mu + np.random.default_rng(6 + c).normal(scale=0.5, size=mu.shape).astype(np.float32) for c in range(2)]
+    plain = readout.fit_heads(lat, tr, va, two, obj_id=1, seed=0, augmented_mu=rot_copies)
+    out = readout.fit_heads(
+        lat, tr, va, both, obj_id=1, seed=0, augmented_mu=rot_copies, augmented_box_mu=np.stack(moved)
+    )
+    for a, b in zip(jax.tree_util.tree_leaves(out.heads.rotation), jax.tree_util.tree_leaves(plain.heads.rotation)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(out.heads.codebook.latents_NxL, plain.heads.codebook.latents_NxL)
+    # The depth KNN holds the clean training rows, then each copy's: the same boxes, depths and
+    # latent scaling (from the clean latents), so a copy's neighbour entry differs only in mu.
+    depth, clean_depth = out.heads.depth, plain.heads.depth
+    assert depth.features.shape == (3 * n_tr, 129) and clean_depth.features.shape == (n_tr, 129)
+    np.testing.assert_array_equal(depth.mu_scale, clean_depth.mu_scale)
+    np.testing.assert_array_equal(depth.targets, np.tile(clean_depth.targets, 3))
+    np.testing.assert_array_equal(depth.features[:n_tr], clean_depth.features)
+    np.testing.assert_allclose(depth.features[n_tr : 2 * n_tr, :128], moved[0][:n_tr] / depth.mu_scale, rtol=1e-12)
+    np.testing.assert_array_equal(depth.features[n_tr:, 128], np.tile(clean_depth.features[:, 128], 2))
+    # The centre MLP trains and early-stops on the clean rows and the copies of the same rows.
+    for k in ("train_loss", "val_loss"):
+        assert not np.array_equal(out.centre_history[k], plain.centre_history[k]), k
+    moved_kernel = out.heads.centre.layers[0]["kernel"]
+    assert np.abs(np.asarray(moved_kernel) - np.asarray(plain.heads.centre.layers[0]["kernel"])).max() > 1e-4
+    # Copies equal to the clean latents: the same centre losses from the same start.
+    same = readout.fit_heads(
+        lat, tr, va, both, obj_id=1, seed=0, augmented_mu=rot_copies, augmented_box_mu=np.stack([mu, mu])
+    )
+    for k in ("train_loss", "val_loss"):
+        np.testing.assert_allclose(same.centre_history[k][:2], plain.centre_history[k][:2], atol=1e-5)
+
+
 def test_stack_copies_layout():
     """Copy after copy, each with the chosen rows in order; labels tiled the same way."""
     copies = np.arange(2 * 5 * 3, dtype=np.float32).reshape(2, 5, 3)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from pose_run_fixture import tiny_pose_run  # noqa: F401  (session fixture)
 
-from cvmljax import atomic, bop, geometry, pipeline, readout, shards
+from cvmljax import atomic, bop, geometry, pipeline, readout, shards, stages
 
 
 def _is_rotation(R):
@@ -187,6 +187,21 @@ def test_heads_on_augmented_copies(tiny_pose_run, tmp_path):
     assert mu_bg.shape == mu.shape and np.abs(mu_bg - mu).max() > 1e-3
     summary = json.loads((folder / "heads_config.json").read_text())
     assert summary["augmented_background_prob"] == 1.0 and summary["augmented_copies"] == 2
+    # heads.augmented_translation: copies that kept their boxes, a file of their own (the fixture's
+    # autoencoder has no window step to leave out, so they equal the copies above), the depth KNN
+    # on the clean training rows and theirs, the record says so; a second call reuses it all.
+    box_cfg = dataclasses.replace(bg_cfg, augmented_translation=True)
+    pipeline.train_heads(other, o, box_cfg, train_split="train_pbr")
+    box_path = pipeline.augmented_latents_path(other, o, "train_pbr", 2, 0, 1.0, keep_window=True)
+    assert box_path.name == "train_pbr_c2_s0_bg1_box.npz"
+    np.testing.assert_array_equal(pipeline.load_npz(box_path, "augmented latents")["mu"], mu_bg)
+    assert json.loads(stages.stage_path(box_path).read_text())["inputs"]["keep_window"] is True
+    summary = json.loads((folder / "heads_config.json").read_text())
+    assert summary["augmented_translation"] is True
+    assert pipeline.load_heads(other, o).depth.features.shape[0] == 3 * summary["n_train"]
+    before = _mtimes([box_path, folder / "knn.npz"])
+    pipeline.train_heads(other, o, box_cfg, train_split="train_pbr")
+    assert _mtimes([box_path, folder / "knn.npz"]) == before
 
 
 def test_a_run_with_its_shards_inside_can_be_moved(tiny_pose_run, tmp_path):

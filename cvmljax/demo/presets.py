@@ -52,7 +52,12 @@ def _real_image_heads() -> heads_lib.HeadsConfig:
     # KNN). Measured paired on the 8 LM-O objects' 45-epoch autoencoders (README, Real LM-O images):
     # synthetic validation level (19.1 -> 19.0 degrees), its augmented copies 36.3 -> 30.4, the
     # real images 41.6 -> 34.9 degrees and AR_MSPD 0.404 -> 0.438; ~1.5 more minutes per object.
-    return heads_lib.with_overrides(_size_ratio_heads(), "augmented_copies=4", "augmented_background_prob=1.0")
+    # The centre MLP and the depth KNN also fit on 4 such copies that keep their boxes
+    # (augmented_translation), measured the same way: real AP(ADD(S)) 4.85 -> 10.94 %, AR_MSSD
+    # 0.145 -> 0.191, translation 57.4 -> 43.3 mm; synthetic validation AP 31.8 -> 32.9 %.
+    return heads_lib.with_overrides(
+        _size_ratio_heads(), "augmented_copies=4", "augmented_background_prob=1.0", "augmented_translation=true"
+    )
 
 
 def _tiny_ae() -> ae_config.AEConfig:
