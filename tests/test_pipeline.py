@@ -204,6 +204,31 @@ def test_heads_on_augmented_copies(tiny_pose_run, tmp_path):
     assert _mtimes([box_path, folder / "knn.npz"]) == before
 
 
+def test_copies_over_photo_patches_refuse_shards_without_masks(tiny_pose_run, tmp_path):
+    """Shards made before masks existed: a one-line PipelineError naming the folder, no file written."""
+    import shutil
+
+    run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
+    other = tmp_path / "run"
+    shutil.copytree(pipeline.obj_dir(run, o), pipeline.obj_dir(other, o))
+    old_shards = tmp_path / "old_shards"
+    shutil.copytree(tiny_pose_run.shard[("train_pbr", o)], old_shards)
+    manifest = json.loads((old_shards / shards.MANIFEST).read_text())
+    manifest["has_masks"] = False
+    (old_shards / shards.MANIFEST).write_text(json.dumps(manifest))
+    for p in old_shards.glob("*.masks.npy"):
+        p.unlink()
+    info_path = pipeline.latents_path(other, o, "train_pbr").with_suffix(".json")
+    info = json.loads(info_path.read_text())
+    info_path.write_text(json.dumps({**info, "shard_dir": str(old_shards)}))
+    assert pipeline.encode_augmented(other, o, "train_pbr", 1, 0).is_file()  # plain copies need no masks
+    with pytest.raises(
+        pipeline.PipelineError, match=r"old_shards: heads.augmented_background_prob needs shards with masks"
+    ):
+        pipeline.encode_augmented(other, o, "train_pbr", 1, 0, background_prob=1.0, keep_window=True)
+    assert not pipeline.augmented_latents_path(other, o, "train_pbr", 1, 0, 1.0, keep_window=True).exists()
+
+
 def test_a_run_with_its_shards_inside_can_be_moved(tiny_pose_run, tmp_path):
     """Paths inside the run folder are recorded relative to it, so a moved run still evaluates."""
     import shutil
