@@ -475,18 +475,30 @@ def load_augmented(
     return path, load_npz(path, "augmented latents")["mu"]
 
 
-def load_heads_copies(run_dir, obj_id: int, split: str, heads_cfg, seed: int = 0) -> dict:
-    """The augmented copies that a heads config fits on, encoded if not current, as fit_heads's keyword
-    arguments: augmented_mu (heads.augmented_copies) and augmented_box_mu (the copies that kept their
-    boxes, heads.augmented_translation); None where the config has none. For the callers that always
-    fit (the learning curve, the benchmarks)."""
+# What train_heads records of each set of copies (keyed as fit_heads's arguments): their digests.
+_COPIES_RECORD = {"augmented_mu": "augmented_latents", "augmented_box_mu": "augmented_box_latents"}
+
+
+def encode_heads_copies(run_dir, obj_id: int, split: str, heads_cfg, seed: int = 0) -> dict[str, Path]:
+    """The augmented copies that a heads config fits on, encoded if not current: their files, keyed
+    as fit_heads's arguments, augmented_mu (heads.augmented_copies) and augmented_box_mu (the copies
+    that keep their boxes, heads.augmented_translation); only the sets the config has."""
     copies, prob = heads_cfg.augmented_copies, heads_cfg.augmented_background_prob
-    out = {"augmented_mu": None, "augmented_box_mu": None}
+    paths = {}
     if copies:
-        out["augmented_mu"] = load_augmented(run_dir, obj_id, split, copies, seed, prob)[1]
+        paths["augmented_mu"] = encode_augmented(run_dir, obj_id, split, copies, seed, background_prob=prob)
     if copies and heads_cfg.augmented_translation:
-        out["augmented_box_mu"] = load_augmented(run_dir, obj_id, split, copies, seed, prob, keep_window=True)[1]
-    return out
+        paths["augmented_box_mu"] = encode_augmented(
+            run_dir, obj_id, split, copies, seed, background_prob=prob, keep_window=True
+        )
+    return paths
+
+
+def load_heads_copies(run_dir, obj_id: int, split: str, heads_cfg, seed: int = 0) -> dict:
+    """encode_heads_copies, then their mu (C, N, L) as fit_heads's keyword arguments, for the callers
+    that always fit (the learning curve, the benchmarks; train_heads reads them only when it refits)."""
+    paths = encode_heads_copies(run_dir, obj_id, split, heads_cfg, seed)
+    return {name: load_npz(path, "augmented latents")["mu"] for name, path in paths.items()}
 
 
 # ----------------------------------------------------------------------------------- heads
@@ -573,35 +585,14 @@ def train_heads(
         "heads": config,
         "seed": int(seed),
     }
-    aug_path = None
-    if heads_cfg.augmented_copies:
-        aug_path = encode_augmented(
-            run_dir,
-            obj_id,
-            split,
-            heads_cfg.augmented_copies,
-            seed,
-            background_prob=heads_cfg.augmented_background_prob,
-        )
-        record["augmented_latents"] = stages.sha256_file(aug_path)
-    box_path = None
-    if heads_cfg.augmented_translation:
-        box_path = encode_augmented(
-            run_dir,
-            obj_id,
-            split,
-            heads_cfg.augmented_copies,
-            seed,
-            background_prob=heads_cfg.augmented_background_prob,
-            keep_window=True,
-        )
-        record["augmented_box_latents"] = stages.sha256_file(box_path)
+    copy_paths = encode_heads_copies(run_dir, obj_id, split, heads_cfg, seed)
+    for name, path in copy_paths.items():
+        record[_COPIES_RECORD[name]] = stages.sha256_file(path)
     marker = folder / "heads_config.json"
     if not force and stages.stage_is_current(marker, record) and all((folder / f).is_file() for f in HEADS_FILES):
         return folder
     # Read only when the heads are fitted: a current stage needs the copies' digest, not the copies.
-    augmented = None if aug_path is None else load_npz(aug_path, "augmented latents")["mu"]
-    box_copies = None if box_path is None else load_npz(box_path, "augmented latents")["mu"]
+    copies = {name: load_npz(path, "augmented latents")["mu"] for name, path in copy_paths.items()}
     lat = load_latents(run_dir, obj_id, split)
     if lat.is_val is None:
         raise PipelineError(
@@ -621,8 +612,7 @@ def train_heads(
         obj_id=obj_id,
         seed=seed,
         progress=progress,
-        augmented_mu=augmented,
-        augmented_box_mu=box_copies,
+        **copies,
     )
     rot_hist, cen_hist, knn_errors = fitted.rotation_history, fitted.centre_history, fitted.knn_errors
     fit = fitted.heads

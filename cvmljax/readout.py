@@ -338,10 +338,7 @@ def fit_heads(
     these copies, and the depth KNN holds the copies of the training rows too (fit_depth). The
     codebook stays on the clean latents (docs/method.md, Heads and KNN: why).
     """
-    tr = np.zeros(len(lat), bool)
-    tr[np.asarray(train_rows)] = True
-    va = np.zeros(len(lat), bool)
-    va[np.asarray(val_rows)] = True
+    tr, va = _row_mask(train_rows, len(lat)), _row_mask(val_rows, len(lat))
     if tr.sum() < 1 or va.sum() < 1 or (tr & va).any():
         raise ReadoutError(
             f"fit_heads: {int(tr.sum())} training and {int(va.sum())} validation rows "
