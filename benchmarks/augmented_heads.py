@@ -40,7 +40,7 @@ sys.path.insert(0, str(REPO))
 from cvmljax import atomic, bop, evaluate, heads, pipeline, readout  # noqa: E402
 
 SELECTION_COPIES, SELECTION_SEED = 4, 1_000_003
-VALIDATION = ("synthetic validation", "augmented validation")
+VALIDATION = ("synthetic validation", "augmented validation", "occluded validation")
 
 
 def _rows(lat: pipeline.Latents, mu_CxNxL: np.ndarray, rows: np.ndarray) -> pipeline.Latents:
@@ -49,8 +49,24 @@ def _rows(lat: pipeline.Latents, mu_CxNxL: np.ndarray, rows: np.ndarray) -> pipe
     return pipeline.Latents(mu=mu, meta=dict(zip(lat.meta, meta)), info=lat.info, is_val=None)
 
 
+def _occluded_rows(lat: pipeline.Latents, mu_CxNxL, boxes_CxNx4, rows) -> pipeline.Latents:
+    """As _rows, each copy with its own box (an occluder shrank it) and the crop scale that goes with it."""
+    out = _rows(lat, mu_CxNxL, rows)
+    side = np.maximum(lat.meta["crop_box"][rows, 2], lat.meta["crop_box"][rows, 3])
+    boxes = np.concatenate([b[rows] for b in boxes_CxNx4])
+    scale = np.tile(lat.meta["crop_scale"][rows] * side, len(boxes_CxNx4)) / np.maximum(boxes[:, 2], boxes[:, 3])
+    return dataclasses.replace(out, meta={**out.meta, "crop_box": boxes, "crop_scale": scale})
+
+
 def _object(
-    run_dir: Path, o: int, copies_list, splits, train_split: str, background_prob: float = 0.0, translation=False
+    run_dir: Path,
+    o: int,
+    copies_list,
+    splits,
+    train_split: str,
+    background_prob: float = 0.0,
+    translation=False,
+    occluded: int = 0,
 ) -> dict:
     """{(C, split): SplitPoses} for one object."""
     lat = pipeline.load_latents(run_dir, o, train_split)
@@ -60,12 +76,22 @@ def _object(
     val_rows = np.flatnonzero(lat.is_val)
     # A stage like the heads' copies (another seed), so a second invocation reuses it.
     _, selection = pipeline.load_augmented(run_dir, o, train_split, SELECTION_COPIES, SELECTION_SEED)
-    tests = {VALIDATION[0]: _rows(lat, lat.mu[None], val_rows), VALIDATION[1]: _rows(lat, selection, val_rows)}
+    occl_path = pipeline.encode_augmented(run_dir, o, train_split, SELECTION_COPIES, SELECTION_SEED, occlude=True)
+    occl = pipeline.load_npz(occl_path, "occluded selection copies")
+    tests = {
+        VALIDATION[0]: _rows(lat, lat.mu[None], val_rows),
+        VALIDATION[1]: _rows(lat, selection, val_rows),
+        VALIDATION[2]: _occluded_rows(lat, occl["mu"], occl["crop_box"], val_rows),
+    }
     tests.update({s: pipeline.load_latents(run_dir, o, s) for s in splits})
     fitted = {0: stored}
     for c in copies_list:
         cfg_c = dataclasses.replace(
-            heads_cfg, augmented_copies=c, augmented_background_prob=background_prob, augmented_translation=translation
+            heads_cfg,
+            augmented_copies=c,
+            augmented_background_prob=background_prob,
+            augmented_translation=translation,
+            augmented_occluded_copies=occluded,
         )
         t0 = time.time()
         copies = pipeline.load_heads_copies(run_dir, o, train_split, cfg_c, seed)
@@ -98,6 +124,12 @@ def main(argv=None) -> int:
         action="store_true",
         help="heads.augmented_translation of the refits: the centre MLP and the depth KNN fit on copies too",
     )
+    ap.add_argument(
+        "--occluded",
+        type=int,
+        default=0,
+        help="heads.augmented_occluded_copies of the refits: copies whose visible box an occluder shrank",
+    )
     ap.add_argument("--train-split", default="train_pbr")
     ap.add_argument("--json", type=Path, help="write the figures here")
     args = ap.parse_args(argv)
@@ -109,7 +141,14 @@ def main(argv=None) -> int:
     poses = {}
     for o in objs:
         figures = _object(
-            args.run_dir, o, copies_list, splits, args.train_split, args.background_prob, args.translation
+            args.run_dir,
+            o,
+            copies_list,
+            splits,
+            args.train_split,
+            args.background_prob,
+            args.translation,
+            args.occluded,
         )
         for key, p in figures.items():
             poses.setdefault(key, []).append(p)
@@ -145,6 +184,7 @@ def main(argv=None) -> int:
                 "copies": copies_list,
                 "background_prob": args.background_prob,
                 "translation": args.translation,
+                "occluded": args.occluded,
                 "objects": objs,
                 "figures": out,
             },

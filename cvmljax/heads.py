@@ -77,6 +77,10 @@ class HeadsConfig:
     # also fit on as many copies, drawn the same way but with the window's shift and scale left
     # out, so that every copy keeps its crop's box (ours; False: clean latents only, the paper's).
     augmented_translation: bool = False
+    # > 0: the translation read-outs also fit on this many copies whose object an occluder cut from
+    # one side, so that its visible box shrank, each re-cut around that box (cvmljax.occlusion; drawn
+    # with augmented_background_prob; the shards need masks; ours, 0: none).
+    augmented_occluded_copies: int = 0
 
     def __post_init__(self):
         for name in ("plateau_patience", "early_stop_patience", "max_epochs", "epochs_per_chunk"):
@@ -90,6 +94,10 @@ class HeadsConfig:
             raise HeadsError(
                 f"HeadsConfig.augmented_background_prob: expected a probability in [0, 1], "
                 f"got {self.augmented_background_prob}"
+            )
+        if self.augmented_occluded_copies < 0:
+            raise HeadsError(
+                f"HeadsConfig.augmented_occluded_copies: expected an integer >= 0, got {self.augmented_occluded_copies}"
             )
         if self.augmented_background_prob > 0 and self.augmented_copies == 0:
             raise HeadsError("HeadsConfig.augmented_background_prob: needs augmented_copies > 0 (the copies it draws)")

@@ -69,11 +69,19 @@ def latents_path(run_dir, obj_id: int, split: str) -> Path:
 
 
 def augmented_latents_path(
-    run_dir, obj_id: int, split: str, copies: int, seed: int, background_prob=0.0, keep_window: bool = False
+    run_dir,
+    obj_id: int,
+    split: str,
+    copies: int,
+    seed: int,
+    background_prob=0.0,
+    keep_window: bool = False,
+    occlude: bool = False,
 ) -> Path:
-    """One file per (copies, seed, background_prob, keep_window), so heads fitted with another
-    setting, or a benchmark's selection copies, never overwrite each other's."""
+    """One file per (copies, seed, background_prob, keep_window, occlude), so heads fitted with
+    another setting, or a benchmark's selection copies, never overwrite each other's."""
     tail = (f"_bg{float(background_prob):g}" if background_prob > 0 else "") + ("_box" if keep_window else "")
+    tail += "_occl" if occlude else ""
     return obj_dir(run_dir, obj_id) / "latents_augmented" / f"{split}_c{int(copies)}_s{int(seed)}{tail}.npz"
 
 
@@ -393,6 +401,7 @@ def encode_augmented(
     *,
     background_prob: float = 0.0,
     keep_window: bool = False,
+    occlude: bool = False,
     force: bool = False,
 ) -> Path:
     """`copies` augmented versions of every crop of the object's encoded training split, through
@@ -404,14 +413,17 @@ def encode_augmented(
     shards' photo patches with that probability per crop, whatever the autoencoder trained with
     (file ..._bg<p>.npz; the shards need masks, which `cvml prep` writes for training splits).
     keep_window (heads.augmented_translation): the preset's window shift and scale are left out, so
-    every copy keeps its crop's box (file ..._box.npz)."""
+    every copy keeps its crop's box (file ..._box.npz). occlude (heads.augmented_occluded_copies): an
+    occluder cuts one side of each copy's object and the copy is re-cut around the visible box that
+    leaves (cvmljax.occlusion; the window's shift and scale left out too): file ..._occl.npz, with
+    "crop_box" (C, N, 4) px, those boxes, beside "mu"; the shards need masks."""
     lat_path = latents_path(run_dir, obj_id, split)
     if not lat_path.is_file() or not _info_path(lat_path).is_file():
         raise PipelineError(f"{lat_path}: no latents of split {split!r} (run cvml encode first)")
     info = read_latents_info(run_dir, obj_id, split)
     shard_dir = Path(info["shard_dir"])
     which = info.get("ae_which", "best")
-    out = augmented_latents_path(run_dir, obj_id, split, copies, seed, background_prob, keep_window)
+    out = augmented_latents_path(run_dir, obj_id, split, copies, seed, background_prob, keep_window, occlude)
     record = {
         "stage": "encode_augmented",
         "version": _AUGMENTED_VERSION,
@@ -426,9 +438,16 @@ def encode_augmented(
         record["background_prob"] = float(background_prob)
     if keep_window:
         record["keep_window"] = True
+    if occlude:
+        record["occlude"] = True
     if not force and stages.stage_is_current(out, record):
         return out
     data = shards.open_shards(shard_dir)
+    if occlude and data.masks is None:
+        raise PipelineError(
+            f"{shard_dir}: heads.augmented_occluded_copies needs shards with masks "
+            f"(made before masks existed: redo them with cvml prep --overwrite)"
+        )
     model, cfg = train.load_autoencoder(ae_dir(run_dir, obj_id), which=which)
     train_cfg = cfg.train
     if background_prob > 0:
@@ -451,9 +470,12 @@ def encode_augmented(
         masks_NxSxS=data.masks,
         backgrounds=data.backgrounds,
         keep_window=keep_window,
+        occlude_boxes_Nx4=np.asarray(data.meta["crop_box"]) if occlude else None,
+        windows_Nx3=np.asarray(data.meta["crop_window"]) if occlude else None,
     )
+    arrays = {"mu": mu[0], "crop_box": mu[1]} if occlude else {"mu": mu}
     out.parent.mkdir(parents=True, exist_ok=True)
-    atomic.write_npz(out, {"mu": mu})
+    atomic.write_npz(out, arrays)
     stages.write_stage(out, record)
     return out
 
@@ -476,7 +498,11 @@ def load_augmented(
 
 
 # What train_heads records of each set of copies (keyed as fit_heads's arguments): their digests.
-_COPIES_RECORD = {"augmented_mu": "augmented_latents", "augmented_box_mu": "augmented_box_latents"}
+_COPIES_RECORD = {
+    "augmented_mu": "augmented_latents",
+    "augmented_box_mu": "augmented_box_latents",
+    "occluded_mu": "augmented_occluded_latents",
+}
 
 
 def encode_heads_copies(run_dir, obj_id: int, split: str, heads_cfg, seed: int = 0) -> dict[str, Path]:
@@ -491,14 +517,32 @@ def encode_heads_copies(run_dir, obj_id: int, split: str, heads_cfg, seed: int =
         paths["augmented_box_mu"] = encode_augmented(
             run_dir, obj_id, split, copies, seed, background_prob=prob, keep_window=True
         )
+    if heads_cfg.augmented_occluded_copies:
+        paths["occluded_mu"] = encode_augmented(
+            run_dir, obj_id, split, heads_cfg.augmented_occluded_copies, seed, background_prob=prob, occlude=True
+        )
     return paths
 
 
+def heads_copies_arrays(paths: dict) -> dict:
+    """The arrays of encode_heads_copies's files as fit_heads's keyword arguments: each set's mu
+    (C, N, L), and for the occluded copies their boxes too (occluded_boxes (C, N, 4) px)."""
+    out = {}
+    for name, path in paths.items():
+        arrays = load_npz(path, "augmented latents")
+        out[name] = arrays["mu"]
+        if name == "occluded_mu":
+            if "crop_box" not in arrays:
+                raise PipelineError(f"{path}: occluded copies without their boxes ('crop_box'); re-encode them")
+            out["occluded_boxes"] = arrays["crop_box"]
+    return out
+
+
 def load_heads_copies(run_dir, obj_id: int, split: str, heads_cfg, seed: int = 0) -> dict:
-    """encode_heads_copies, then their mu (C, N, L) as fit_heads's keyword arguments, for the callers
-    that always fit (the learning curve, the benchmarks; train_heads reads them only when it refits)."""
-    paths = encode_heads_copies(run_dir, obj_id, split, heads_cfg, seed)
-    return {name: load_npz(path, "augmented latents")["mu"] for name, path in paths.items()}
+    """encode_heads_copies, then their arrays as fit_heads's keyword arguments (heads_copies_arrays),
+    for the callers that always fit (the learning curve, the benchmarks; train_heads reads them only
+    when it refits)."""
+    return heads_copies_arrays(encode_heads_copies(run_dir, obj_id, split, heads_cfg, seed))
 
 
 # ----------------------------------------------------------------------------------- heads
@@ -573,7 +617,7 @@ def train_heads(
         raise PipelineError(f"{lat_path}: no training latents; run cvml encode for split {split!r} first")
     folder = heads_dir(run_dir, obj_id)
     config = heads.config_dict(heads_cfg)
-    for name in ("augmented_copies", "augmented_background_prob", "augmented_translation"):
+    for name in ("augmented_copies", "augmented_background_prob", "augmented_translation", "augmented_occluded_copies"):
         if not config[name]:
             del config[name]  # heads fitted before the option stay current
     record = {
@@ -592,7 +636,7 @@ def train_heads(
     if not force and stages.stage_is_current(marker, record) and all((folder / f).is_file() for f in HEADS_FILES):
         return folder
     # Read only when the heads are fitted: a current stage needs the copies' digest, not the copies.
-    copies = {name: load_npz(path, "augmented latents")["mu"] for name, path in copy_paths.items()}
+    copies = heads_copies_arrays(copy_paths)
     lat = load_latents(run_dir, obj_id, split)
     if lat.is_val is None:
         raise PipelineError(
@@ -641,6 +685,7 @@ def train_heads(
         "augmented_copies": int(heads_cfg.augmented_copies),
         "augmented_background_prob": float(heads_cfg.augmented_background_prob),
         "augmented_translation": bool(heads_cfg.augmented_translation),
+        "augmented_occluded_copies": int(heads_cfg.augmented_occluded_copies),
         "image_size": int(lat.info["image_size"]),
         "latent_dim": int(lat.mu.shape[1]),
         "K_train": fit.K_train.tolist(),

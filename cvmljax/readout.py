@@ -220,28 +220,49 @@ def _reference_camera(K_Nx3x3: np.ndarray) -> np.ndarray:
     return np.asarray(K_Nx3x3[0], np.float64)
 
 
-def fit_depth(mu_NxL, meta: dict, train_rows, val_rows, readout: str = "reference", copies_CxNxL=None):
+def fit_depth(
+    mu_NxL, meta: dict, train_rows, val_rows, readout: str = "reference", copies_CxNxL=None, copy_boxes_CxNx4=None
+):
     """The depth KNN of a read-out (cvmljax.knn.DEPTH_READOUTS; docs/method.md, Heads and KNN)
     on latents (N, L) of samples with shard metadata `meta`. Returns as fit_depth_on.
 
-    copies_CxNxL: latents of C augmented copies of the same crops that kept their boxes
-    (heads.augmented_translation): the copies of the training rows join the neighbours with their
-    crops' boxes and depths; K is still chosen on the clean validation rows, and mu_scale comes
-    from the clean training latents, so the features of a query do not depend on the copies."""
+    copies_CxNxL: latents of C augmented copies of the same crops (heads.augmented_translation,
+    heads.augmented_occluded_copies): the copies of the training rows join the neighbours with
+    their depths and boxes, copy_boxes_CxNx4 (C, N, 4) px where a copy has its own (an occluder
+    shrank it), else their crops'. K is still chosen on the clean validation rows, and mu_scale
+    comes from the clean training latents, so the features of a query do not depend on the copies."""
     mu = np.asarray(mu_NxL, np.float64)
     tr, va = _row_mask(train_rows, len(mu)), _row_mask(val_rows, len(mu))
     mu_scale = None
     if readout == "size_ratio":
         mu_scale = mu[tr].std(axis=0) + 1e-6  # no dimension divides by zero
-    blocks = [mu] if copies_CxNxL is None else [mu, *np.asarray(copies_CxNxL, np.float64)]
-    features = np.concatenate(
-        [depth_features(readout, b, meta["crop_box"], meta["crop_scale"], mu_scale) for b in blocks]
-    )
+    copies = [] if copies_CxNxL is None else list(np.asarray(copies_CxNxL, np.float64))
+    clean_boxes = np.asarray(meta["crop_box"], np.float64)
+    if copy_boxes_CxNx4 is None:
+        copy_boxes = [clean_boxes] * len(copies)
+    else:
+        copy_boxes = list(np.asarray(copy_boxes_CxNx4, np.float64))
+        if len(copy_boxes) != len(copies):
+            raise ReadoutError(f"fit_depth: {len(copies)} copies but {len(copy_boxes)} sets of copy boxes")
+    blocks = [(mu, clean_boxes), *zip(copies, copy_boxes)]
+    scales = [_rescaled(meta, b) for _, b in blocks]
+    features = np.concatenate([depth_features(readout, m, b, s, mu_scale) for (m, b), s in zip(blocks, scales)])
     if len(blocks) > 1:
         meta = {k: np.concatenate([np.asarray(meta[k])] * len(blocks)) for k in _FIT_FIELDS}
+        meta["crop_box"] = np.concatenate([b for _, b in blocks])
+        meta["crop_scale"] = np.concatenate(scales)
         tr = np.concatenate([tr] * len(blocks))
         va = np.concatenate([va, np.zeros(len(mu) * (len(blocks) - 1), bool)])
     return fit_depth_on(features, meta, tr, va, readout=readout, mu_scale=mu_scale)
+
+
+def _rescaled(meta: dict, boxes_Nx4) -> np.ndarray:
+    """The crop scale s = S / side of crops cut around other boxes of the same crops (the same S):
+    the crops' own where the side is theirs, bit for bit."""
+    clean = np.asarray(meta["crop_box"], np.float64)
+    side, new_side = np.maximum(clean[:, 2], clean[:, 3]), np.maximum(boxes_Nx4[:, 2], boxes_Nx4[:, 3])
+    scale = np.asarray(meta["crop_scale"], np.float64)
+    return np.where(new_side == side, scale, scale * side / new_side)
 
 
 def _row_mask(rows, n: int) -> np.ndarray:
@@ -324,6 +345,8 @@ def fit_heads(
     progress: bool = False,
     augmented_mu=None,
     augmented_box_mu=None,
+    occluded_mu=None,
+    occluded_boxes=None,
 ) -> FittedHeads:
     """Fit the rotation MLP, centre MLP, depth KNN and codebook on lat's train_rows (boolean or
     index arrays), selecting by val_rows: arrays in, arrays out (pipeline.train_heads writes them).
@@ -336,7 +359,10 @@ def fit_heads(
     drawn without the window's shift and scale, so each keeps its crop's box, needed when
     heads_cfg.augmented_translation: the centre MLP trains and early-stops on the clean latents and
     these copies, and the depth KNN holds the copies of the training rows too (fit_depth). The
-    codebook stays on the clean latents (docs/method.md, Heads and KNN: why).
+    codebook stays on the clean latents (docs/method.md, Heads and KNN: why). occluded_mu (C', N, L)
+    and occluded_boxes (C', N, 4) px: latents of heads_cfg.augmented_occluded_copies = C' copies whose
+    object an occluder cut so that the visible box shrank, re-cut around it (cvmljax.occlusion), and
+    those boxes: the centre MLP and the depth KNN fit on them too, each with its own box.
     """
     tr, va = _row_mask(train_rows, len(lat)), _row_mask(val_rows, len(lat))
     if tr.sum() < 1 or va.sum() < 1 or (tr & va).any():
@@ -366,6 +392,20 @@ def fit_heads(
         box_copies = np.asarray(augmented_box_mu, lat.mu.dtype)
     else:
         box_copies = None
+    occluded = int(heads_cfg.augmented_occluded_copies)
+    if occluded:
+        shapes = tuple(None if a is None else np.shape(a) for a in (occluded_mu, occluded_boxes))
+        want = ((occluded, len(lat), lat.mu.shape[1]), (occluded, len(lat), 4))
+        if shapes != want:
+            raise ReadoutError(
+                f"fit_heads: augmented_occluded_copies={occluded} needs occluded latents and boxes of shapes "
+                f"{want[0]} and {want[1]}, got {shapes[0]} and {shapes[1]}"
+            )
+    # The translation read-outs' copies, each (latents, boxes): box-keeping ones, then occluded ones.
+    clean_box = np.asarray(m["crop_box"], np.float64)
+    translation_copies = [(b, clean_box) for b in ([] if box_copies is None else box_copies)]
+    if occluded:
+        translation_copies += list(zip(np.asarray(occluded_mu, lat.mu.dtype), np.asarray(occluded_boxes, np.float64)))
     symmetries, rot_cfg = None, heads_cfg
     if heads_cfg.symmetry_aware:
         info = _models_info_for(lat).get(int(obj_id))
@@ -380,14 +420,20 @@ def fit_heads(
     rot_head, rot_hist = heads.train_rotation_head(
         x_tr, R_tr, x_va, R_va, rot_cfg, key_rot, symmetries=symmetries, progress=progress
     )
-    feats = [
-        centre_features(b, m["crop_box"], crop_size=S) for b in (lat.mu, *([] if box_copies is None else box_copies))
-    ]
+    feats = [centre_features(b, box, crop_size=S) for b, box in [(lat.mu, m["crop_box"]), *translation_copies]]
     centres = geometry.centre_from_translation(m["cam_t_m2c"], m["K"])
     f_tr, c_tr = stack_copies(feats, tr, centres)
     f_va, c_va = stack_copies(feats, va, centres)
     cen_head, cen_hist = heads.train_centre_head(f_tr, c_tr, f_va, c_va, heads_cfg, key_cen, progress=progress)
-    depth_model, knn_errors, K_train = fit_depth(lat.mu, m, tr, va, heads_cfg.depth_readout, box_copies)
+    depth_model, knn_errors, K_train = fit_depth(
+        lat.mu,
+        m,
+        tr,
+        va,
+        heads_cfg.depth_readout,
+        [b for b, _ in translation_copies] or None,
+        [box for _, box in translation_copies] if occluded else None,
+    )
     book = codebook.build_codebook(lat.mu[tr], m["cam_R_m2c"][tr])
     fitted = Heads(
         rotation=rot_head, centre=cen_head, depth=depth_model, codebook=book, K_train=K_train,

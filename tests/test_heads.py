@@ -415,3 +415,48 @@ def test_stack_copies_layout():
     x_clean, lab_clean = readout._with_copies(copies[0], copies[1:], mask, labels)
     np.testing.assert_array_equal(x_clean, np.stack([copies[0, 0], copies[0, 2], copies[1, 0], copies[1, 2]]))
     np.testing.assert_array_equal(lab_clean, [0, 20, 0, 20])
+
+
+def test_fit_heads_translation_on_occluded_copies_with_their_own_boxes():
+    """augmented_occluded_copies: the centre MLP and the depth KNN also fit on copies whose boxes an
+    occluder shrank, each neighbour with its own box; the box-keeping copies and the rotation MLP
+    are what they are without them."""
+    n, n_tr = 120, 100
+    meta = fake_meta(n, seed=7)
+    mu = np.random.default_rng(7).normal(size=(n, 128)).astype(np.float32)
+    lat, tr, va = _Latents(mu, meta, {"image_size": 128}), np.arange(n_tr), np.arange(n_tr, n)
+    cfg = dataclasses.replace(
+        heads.tiny(), max_epochs=200, epochs_per_chunk=200, depth_readout="size_ratio", augmented_copies=1,
+        augmented_translation=True,
+    )  # fmt: skip
+    occl = dataclasses.replace(cfg, augmented_occluded_copies=2)
+    rot, box = mu[None] + 0.1, mu[None] - 0.1
+    with pytest.raises(heads.HeadsError, match="augmented_occluded_copies: expected an integer >= 0"):
+        dataclasses.replace(cfg, augmented_occluded_copies=-1)
+    with pytest.raises(readout.ReadoutError, match=r"augmented_occluded_copies=2 needs occluded latents and boxes"):
+        readout.fit_heads(lat, tr, va, occl, obj_id=1, seed=0, augmented_mu=rot, augmented_box_mu=box)
+    shrunk = np.array(meta["crop_box"], np.float64)
+    shrunk[:, 2] *= 0.6  # cut from the right: the box is 60 % as wide
+    occ_mu = np.stack([mu + 0.2, mu - 0.2])
+    occ_boxes = np.stack([shrunk, meta["crop_box"]])  # the second copy's cut was not made
+    plain = readout.fit_heads(lat, tr, va, cfg, obj_id=1, seed=0, augmented_mu=rot, augmented_box_mu=box)
+    out = readout.fit_heads(
+        lat, tr, va, occl, obj_id=1, seed=0, augmented_mu=rot, augmented_box_mu=box, occluded_mu=occ_mu,
+        occluded_boxes=occ_boxes,
+    )  # fmt: skip
+    for a, b in zip(jax.tree_util.tree_leaves(out.heads.rotation), jax.tree_util.tree_leaves(plain.heads.rotation)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    depth, before = out.heads.depth, plain.heads.depth
+    assert depth.features.shape == (4 * n_tr, 129) and before.features.shape == (2 * n_tr, 129)
+    np.testing.assert_array_equal(depth.features[: 2 * n_tr], before.features)  # clean and box copies as before
+    np.testing.assert_array_equal(depth.targets[: 2 * n_tr], before.targets)
+    # The occluded copies: their own boxes' shape feature, and targets t_z (in the training camera)
+    # times their own diagonals, where the clean rows' are times the crops'.
+    ratio = readout.box_diagonal(shrunk[:n_tr]) / readout.box_diagonal(meta["crop_box"][:n_tr])
+    np.testing.assert_allclose(depth.targets[2 * n_tr : 3 * n_tr], before.targets[:n_tr] * ratio, rtol=1e-12)
+    np.testing.assert_allclose(depth.targets[3 * n_tr :], before.targets[:n_tr], rtol=1e-12)
+    aspect = readout.ASPECT_WEIGHT * np.log(shrunk[:n_tr, 2] / shrunk[:n_tr, 3])
+    np.testing.assert_allclose(depth.features[2 * n_tr : 3 * n_tr, 128], aspect, rtol=1e-12)
+    np.testing.assert_allclose(depth.features[2 * n_tr : 3 * n_tr, :128], (mu[:n_tr] + 0.2) / depth.mu_scale, rtol=1e-6)
+    # The centre MLP trains on them too.
+    assert not np.array_equal(out.centre_history["train_loss"], plain.centre_history["train_loss"])

@@ -202,6 +202,35 @@ def test_heads_on_augmented_copies(tiny_pose_run, tmp_path):
     before = _mtimes([box_path, folder / "knn.npz"])
     pipeline.train_heads(other, o, box_cfg, train_split="train_pbr")
     assert _mtimes([box_path, folder / "knn.npz"]) == before
+    # heads.augmented_occluded_copies: copies whose visible box an occluder shrank, a file of their
+    # own with those boxes (inside the crops' boxes), the depth KNN holds them too, with targets
+    # t_z * their own diagonals; the record says so and a second call reuses it all.
+    occl_cfg = dataclasses.replace(box_cfg, augmented_occluded_copies=1)
+    pipeline.train_heads(other, o, occl_cfg, train_split="train_pbr")
+    occl_path = pipeline.augmented_latents_path(other, o, "train_pbr", 1, 0, 1.0, occlude=True)
+    assert occl_path.name == "train_pbr_c1_s0_bg1_occl.npz" and _mtimes([box_path]) == {box_path: before[box_path]}
+    occl = pipeline.load_npz(occl_path, "occluded copies")
+    assert occl["mu"].shape == (1, len(lat), 128) and occl["crop_box"].shape == (1, len(lat), 4)
+    clean_box = lat.meta["crop_box"]
+    assert (occl["crop_box"][0, :, :2] >= clean_box[:, :2] - 1e-3).all()
+    assert (occl["crop_box"][0, :, :2] + occl["crop_box"][0, :, 2:] <= clean_box[:, :2] + clean_box[:, 2:] + 1e-3).all()
+    assert (occl["crop_box"][0, :, 2:] < clean_box[:, 2:] - 1e-3).any(axis=1).mean() > 0.5  # most cuts made
+    record = json.loads(stages.stage_path(folder / "heads_config.json").read_text())["inputs"]
+    assert record["heads"]["augmented_occluded_copies"] == 1 and "augmented_occluded_latents" in record
+    summary = json.loads((folder / "heads_config.json").read_text())
+    assert summary["augmented_occluded_copies"] == 1
+    depth = pipeline.load_heads(other, o).depth
+    n_train = summary["n_train"]
+    assert depth.features.shape[0] == 4 * n_train
+    tr = ~lat.is_val
+    occl_boxes = occl["crop_box"][0][tr]
+    expected = lat.meta["cam_t_m2c"][tr, 2] * readout.depth_target_scale(depth.readout, occl_boxes)
+    np.testing.assert_allclose(depth.targets[3 * n_train :], expected, rtol=1e-9)  # one camera: no rescaling
+    if depth.readout == "reference":  # [mu, w, h, s]: the copies' own box sizes
+        np.testing.assert_allclose(depth.features[3 * n_train :, 128:130], occl_boxes[:, 2:], rtol=1e-12)
+    before = _mtimes([occl_path, folder / "knn.npz"])
+    pipeline.train_heads(other, o, occl_cfg, train_split="train_pbr")
+    assert _mtimes([occl_path, folder / "knn.npz"]) == before
 
 
 def test_copies_over_photo_patches_refuse_shards_without_masks(tiny_pose_run, tmp_path):
@@ -227,6 +256,11 @@ def test_copies_over_photo_patches_refuse_shards_without_masks(tiny_pose_run, tm
     ):
         pipeline.encode_augmented(other, o, "train_pbr", 1, 0, background_prob=1.0, keep_window=True)
     assert not pipeline.augmented_latents_path(other, o, "train_pbr", 1, 0, 1.0, keep_window=True).exists()
+    with pytest.raises(
+        pipeline.PipelineError, match=r"old_shards: heads.augmented_occluded_copies needs shards with masks"
+    ):
+        pipeline.encode_augmented(other, o, "train_pbr", 1, 0, occlude=True)
+    assert not pipeline.augmented_latents_path(other, o, "train_pbr", 1, 0, occlude=True).exists()
 
 
 def test_a_run_with_its_shards_inside_can_be_moved(tiny_pose_run, tmp_path):
