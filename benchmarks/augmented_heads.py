@@ -76,7 +76,7 @@ def _object(
     val_rows = np.flatnonzero(lat.is_val)
     # A stage like the heads' copies (another seed), so a second invocation reuses it.
     _, selection = pipeline.load_augmented(run_dir, o, train_split, SELECTION_COPIES, SELECTION_SEED)
-    occl_path = pipeline.encode_augmented(run_dir, o, train_split, SELECTION_COPIES, SELECTION_SEED, occlude=True)
+    occl_path = pipeline.encode_occluded(run_dir, o, train_split, SELECTION_COPIES, SELECTION_SEED)
     occl = pipeline.load_npz(occl_path, "occluded selection copies")
     tests = {
         VALIDATION[0]: _rows(lat, lat.mu[None], val_rows),

@@ -21,7 +21,6 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from cvmljax import occlusion
 from cvmljax import train as train_lib
 from cvmljax.config import TrainConfig
 
@@ -42,21 +41,6 @@ def _augment_encode(
     return mu.astype(jnp.float32)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
-def _occlude_augment_encode(
-    graphdef, train_cfg: TrainConfig, state, key, crops_BxSxSx3, masks_BxSxS, backgrounds, boxes, windows
-):
-    """An occluder over one side of each object, the crop re-cut around the new visible box
-    (cvmljax.occlusion), then the training input with the window kept: (mu, the new boxes)."""
-    model = nnx.merge(graphdef, state)
-    crops, masks, new_boxes, _ = occlusion.occlude_side(
-        jax.random.fold_in(key, 0x0CC1), train_lib.to_unit_float(crops_BxSxSx3), masks_BxSxS, boxes, windows
-    )
-    crops = train_lib.augment_inputs(train_cfg, key, crops, masks, backgrounds, keep_window=True)
-    mu, _ = model.encode(crops, train=False)
-    return mu.astype(jnp.float32), new_boxes
-
-
 def augmented_latents(
     model,
     train_cfg: TrainConfig,
@@ -67,9 +51,7 @@ def augmented_latents(
     masks_NxSxS=None,
     backgrounds=None,
     keep_window: bool = False,
-    occlude_boxes_Nx4=None,
-    windows_Nx3=None,
-):
+) -> np.ndarray:
     """mu (copies, N, L) float32 of `copies` augmented versions of each uint8 crop (N, S, S, 3)
     (a NumPy array or a shards LazyArray, any array indexable by an index array).
 
@@ -90,44 +72,28 @@ def augmented_latents(
     if n == 0 or copies < 1:
         raise AugmentedLatentsError(f"augmented_latents: need crops and copies >= 1, got {n} crops and {copies} copies")
     with_bg = train_cfg.background_prob > 0
-    occlude = occlude_boxes_Nx4 is not None
-    if occlude and (masks_NxSxS is None or windows_Nx3 is None):
-        raise AugmentedLatentsError("augmented_latents: occluded copies need the crops' masks, boxes and windows")
-    if occlude and (np.shape(occlude_boxes_Nx4) != (n, 4) or np.shape(windows_Nx3) != (n, 3)):
-        raise AugmentedLatentsError(
-            f"augmented_latents: boxes {np.shape(occlude_boxes_Nx4)} and windows {np.shape(windows_Nx3)}, "
-            f"expected {(n, 4)} and {(n, 3)}"
-        )
     if with_bg and (masks_NxSxS is None or backgrounds is None):
         raise AugmentedLatentsError(
             "augmented_latents: train.background_prob > 0 needs the crops' masks and backgrounds"
         )
-    masks = masks_NxSxS if (with_bg or occlude) else None
+    masks = masks_NxSxS if with_bg else None
     bank = jnp.asarray(backgrounds, jnp.uint8) if with_bg else None
     batch = int(min(train_cfg.batch_size, n))
     base = jax.random.key(int(seed))
-    out, out_boxes = None, (np.empty((copies, n, 4), np.float64) if occlude else None)
+    out = None
     for c in range(copies):
         order = np.random.default_rng([int(seed), c]).permutation(n)
         padded = np.concatenate([order, order[: (-n) % batch]])
         for b, start in enumerate(range(0, len(padded), batch)):
             rows = padded[start : start + batch]
             key = jax.random.fold_in(jax.random.fold_in(base, c), b)
-            batch_crops = jnp.asarray(np.asarray(crops[rows], np.uint8))
-            batch_masks = None if masks is None else jnp.asarray(np.asarray(masks[rows], np.uint8))
-            if occlude:
-                mu, new_boxes = _occlude_augment_encode(
-                    graphdef, train_cfg, state, key, batch_crops, batch_masks, bank,
-                    jnp.asarray(np.asarray(occlude_boxes_Nx4)[rows], jnp.float32),
-                    jnp.asarray(np.asarray(windows_Nx3)[rows], jnp.float32),
-                )  # fmt: skip
-            else:
-                mu = _augment_encode(graphdef, train_cfg, bool(keep_window), state, key, batch_crops, batch_masks, bank)
+            mu = _augment_encode(
+                graphdef, train_cfg, bool(keep_window), state, key, jnp.asarray(np.asarray(crops[rows], np.uint8)),
+                None if masks is None else jnp.asarray(np.asarray(masks[rows], np.uint8)), bank,
+            )  # fmt: skip
             mu = np.asarray(mu)
             if out is None:
                 out = np.empty((copies, n, mu.shape[1]), np.float32)
             keep = start + np.arange(len(rows)) < n  # the padding rows are dropped
             out[c, rows[keep]] = mu[keep]
-            if occlude:
-                out_boxes[c, rows[keep]] = np.asarray(new_boxes, np.float64)[keep]
-    return (out, out_boxes) if occlude else out
+    return out

@@ -1,129 +1,147 @@
-"""Occluders that cut one side off the object, so that its visible box shrinks, and the crop re-cut.
+"""Occluders that cut one side off the object so that its visible box shrinks, cut at full resolution.
 
 Why: on LM-O a fifth to a half of each object's instances are less than 70 % visible, against
 about a tenth in our rendered training scenes. An occluder in front of the object does not only
 hide pixels: it shrinks the visible box (bbox_visib) that the crop is cut around and that the
 depth KNN and the centre MLP read. The `real` augmentation's pasted patches, boxes and dropout
 hide pixels inside a box that stays the same, so the read-outs never see a box that an occluder
-shrank; on the synthetic validation crops given such an occluder the preset's depth KNN is off by
-~17 % of t_z (README, Real LM-O images). Here each crop gets an occluder over one side of its
-visible object (left, right, top or bottom, 15-60 % of the object's extent that way, over a band
-as long as the object plus a margin), the visible mask loses those pixels, the new visible box is
-taken from what is left, and the crop is re-cut around that box by the crop rule (square, side
-max(w, h), centred), so copy and box agree as a test crop and its bbox_visib would.
+shrank; on synthetic validation crops given such an occluder the `lmo` preset's depth KNN is off
+by ~17 % of t_z at the median (README, Real LM-O images).
 
-Edges of the new box that the occluder did not move keep the exact original box's values; the
-moved ones come from the mask at the crop's resolution (1 px of the crop is side / S px of the
-image). A cut that would leave less than MIN_VISIBLE of the visible pixels is not made: that copy
-keeps its crop and box. The occluder's pixels are another crop's of the batch, at the same place;
-where the window leaves the crop, the edge pixels repeat (the photo-patch background, where the
-heads' copies use one, covers both). Jittable, per sample, inputs only.
+Each copy of a training instance gets an occluder over one side of its visible object in the
+full training image (left, right, top or bottom, FRACTION of the visible extent across the cut,
+over a band as long as the object plus BAND_MARGIN of its longer extent; its pixels those of
+another training image at the same place, shifted by up to SHIFT px, so a room's, a desk's or
+another object's), the instance's visible mask (BOP's mask_visib) loses those pixels, the new
+visible box is the bounding box of what is left (BOP's convention: w = x_max - x_min), and the
+crop is cut around that box by the crop rule (cvmljax.crop). So a copy and its box agree as a
+test crop and its bbox_visib would, at the sharpness of a crop cut from the image. A cut that
+would leave less than MIN_VISIBLE of the visible pixels is not made: that copy is the clean crop
+with its own box. Arrays and files in, arrays out; the same seed gives the same copies.
+
+A first version cut the stored 64 px crops on the device (bilinear re-cut, photo-patch
+occluders): measured on the `lmo` run it read the photographs worse (README), most likely
+because a re-cut window 1.5-2.5 times smaller than the stored crop is that much blurrier than
+any real crop.
 """
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
+from collections import OrderedDict
+
+import numpy as np
+
+from cvmljax import bop, crop, images
 
 FRACTION = (0.15, 0.60)  # of the visible object's extent across the cut
-BAND_MARGIN = 0.3  # the occluder's band reaches this fraction of the object's longer extent beyond it
+BAND_MARGIN = 0.3  # the band reaches this fraction of the object's longer extent beyond it
 MIN_VISIBLE = 0.2  # a cut leaving less of the visible mask is not made
+SHIFT = 80  # px: how far the occluder's source image is shifted
+_CACHE = 64  # images kept decoded (the rows come grouped by image)
 
 
-def _extent(visible_SxS):
-    """(row min, row max, col min, col max) float32 of a boolean mask; the whole crop when empty."""
-    side = visible_SxS.shape[0]
-    idx = jnp.arange(side, dtype=jnp.float32)
-    rows, cols = visible_SxS.any(axis=1), visible_SxS.any(axis=0)
-    empty = ~rows.any()
-    lo = lambda on: jnp.where(empty, 0.0, jnp.min(jnp.where(on, idx, side)))  # noqa: E731
-    hi = lambda on: jnp.where(empty, side - 1.0, jnp.max(jnp.where(on, idx, -1.0)))  # noqa: E731
-    return lo(rows), hi(rows), lo(cols), hi(cols)
+class OcclusionError(ValueError):
+    """Bad input to the occluded copies, in one line."""
 
 
-def _resample(x_SxSxC, a_xy, b_xy):
-    """Bilinear x' (S, S, C): output pixel j reads the input at a * j + b along each axis (the edge
-    pixels repeat outside)."""
-    side = x_SxSxC.shape[0]
-    out = jnp.arange(side, dtype=jnp.float32)
+def occlude_side(image_HxWx3, visible_HxW, occluder_HxWx3, rng: np.random.Generator):
+    """(image with the occluder painted in, new visible box [x, y, w, h] px float64, made).
 
-    def weights(a, b):
-        src = jnp.clip(a * out + b, 0.0, side - 1.0)
-        return jnp.maximum(0.0, 1.0 - jnp.abs(src[:, None] - out[None, :]))
-
-    hp = jax.lax.Precision.HIGHEST
-    y = jnp.einsum("hi,iwc->hwc", weights(a_xy[1], b_xy[1]), x_SxSxC, precision=hp)
-    return jnp.einsum("wj,hjc->hwc", weights(a_xy[0], b_xy[0]), y, precision=hp)
-
-
-def _occlude_one(key, x, other, mask, box, window):
-    side = x.shape[0]
-    visible = mask > 127.5
-    rmin, rmax, cmin, cmax = _extent(visible)
-    k_side, k_frac = jax.random.split(key)
-    which = jax.random.randint(k_side, (), 0, 4)
-    f = jax.random.uniform(k_frac, (), jnp.float32, *FRACTION)
-    r = jnp.arange(side, dtype=jnp.float32)[:, None]
-    c = jnp.arange(side, dtype=jnp.float32)[None, :]
-    pad = BAND_MARGIN * jnp.maximum(rmax - rmin, cmax - cmin) + 2.0
-    rows_band = (r >= rmin - pad) & (r <= rmax + pad)
-    cols_band = (c >= cmin - pad) & (c <= cmax + pad)
-    cuts = jnp.stack(
-        [
-            (c < cmin + f * (cmax - cmin)) & rows_band,  # from the left
-            (c > cmax - f * (cmax - cmin)) & rows_band,  # from the right
-            (r < rmin + f * (rmax - rmin)) & cols_band,  # from the top
-            (r > rmax - f * (rmax - rmin)) & cols_band,  # from the bottom
-        ]
-    )
-    occluder = cuts[which]
-    left = visible & ~occluder
-    made = left.sum() >= MIN_VISIBLE * jnp.maximum(visible.sum(), 1)
-    occluder = occluder & made
-    left = jnp.where(made, left, visible)
-    x = jnp.where(occluder[:, :, None], other, x)
-    mask = jnp.where(occluder, 0.0, mask)
-
-    # The new visible box in image px: unmoved edges exact, moved ones from the crop's pixels.
-    rmin2, rmax2, cmin2, cmax2 = _extent(left)
-    x0, y0, win = window[0], window[1], window[2]
-    px = win / side  # image px per crop px
-    to_x = lambda u: x0 - 0.5 + (u + 0.5) * px  # noqa: E731  (cvmljax.crop's pixel-centre rule)
-    to_y = lambda v: y0 - 0.5 + (v + 0.5) * px  # noqa: E731
-    x_lo = jnp.where(cmin2 > cmin, to_x(cmin2), box[0])
-    x_hi = jnp.where(cmax2 < cmax, to_x(cmax2), box[0] + box[2])
-    y_lo = jnp.where(rmin2 > rmin, to_y(rmin2), box[1])
-    y_hi = jnp.where(rmax2 < rmax, to_y(rmax2), box[1] + box[3])
-    new_box = jnp.stack([x_lo, y_lo, x_hi - x_lo, y_hi - y_lo])
-
-    # Re-cut by the crop rule (cvmljax.crop.square_window): output pixel j of the new window is
-    # the image point (j + 0.5) s' / S + x0' - 0.5, which is old-crop pixel a j + b.
-    s_new = jnp.maximum(new_box[2], new_box[3])
-    x0_new = new_box[0] + 0.5 * (new_box[2] - s_new)
-    y0_new = new_box[1] + 0.5 * (new_box[3] - s_new)
-    a = s_new / win
-    b = jnp.stack([0.5 * a + (x0_new - x0) / px - 0.5, 0.5 * a + (y0_new - y0) / px - 0.5])
-    a2 = jnp.stack([a, a])
-    x = _resample(x, a2, b)
-    mask = _resample(mask[:, :, None], a2, b)[:, :, 0]
-    return x, mask, new_box, made
-
-
-@jax.jit
-def occlude_side(key, crops_BxSxSx3, masks_BxSxS, boxes_Bx4, windows_Bx3):
-    """(crops (B, S, S, 3) float32, masks (B, S, S) float32 0-255, boxes (B, 4) px, made (B,) bool).
-
-    crops: float images in [0, 1]; masks: the visible masks, uint8 0-255 as in the shards (or
-    float on that scale); boxes: each crop's box [x, y, w, h] in image px (crop_box); windows: its
-    window (x0, y0, side) in image px (crop_window). Each sample gets an occluder over one side of
-    its visible object, its crop re-cut around the new visible box, and that box (the module doc).
-    made is False where the cut was not made (that crop, mask and box come back as they were, the
-    crop resampled at the identity).
+    visible: the instance's visible mask (bool or 0/255); occluder: an image of the same size
+    whose pixels the occluder shows (shifted by up to SHIFT px). made is False where the mask is
+    empty or the cut would leave less than MIN_VISIBLE of it: then the image comes back as it was
+    and the box is the mask's own.
     """
-    crops = jnp.asarray(crops_BxSxSx3, jnp.float32)
-    masks = jnp.asarray(masks_BxSxS, jnp.float32)
-    boxes = jnp.asarray(boxes_Bx4, jnp.float32)
-    windows = jnp.asarray(windows_Bx3, jnp.float32)
-    keys = jax.random.split(key, crops.shape[0])
-    others = jnp.roll(crops, 1, axis=0)
-    return jax.vmap(_occlude_one)(keys, crops, others, masks, boxes, windows)
+    visible = np.asarray(visible_HxW) > 0
+    if visible.shape != image_HxWx3.shape[:2] or occluder_HxWx3.shape != image_HxWx3.shape:
+        raise OcclusionError(
+            f"occlude_side: image {image_HxWx3.shape}, mask {visible.shape} and occluder "
+            f"{occluder_HxWx3.shape} must be the same size"
+        )
+    # The draws come first, so that every instance consumes the same number of them.
+    side, f = int(rng.integers(4)), float(rng.uniform(*FRACTION))
+    dy, dx = (int(v) for v in rng.integers(-SHIFT, SHIFT + 1, size=2))
+    ys, xs = np.nonzero(visible)
+    if len(xs) == 0:
+        return image_HxWx3, np.zeros(4), False
+    x0, x1, y0, y1 = xs.min(), xs.max(), ys.min(), ys.max()
+    box = lambda x_lo, x_hi, y_lo, y_hi: np.array([x_lo, y_lo, x_hi - x_lo, y_hi - y_lo], np.float64)  # noqa: E731
+    height, width = visible.shape
+    pad = int(BAND_MARGIN * max(x1 - x0, y1 - y0)) + 2
+    rows = slice(max(0, y0 - pad), min(height, y1 + pad + 1))
+    cols = slice(max(0, x0 - pad), min(width, x1 + pad + 1))
+    occluder = np.zeros_like(visible)
+    if side == 0:
+        occluder[rows, : int(round(x0 + f * (x1 - x0)))] = True
+    elif side == 1:
+        occluder[rows, int(round(x1 - f * (x1 - x0))) + 1 :] = True
+    elif side == 2:
+        occluder[: int(round(y0 + f * (y1 - y0))), cols] = True
+    else:
+        occluder[int(round(y1 - f * (y1 - y0))) + 1 :, cols] = True
+    left = visible & ~occluder
+    if left.sum() < MIN_VISIBLE * visible.sum():
+        return image_HxWx3, box(x0, x1, y0, y1), False
+    out = image_HxWx3.copy()
+    ys, xs = np.nonzero(occluder)  # the occluder image shifted by (dy, dx), wrapping: np.roll's pixels
+    out[ys, xs] = occluder_HxWx3[(ys - dy) % height, (xs - dx) % width]
+    ys, xs = np.nonzero(left)
+    return out, box(xs.min(), xs.max(), ys.min(), ys.max()), True
+
+
+class _Images:
+    """Decoded images by path, the last _CACHE kept."""
+
+    def __init__(self):
+        self._kept: OrderedDict = OrderedDict()
+
+    def __call__(self, path) -> np.ndarray:
+        key = str(path)
+        if key in self._kept:
+            self._kept.move_to_end(key)
+        else:
+            self._kept[key] = images.read_rgb(path)
+            if len(self._kept) > _CACHE:
+                self._kept.popitem(last=False)
+        return self._kept[key]
+
+
+def occluded_crops(dataset: bop.BopDataset, meta: dict, copies: int, seed: int, size: int, progress: bool = False):
+    """crops uint8 (copies, N, size, size, 3), boxes float64 (copies, N, 4) px and made (copies, N)
+    of `copies` occluded versions of every instance of shard metadata `meta` (scene_id, im_id,
+    inst_idx, crop_box), cut from `dataset`'s images and visible masks (the module doc).
+
+    The occluder's source is another image holding the same object (drawn among meta's images).
+    Raises OcclusionError for instances without a GT index, bop.BopFormatError (naming the file)
+    for a missing image or mask.
+    """
+    n = len(meta["crop_box"])
+    if copies < 1 or n == 0:
+        raise OcclusionError(f"occluded_crops: need instances and copies >= 1, got {n} and {copies}")
+    inst = np.asarray(meta["inst_idx"], np.int64)
+    if (inst < 0).any():
+        raise OcclusionError("occluded_crops: instances without a GT index (inst_idx -1) have no visible mask")
+    scenes, ims = np.asarray(meta["scene_id"], np.int64), np.asarray(meta["im_id"], np.int64)
+    sources = sorted(set(zip(scenes.tolist(), ims.tolist())))
+    rng = np.random.default_rng([int(seed), 0x0CC1])
+    read = _Images()
+    crops = np.empty((copies, n, size, size, 3), np.uint8)
+    boxes = np.empty((copies, n, 4), np.float64)
+    made = np.zeros((copies, n), bool)
+    order = np.lexsort((inst, ims, scenes))  # image by image, so each is decoded once
+    rows = order
+    if progress:
+        from tqdm import tqdm
+
+        rows = tqdm(order, desc="occluded copies", unit="crop", leave=False)
+    for i in rows:
+        image = read(dataset.image_path(int(scenes[i]), int(ims[i])))
+        mask = images.read_rgb(dataset.mask_path(int(scenes[i]), int(ims[i]), int(inst[i])), allow_gray=True)[:, :, 0]
+        for c in range(copies):
+            other = sources[int(rng.integers(len(sources)))]
+            painted, box, ok = occlude_side(image, mask, read(dataset.image_path(*other)), rng)
+            if not ok:  # the clean crop with its own box
+                box = np.asarray(meta["crop_box"][i], np.float64)
+            crops[c, i] = crop.crop_and_resize(painted, crop.square_window(box), size)
+            boxes[c, i], made[c, i] = box, ok
+    return crops, boxes, made

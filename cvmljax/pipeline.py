@@ -30,11 +30,14 @@ from cvmljax import (
     atomic,
     augmented_latents,
     batches,
+    bop,
     checkpoint,
     codebook,
     encode,
     heads,
+    images,
     knn,
+    occlusion,
     readout,
     shards,
     stages,
@@ -46,6 +49,7 @@ RUN_JSON = "run.json"
 _LATENTS_VERSION = 1
 _HEADS_VERSION = 1
 _AUGMENTED_VERSION = 1
+_OCCLUDED_VERSION = 1
 _POSES_VERSION = 1
 
 
@@ -69,19 +73,11 @@ def latents_path(run_dir, obj_id: int, split: str) -> Path:
 
 
 def augmented_latents_path(
-    run_dir,
-    obj_id: int,
-    split: str,
-    copies: int,
-    seed: int,
-    background_prob=0.0,
-    keep_window: bool = False,
-    occlude: bool = False,
+    run_dir, obj_id: int, split: str, copies: int, seed: int, background_prob=0.0, keep_window: bool = False
 ) -> Path:
-    """One file per (copies, seed, background_prob, keep_window, occlude), so heads fitted with
-    another setting, or a benchmark's selection copies, never overwrite each other's."""
+    """One file per (copies, seed, background_prob, keep_window), so heads fitted with another
+    setting, or a benchmark's selection copies, never overwrite each other's."""
     tail = (f"_bg{float(background_prob):g}" if background_prob > 0 else "") + ("_box" if keep_window else "")
-    tail += "_occl" if occlude else ""
     return obj_dir(run_dir, obj_id) / "latents_augmented" / f"{split}_c{int(copies)}_s{int(seed)}{tail}.npz"
 
 
@@ -401,7 +397,6 @@ def encode_augmented(
     *,
     background_prob: float = 0.0,
     keep_window: bool = False,
-    occlude: bool = False,
     force: bool = False,
 ) -> Path:
     """`copies` augmented versions of every crop of the object's encoded training split, through
@@ -413,17 +408,14 @@ def encode_augmented(
     shards' photo patches with that probability per crop, whatever the autoencoder trained with
     (file ..._bg<p>.npz; the shards need masks, which `cvml prep` writes for training splits).
     keep_window (heads.augmented_translation): the preset's window shift and scale are left out, so
-    every copy keeps its crop's box (file ..._box.npz). occlude (heads.augmented_occluded_copies): an
-    occluder cuts one side of each copy's object and the copy is re-cut around the visible box that
-    leaves (cvmljax.occlusion; the window's shift and scale left out too): file ..._occl.npz, with
-    "crop_box" (C, N, 4) px, those boxes, beside "mu"; the shards need masks."""
+    every copy keeps its crop's box (file ..._box.npz)."""
     lat_path = latents_path(run_dir, obj_id, split)
     if not lat_path.is_file() or not _info_path(lat_path).is_file():
         raise PipelineError(f"{lat_path}: no latents of split {split!r} (run cvml encode first)")
     info = read_latents_info(run_dir, obj_id, split)
     shard_dir = Path(info["shard_dir"])
     which = info.get("ae_which", "best")
-    out = augmented_latents_path(run_dir, obj_id, split, copies, seed, background_prob, keep_window, occlude)
+    out = augmented_latents_path(run_dir, obj_id, split, copies, seed, background_prob, keep_window)
     record = {
         "stage": "encode_augmented",
         "version": _AUGMENTED_VERSION,
@@ -438,16 +430,9 @@ def encode_augmented(
         record["background_prob"] = float(background_prob)
     if keep_window:
         record["keep_window"] = True
-    if occlude:
-        record["occlude"] = True
     if not force and stages.stage_is_current(out, record):
         return out
     data = shards.open_shards(shard_dir)
-    if occlude and data.masks is None:
-        raise PipelineError(
-            f"{shard_dir}: heads.augmented_occluded_copies needs shards with masks "
-            f"(made before masks existed: redo them with cvml prep --overwrite)"
-        )
     model, cfg = train.load_autoencoder(ae_dir(run_dir, obj_id), which=which)
     train_cfg = cfg.train
     if background_prob > 0:
@@ -470,12 +455,9 @@ def encode_augmented(
         masks_NxSxS=data.masks,
         backgrounds=data.backgrounds,
         keep_window=keep_window,
-        occlude_boxes_Nx4=np.asarray(data.meta["crop_box"]) if occlude else None,
-        windows_Nx3=np.asarray(data.meta["crop_window"]) if occlude else None,
     )
-    arrays = {"mu": mu[0], "crop_box": mu[1]} if occlude else {"mu": mu}
     out.parent.mkdir(parents=True, exist_ok=True)
-    atomic.write_npz(out, arrays)
+    atomic.write_npz(out, {"mu": mu})
     stages.write_stage(out, record)
     return out
 
@@ -495,6 +477,55 @@ def load_augmented(
         run_dir, obj_id, split, copies, seed, background_prob=background_prob, keep_window=keep_window
     )
     return path, load_npz(path, "augmented latents")["mu"]
+
+
+def occluded_latents_path(run_dir, obj_id: int, split: str, copies: int, seed: int) -> Path:
+    return obj_dir(run_dir, obj_id) / "latents_augmented" / f"{split}_c{int(copies)}_s{int(seed)}_occl.npz"
+
+
+def encode_occluded(run_dir, obj_id: int, split: str, copies: int, seed: int = 0, *, force: bool = False) -> Path:
+    """`copies` versions of every crop of the object's encoded training split with an occluder over
+    one side of the object, cut at full resolution from the split's images around the visible box
+    that leaves (cvmljax.occlusion), through its frozen autoencoder (inference mode, no augmentation)
+    -> RUN_DIR/obj/latents_augmented/<split>_c<C>_s<seed>_occl.npz: "mu" (C, N, L) float32 and
+    "crop_box" (C, N, 4) px, those boxes, in the latents' row order (heads.augmented_occluded_copies).
+    Needs the source dataset's images and mask_visib PNGs. Skipped when current."""
+    lat_path = latents_path(run_dir, obj_id, split)
+    if not lat_path.is_file() or not _info_path(lat_path).is_file():
+        raise PipelineError(f"{lat_path}: no latents of split {split!r} (run cvml encode first)")
+    info = read_latents_info(run_dir, obj_id, split)
+    shard_dir = Path(info["shard_dir"])
+    which = info.get("ae_which", "best")
+    out = occluded_latents_path(run_dir, obj_id, split, copies, seed)
+    record = {
+        "stage": "encode_occluded",
+        "version": _OCCLUDED_VERSION,
+        "obj_id": int(obj_id),
+        "split": split,
+        "shards": stages.sha256_file(shard_dir / shards.MANIFEST),
+        "ae": _ae_fingerprint(run_dir, obj_id, which),
+        "copies": int(copies),
+        "seed": int(seed),
+    }
+    if not force and stages.stage_is_current(out, record):
+        return out
+    root, source_split = info.get("source_root"), info.get("source_split")
+    if not root or not source_split:
+        raise PipelineError(
+            f"{_info_path(lat_path)}: no source dataset recorded; occluded copies are cut from its images"
+        )
+    lat = load_latents(run_dir, obj_id, split)
+    try:
+        dataset = bop.load_dataset(root, source_split, scene_ids=sorted(set(lat.meta["scene_id"].tolist())))
+        crops, boxes, _ = occlusion.occluded_crops(dataset, lat.meta, copies, seed, int(info["image_size"]))
+    except (bop.BopFormatError, occlusion.OcclusionError, images.ImageError) as err:
+        raise PipelineError(f"occluded copies of object {obj_id}: {err}") from None
+    model, _ = train.load_autoencoder(ae_dir(run_dir, obj_id), which=which)
+    mu = np.stack([encode.encode_shards(model, c) for c in crops])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic.write_npz(out, {"mu": mu, "crop_box": boxes})
+    stages.write_stage(out, record)
+    return out
 
 
 # What train_heads records of each set of copies (keyed as fit_heads's arguments): their digests.
@@ -518,9 +549,7 @@ def encode_heads_copies(run_dir, obj_id: int, split: str, heads_cfg, seed: int =
             run_dir, obj_id, split, copies, seed, background_prob=prob, keep_window=True
         )
     if heads_cfg.augmented_occluded_copies:
-        paths["occluded_mu"] = encode_augmented(
-            run_dir, obj_id, split, heads_cfg.augmented_occluded_copies, seed, background_prob=prob, occlude=True
-        )
+        paths["occluded_mu"] = encode_occluded(run_dir, obj_id, split, heads_cfg.augmented_occluded_copies, seed)
     return paths
 
 

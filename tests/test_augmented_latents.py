@@ -76,30 +76,3 @@ def test_background_replacement_needs_masks_and_patches(tiny_model):
 def test_bad_input_is_refused_in_one_line(tiny_model, crops, copies, match):
     with pytest.raises(augmented_latents.AugmentedLatentsError, match=match):
         augmented_latents.augmented_latents(tiny_model, _train(), crops, copies=copies, seed=0)
-
-
-def test_occluded_copies_come_with_the_boxes_an_occluder_shrank(tiny_model):
-    """occlude_boxes_Nx4: (mu, boxes); each box inside its crop's, the same seed the same copies."""
-    n = 6
-    crops = _crops(n, seed=3)
-    masks = np.zeros((n, 32, 32), np.uint8)
-    masks[:, 4:28, 8:24] = 255  # the object fills the window's height, as the crop rule cuts it
-    boxes = np.tile(np.array([108.0, 100.0, 20.0, 30.0]), (n, 1))
-    windows = np.tile(np.array([103.0, 100.0, 30.0]), (n, 1))
-    cfg = _train(augment=False)
-    with pytest.raises(augmented_latents.AugmentedLatentsError, match="need the crops' masks, boxes and windows"):
-        augmented_latents.augmented_latents(tiny_model, cfg, crops, copies=1, seed=0, occlude_boxes_Nx4=boxes)
-    mu, out = augmented_latents.augmented_latents(
-        tiny_model, cfg, crops, copies=2, seed=0, masks_NxSxS=masks, occlude_boxes_Nx4=boxes, windows_Nx3=windows
-    )
-    assert mu.shape == (2, n, 8) and out.shape == (2, n, 4) and out.dtype == np.float64
-    lo, hi = boxes[None, :, :2], boxes[None, :, :2] + boxes[None, :, 2:]
-    assert (out[..., :2] >= lo - 1e-3).all() and (out[..., :2] + out[..., 2:] <= hi + 1e-3).all()
-    assert (out[..., 2:] < boxes[None, :, 2:] - 1e-3).any(axis=-1).all()  # every cut made
-    clean = encode.encode_shards(tiny_model, crops, batch_size=4)
-    assert np.abs(mu - clean[None]).max() > 1e-4  # the re-cut crops encode elsewhere
-    again = augmented_latents.augmented_latents(
-        tiny_model, cfg, crops, copies=2, seed=0, masks_NxSxS=masks, occlude_boxes_Nx4=boxes, windows_Nx3=windows
-    )
-    np.testing.assert_array_equal(again[0], mu)
-    np.testing.assert_array_equal(again[1], out)

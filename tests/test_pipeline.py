@@ -207,8 +207,8 @@ def test_heads_on_augmented_copies(tiny_pose_run, tmp_path):
     # t_z * their own diagonals; the record says so and a second call reuses it all.
     occl_cfg = dataclasses.replace(box_cfg, augmented_occluded_copies=1)
     pipeline.train_heads(other, o, occl_cfg, train_split="train_pbr")
-    occl_path = pipeline.augmented_latents_path(other, o, "train_pbr", 1, 0, 1.0, occlude=True)
-    assert occl_path.name == "train_pbr_c1_s0_bg1_occl.npz" and _mtimes([box_path]) == {box_path: before[box_path]}
+    occl_path = pipeline.occluded_latents_path(other, o, "train_pbr", 1, 0)
+    assert occl_path.name == "train_pbr_c1_s0_occl.npz" and _mtimes([box_path]) == {box_path: before[box_path]}
     occl = pipeline.load_npz(occl_path, "occluded copies")
     assert occl["mu"].shape == (1, len(lat), 128) and occl["crop_box"].shape == (1, len(lat), 4)
     clean_box = lat.meta["crop_box"]
@@ -256,11 +256,6 @@ def test_copies_over_photo_patches_refuse_shards_without_masks(tiny_pose_run, tm
     ):
         pipeline.encode_augmented(other, o, "train_pbr", 1, 0, background_prob=1.0, keep_window=True)
     assert not pipeline.augmented_latents_path(other, o, "train_pbr", 1, 0, 1.0, keep_window=True).exists()
-    with pytest.raises(
-        pipeline.PipelineError, match=r"old_shards: heads.augmented_occluded_copies needs shards with masks"
-    ):
-        pipeline.encode_augmented(other, o, "train_pbr", 1, 0, occlude=True)
-    assert not pipeline.augmented_latents_path(other, o, "train_pbr", 1, 0, occlude=True).exists()
 
 
 def test_a_run_with_its_shards_inside_can_be_moved(tiny_pose_run, tmp_path):
