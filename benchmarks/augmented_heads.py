@@ -1,7 +1,7 @@
 """Do read-outs fitted on augmented latents read photographs better? Heads refitted, encoders fixed.
 
     .venv/bin/python benchmarks/augmented_heads.py runs/lmo [--copies 4] [--background-prob 1]
-        [--splits lmo_real,lmo_twin] [--objects 1,5] [--json FILE]
+        [--translation] [--occluded 2] [--splits lmo_real,lmo_twin] [--objects 1,5] [--json FILE]
 
 For every object of a pose run, the heads are refitted with `heads.augmented_copies=C`
 (cvmljax.readout.fit_heads: the rotation MLP on the clean training latents plus C augmented
@@ -10,13 +10,16 @@ autoencoder, cvmljax.augmented_latents; codebook, centre MLP and depth KNN as be
 the run's heads config and seed, for each C of --copies (with --background-prob P, the copies
 also paste the object over the shards' photo patches with probability P:
 heads.augmented_background_prob; with --translation, the centre MLP and the depth KNN also fit
-on as many copies that kept their crops' boxes: heads.augmented_translation). The run's own
+on as many copies that kept their crops' boxes: heads.augmented_translation; with --occluded N,
+also on N copies whose visible box an occluder shrank, cut from the training images:
+heads.augmented_occluded_copies, cvmljax.occlusion). The run's own
 heads are the C = 0 row. Every row has the same
 encoders, so the comparison is paired: no autoencoder is retrained, none of the noise of README's
 "how far AP moves by chance".
 
-Scored on the synthetic validation crops, clean and as 4 augmented copies drawn with another
-seed (the selection figures: no test image involved; stored beside the heads' copies, so reused
+Scored on the synthetic validation crops, clean, as 4 augmented copies drawn with another
+seed, and as 4 occluded copies (cvmljax.pipeline.encode_occluded, another seed, each with its own
+box) (the selection figures: no test image involved; stored beside the heads' copies, so reused
 by a second invocation), and on each test split (AP(ADD(S)),
 BOP19 AR_MSSD / AR_MSPD, median rotation and translation errors), CVML / codebook. The copies
 the heads fit on are written to RUN_DIR/obj_*/latents_augmented/<split>_c<C>_s<seed>.npz

@@ -78,8 +78,8 @@ class HeadsConfig:
     # out, so that every copy keeps its crop's box (ours; False: clean latents only, the paper's).
     augmented_translation: bool = False
     # > 0: the translation read-outs also fit on this many copies whose object an occluder cut from
-    # one side, so that its visible box shrank, each re-cut around that box (cvmljax.occlusion; drawn
-    # with augmented_background_prob; the shards need masks; ours, 0: none).
+    # one side, so that its visible box shrank, each cut anew around that box from its training image
+    # at full resolution (cvmljax.occlusion; needs the images and mask_visib PNGs; ours, 0: none).
     augmented_occluded_copies: int = 0
 
     def __post_init__(self):
