@@ -388,6 +388,26 @@ def load_latents(run_dir, obj_id: int, split: str) -> Latents:
     return Latents(mu=mu, meta=meta, info=info, is_val=z.get("is_val"))
 
 
+def _copies_record(run_dir, obj_id: int, split: str, stage: str, version: int, copies: int, seed: int):
+    """(latents path, latents info, stage record) of a set of copies of an encoded split's crops: the
+    shards and the autoencoder they come from, how many and which seed."""
+    lat_path = latents_path(run_dir, obj_id, split)
+    if not lat_path.is_file() or not _info_path(lat_path).is_file():
+        raise PipelineError(f"{lat_path}: no latents of split {split!r} (run cvml encode first)")
+    info = read_latents_info(run_dir, obj_id, split)
+    record = {
+        "stage": stage,
+        "version": version,
+        "obj_id": int(obj_id),
+        "split": split,
+        "shards": stages.sha256_file(Path(info["shard_dir"]) / shards.MANIFEST),
+        "ae": _ae_fingerprint(run_dir, obj_id, info.get("ae_which", "best")),
+        "copies": int(copies),
+        "seed": int(seed),
+    }
+    return lat_path, info, record
+
+
 def encode_augmented(
     run_dir,
     obj_id: int,
@@ -409,23 +429,11 @@ def encode_augmented(
     (file ..._bg<p>.npz; the shards need masks, which `cvml prep` writes for training splits).
     keep_window (heads.augmented_translation): the preset's window shift and scale are left out, so
     every copy keeps its crop's box (file ..._box.npz)."""
-    lat_path = latents_path(run_dir, obj_id, split)
-    if not lat_path.is_file() or not _info_path(lat_path).is_file():
-        raise PipelineError(f"{lat_path}: no latents of split {split!r} (run cvml encode first)")
-    info = read_latents_info(run_dir, obj_id, split)
-    shard_dir = Path(info["shard_dir"])
-    which = info.get("ae_which", "best")
+    lat_path, info, record = _copies_record(
+        run_dir, obj_id, split, "encode_augmented", _AUGMENTED_VERSION, copies, seed
+    )
+    shard_dir, which = Path(info["shard_dir"]), info.get("ae_which", "best")
     out = augmented_latents_path(run_dir, obj_id, split, copies, seed, background_prob, keep_window)
-    record = {
-        "stage": "encode_augmented",
-        "version": _AUGMENTED_VERSION,
-        "obj_id": int(obj_id),
-        "split": split,
-        "shards": stages.sha256_file(shard_dir / shards.MANIFEST),
-        "ae": _ae_fingerprint(run_dir, obj_id, which),
-        "copies": int(copies),
-        "seed": int(seed),
-    }
     if background_prob > 0:
         record["background_prob"] = float(background_prob)
     if keep_window:
@@ -490,23 +498,9 @@ def encode_occluded(run_dir, obj_id: int, split: str, copies: int, seed: int = 0
     -> RUN_DIR/obj/latents_augmented/<split>_c<C>_s<seed>_occl.npz: "mu" (C, N, L) float32 and
     "crop_box" (C, N, 4) px, those boxes, in the latents' row order (heads.augmented_occluded_copies).
     Needs the source dataset's images and mask_visib PNGs. Skipped when current."""
-    lat_path = latents_path(run_dir, obj_id, split)
-    if not lat_path.is_file() or not _info_path(lat_path).is_file():
-        raise PipelineError(f"{lat_path}: no latents of split {split!r} (run cvml encode first)")
-    info = read_latents_info(run_dir, obj_id, split)
-    shard_dir = Path(info["shard_dir"])
+    lat_path, info, record = _copies_record(run_dir, obj_id, split, "encode_occluded", _OCCLUDED_VERSION, copies, seed)
     which = info.get("ae_which", "best")
     out = occluded_latents_path(run_dir, obj_id, split, copies, seed)
-    record = {
-        "stage": "encode_occluded",
-        "version": _OCCLUDED_VERSION,
-        "obj_id": int(obj_id),
-        "split": split,
-        "shards": stages.sha256_file(shard_dir / shards.MANIFEST),
-        "ae": _ae_fingerprint(run_dir, obj_id, which),
-        "copies": int(copies),
-        "seed": int(seed),
-    }
     if not force and stages.stage_is_current(out, record):
         return out
     root, source_split = info.get("source_root"), info.get("source_split")
