@@ -55,9 +55,8 @@ def _rows(lat: pipeline.Latents, mu_CxNxL: np.ndarray, rows: np.ndarray) -> pipe
 def _occluded_rows(lat: pipeline.Latents, mu_CxNxL, boxes_CxNx4, rows) -> pipeline.Latents:
     """As _rows, each copy with its own box (an occluder shrank it) and the crop scale that goes with it."""
     out = _rows(lat, mu_CxNxL, rows)
-    side = np.maximum(lat.meta["crop_box"][rows, 2], lat.meta["crop_box"][rows, 3])
     boxes = np.concatenate([b[rows] for b in boxes_CxNx4])
-    scale = np.tile(lat.meta["crop_scale"][rows] * side, len(boxes_CxNx4)) / np.maximum(boxes[:, 2], boxes[:, 3])
+    scale = readout.rescaled_crop_scale(out.meta, boxes)
     return dataclasses.replace(out, meta={**out.meta, "crop_box": boxes, "crop_scale": scale})
 
 

@@ -108,7 +108,7 @@ class _Images:
         return self._kept[key]
 
 
-def occluded_crops(dataset: bop.BopDataset, meta: dict, copies: int, seed: int, size: int, progress: bool = False):
+def occluded_crops(dataset: bop.BopDataset, meta: dict, copies: int, seed: int, size: int):
     """crops uint8 (copies, N, size, size, 3), boxes float64 (copies, N, 4) px and made (copies, N)
     of `copies` occluded versions of every instance of shard metadata `meta` (scene_id, im_id,
     inst_idx, crop_box), cut from `dataset`'s images and visible masks (the module doc).
@@ -130,13 +130,7 @@ def occluded_crops(dataset: bop.BopDataset, meta: dict, copies: int, seed: int, 
     crops = np.empty((copies, n, size, size, 3), np.uint8)
     boxes = np.empty((copies, n, 4), np.float64)
     made = np.zeros((copies, n), bool)
-    order = np.lexsort((inst, ims, scenes))  # image by image, so each is decoded once
-    rows = order
-    if progress:
-        from tqdm import tqdm
-
-        rows = tqdm(order, desc="occluded copies", unit="crop", leave=False)
-    for i in rows:
+    for i in np.lexsort((inst, ims, scenes)):  # image by image, so each is decoded once
         image = read(dataset.image_path(int(scenes[i]), int(ims[i])))
         mask = images.read_rgb(dataset.mask_path(int(scenes[i]), int(ims[i]), int(inst[i])), allow_gray=True)[:, :, 0]
         for c in range(copies):

@@ -532,8 +532,9 @@ _COPIES_RECORD = {
 
 def encode_heads_copies(run_dir, obj_id: int, split: str, heads_cfg, seed: int = 0) -> dict[str, Path]:
     """The augmented copies that a heads config fits on, encoded if not current: their files, keyed
-    as fit_heads's arguments, augmented_mu (heads.augmented_copies) and augmented_box_mu (the copies
-    that keep their boxes, heads.augmented_translation); only the sets the config has."""
+    as fit_heads's arguments, augmented_mu (heads.augmented_copies), augmented_box_mu (the copies
+    that keep their boxes, heads.augmented_translation) and occluded_mu (the occluded copies with
+    their boxes, heads.augmented_occluded_copies); only the sets the config has."""
     copies, prob = heads_cfg.augmented_copies, heads_cfg.augmented_background_prob
     paths = {}
     if copies:

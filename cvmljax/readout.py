@@ -245,7 +245,7 @@ def fit_depth(
         if len(copy_boxes) != len(copies):
             raise ReadoutError(f"fit_depth: {len(copies)} copies but {len(copy_boxes)} sets of copy boxes")
     blocks = [(mu, clean_boxes), *zip(copies, copy_boxes)]
-    scales = [_rescaled(meta, b) for _, b in blocks]
+    scales = [rescaled_crop_scale(meta, b) for _, b in blocks]
     features = np.concatenate([depth_features(readout, m, b, s, mu_scale) for (m, b), s in zip(blocks, scales)])
     if len(blocks) > 1:
         meta = {k: np.concatenate([np.asarray(meta[k])] * len(blocks)) for k in _FIT_FIELDS}
@@ -256,9 +256,9 @@ def fit_depth(
     return fit_depth_on(features, meta, tr, va, readout=readout, mu_scale=mu_scale)
 
 
-def _rescaled(meta: dict, boxes_Nx4) -> np.ndarray:
-    """The crop scale s = S / side of crops cut around other boxes of the same crops (the same S):
-    the crops' own where the side is theirs, bit for bit."""
+def rescaled_crop_scale(meta: dict, boxes_Nx4) -> np.ndarray:
+    """The crop scale s = S / side (N,) of meta's crops cut around other boxes (N, 4) instead (the
+    same S): the crops' own where the side is theirs, bit for bit."""
     clean = np.asarray(meta["crop_box"], np.float64)
     side, new_side = np.maximum(clean[:, 2], clean[:, 3]), np.maximum(boxes_Nx4[:, 2], boxes_Nx4[:, 3])
     scale = np.asarray(meta["crop_scale"], np.float64)
@@ -361,8 +361,8 @@ def fit_heads(
     these copies, and the depth KNN holds the copies of the training rows too (fit_depth). The
     codebook stays on the clean latents (docs/method.md, Heads and KNN: why). occluded_mu (C', N, L)
     and occluded_boxes (C', N, 4) px: latents of heads_cfg.augmented_occluded_copies = C' copies whose
-    object an occluder cut so that the visible box shrank, re-cut around it (cvmljax.occlusion), and
-    those boxes: the centre MLP and the depth KNN fit on them too, each with its own box.
+    object an occluder cut so that the visible box shrank, cut anew around it from the training image
+    (cvmljax.occlusion), and those boxes: the centre MLP and the depth KNN fit on them too, each with its own box.
     """
     tr, va = _row_mask(train_rows, len(lat)), _row_mask(val_rows, len(lat))
     if tr.sum() < 1 or va.sum() < 1 or (tr & va).any():
@@ -432,7 +432,7 @@ def fit_heads(
         va,
         heads_cfg.depth_readout,
         [b for b, _ in translation_copies] or None,
-        [box for _, box in translation_copies] if occluded else None,
+        [box for _, box in translation_copies] or None,
     )
     book = codebook.build_codebook(lat.mu[tr], m["cam_R_m2c"][tr])
     fitted = Heads(
