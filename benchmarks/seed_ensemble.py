@@ -7,8 +7,8 @@ the same order; checked per object); typically the same preset with another `tra
 object and split, the poses that `cvml evaluate` scores (cvmljax.pipeline.predict_split, each run's
 own heads) are combined:
 
-- rotations (each read-out): the chordal mean of the runs' rotations, each run's first moved to the
-  symmetry equivalent nearest the first run's (the eggbox's and the glue's 180-degree turns would
+- rotations (each read-out): the chordal mean of the runs' rotations, each rotation first moved to
+  its symmetry equivalent nearest the first run's (the eggbox's and the glue's 180-degree turns would
   otherwise average to a pose neither run predicted);
 - translation: the runs' 2D centres (px) averaged, and their depths t_z; t from both (Eq. 5-6).
 
