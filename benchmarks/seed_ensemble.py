@@ -43,12 +43,10 @@ def _check_same_rows(poses: list, where: str) -> None:
             raise SystemExit(f"seed_ensemble: {where}: the runs encoded different test crops (rows differ)")
 
 
-def align_to_symmetry(R_ref_Nx3x3, R_Nx3x3, symmetries_Sx3x3) -> np.ndarray:
-    """Each R (N, 3, 3) replaced by its symmetry equivalent R S nearest to R_ref (the identity included)."""
-    if len(symmetries_Sx3x3) == 0:
-        return R_Nx3x3
-    candidates = np.concatenate([np.eye(3)[None], symmetries_Sx3x3])  # (S + 1, 3, 3)
-    turned = np.einsum("nij,sjk->nsik", R_Nx3x3, candidates)  # (N, S + 1, 3, 3)
+def align_to_symmetry(R_ref_Nx3x3, R_Nx3x3, R_sym_Sx3x3) -> np.ndarray:
+    """Each R (N, 3, 3) replaced by its symmetry equivalent R S nearest to R_ref, over the object's
+    symmetry rotations S (S, 3, 3), the identity among them (cvmljax.metrics.symmetry_transformations)."""
+    turned = np.einsum("nij,sjk->nsik", R_Nx3x3, R_sym_Sx3x3)  # (N, S, 3, 3)
     closeness = np.einsum("nij,nsij->ns", R_ref_Nx3x3, turned)  # trace(R_ref^T R S): larger is closer
     return turned[np.arange(len(R_Nx3x3)), np.argmax(closeness, axis=1)]
 
@@ -62,7 +60,7 @@ def combine(poses: list, info: bop.ModelInfo, rotations: bool = True) -> readout
     t = geometry.translation_from_centre_depth(centres, t_z, K)
     R = dict(first.R)
     if rotations:
-        symmetries = readout.symmetry_rotations(info) if metrics.is_symmetric(info) else np.zeros((0, 3, 3))
+        symmetries, _ = metrics.symmetry_transformations(info)  # the identity alone without symmetries
         for r in READOUTS:
             aligned = [first.R[r]] + [align_to_symmetry(first.R[r], p.R[r], symmetries) for p in poses[1:]]
             R[r] = readout.nearest_rotation(np.sum(aligned, axis=0))

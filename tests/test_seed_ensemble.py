@@ -77,7 +77,7 @@ def test_symmetric_equivalents_are_aligned_before_averaging():
     R = Rotation.random(5, random_state=5).as_matrix()
     turned = R @ TURN_Z[0, :3, :3]  # the same pose of a symmetric object, the other way round
     t = _translations(5, 6)
-    aligned = ensemble.align_to_symmetry(R, turned, TURN_Z[:, :3, :3])
+    aligned = ensemble.align_to_symmetry(R, turned, np.stack([np.eye(3), TURN_Z[0, :3, :3]]))
     np.testing.assert_allclose(aligned, R, atol=1e-9)
     both = ensemble.combine([_poses(R, t), _poses(turned, t)], _info(True))
     np.testing.assert_allclose(both.R["cvml"], R, atol=1e-9)
