@@ -126,3 +126,20 @@ def load_codebook(path) -> Codebook:
             f"{path}: expected float32 latents (N, L) and rotations (N, 3, 3), got {latents.shape}, {rotations.shape}"
         )
     return Codebook(latents, rotations.astype(np.float32))
+
+
+def rotation_hypotheses(codebook: Codebook, mu_L, k: int, min_angle_deg: float = 10.0) -> np.ndarray:
+    """Up to k rotations (k, 3, 3) of the most cosine-similar entries for one query latent,
+    best first, each at least min_angle_deg from those before it (near-duplicates add nothing)."""
+    q = _unit_rows(np.asarray(mu_L, np.float64).reshape(1, -1))[0]
+    sims = codebook.latents_NxL @ q
+    chosen: list[np.ndarray] = []
+    cos_limit = np.cos(np.radians(min_angle_deg))
+    for i in np.argsort(-sims, kind="stable"):
+        R = np.asarray(codebook.rotations_Nx3x3[i], np.float64)
+        # cos(angle) between rotations: (trace(Ra^T Rb) - 1) / 2
+        if all((np.sum(R * c) - 1.0) / 2.0 < cos_limit for c in chosen):
+            chosen.append(R)
+            if len(chosen) == k:
+                break
+    return np.stack(chosen) if chosen else np.zeros((0, 3, 3))

@@ -1,0 +1,159 @@
+"""cvmljax.refine: the mesh refinement on rendered images with known poses (real pyrender renders
+of a built-in object over a textured background; the refinement itself is NumPy and OpenCV)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from cvmljax import geometry, refine
+
+K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+W, H = 640, 480
+
+
+def _rotation(seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=3)
+    R = cv2.Rodrigues(axis / np.linalg.norm(axis) * rng.uniform(0.3, 2.5))[0]
+    return R
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    """Renders of the built-in drill at known poses over a smooth random background, with its
+    mesh and visible boxes: (images, poses, boxes, mesh)."""
+    from data_prep import objects
+    from data_prep.render import Renderer, mask_bbox
+
+    drill = objects.builtin_objects(["drill"])[0]
+    renderer = Renderer({drill.obj_id: drill.mesh})
+    mesh = refine.make_mesh(drill.obj_id, drill.mesh.vertices, objects.mesh_diameter(drill.mesh.vertices))
+    rng = np.random.default_rng(0)
+    out = []
+    for seed in range(4):
+        R = _rotation(seed)
+        t = np.array([rng.uniform(-60, 60), rng.uniform(-40, 40), rng.uniform(700, 1000)])
+        fg = renderer.render_target(drill.obj_id, R, t, K, W, H)
+        mask = renderer.object_mask(drill.obj_id, R, t, K, W, H).mask
+        noise = rng.integers(0, 256, (H // 24, W // 24, 3)).astype(np.uint8)  # a cluttered, not a noisy, backdrop
+        background = cv2.resize(noise, (W, H), interpolation=cv2.INTER_CUBIC)
+        image = np.where(mask[:, :, None] > 0, fg, background).astype(np.uint8)
+        out.append((image, R, t, np.asarray(mask_bbox(mask), np.float64), mask))
+    return out, mesh
+
+
+def _perturbed(t, factor):
+    return t * factor  # along the centre ray: the centre stays, the depth moves
+
+
+def test_refined_depth_recovers_a_perturbed_depth_within_one_percent(scenes):
+    cases, mesh = scenes
+    for image, R, t, box, _ in cases:
+        for factor in (0.9, 1.1):
+            r = refine.refine_pose(image, box, K, mesh, R[None], _perturbed(t, factor))
+            assert abs(r.t[2] - t[2]) / t[2] < 0.01, (factor, r.t, t)
+            assert r.score >= r.start_score
+
+
+def _half_hidden(image, mask, side: int, colour):
+    """The image with a flat board over one half of the object (0 right, 1 left, 2 bottom,
+    3 top) and the visible part's mask."""
+    ys, xs = np.nonzero(mask)
+    out, visible = image.copy(), mask.copy()
+    if side < 2:
+        cut = int(np.median(xs))
+        span = slice(cut, xs.max() + 20) if side == 0 else slice(max(xs.min() - 20, 0), cut)
+        out[:, span], visible[:, span] = colour, 0
+    else:
+        cut = int(np.median(ys))
+        span = slice(cut, ys.max() + 20) if side == 2 else slice(max(ys.min() - 20, 0), cut)
+        out[span], visible[span] = colour, 0
+    return out, visible
+
+
+def test_an_occluder_over_half_the_object_rarely_pulls_the_depth_further_off(scenes):
+    """Half of the object behind a board, from each side, the start 10 % too near or too far,
+    the box the visible part's. Measured: 4 of these 32 trials end further off than they
+    started (the drill seen end-on with only its barrel visible fits a smaller, farther pose
+    too); the rest recover the depth, most to within a few percent."""
+    from data_prep.render import mask_bbox
+
+    cases, mesh = scenes
+    rng = np.random.default_rng(3)
+    errors = []
+    for image, R, t, _, mask in cases:
+        for side in range(4):
+            hidden, visible = _half_hidden(image, mask, side, rng.integers(60, 200, 3))
+            box = np.asarray(mask_bbox(visible), np.float64)
+            for factor in (0.9, 1.1):
+                r = refine.refine_pose(hidden, box, K, mesh, R[None], _perturbed(t, factor))
+                errors.append(abs(r.t[2] - t[2]) / t[2])
+    errors = np.array(errors)
+    assert np.sum(errors > 0.1) <= 4, np.round(errors, 3)
+    assert np.median(errors) < 0.03, np.round(errors, 3)
+
+
+def test_the_fit_is_best_at_the_true_pose_on_a_grid_around_it(scenes):
+    cases, mesh = scenes
+    config = refine.RefineConfig()
+    for image, R, t, box, _ in cases[:2]:
+        window = refine.refinement_window(box, mesh, R, t, K, config)
+        maps = refine.edge_maps(image, window, K, config)
+        best = refine.pose_cost(mesh, R, t, maps, config)
+        centre = geometry.centre_from_translation(t, K)
+        for dz in (-0.04, -0.02, 0.02, 0.04):
+            for du in (-4.0, 0.0, 4.0):
+                t_off = geometry.translation_from_centre_depth(centre + [du, -du], t[2] * (1 + dz), K)
+                assert refine.pose_cost(mesh, R, t_off, maps, config) > best
+        for axis in range(3):
+            for deg in (-10.0, 10.0):
+                tilted = cv2.Rodrigues(np.eye(3)[axis] * np.radians(deg))[0] @ R
+                assert refine.pose_cost(mesh, tilted, t, maps, config) > best
+
+
+def test_refinement_never_scores_worse_than_its_start_and_ranks_hypotheses(scenes):
+    cases, mesh = scenes
+    image, R, t, box, _ = cases[0]
+    wrong = _rotation(99)
+    r = refine.refine_pose(image, box, K, mesh, np.stack([wrong, R]), _perturbed(t, 1.05))
+    assert r.hypothesis == 1 and r.score >= r.start_score
+    assert geometry_angle(r.R, R) < 3.0
+    # A start already at the truth: the fit may only improve on it.
+    exact = refine.refine_pose(image, box, K, mesh, R[None], t)
+    assert exact.score >= exact.start_score
+    # Nothing to align with (a flat image): the start comes back unchanged.
+    flat = np.full_like(image, 128)
+    kept = refine.refine_pose(flat, box, K, mesh, R[None], _perturbed(t, 1.05))
+    np.testing.assert_array_equal(kept.t, _perturbed(t, 1.05))
+    np.testing.assert_array_equal(kept.R, R)
+
+
+def geometry_angle(Ra, Rb) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1))))
+
+
+def test_mesh_in_other_units_or_missing_is_a_one_line_error(tmp_path):
+    import trimesh
+
+    box = trimesh.creation.box(extents=(60.0, 60.0, 40.0))
+    (tmp_path / "obj_000001.ply").write_bytes(trimesh.exchange.ply.export_ply(box))
+    meshes = refine.load_meshes(tmp_path, {1: 95.0})
+    assert meshes[1].diameter == 95.0
+    for scale in (10.0, 1000.0, 0.001):
+        with pytest.raises(refine.RefineError, match=r"obj_000001.ply: the mesh spans .* another unit"):
+            refine.load_meshes(tmp_path, {1: 95.0 * scale})
+    with pytest.raises(refine.RefineError, match=r"obj_000002.ply: no mesh for obj_id 2"):
+        refine.load_meshes(tmp_path, {1: 95.0, 2: 50.0})
+    with pytest.raises(refine.RefineError, match="no such mesh folder"):
+        refine.load_meshes(tmp_path / "nope", {1: 95.0})
+
+
+def test_config_overrides_name_the_bad_field():
+    cfg = refine.with_overrides(refine.RefineConfig(), "depth_steps=21", "rotation_steps_deg=4,2")
+    assert cfg.depth_steps == 21 and cfg.rotation_steps_deg == (4.0, 2.0)
+    with pytest.raises(refine.RefineError, match="expected FIELD=VALUE with FIELD one of"):
+        refine.with_overrides(refine.RefineConfig(), "depth=3")
+    with pytest.raises(refine.RefineError, match="expected a int"):
+        refine.with_overrides(refine.RefineConfig(), "depth_steps=many")
