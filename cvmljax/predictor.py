@@ -15,13 +15,14 @@ the host (cvmljax.readout; docs/method.md, Heads and KNN):
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import jax.numpy as jnp
 import numpy as np
 
-from cvmljax import codebook, crop, export, geometry
+from cvmljax import codebook, crop, export, geometry, refine
 from cvmljax.network import ObjectPredictor, Predictor, PredictorError, check_K
 from cvmljax.overlays import draw_box
 from cvmljax.readout import METHOD_READOUTS, crop_scale, nearest_rotation, predict_depth, translation
@@ -203,7 +204,7 @@ def cut_crops(image_HxWx3, boxes_Nx4, size: int) -> np.ndarray:
 
 
 def estimate_poses(
-    predictor: Predictor, image_HxWx3, boxes_Nx4, K_3x3, obj_ids_N, readout: str = "cvml"
+    predictor: Predictor, image_HxWx3, boxes_Nx4, K_3x3, obj_ids_N, readout: str = "cvml", refiner=None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Poses of the objects in boxes of one RGB image: (cam_R_m2c (N, 3, 3), cam_t_m2c (N, 3) mm).
 
@@ -211,13 +212,97 @@ def estimate_poses(
     or bbox_visib); K_3x3: the image's camera (px); obj_ids_N: the object of each box (or one
     id for all). Each box is cut into the object's S x S crop (cvmljax.crop), then as
     estimate_from_crops. Raises PredictorError for any bad input; never a pose from garbage.
+    refiner: a Refiner (load_refiner) to refine each pose with the object's mesh
+    (estimate_poses_refined, which also gives the fit scores); None (default): the paper's
+    model-free poses.
     """
+    if refiner is not None:
+        refined = estimate_poses_refined(predictor, refiner, image_HxWx3, boxes_Nx4, K_3x3, obj_ids_N, readout)
+        return refined.R, refined.t
     _check_readout(readout)
     image = check_image(image_HxWx3)
     boxes = check_boxes(boxes_Nx4, None, image.shape)
     K = check_K(K_3x3)
     ids = check_obj_ids(predictor, obj_ids_N, len(boxes))
     return _assemble(predictor, ids, lambda obj, rows: cut_crops(image, boxes[rows], obj.image_size), boxes, K, readout)
+
+
+# ------------------------------------------------------------------------------ refinement
+
+
+@dataclass(frozen=True, eq=False)
+class Refiner:
+    """The optional mesh refinement (cvmljax.refine): each object's mesh and how to search."""
+
+    meshes: dict  # obj_id -> cvmljax.refine.RefineMesh
+    config: refine.RefineConfig
+
+
+def load_refiner(predictor: Predictor, models_dir, config: refine.RefineConfig | None = None) -> Refiner:
+    """A Refiner with models_dir/obj_%06d.ply for every object of the predictor, each mesh's
+    size checked against the predictor's models_info diameter (a refine.RefineError names the
+    file of a missing mesh or one in other units)."""
+    diameters = {o: (None if obj.model_box is None else obj.model_box.diameter) for o, obj in predictor.objects.items()}
+    return Refiner(refine.load_meshes(models_dir, diameters), config or refine.RefineConfig())
+
+
+@dataclass(frozen=True)
+class RefinedPoses:
+    """Refined poses (cam_R_m2c (N, 3, 3), cam_t_m2c (N, 3) mm), their fit scores (N,) and the
+    model-free poses they started from."""
+
+    R: np.ndarray
+    t: np.ndarray
+    score: np.ndarray
+    R_start: np.ndarray
+    t_start: np.ndarray
+
+
+def _hypotheses(obj: ObjectPredictor, crops, boxes, readout: str, config: refine.RefineConfig) -> list:
+    """Per crop, the starting rotations (H, 3, 3): the read-out's first, then the other's, then
+    the codebook's next distinct entries."""
+    mu, R_gs, _ = run_network(obj, crops, boxes)
+    R_mlp = nearest_rotation(R_gs)
+    starts = []
+    for i in range(len(mu)):
+        own = [R_mlp[i]]
+        if obj.codebook is not None:
+            book = list(codebook.rotation_hypotheses(obj.codebook, mu[i], config.codebook_hypotheses + 1))
+            own = [book[0], R_mlp[i]] + book[1:] if readout == "codebook" else own + book
+        starts.append(np.stack(own))
+    return starts
+
+
+def estimate_poses_refined(
+    predictor: Predictor, refiner: Refiner, image_HxWx3, boxes_Nx4, K_3x3, obj_ids_N, readout: str = "cvml"
+) -> RefinedPoses:
+    """estimate_poses, then each pose refined against the image with the object's mesh
+    (cvmljax.refine: the read-out's rotation, the other read-out's and the codebook's next
+    entries as hypotheses, each with its depth and centre fitted to the image's edges). The
+    model-free poses are those of estimate_poses, bit for bit."""
+    _check_readout(readout)
+    image = check_image(image_HxWx3)
+    boxes = check_boxes(boxes_Nx4, None, image.shape)
+    K = check_K(K_3x3)
+    ids = check_obj_ids(predictor, obj_ids_N, len(boxes))
+    missing = sorted(set(ids.tolist()) - set(refiner.meshes))
+    if missing:
+        raise PredictorError(f"obj_id {missing[0]}: the refiner has no mesh for it")
+    R_start, t_start = _assemble(
+        predictor, ids, lambda obj, rows: cut_crops(image, boxes[rows], obj.image_size), boxes, K, readout
+    )
+    n = len(ids)
+    R_out, t_out, score = R_start.copy(), t_start.copy(), np.full(n, -np.inf)
+    for obj_id in sorted(set(ids.tolist())):
+        rows = np.flatnonzero(ids == obj_id)
+        obj = predictor.objects[obj_id]
+        starts = _hypotheses(obj, cut_crops(image, boxes[rows], obj.image_size), boxes[rows], readout, refiner.config)
+        for row, hyps in zip(rows, starts):
+            # The read-out's own rotation first, exactly as estimate_poses gives it.
+            hyps = np.concatenate([R_start[row][None], hyps[1:]])
+            r = refine.refine_pose(image, boxes[row], K, refiner.meshes[obj_id], hyps, t_start[row], refiner.config)
+            R_out[row], t_out[row], score[row] = r.R, r.t, r.score
+    return RefinedPoses(R_out, t_out, score, R_start, t_start)
 
 
 def camera_from_json(obj, where: str, im_id: int | None = None) -> np.ndarray:

@@ -312,3 +312,79 @@ def test_predictor_json_of_poses(predictor, image):
     back = json.loads(text)[0]
     np.testing.assert_allclose(np.reshape(back["R"], (3, 3)), R[0])
     assert back["obj_id"] == 1 and back["score"] == 0.9 and back["box"] == BOXES[0].tolist()
+
+
+@pytest.fixture(scope="module")
+def mesh_dir(tmp_path_factory) -> Path:
+    """Box meshes for both objects of the run: obj 1 the size its models_info says (diameter
+    100 mm), obj 5 (no models_info) any size."""
+    import trimesh
+
+    folder = tmp_path_factory.mktemp("meshes")
+    for obj_id, extents in ((1, (60.0, 60.0, 40.0)), (5, (30.0, 50.0, 20.0))):
+        mesh = trimesh.creation.box(extents=extents)
+        (folder / f"obj_{obj_id:06d}.ply").write_bytes(trimesh.exchange.ply.export_ply(mesh))
+    return folder
+
+
+def test_refinement_starts_from_the_model_free_poses_bit_for_bit(predictor, image, mesh_dir):
+    R0, t0 = pred.estimate_poses(predictor, image, BOXES, K_TEST, OBJ_IDS)
+    R1, t1 = pred.estimate_poses(predictor, image, BOXES, K_TEST, OBJ_IDS, refiner=None)
+    np.testing.assert_array_equal(R0, R1)
+    np.testing.assert_array_equal(t0, t1)
+    refiner = pred.load_refiner(predictor, mesh_dir)
+    refined = pred.estimate_poses_refined(predictor, refiner, image, BOXES, K_TEST, OBJ_IDS)
+    np.testing.assert_array_equal(refined.R_start, R0)
+    np.testing.assert_array_equal(refined.t_start, t0)
+    assert refined.R.shape == R0.shape and refined.t.shape == t0.shape and refined.score.shape == (len(BOXES),)
+    assert np.all(np.isfinite(refined.t)) and np.all(refined.t[:, 2] > 0)
+    for R in refined.R:  # rotations stay rotations
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
+    R2, t2 = pred.estimate_poses(predictor, image, BOXES, K_TEST, OBJ_IDS, refiner=refiner)
+    np.testing.assert_array_equal(R2, refined.R)
+    np.testing.assert_array_equal(t2, refined.t)
+
+
+def test_refiner_refuses_missing_or_wrongly_sized_meshes(predictor, mesh_dir, tmp_path):
+    import shutil
+
+    import trimesh
+
+    from cvmljax import refine
+
+    partial = tmp_path / "partial"
+    partial.mkdir()
+    shutil.copy(mesh_dir / "obj_000001.ply", partial)
+    with pytest.raises(refine.RefineError, match=r"partial/obj_000005.ply: no mesh for obj_id 5"):
+        pred.load_refiner(predictor, partial)
+    for scale in (10.0, 1000.0, 0.001):  # centimetres, metres against millimetres
+        wrong = tmp_path / f"x{scale}"
+        shutil.copytree(mesh_dir, wrong)
+        mesh = trimesh.creation.box(extents=(60.0 * scale, 60.0 * scale, 40.0 * scale))
+        (wrong / "obj_000001.ply").write_bytes(trimesh.exchange.ply.export_ply(mesh))
+        with pytest.raises(refine.RefineError, match=r"obj_000001.ply: the mesh spans .* diameter is 100 mm"):
+            pred.load_refiner(predictor, wrong)
+
+
+def test_predict_command_refine_errors_exit_2_and_write_nothing(run_dir, image, mesh_dir, tmp_path, capsys):
+    from cvmljax import cli
+
+    picture = tmp_path / "image.png"
+    atomic.write_png(picture, image)
+    out = tmp_path / "poses.json"
+    base = ["predict", str(run_dir), str(picture), "--box", "20,30,40,30", "--obj-id", "1", "--out", str(out)]
+    base += ["--fx", "600", "--fy", "610", "--cx", "320", "--cy", "240"]
+    cases = {
+        "--refine needs the objects' meshes": ["--refine"],
+        "no such mesh folder": ["--refine", "--models", str(tmp_path / "none")],
+        "only apply with --refine": ["--models", str(mesh_dir)],
+        "FIELD one of": ["--refine", "--models", str(mesh_dir), "--refine-set", "nonsense=1"],
+    }
+    for message, extra in cases.items():
+        assert cli.main(base + extra) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("cvml predict: error: ") and message in err and err.count("\n") == 1
+        assert not out.exists()
+    assert cli.main(base + ["--refine", "--models", str(mesh_dir)]) == 0
+    pose = json.loads(out.read_text())["poses"][0]
+    assert "refine_score" in pose and len(pose["model_free"]["R"]) == 9

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -59,6 +60,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=("model", "exported"),
         default="model",
         help="run the networks with the model code (default) or the jax.export artifacts",
+    )
+    parser.add_argument(
+        "--refine",
+        action="store_true",
+        help="refine each pose against the image with the object's mesh (needs --models; "
+        "off: the paper's model-free poses)",
+    )
+    parser.add_argument("--models", metavar="DIR", help="the objects' meshes, obj_%%06d.ply in mm (for --refine)")
+    parser.add_argument(
+        "--refine-set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="refinement setting (repeatable), e.g. codebook_hypotheses=0 (cvmljax.refine.RefineConfig)",
     )
     parser.add_argument("--out", required=True, help="poses JSON to write")
     parser.add_argument("--overlay", metavar="PNG", help="also write the image with the poses drawn")
@@ -136,11 +151,26 @@ def run(args: argparse.Namespace) -> int:
     from cvmljax import atomic, images
     from cvmljax import predictor as pred
 
+    if args.refine and not args.models:
+        raise ValueError("--refine needs the objects' meshes: --models DIR (obj_%06d.ply per object)")
+    if (args.models or args.refine_set) and not args.refine:
+        raise ValueError("--models and --refine-set only apply with --refine")
     K = _camera(args)
     image = images.read_rgb(args.image)
     predictor = pred.load_predictor(args.predictor, backend=args.backend)
     boxes, obj_ids, scores = _detections(args, predictor.objects)
-    R, t = pred.estimate_poses(predictor, image, boxes, K, obj_ids, readout=args.readout)
+    refined = None
+    if args.refine:
+        import numpy as np
+
+        from cvmljax import refine
+
+        config = refine.with_overrides(refine.RefineConfig(), *args.refine_set)
+        refiner = pred.load_refiner(predictor, args.models, config)
+        refined = pred.estimate_poses_refined(predictor, refiner, image, boxes, K, obj_ids, readout=args.readout)
+        R, t = refined.R, refined.t
+    else:
+        R, t = pred.estimate_poses(predictor, image, boxes, K, obj_ids, readout=args.readout)
     record = {
         "image": str(Path(args.image)),
         "predictor": str(Path(args.predictor)),
@@ -149,6 +179,11 @@ def run(args: argparse.Namespace) -> int:
         "units": {"t": "mm", "box": "px [x, y, w, h]", "R": "row-major cam_R_m2c"},
         "poses": pred.poses_record(R, t, obj_ids, boxes, scores),
     }
+    if refined is not None:
+        record["refined"] = {"models": str(Path(args.models)), "config": dataclasses.asdict(refiner.config)}
+        for pose, fit, R0, t0 in zip(record["poses"], refined.score, refined.R_start, refined.t_start):
+            pose["refine_score"] = float(fit) if np.isfinite(fit) else None  # None: nothing to align with
+            pose["model_free"] = {"R": [float(v) for v in R0.reshape(9)], "t": [float(v) for v in t0]}
     atomic.write_json(args.out, record, layout="bop")
     if args.overlay:
         atomic.write_png(args.overlay, pred.draw_overlay(predictor, image, R, t, K, obj_ids))
