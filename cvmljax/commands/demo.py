@@ -53,6 +53,12 @@ def add_arguments(parser) -> None:
         help="config override on top of the preset (repeatable): the autoencoder's, e.g. "
         "train.augment_preset=real, or the read-outs' with a heads. prefix, e.g. heads.depth_readout=size_ratio",
     )
+    parser.add_argument(
+        "--refine",
+        action="store_true",
+        help="also refine every test pose with the object's mesh (the meshes of --real-lmo, or of "
+        "the synthetic dataset) and report it beside the model-free poses",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -69,6 +75,7 @@ def run(args) -> int:
         real_lmo=args.real_lmo,
         scene_recipe=args.scene_recipe,
         overrides=tuple(args.overrides),
+        refine=args.refine,
         progress=not args.no_progress,
     )
     return 0

@@ -37,6 +37,7 @@ from cvmljax import (
     evaluate,
     learning_curve,
     pipeline,
+    refine_run,
     shards,
     train,
     tsne,
@@ -74,6 +75,7 @@ def run_demo(
     real_lmo=None,
     scene_recipe: str | None = None,
     overrides: tuple[str, ...] = (),
+    refine: bool = False,
     progress: bool = True,
     echo: Callable[[str], None] = print,
 ) -> dict:
@@ -84,6 +86,8 @@ def run_demo(
     scene_recipe: the synthetic training scenes (None: the preset's); overrides: config overrides
     on top of the preset's, of the autoencoder ("train.augment_preset=real") or, prefixed
     "heads.", of the read-outs ("heads.depth_readout=size_ratio").
+    refine: also refine every test pose with the object's mesh (cvmljax.refine_run; the meshes
+    of real_lmo or of the synthetic dataset) and report it beside the model-free poses.
     """
     import os
 
@@ -225,6 +229,21 @@ def run_demo(
             f"report {pipeline.eval_dir(out, split) / 'report.md'}",
         )
 
+    refined, refined_sheets = {}, {}
+    if refine:
+        models = (real_lmo if real_lmo is not None else data_root) / "models"
+        for split in test_dirs:
+            start = time.perf_counter()
+            refined[split] = refine_run.evaluate_refined(out, split, models_dir=models, seed=seed, progress=progress)
+            sheet = refine_run.refinement_sheet(out, split, models, out / f"refined_{split}.png", seed=seed)
+            refined_sheets[split] = sheet.name
+            log.done(
+                f"refine {split}",
+                time.perf_counter() - start,
+                False,
+                f"report {pipeline.eval_dir(out, split) / 'refined.md'}, crops {sheet}",
+            )
+
     showcase_split = "lmo_real" if "lmo_real" in test_dirs else "test"
     start = time.perf_counter()  # redrawn each run, as the evaluation: seconds
     sheet = showcase(out, obj_ids, showcase_split, names, seed)
@@ -269,8 +288,10 @@ def run_demo(
     log.done("t-SNE", time.perf_counter() - start, False, f"{study['points']} test latents -> {study['png']}")
 
     minutes = (time.perf_counter() - t0) / 60.0
-    result = summarise(preset, reports, study, log, minutes, real_lmo)
+    result = summarise(preset, reports, study, log, minutes, real_lmo, refined)
     result["predict"] = predicted
+    if refined:
+        result["refined_reports"], result["refined_sheet"] = refined, refined_sheets
     result["learning_curve"] = curve
     atomic.write_json(out / "summary.json", result)
     atomic.write_bytes(out / "report.md", report_md(out, p, result, reports, names, study, summary, log).encode())
@@ -279,6 +300,8 @@ def run_demo(
             f"\n{split}: ADD(S) accuracy at 10 % of the diameter, % (GT boxes; all read-outs share one "
             f"translation)\n" + table(report, names)
         )
+    for split, rep in refined.items():
+        echo(f"\n{split}: the mesh refinement beside the model-free poses\n" + refine_run.table(rep))
     if curve is not None:
         echo(
             "\nlearning curve: AP(ADD(S)) and median rotation error (deg) against the crops per object the "

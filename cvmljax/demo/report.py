@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cvmljax import evaluate, learning_curve
+from cvmljax import evaluate, learning_curve, refine_run
 from cvmljax.demo.presets import DemoPreset
 from cvmljax.demo.steps import StageLog
 
@@ -46,7 +46,9 @@ def table(report: dict, names: dict | None = None) -> str:
     return "\n".join(lines)
 
 
-def summarise(preset: str, reports: dict, study: dict, log: StageLog, minutes: float, real_lmo) -> dict:
+def summarise(
+    preset: str, reports: dict, study: dict, log: StageLog, minutes: float, real_lmo, refined: dict | None = None
+) -> dict:
     ap = {split: r["linemod"]["mean"]["ap_adds"] for split, r in reports.items()}
     rot = {split: r["linemod"]["mean"]["rotation_error_deg_median"] for split, r in reports.items()}
     mspd = {
@@ -72,6 +74,14 @@ def summarise(preset: str, reports: dict, study: dict, log: StageLog, minutes: f
         for split, rep in reports.items()
         if rep.get("bop19")
     }
+    if refined:
+        out["refined"] = {
+            split: {
+                k: rep["rows"][f"refined {refine_run.PREDICTOR_VARIANT}"][k]
+                for k in ("ap_adds", "ar_mssd", "ar_mspd", "rotation_error_deg_median", "ms_per_instance_median")
+            }
+            for split, rep in refined.items()
+        }
     return out
 
 
@@ -101,6 +111,12 @@ def summary_line(result: dict) -> str:
                 for r in ("cvml", "codebook", "chance")
                 if split in values and values[split].get(r) is not None
             ]
+    for split, key in splits.items():
+        r = (result.get("refined") or {}).get(split)
+        if r is not None:
+            tail.append(f"{key}_cvml_refined={r['ap_adds']:.4f}")
+            if r.get("ar_mspd") is not None:
+                tail.append(f"{key}_mspd_cvml_refined={r['ar_mspd']:.3f}")
     return "demo summary: " + " ".join(head + tail + [f"minutes={result['minutes']:.1f}"])
 
 
@@ -140,6 +156,19 @@ def report_md(
         ]
         if report.get("overlays"):
             lines += [f"![{split} overlay](eval/{split}/{report['overlays'][0]})", ""]
+        if split in (result.get("refined_reports") or {}):
+            lines += [
+                "Refined with the object's mesh (`--refine`), beside the model-free poses and the true-depth oracle:",
+                "",
+                "```",
+                refine_run.table(result["refined_reports"][split]),
+                "```",
+                "",
+                f"Full report with the basin: [eval/{split}/refined.md](eval/{split}/refined.md)",
+                "",
+            ]
+            if result.get("refined_sheet", {}).get(split):
+                lines += [f"![{split} refined]({result['refined_sheet'][split]})", ""]
     if result.get("learning_curve"):
         lines += [
             "## Learning curve",
