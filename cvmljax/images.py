@@ -41,6 +41,8 @@ def read_rgb(path, *, allow_gray: bool = False) -> np.ndarray:
     if not path.is_file():
         raise ImageError(f"{path}: no such image file")
     data = path.read_bytes()
+    if not data:  # cv2.imdecode asserts on an empty buffer instead of returning None
+        raise ImageError(f"{path}: empty file (0 bytes), not an image")
     _check_complete(path, data)
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None:

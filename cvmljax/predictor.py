@@ -310,6 +310,9 @@ def camera_from_json(obj, where: str, im_id: int | None = None) -> np.ndarray:
     {"K": 3x3 or 9}, {"fx", "fy", "cx", "cy"}, or a whole scene_camera.json with im_id."""
     if isinstance(obj, Mapping) and im_id is not None and str(im_id) in obj:
         obj = obj[str(im_id)]
+    elif isinstance(obj, Mapping) and im_id is not None and obj and all(str(k).isdigit() for k in obj):
+        ids = sorted(int(k) for k in obj)
+        raise PredictorError(f"{where}: image {im_id} is not in the file (it holds im_ids {ids[0]}..{ids[-1]})")
     if not isinstance(obj, Mapping):
         raise PredictorError(f"{where}: expected a JSON object with cam_K, K or fx/fy/cx/cy")
     try:

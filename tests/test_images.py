@@ -28,6 +28,13 @@ def test_read_image_refuses_unreadable_and_non_rgb(tmp_path):
     np.testing.assert_array_equal(images.read_rgb(tmp_path / "rgb.png"), rgb)
 
 
+def test_an_empty_file_is_a_one_line_error_not_an_opencv_assertion(tmp_path):
+    empty = tmp_path / "empty.png"
+    empty.write_bytes(b"")
+    with pytest.raises(images.ImageError, match=r"empty\.png: empty file \(0 bytes\), not an image"):
+        images.read_rgb(empty)
+
+
 def test_jpeg_round_trip_is_rgb(tmp_path):
     path = tmp_path / "a.jpg"
     cv2.imwrite(str(path), _photo()[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 100])

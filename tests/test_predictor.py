@@ -287,6 +287,10 @@ def test_camera_json_forms():
     np.testing.assert_array_equal(pred.camera_from_json(scene, "scene_camera.json", im_id=3), K_TEST)
     with pytest.raises(pred.PredictorError, match="pass --im-id"):
         pred.camera_from_json(scene, "scene_camera.json")
+    with pytest.raises(
+        pred.PredictorError, match=r"scene_camera.json: image 7 is not in the file \(it holds im_ids 3..3\)"
+    ):
+        pred.camera_from_json(scene, "scene_camera.json", im_id=7)
     with pytest.raises(pred.PredictorError, match="9 numbers"):
         pred.camera_from_json({"cam_K": [1, 2, 3]}, "c")
 
@@ -388,3 +392,21 @@ def test_predict_command_refine_errors_exit_2_and_write_nothing(run_dir, image, 
     assert cli.main(base + ["--refine", "--models", str(mesh_dir)]) == 0
     pose = json.loads(out.read_text())["poses"][0]
     assert "refine_score" in pose and len(pose["model_free"]["R"]) == 9
+
+
+def test_predict_command_names_an_empty_image_and_a_missing_im_id(run_dir, tmp_path, capsys):
+    from cvmljax import cli
+
+    empty = tmp_path / "empty.png"
+    empty.write_bytes(b"")
+    camera = tmp_path / "scene_camera.json"
+    camera.write_text(json.dumps({"3": {"cam_K": K_TEST.reshape(-1).tolist(), "depth_scale": 1.0}}))
+    out = tmp_path / "poses.json"
+    base = ["predict", str(run_dir), str(empty), "--box", "20,30,40,30", "--obj-id", "1", "--out", str(out)]
+    assert cli.main(base + ["--fx", "600", "--fy", "610", "--cx", "320", "--cy", "240"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"cvml predict: error: {empty}: empty file (0 bytes), not an image\n"
+    assert cli.main(base + ["--camera", str(camera), "--im-id", "7"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("cvml predict: error: ") and "image 7 is not in the file" in err and "pass --im-id" not in err
+    assert not out.exists()
