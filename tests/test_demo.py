@@ -23,7 +23,8 @@ EXTRA_KEYS = [
 @pytest.fixture(scope="module")
 def demo_runs(tmp_path_factory):
     """Two runs of `cvml demo --preset tiny` into a relative --out (orbax needs absolute paths
-    internally: the relative one must still work); the printed lines of each."""
+    internally: the relative one must still work), the second with --refine; the printed lines
+    of each."""
     import os
 
     base = tmp_path_factory.mktemp("demo")
@@ -31,9 +32,9 @@ def demo_runs(tmp_path_factory):
     os.chdir(base)
     try:
         outputs = []
-        for _ in range(2):
+        for refine in (False, True):
             lines: list[str] = []
-            demo.run_demo("runs/demo", preset="tiny", workers=2, progress=False, echo=lines.append)
+            demo.run_demo("runs/demo", preset="tiny", workers=2, refine=refine, progress=False, echo=lines.append)
             outputs.append(lines)
     finally:
         os.chdir(old)
@@ -85,11 +86,29 @@ def test_demo_writes_reports_and_a_summary_line(demo_runs):
 def test_demo_rerun_reuses_every_finished_stage(demo_runs):
     out, (first, second) = demo_runs
     rows = json.loads((out / "summary.json").read_text())["stages"]
-    reusable = [r for r in rows if not r["stage"].startswith(("evaluate", "t-SNE", "predict one", "showcase"))]
+    reusable = [
+        r for r in rows if not r["stage"].startswith(("evaluate", "t-SNE", "predict one", "showcase", "refine"))
+    ]
     assert reusable and all(r["reused"] for r in reusable), [r["stage"] for r in reusable if not r["reused"]]
-    # the same poses, hence the same figures, from the reused stages
-    assert first[-1].rsplit(" minutes=", 1)[0] == second[-1].rsplit(" minutes=", 1)[0]
+    # the same poses, hence the same figures, from the reused stages; --refine only adds its own
+    unrefined = " ".join(item for item in second[-1].split() if "_refined=" not in item)
+    assert first[-1].rsplit(" minutes=", 1)[0] == unrefined.rsplit(" minutes=", 1)[0]
     assert any("reused" in line for line in second if line.startswith("[demo] obj 1 autoencoder"))
+
+
+def test_demo_refine_reports_refined_poses_beside_the_model_free_ones(demo_runs):
+    out, (first, second) = demo_runs
+    assert "_refined=" not in first[-1]
+    extra = dict(item.split("=") for item in second[-1].split()[2:])
+    for key in ("lm_cvml_refined", "lmo_cvml_refined", "lmo_mspd_cvml_refined"):
+        assert 0.0 <= float(extra[key]) <= 1.0, key
+    for split in ("test", "test_lmo"):
+        refined = json.loads((out / "eval" / split / "refined.json").read_text())
+        assert {"model-free cvml", "true-depth oracle cvml", "refined hypotheses"} <= set(refined["rows"])
+        assert (out / f"refined_{split}.png").is_file()
+        cells = [c for row in refined["basin"]["cells"] for c in row]
+        assert sum(c["n"] for c in cells) == refined["instances"]
+    assert "Refined with the object's mesh" in (out / "report.md").read_text()
 
 
 def _ae_stage_after(tmp_path, before_cfg, after_cfg, before_record_edit=None):

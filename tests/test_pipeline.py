@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from pose_run_fixture import tiny_pose_run  # noqa: F401  (session fixture)
 
-from cvmljax import atomic, bop, geometry, pipeline, readout, shards, stages
+from cvmljax import atomic, bop, geometry, pipeline, readout, refine_run, shards, stages
 
 
 def _is_rotation(R):
@@ -335,3 +335,27 @@ def test_commands_encode_and_train_heads(tiny_pose_run, capsys):
     assert "KNN K =" in capsys.readouterr().out
     assert cli.main(["train-heads", str(run), "--set", "max_epochs=many"]) == 2
     assert "max_epochs expects a value of type int" in capsys.readouterr().err
+
+
+def test_refined_split_is_scored_cached_and_drawn(tiny_pose_run, tmp_path):
+    run, models = tiny_pose_run.run_dir, tiny_pose_run.root / "models"
+    report = refine_run.evaluate_refined(run, "test_lmo", models_dir=models, progress=False)
+    rows = report["rows"]
+    model_free = rows["model-free cvml"]
+    evaluated = json.loads((pipeline.eval_dir(run, "test_lmo") / "report.json").read_text())
+    # the model-free row is the evaluation's own figure
+    assert model_free["ap_adds"] == evaluated["linemod"]["mean"]["ap_adds"]["cvml"]
+    for name in ("refined cvml", "refined codebook", "refined both", "refined hypotheses"):
+        assert 0.0 <= rows[name]["ap_adds"] <= 1.0 and rows[name]["ms_per_instance_median"] > 0
+        assert 0.0 <= rows[name]["ar_mspd"] <= 1.0
+    # the oracle's depth is the truth: its relative depth error is zero
+    assert rows["true-depth oracle cvml"]["depth_error_relative_median"] < 1e-9
+    md = (pipeline.eval_dir(run, "test_lmo") / "refined.md").read_text()
+    assert "| refined hypotheses |" in md and "## Basin" in md
+    cached = refine_run.refined_path(run, tiny_pose_run.obj_id, "test_lmo")
+    before = cached.stat().st_mtime_ns
+    again = refine_run.refine_split(run, tiny_pose_run.obj_id, "test_lmo", models, progress=False)
+    assert cached.stat().st_mtime_ns == before  # reused
+    assert np.all(again["score_hypotheses"] >= again["start_score_hypotheses"])
+    sheet = refine_run.refinement_sheet(run, "test_lmo", models, tmp_path / "sheet.png", per_object=2)
+    assert sheet.is_file() and sheet.stat().st_size > 1000
