@@ -49,13 +49,15 @@ def refine_split(
     config: refine.RefineConfig | None = None,
     *,
     seed: int = 0,
+    variants: tuple[str, ...] = VARIANTS,
     progress: bool = True,
 ) -> dict:
     """Refined poses of one object on one split (cached): per variant R (N, 3, 3), t (N, 3) mm,
     score, start_score, ms (per instance), keyed "R_<variant>", ...; recomputed when the
-    model-free poses, the mesh or the config change."""
+    model-free poses, the mesh, the config or the variants change."""
     run_dir, models_dir = Path(run_dir), Path(models_dir)
     config = config or refine.RefineConfig()
+    variants = _checked_variants(variants)
     poses = pipeline.predict_split(run_dir, obj_id, split, seed=seed)
     root, source_split = poses.info.get("source_root"), poses.info.get("source_split")
     if not root or not source_split:
@@ -70,6 +72,7 @@ def refine_split(
         "poses": stages.sha256_file(pipeline.poses_path(run_dir, obj_id, split)),
         "mesh": stages.sha256_file(mesh_file) if mesh_file.is_file() else None,
         "config": dataclasses.asdict(config),
+        "variants": list(variants),
     }
     if stages.stage_is_current(out, record):
         with np.load(out) as z:
@@ -81,7 +84,7 @@ def refine_split(
     mu = pipeline.load_latents(run_dir, obj_id, split).mu
     book = pipeline.load_heads(run_dir, obj_id).codebook
     result = {}
-    for v in VARIANTS:
+    for v in variants:
         result.update({f"R_{v}": np.zeros((n, 3, 3)), f"t_{v}": np.zeros((n, 3))})
         result.update({f"{k}_{v}": np.zeros(n) for k in ("score", "start_score", "ms")})
     m = poses.meta
@@ -96,7 +99,7 @@ def refine_split(
         starts["hypotheses"] = starts["both"] + list(
             codebook.rotation_hypotheses(book, mu[i], config.codebook_hypotheses + 1)[1:]
         )
-        for v in VARIANTS:
+        for v in variants:
             start = time.perf_counter()
             r = refine.refine_pose(image, m["crop_box"][i], m["K"][i], mesh, np.stack(starts[v]), poses.t[i], config)
             result[f"ms_{v}"][i] = 1e3 * (time.perf_counter() - start)
@@ -105,6 +108,16 @@ def refine_split(
     atomic.write_npz(out, result)
     stages.write_stage(out, record)
     return result
+
+
+def _checked_variants(variants) -> tuple[str, ...]:
+    variants = tuple(variants)
+    unknown = sorted(set(variants) - set(VARIANTS))
+    if unknown or PREDICTOR_VARIANT not in variants:
+        raise RefineRunError(
+            f"variants {list(variants)}: expected some of {VARIANTS}, {PREDICTOR_VARIANT!r} among them"
+        )
+    return variants
 
 
 def true_depth_translation(t_Nx3, t_gt_Nx3, K_Nx3x3) -> np.ndarray:
@@ -161,6 +174,7 @@ def evaluate_refined(
     config: refine.RefineConfig | None = None,
     *,
     seed: int = 0,
+    variants: tuple[str, ...] = VARIANTS,
     progress: bool = True,
 ) -> dict:
     """Model-free, true-depth oracle and refined rows on a split -> RUN_DIR/eval/<split>/refined.{json,md}.
@@ -177,7 +191,11 @@ def evaluate_refined(
     eval_models = models_dir_for(root)
     models_info = bop.load_models_info(eval_models / "models_info.json")
     points = {o: bop.load_model_points(eval_models, o) for o in ready}
-    refined = {o: refine_split(run_dir, o, split, models_dir, config, seed=seed, progress=progress) for o in ready}
+    variants = _checked_variants(variants)
+    refined = {
+        o: refine_split(run_dir, o, split, models_dir, config, seed=seed, variants=variants, progress=progress)
+        for o in ready
+    }
 
     rows = {}
     for r in ("cvml", "codebook"):
@@ -187,7 +205,7 @@ def evaluate_refined(
             models_info,
             points,
         )
-    for v in VARIANTS:
+    for v in variants:
         rows[f"refined {v}"] = _row(
             [_with(p, refined[p.obj_id][f"R_{v}"], refined[p.obj_id][f"t_{v}"]) for p in poses_list],
             models_info,
