@@ -256,7 +256,7 @@ def outline(mesh: RefineMesh, R, t, maps: EdgeMaps, config: RefineConfig) -> Out
         return None
     points, normals = found
     bins = orientation_bin(np.arctan2(normals[:, 1], normals[:, 0]), config.orientation_bins)
-    centre = np.asarray(t, np.float64)[:2] / float(t[2]) * np.diag(maps.K_window)[:2] + maps.K_window[:2, 2]
+    centre = geometry.centre_from_translation(t, maps.K_window)
     return Outline(points, bins, centre)
 
 
@@ -338,7 +338,7 @@ def _search(line: Outline, maps: EdgeMaps, config: RefineConfig, coarse: bool):
 def _moved_pose(t, scale: float, shift, maps: EdgeMaps) -> np.ndarray:
     """t (mm) moved so the outline scales by `scale` and its centre shifts by `shift` window px."""
     Kw = maps.K_window
-    centre = np.asarray(t, np.float64)[:2] / float(t[2]) * np.diag(Kw)[:2] + Kw[:2, 2] + shift
+    centre = geometry.centre_from_translation(t, Kw) + shift
     return geometry.translation_from_centre_depth(centre, float(t[2]) / scale, Kw)
 
 
@@ -437,7 +437,7 @@ def refine_pose(
     if not maps.edges_SxS.any():  # nothing in the image to align with: the start stands
         return Refined(starts[0], t0, float("-inf"), float("-inf"), 0)
     Kw = maps.K_window
-    maps = dataclasses.replace(maps, box_window=box_window, start_centre=t0[:2] / t0[2] * np.diag(Kw)[:2] + Kw[:2, 2])
+    maps = dataclasses.replace(maps, box_window=box_window, start_centre=geometry.centre_from_translation(t0, Kw))
     start_costs = [pose_cost(mesh, R, t0, maps, config) for R in starts]
     best_start = int(np.argmin(start_costs))
     # Every hypothesis gets its translation from one outline (coarse and fine grids); the best
