@@ -2,16 +2,18 @@
 flushed to disk, then one rename (os.replace is atomic on POSIX and Windows).
 
 The one place the package writes files from: bytes, text, JSON, npz (plain arrays, no pickle),
-PNG and matplotlib figures. The temporary is created with mode 0o666 less the umask, as open()
-would (tempfile.mkstemp's 0o600 would leave outputs unreadable to the rest of a group).
+PNG and matplotlib figures, and (`temporary_path`) files that a library writes by path itself, as
+OpenCV's video writer. The temporary is created with mode 0o666 less the umask, as open() would
+(tempfile.mkstemp's 0o600 would leave outputs unreadable to the rest of a group).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import secrets
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -43,6 +45,33 @@ def write_with(path, write: Callable[[BinaryIO], Any], *, tmp_name: str | None =
         tmp.unlink(missing_ok=True)
         raise
     return path
+
+
+@contextlib.contextmanager
+def temporary_path(path, *, keep_on_error: bool = False) -> Iterator[Path]:
+    """A temporary path beside path (same suffix: writers such as OpenCV's VideoWriter pick the
+    format by it) for a library that writes by path itself; on leaving, the file is flushed to
+    disk and renamed over path. On an error it is deleted, unless keep_on_error: a file that is
+    whole at every point the writer is closed (a video up to its last frame) is worth keeping."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}-{secrets.token_hex(4)}.tmp{path.suffix}")
+
+    def finish() -> None:
+        if tmp.is_file():
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+
+    try:
+        yield tmp
+    except BaseException:
+        if keep_on_error:
+            finish()
+        else:
+            tmp.unlink(missing_ok=True)
+        raise
+    finish()
 
 
 def write_bytes(path, data: bytes, **kwargs) -> Path:

@@ -73,6 +73,28 @@ def best_detections(dets: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {k: np.asarray(v)[keep] for k, v in dets.items()}
 
 
+def gt_detections(scene_id: int, scene_gt: Mapping, scene_gt_info: Mapping, obj_ids=None) -> list[dict]:
+    """The ground truth as BOP detections: one {scene_id, image_id, category_id, bbox, score 1,
+    time -1} per instance (of obj_ids, default all) whose visible box (bbox_visib) is not empty,
+    from scene_gt / scene_gt_info records ({im_id: [GtPose]}, {im_id: [GtInfo]})."""
+    dets = []
+    for im_id in sorted(scene_gt):
+        for pose, info in zip(scene_gt[im_id], scene_gt_info[im_id]):
+            box = [float(v) for v in np.asarray(info.bbox_visib).reshape(4)]
+            if (obj_ids is None or int(pose.obj_id) in obj_ids) and box[2] > 0 and box[3] > 0:
+                dets.append(
+                    {
+                        "scene_id": int(scene_id),
+                        "image_id": int(im_id),
+                        "category_id": int(pose.obj_id),
+                        "bbox": box,
+                        "score": 1.0,
+                        "time": -1.0,
+                    }
+                )
+    return dets
+
+
 # --------------------------------------------------------------------------------------------
 # Results CSV (BOP19 format)
 

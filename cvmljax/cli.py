@@ -24,6 +24,7 @@ COMMANDS = (
     "tsne",
     "export",
     "predict",
+    "track",
     "demo",
 )
 

@@ -285,12 +285,36 @@ def estimate_poses_refined(
     boxes = check_boxes(boxes_Nx4, None, image.shape)
     K = check_K(K_3x3)
     ids = check_obj_ids(predictor, obj_ids_N, len(boxes))
-    missing = sorted(set(ids.tolist()) - set(refiner.meshes))
-    if missing:
-        raise PredictorError(f"obj_id {missing[0]}: the refiner has no mesh for it")
     R_start, t_start = _assemble(
         predictor, ids, lambda obj, rows: cut_crops(image, boxes[rows], obj.image_size), boxes, K, readout
     )
+    R_out, t_out, score = _refine_starts(predictor, refiner, image, boxes, K, ids, R_start, t_start, readout)
+    return RefinedPoses(R_out, t_out, score, R_start, t_start)
+
+
+def refine_poses(
+    predictor: Predictor, refiner: Refiner, image_HxWx3, boxes_Nx4, K_3x3, obj_ids_N, R_start, t_start, readout="cvml"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(R, t, fit score) of poses that estimate_poses gave for these boxes (R_start, t_start),
+    refined as estimate_poses_refined refines them: for a caller that has the model-free poses
+    already (cvml track, which times the two apart)."""
+    _check_readout(readout)
+    image = check_image(image_HxWx3)
+    boxes = check_boxes(boxes_Nx4, None, image.shape)
+    K = check_K(K_3x3)
+    ids = check_obj_ids(predictor, obj_ids_N, len(boxes))
+    R_start, t_start = np.asarray(R_start, np.float64), np.asarray(t_start, np.float64)
+    if R_start.shape != (len(ids), 3, 3) or t_start.shape != (len(ids), 3):
+        raise PredictorError(
+            f"starting poses: expected ({len(ids)}, 3, 3) and ({len(ids)}, 3), got {R_start.shape} and {t_start.shape}"
+        )
+    return _refine_starts(predictor, refiner, image, boxes, K, ids, R_start, t_start, readout)
+
+
+def _refine_starts(predictor, refiner, image, boxes, K, ids, R_start, t_start, readout):
+    missing = sorted(set(ids.tolist()) - set(refiner.meshes))
+    if missing:
+        raise PredictorError(f"obj_id {missing[0]}: the refiner has no mesh for it")
     n = len(ids)
     R_out, t_out, score = R_start.copy(), t_start.copy(), np.full(n, -np.inf)
     for obj_id in sorted(set(ids.tolist())):
@@ -302,7 +326,7 @@ def estimate_poses_refined(
             hyps = np.concatenate([R_start[row][None], hyps[1:]])
             r = refine.refine_pose(image, boxes[row], K, refiner.meshes[obj_id], hyps, t_start[row], refiner.config)
             R_out[row], t_out[row], score[row] = r.R, r.t, r.score
-    return RefinedPoses(R_out, t_out, score, R_start, t_start)
+    return R_out, t_out, score
 
 
 def camera_from_json(obj, where: str, im_id: int | None = None) -> np.ndarray:

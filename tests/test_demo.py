@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -87,13 +88,30 @@ def test_demo_rerun_reuses_every_finished_stage(demo_runs):
     out, (first, second) = demo_runs
     rows = json.loads((out / "summary.json").read_text())["stages"]
     reusable = [
-        r for r in rows if not r["stage"].startswith(("evaluate", "t-SNE", "predict one", "showcase", "refine"))
+        r
+        for r in rows
+        if not r["stage"].startswith(("evaluate", "t-SNE", "predict one", "showcase", "refine", "track"))
     ]
     assert reusable and all(r["reused"] for r in reusable), [r["stage"] for r in reusable if not r["reused"]]
     # the same poses, hence the same figures, from the reused stages; --refine only adds its own
     unrefined = " ".join(item for item in second[-1].split() if "_refined=" not in item)
     assert first[-1].rsplit(" minutes=", 1)[0] == unrefined.rsplit(" minutes=", 1)[0]
     assert any("reused" in line for line in second if line.startswith("[demo] obj 1 autoencoder"))
+
+
+def test_demo_ends_with_a_tracked_sequence(demo_runs):
+    """The tiny preset's 4-frame sequence, tracked with the exported predictor: a pose for every
+    object and frame it is visible in, the video, the strip in report.md and its line printed."""
+    out, (first, second) = demo_runs
+    tracked = json.loads((out / "summary.json").read_text())["track"]
+    frames = demo.PRESETS["tiny"].track_frames
+    assert tracked["frames"] == frames and tracked["lost_frames"] == 0
+    assert all(v["poses"] == v["frames"] for v in tracked["per_object"].values())
+    assert (out / "track.mp4").stat().st_size > 0 and (out / "track_strip.png").is_file()
+    assert (out / "track" / "poses.csv").is_file() and (out / "sequence" / "test").is_dir()
+    report = (out / "report.md").read_text()
+    assert "## Poses in every frame" in report and "![tracked frames](track_strip.png)" in report
+    assert any(line.lstrip().startswith(f"tracked sequence ({frames} frames") for line in second)
 
 
 def test_demo_refine_reports_refined_poses_beside_the_model_free_ones(demo_runs):
@@ -230,34 +248,48 @@ def test_cli_demo_presets_are_the_demo_presets():
 
 
 def test_the_demo_and_lmo_presets_are_what_the_readme_says():
-    """README "What bin/demo does" and "Real LM-O images" state these settings."""
+    """README "What bin/demo does" and docs/results.md's "Real LM-O images" describe the presets in
+    words; each phrase below is built from the preset's own values and must be in the text."""
     from data_prep import synth
 
+    root = Path(__file__).resolve().parent.parent
+    readme = " ".join((root / "README.md").read_text().split())
+    results = " ".join((root / "docs" / "results.md").read_text().split())
     d = demo.PRESETS["demo"]
     ae, sp = d.ae(), synth.PRESETS[d.synth_preset]
     assert d.synth_objects == ("figure", "mug") and d.scene_recipe == "room"
-    assert (ae.model.image_size, ae.model.width, ae.model.arch, ae.train.max_epochs) == (32, 0.25, "base", 84)
-    assert (ae.train.lr_schedule, ae.train.decay_fraction, ae.train.batch_size) == ("constant_cosine", 0.2, 64)
-    assert ae.train.augment_preset == "paper" and d.heads().depth_readout == "size_ratio"
-    assert (sp.train_scenes * sp.images_per_scene, sp.objects_per_image, sp.instances_per_object) == (400, (3, 3), 4)
-    assert (sp.test_images_per_object, sp.test_lmo_scenes * sp.images_per_scene) == (100, 100)
+    assert ae.model.arch == "base" and ae.model.width == 0.25 and d.heads().depth_readout == "size_ratio"
+    for phrase in (
+        f"two of the six built-in procedural objects ({d.synth_objects[0]}, genus 0; {d.synth_objects[1]}, genus 1)",
+        f"{sp.train_scenes * sp.images_per_scene} {d.scene_recipe}-recipe training images",
+        f"{sp.test_images_per_object} test crops per object",
+        f"CVML-base at quarter width on {ae.model.image_size} px crops, {ae.train.max_epochs} epochs",
+        "the size-ratio read-out",
+        f"a {d.track_frames}-frame synthetic video",
+    ):
+        assert phrase in readme, phrase
+    assert sp.test_lmo_scenes * sp.images_per_scene == sp.test_images_per_object
     lmo = demo.PRESETS["lmo"]
-    ae, sp = lmo.ae(), synth.PRESETS[lmo.synth_preset]
+    ae, sp, h = lmo.ae(), synth.PRESETS[lmo.synth_preset], lmo.heads()
     assert lmo.synth_objects is None and lmo.scene_recipe == "room"  # every mesh of the LM-O root
-    assert (ae.model.image_size, ae.model.width, ae.train.max_epochs, ae.train.augment_preset) == (64, 0.25, 45, "real")
-    assert lmo.heads().depth_readout == "size_ratio"
-    assert (lmo.heads().augmented_copies, lmo.heads().augmented_background_prob) == (4, 1.0)
-    assert lmo.heads().augmented_translation is True
-    assert (sp.train_scenes, sp.images_per_scene, sp.objects_per_image) == (96, 25, (5, 8))
+    assert (h.depth_readout, h.augmented_background_prob, h.augmented_translation) == ("size_ratio", 1.0, True)
+    for phrase in (
+        f"{sp.train_scenes * sp.images_per_scene:,} {lmo.scene_recipe}-recipe training images with "
+        f"{sp.objects_per_image[0]}-{sp.objects_per_image[1]} objects each",
+        f"{ae.model.image_size} px crops, the quarter-width CVML-base, the `{ae.train.augment_preset}` augmentation, "
+        f"{ae.train.max_epochs} epochs at most",
+        f"the rotation MLP also on {h.augmented_copies} augmented copies over photo patches",
+    ):
+        assert phrase in results, phrase
+    assert ae.model.width == 0.25 and ae.train.lr_schedule == "plateau"
     gpu = demo.PRESETS["lmo-gpu"]
     ae, sp = gpu.ae(), synth.PRESETS[gpu.synth_preset]
-    assert (ae.model.image_size, ae.model.width, ae.train.max_epochs, ae.train.augment_preset) == (
-        128,
-        1.0,
-        200,
-        "real",
+    assert ae.model.width == 1.0 and ae.train.augment_preset == "real"
+    phrase = (
+        f"the paper's {ae.model.image_size} px full-width net, {sp.train_scenes * sp.images_per_scene:,} training "
+        f"images and {ae.train.max_epochs} epochs at most"
     )
-    assert (sp.train_scenes * sp.images_per_scene, sp.objects_per_image) == (8000, (5, 8))
+    assert phrase in readme, phrase
 
 
 def test_demo_set_reaches_the_heads_and_refuses_unknown_fields(tmp_path):

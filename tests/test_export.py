@@ -269,8 +269,7 @@ def test_predict_command_bad_camera(exported_dir, image, tmp_path):
 
 
 def test_cli_dispatch_when_registered(exported_dir, tmp_path):
-    if "predict" not in cli.COMMANDS:
-        pytest.skip("cvmljax/cli.py does not list 'export' / 'predict' yet (the lead's file)")
+    assert {"export", "predict"} <= set(cli.COMMANDS)
     code = cli.main(
         [
             "predict",

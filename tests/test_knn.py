@@ -187,7 +187,7 @@ def test_bad_inputs_raise_one_line_errors(tmp_path):
         KnnDepthModel.load(tmp_path / "junk.npz")
 
 
-def test_a_prepared_index_gives_the_same_neighbours_and_the_model_reuses_it():
+def test_a_prepared_index_gives_the_same_neighbours_and_the_model_reuses_it(monkeypatch):
     rng = np.random.default_rng(5)
     x, queries = rng.normal(size=(500, 7)), rng.normal(size=(30, 7))
     index = knn.build_index(x, k_max=19)
@@ -197,7 +197,10 @@ def test_a_prepared_index_gives_the_same_neighbours_and_the_model_reuses_it():
         np.testing.assert_array_equal(i, i_ref)
         np.testing.assert_array_equal(d, d_ref)
     model = knn.KnnDepthModel(features=x, targets=rng.uniform(400, 1500, 500), k=7)
+    built = []
+    real_build = knn.build_index
+    monkeypatch.setattr(knn, "build_index", lambda *a, **kw: built.append(1) or real_build(*a, **kw))
     first = model.predict(queries)
-    assert isinstance(model.__dict__.get("_index"), knn.NeighbourIndex)
     np.testing.assert_array_equal(model.predict(queries), first)
+    assert len(built) == 1  # the second query reuses the index the first one prepared
     np.testing.assert_array_equal(first, knn.knn_predict(x, model.targets, queries, 7))

@@ -149,6 +149,11 @@ def test_heads_and_knn_match_their_own_modules(predictor, run_dir):
     np.testing.assert_allclose(centre, np.asarray(heads.mlp_apply(fitted.centre, feats)), rtol=1e-5, atol=1e-3)
     kf = readout.knn_features(mu, BOXES, 32 / np.maximum(BOXES[:, 2], BOXES[:, 3]))
     np.testing.assert_array_equal(readout.knn_features(mu, BOXES, readout.crop_scale(BOXES, 32)), kf)
+    # The predictor's depth (obj 1: the reference KNN on [mu, w, h, s]) is the fitted KNN's own
+    # distance-weighted mean over the same features; with the training camera t_z is that depth.
+    _, t = pred.estimate_from_crops(predictor, crops, BOXES, K_TRAIN, 1)
+    depth = knn.knn_predict(fitted.depth.features, fitted.depth.targets, kf, fitted.depth.k)
+    np.testing.assert_allclose(t[:, 2], depth, rtol=1e-5)
 
 
 def test_translation_of_a_constructed_case():

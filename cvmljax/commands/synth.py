@@ -7,7 +7,8 @@ import argparse
 HELP = "generate a synthetic BOP dataset (train_pbr, LineMod-like test, LM-O-like test_lmo), deterministic from a seed"
 EXAMPLE = (
     "cvml synth data/synth --preset demo --seed 0 --workers 2\n"
-    "  cvml synth data/lmo_twin --twin ../shared/data/lmo --split test"
+    "  cvml synth data/lmo_twin --twin ../shared/data/lmo --split test\n"
+    "  cvml synth data/seq --sequence 120 --objects figure mug --workers 2"
 )
 
 
@@ -68,12 +69,43 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "poses, K and ids, re-rendered in a room of --scene-recipe",
     )
     parser.add_argument("--split", default="test", help="with --twin: the split of ROOT to re-render (default test)")
+    parser.add_argument(
+        "--sequence",
+        type=int,
+        metavar="N",
+        default=None,
+        help="instead of a dataset: a video of N frames along a smooth camera path through one room-recipe "
+        "scene (objects passing behind posts), as a BOP test split with ground truth per frame "
+        "(data_prep.sequence; --objects default: figure mug); for cvml track and cvml evaluate",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
     from data_prep import synth  # imports pyrender: only when this command runs
 
+    if args.sequence is not None:
+        if args.twin is not None:
+            raise ValueError("give either --sequence or --twin, not both")
+        from data_prep import sequence
+
+        made = sequence.generate_sequence(
+            args.out_root,
+            args.sequence,
+            seed=args.seed,
+            workers=args.workers,
+            models_dir=args.models,
+            objects=args.objects,
+            backgrounds=args.backgrounds,
+            progress=not args.no_progress,
+        )
+        visible = ", ".join(f"obj {o}: {n}" for o, n in made["visible"].items())
+        print(
+            f"sequence -> {made['scene_dir']}: {made['frames']} frames "
+            f"({'rendered' if made['rendered'] else 'already there'}), frames >= 10 % visible: {visible}; "
+            f"{made['seconds']:.1f} s"
+        )
+        return 0
     if args.twin is not None:
         from data_prep import twin
 

@@ -2,7 +2,8 @@
 
     synth -> prep (train_pbr, test, test_lmo) -> per object: autoencoder -> latents -> heads
     -> evaluation on both test splits (CVML and codebook read-outs side by side)
-    -> one multi-object autoencoder -> t-SNE of its test latents -> OUT/report.md
+    -> one multi-object autoencoder -> t-SNE of its test latents
+    -> a short synthetic video tracked (demo preset) -> OUT/report.md
 
 Everything lands under one folder (default runs/demo/):
 
@@ -10,6 +11,8 @@ Everything lands under one folder (default runs/demo/):
     shards/           the prepared crops and targets (data_prep.prep, cvmljax.shards)
     obj_%06d/, eval/  the pose run (cvmljax.pipeline layout) and its reports (cvmljax.evaluate)
     multi/ae/         the multi-object autoencoder; tsne.png its latent study (cvmljax.tsne)
+    sequence/, track/ the synthetic video (data_prep.sequence) and its tracked poses
+                      (cvmljax.tracking); track.mp4, track_strip.png
     report.md, summary.json
 
 Each stage is one of the library's functions and keeps their reuse rules: synth and prep skip
@@ -60,6 +63,7 @@ from cvmljax.demo.steps import (
     showcase,
     start_ae_stage,
     timed_stage,
+    tracked_sequence,
     train_ae_stage,
 )
 
@@ -287,12 +291,18 @@ def run_demo(
     study = tsne.latent_study(multi_dir, study_dirs, out / "tsne.png", seed=seed, max_per_object=p.tsne_per_object)
     log.done("t-SNE", time.perf_counter() - start, False, f"{study['points']} test latents -> {study['png']}")
 
+    # 6. poses in every frame of a short synthetic video (cvml synth --sequence, cvml track)
+    tracked = None
+    if p.track_frames and real_lmo is None:
+        tracked = tracked_sequence(log, out, p.synth_objects, p.track_frames, seed, workers)
+
     minutes = (time.perf_counter() - t0) / 60.0
     result = summarise(preset, reports, study, log, minutes, real_lmo, refined)
     result["predict"] = predicted
     if refined:
         result["refined_reports"], result["refined_sheet"] = refined, refined_sheets
     result["learning_curve"] = curve
+    result["track"] = tracked
     atomic.write_json(out / "summary.json", result)
     atomic.write_bytes(out / "report.md", report_md(out, p, result, reports, names, study, summary, log).encode())
     for split, report in reports.items():
@@ -311,6 +321,17 @@ def run_demo(
         f"\nt-SNE of the multi-object autoencoder's test latents: {study['png']} (5-NN object agreement "
         f"in the latent space {study['neighbour_agreement_k5']['object_latent']:.2f})"
     )
+    if tracked is not None:
+        per_object = "; ".join(
+            f"{names.get(o) or f'obj {o}'} {v['rotation_error_deg_median']:.1f} deg, "
+            f"{v['translation_error_mm_median']:.1f} mm, jitter {v['jitter']['rotation_deg']:.2f} deg"
+            for o, v in tracked["per_object"].items()
+            if v["rotation_error_deg_median"] is not None
+        )
+        echo(
+            f"\ntracked sequence ({tracked['frames']} frames, ground-truth boxes, --smooth): {tracked['fps']} "
+            f"frames/s; median errors {per_object} -> {tracked['video']}"
+        )
     echo(f"report: {out / 'report.md'}")
     echo(summary_line(result))
     return result

@@ -28,6 +28,9 @@ class DemoPreset:
     notes: tuple[str, ...] = field(default=())
     learning_curve: tuple[int, ...] = ()  # heads refitted on this many crops per object (cvmljax.learning_curve)
     scene_recipe: str = "room"  # data_prep.synth scene recipe of the training images
+    # Frames of the synthetic sequence the demo ends with (cvml synth --sequence, then cvml track
+    # with the ground-truth boxes and --smooth); 0: none. Not with --real-lmo.
+    track_frames: int = 0
 
 
 def _demo_ae() -> ae_config.AEConfig:
@@ -80,6 +83,7 @@ PRESETS = {
         multi_max_epochs=3,
         tsne_per_object=150,
         synth_objects=("figure", "mug"),
+        track_frames=60,
     ),
     # Three times the data of "demo" on every object: 22 minutes for the 8 LM-O objects on 2 cores.
     "medium": DemoPreset(
@@ -147,5 +151,6 @@ PRESETS = {
         synth_objects=("figure", "mug", "plate", "crate"),  # every object in every room image: >= 4 crops each
         overlays=False,
         learning_curve=(3,),
+        track_frames=4,
     ),
 }

@@ -208,6 +208,10 @@ def report_md(
         "",
         "![predict](predict_overlay.png)",
         "",
+    ]
+    if result.get("track"):
+        lines += _track_section(result["track"], names)
+    lines += [
         "## Stages",
         "",
         "| stage | seconds | reused | detail |",
@@ -226,3 +230,33 @@ def report_md(
         "",
     ]
     return "\n".join(lines)
+
+
+def _track_section(tracked: dict, names: dict) -> list[str]:
+    """report.md's tracked sequence: per object the median errors, the jitter and the frames
+    without a pose, then the strip of frames."""
+    lines = [
+        "## Poses in every frame",
+        "",
+        f"`cvml synth --sequence {tracked['frames']}` (a camera path through one room, the objects passing "
+        "behind posts), then `cvml track` with the exported predictor, each frame's ground-truth visible "
+        f"boxes and `--smooth`: {tracked['fps']} frames/s with the meshes drawn "
+        "([track.mp4](track.mp4), rows in `track/poses.csv`). Jitter: the median of how far the estimated "
+        "change between consecutive frames is from the true change.",
+        "",
+        "| object | rotation err. (deg) | translation err. (mm) | jitter rot. (deg) | jitter transl. (mm) | no pose |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for obj_id, v in tracked["per_object"].items():
+        if v["rotation_error_deg_median"] is None:
+            continue
+        j = v["jitter"]
+        lines.append(
+            f"| {names.get(int(obj_id)) or f'obj {obj_id}'} | {v['rotation_error_deg_median']:.1f} | "
+            f"{v['translation_error_mm_median']:.1f} | {j['rotation_deg'] or 0:.2f} | "
+            f"{j['translation_mm'] or 0:.2f} | {v['missing_frames']} |"
+        )
+    lines.append("")
+    if tracked.get("strip"):
+        lines += [f"![tracked frames]({Path(tracked['strip']).name})", ""]
+    return lines

@@ -311,3 +311,41 @@ def object_names(root: Path) -> dict[int, str]:
     if path.is_file():
         return {o: v.get("name", f"obj {o}") for o, v in tsne.read_genus(path).items()}
     return dict(metrics.LINEMOD_NAMES)
+
+
+def tracked_sequence(log: StageLog, out: Path, synth_objects, frames: int, seed: int, workers: int) -> dict:
+    """cvml synth --sequence (out/sequence: `frames` frames of the demo's objects along a camera
+    path through a room) and cvml track on it with the exported predictor: each frame's
+    ground-truth visible boxes, --smooth, the meshes drawn; out/track/ (poses.csv, boxes.csv,
+    summary.json), out/track.mp4, out/track_strip.png. Returns the scores of
+    tracking.sequence.track_sequence without its summary."""
+    from cvmljax.tracking import sequence as track_seq
+    from cvmljax.tracking import smooth
+    from data_prep import sequence  # renders: only when the stage runs
+
+    start = time.perf_counter()
+    made = sequence.generate_sequence(
+        out / "sequence", frames, objects=synth_objects, seed=seed, workers=workers, progress=False
+    )
+    log.done(
+        "sequence", time.perf_counter() - start, not made["rendered"], f"{made['frames']} frames -> {made['scene_dir']}"
+    )
+    start = time.perf_counter()
+    report = track_seq.track_sequence(
+        out / "predictor",
+        out / "sequence",
+        out / "track",
+        follow=False,
+        smooth=smooth.SmoothConfig(),
+        video_path=out / "track.mp4",
+        strip_path=out / "track_strip.png",
+    )
+    report.pop("summary")
+    log.done(
+        "track",
+        time.perf_counter() - start,
+        False,
+        f"{report['frames']} frames at {report['fps']} frames/s, median rotation error "
+        f"{report['rotation_error_deg_median']:.1f} deg -> {report['video']}",
+    )
+    return report

@@ -1,0 +1,252 @@
+"""`cvml track`: poses in every frame of a video, an image folder or a camera (cvmljax.tracking)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+HELP = "estimate 6D poses in every frame of a video, image folder or camera; poses.csv, track.mp4, summary.json"
+EXAMPLE = (
+    "cvml track runs/demo/predictor clip.mp4 --box 260,197,91,123 --obj-id 1 --follow --smooth "
+    "--camera camera.json --out runs/track\n"
+    "  cvml track runs/demo/predictor seq/test/000001/rgb --detections seq/gt_detections.json "
+    "--models seq/models --out runs/track_gt"
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("predictor", help="predictor folder (cvml export) or pose run directory")
+    parser.add_argument(
+        "source", help="a video file OpenCV reads, a folder of images (in name order) or a camera index (0, 1, ...)"
+    )
+    parser.add_argument("--out", required=True, metavar="DIR", help="output folder: poses.csv, track.mp4, summary.json")
+    parser.add_argument(
+        "--box",
+        action="append",
+        default=[],
+        metavar="X,Y,W,H",
+        help="object box in px in the first frame (repeatable, one --obj-id each): fixed in every frame, "
+        "or the first box of --follow",
+    )
+    parser.add_argument(
+        "--obj-id", action="append", type=int, default=[], metavar="N", help="object id of the matching --box"
+    )
+    parser.add_argument(
+        "--detections",
+        metavar="DETS_JSON",
+        help="BOP detections file, image_id = frame index (instead of --box; clipped to the image)",
+    )
+    parser.add_argument(
+        "--follow",
+        action="store_true",
+        help="each next box is the previous pose's reprojection (the object's mesh or 3D box), from --box; "
+        "a track is lost when its box leaves the image, becomes too small or jumps implausibly",
+    )
+    parser.add_argument(
+        "--smooth", action="store_true", help="filter each track's poses: a one-euro filter on SO(3) and translation"
+    )
+    parser.add_argument(
+        "--smooth-set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="one-euro setting (repeatable), e.g. rot_min_cutoff_hz=0.5 (cvmljax.tracking.smooth.SmoothConfig)",
+    )
+    parser.add_argument(
+        "--models",
+        metavar="DIR",
+        help="the objects' meshes (obj_%%06d.ply, mm): drawn at the pose in track.mp4 (and used by --follow)",
+    )
+    parser.add_argument(
+        "--refine",
+        action="store_true",
+        help="refine every pose against the frame with the object's mesh (needs --models; as cvml predict "
+        "--refine); with --follow it keeps the box on a moving object, at a few frames/s",
+    )
+    parser.add_argument(
+        "--refine-set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="refinement setting (repeatable), e.g. codebook_hypotheses=0 (cvmljax.refine.RefineConfig)",
+    )
+    parser.add_argument(
+        "--side-by-side", action="store_true", help="with --models: the mesh render beside each frame, as the reference"
+    )
+    parser.add_argument(
+        "--camera",
+        metavar="CAMERA_JSON",
+        help="camera JSON: cam_K (9 numbers), K, fx/fy/cx/cy, or a scene_camera.json (its first frame's); "
+        "default for a BOP scene's rgb/ folder: its scene_camera.json",
+    )
+    for name in ("fx", "fy", "cx", "cy"):
+        parser.add_argument(f"--{name}", type=float, help=f"camera {name} in px (instead of --camera)")
+    parser.add_argument(
+        "--fov", type=float, metavar="DEG", help="or: the horizontal field of view (principal point at the centre)"
+    )
+    parser.add_argument(
+        "--scene-id",
+        type=int,
+        help="scene_id of poses.csv (and of --detections); default: a BOP scene folder's id, else 0",
+    )
+    parser.add_argument("--fps", type=float, help="frame rate of an image folder (default 30) or to override a video's")
+    parser.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
+    parser.add_argument("--readout", choices=("cvml", "codebook"), default="cvml", help="rotation read-out")
+    parser.add_argument("--backend", choices=("model", "exported"), default="model", help="how the networks run")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _bop_scene(source: str) -> Path | None:
+    """The BOP scene folder of SOURCE when it is one's rgb/ folder (NNNNNN/rgb), else None."""
+    path = Path(source)
+    if path.is_dir() and path.name in ("rgb", "gray") and path.parent.name.isdigit() and len(path.parent.name) == 6:
+        return path.parent
+    return None
+
+
+def _camera(args, size) -> tuple:
+    """(K, where it came from)."""
+    import numpy as np
+
+    from cvmljax import predictor as pred
+
+    manual = [getattr(args, k) for k in ("fx", "fy", "cx", "cy")]
+    given = [args.camera is not None, any(v is not None for v in manual), args.fov is not None]
+    if sum(given) > 1:
+        raise ValueError("give one camera: --camera, --fx --fy --cx --cy, or --fov")
+    scene = _bop_scene(args.source)
+    path = Path(args.camera) if args.camera else (scene / "scene_camera.json" if scene else None)
+    if path is not None and (args.camera or path.is_file()):
+        try:
+            obj = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise ValueError(f"{path}: no such camera file") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise ValueError(f"{path}: not valid JSON ({err})") from None
+        first = None
+        if isinstance(obj, dict) and obj and all(str(k).isdigit() for k in obj):
+            first = min(int(k) for k in obj)  # a scene_camera.json: its first frame's camera
+        return pred.camera_from_json(obj, str(path), first), str(path)
+    if args.fov is not None:
+        if not 1.0 <= args.fov <= 179.0:
+            raise ValueError(f"--fov {args.fov}: expected a horizontal field of view in degrees, 1-179")
+        width, height = size
+        f = (width / 2.0) / math.tan(math.radians(args.fov) / 2.0)
+        K = np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+        return K, f"--fov {args.fov:g}"
+    if any(v is None for v in manual):
+        raise ValueError("the camera is needed: --camera CAMERA_JSON, all of --fx --fy --cx --cy, or --fov DEG")
+    fx, fy, cx, cy = manual
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return pred.check_K(K, "--fx/--fy/--cx/--cy"), "--fx/--fy/--cx/--cy"
+
+
+def _parse_box(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 4:
+        raise ValueError(f"--box {text!r}: expected four numbers X,Y,W,H (px)")
+    return values
+
+
+def _given_boxes(args, predictor):
+    import numpy as np
+
+    boxes = np.array([_parse_box(b) for b in args.box], np.float64).reshape(-1, 4)
+    ids = list(args.obj_id)
+    if len(ids) == 1:
+        ids = ids * len(boxes)
+    if len(ids) != len(boxes):
+        raise ValueError(f"{len(boxes)} --box but {len(args.obj_id)} --obj-id: give one id per box (or one for all)")
+    unknown = sorted(set(ids) - set(predictor.objects))
+    if unknown:
+        raise ValueError(f"--obj-id {unknown[0]}: not in this predictor (it holds {predictor.obj_ids})")
+    return boxes, np.array(ids, np.int64)
+
+
+def _policy(args, predictor, meshes, scene_id):
+    from cvmljax.tracking import boxes
+
+    if args.detections and args.box:
+        raise ValueError("give either --box/--obj-id or --detections, not both")
+    if args.detections:
+        if args.follow:
+            raise ValueError("--follow starts from --box boxes; --detections gives every frame's boxes itself")
+        return boxes.DetectionBoxes(args.detections, predictor.obj_ids, scene_id if args.scene_id is not None else None)
+    if not args.box:
+        raise ValueError("no boxes: give --box X,Y,W,H with --obj-id N (with or without --follow), or --detections")
+    given, ids = _given_boxes(args, predictor)
+    if args.follow:
+        return boxes.FollowBoxes(given, ids, boxes.model_extents(predictor, meshes))
+    return boxes.FixedBoxes(given, ids)
+
+
+def run(args: argparse.Namespace) -> int:
+    from cvmljax import predictor as pred
+    from cvmljax import refine
+    from cvmljax.tracking import loop, mesh_overlay, smooth, video
+
+    if args.side_by_side and not args.models:
+        raise ValueError("--side-by-side draws the mesh render beside the frame: it needs --models DIR")
+    if args.refine and not args.models:
+        raise ValueError("--refine needs the objects' meshes: --models DIR (obj_%06d.ply per object)")
+    if args.refine_set and not args.refine:
+        raise ValueError("--refine-set only applies with --refine")
+    if args.smooth_set and not args.smooth:
+        raise ValueError("--smooth-set only applies with --smooth")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise ValueError(f"--max-frames {args.max_frames}: expected >= 1")
+    if args.fps is not None and not args.fps > 0:
+        raise ValueError(f"--fps {args.fps}: expected > 0")
+    smoothing = smooth.smooth_with_overrides(smooth.SmoothConfig(), *args.smooth_set) if args.smooth else None
+    refine_config = refine.with_overrides(refine.RefineConfig(), *args.refine_set)
+    predictor = pred.load_predictor(args.predictor, backend=args.backend)
+    meshes = mesh_overlay.load_draw_meshes(args.models, predictor.obj_ids) if args.models else None
+    refiner = pred.load_refiner(predictor, args.models, refine_config) if args.refine else None
+    scene = _bop_scene(args.source)
+    scene_id = args.scene_id if args.scene_id is not None else (int(scene.name) if scene else 0)
+    policy = _policy(args, predictor, meshes, scene_id)
+    with video.open_source(args.source, fps=args.fps) as source:
+        K, camera = _camera(args, source.size)
+        print(
+            f"track: {source.kind} {source.name}, {source.size[0]}x{source.size[1]} at {source.fps:g} fps"
+            + (f", {source.count} frames" if source.count else "")
+            + f"; boxes: {policy.kind}; camera: {camera}"
+        )
+        summary = loop.track(
+            predictor,
+            source,
+            policy,
+            K,
+            args.out,
+            readout=args.readout,
+            smooth=smoothing,
+            meshes=meshes,
+            refiner=refiner,
+            side_by_side=args.side_by_side,
+            scene_id=scene_id,
+            max_frames=args.max_frames,
+            progress=not args.no_progress,
+            settings={"camera": camera},
+        )
+    out = Path(args.out)
+    stages = ", ".join(f"{name} {s['ms_per_frame']:.1f}" for name, s in summary["stages"].items() if s["seconds"] > 0)
+    print(
+        f"{summary['frames']} frames, {summary['poses']} poses, {summary['frames_per_s']} frames/s "
+        f"(ms per frame: {stages}); lost frames: {summary['lost_frames']}"
+    )
+    for event in summary["lost"]:
+        print(
+            f"  obj {event['obj_id']} (track {event['track_id']}): lost from frame {event['frame']}: {event['reason']}"
+        )
+    print(f"-> {out / loop.POSES_CSV}, {out / loop.VIDEO_MP4}, {out / loop.SUMMARY_JSON}")
+    if summary["stopped"] and not summary["complete"] and summary["stopped"].startswith("stopped at a broken frame"):
+        print(f"cvml track: {summary['stopped']}")
+        return 1
+    if summary["stopped"]:
+        print(f"track: {summary['stopped']}")
+    return 0

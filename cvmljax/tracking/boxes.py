@@ -1,0 +1,292 @@
+"""Where each frame's boxes come from in `cvml track`: FixedBoxes (the same boxes in every frame:
+the reference's no-detector mode), DetectionBoxes (a BOP detections file, image_id = frame index)
+and FollowBoxes (each next box is the previous pose's reprojection, with the lost-track rule of
+FollowConfig). A policy gives a frame's FrameBoxes and is told the poses estimated in them."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from cvmljax import bop_results, crop, geometry
+from cvmljax import predictor as pred
+from cvmljax.tracking import TrackError
+from cvmljax.tracking import mesh_overlay as meshes_lib
+
+
+@dataclass(frozen=True)
+class FrameBoxes:
+    """The boxes of one frame: track ids (N,), obj_ids (N,), boxes (N, 4) [x, y, w, h] px, scores (N,)."""
+
+    track_ids: np.ndarray
+    obj_ids: np.ndarray
+    boxes: np.ndarray
+    scores: np.ndarray
+
+    @classmethod
+    def empty(cls) -> FrameBoxes:
+        return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4)), np.zeros(0))
+
+
+@dataclass
+class LostTrack:
+    """A track that ended: from `frame` on it has no box, for `reason`."""
+
+    track_id: int
+    obj_id: int
+    frame: int
+    reason: str
+
+    def message(self) -> str:
+        return f"obj {self.obj_id} (track {self.track_id}): lost from frame {self.frame}: {self.reason}"
+
+
+def clip_box(box_4, width: int, height: int) -> np.ndarray | None:
+    """The part [x, y, w, h] of a box inside a width x height image, None if nothing is inside."""
+    x, y, w, h = (float(v) for v in box_4)
+    x0, y0 = max(x, 0.0), max(y, 0.0)
+    x1, y1 = min(x + w, float(width)), min(y + h, float(height))
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return np.array([x0, y0, x1 - x0, y1 - y0])
+
+
+def check_first_boxes(boxes_Nx4, image_hw) -> None:
+    """Every given box inside the first frame (0 <= x, x + w <= W, likewise y) with w, h > 0."""
+    height, width = image_hw
+    for i, box in enumerate(np.asarray(boxes_Nx4, np.float64)):
+        x, y, w, h = (float(v) for v in box)
+        if not (np.all(np.isfinite([x, y, w, h])) and w > 0 and h > 0):
+            raise TrackError(f"--box {i + 1} {[x, y, w, h]}: expected finite X,Y,W,H with W, H > 0 px")
+        if x < 0 or y < 0 or x + w > width or y + h > height:
+            raise TrackError(
+                f"--box {i + 1} {[x, y, w, h]}: outside the {width}x{height} first frame "
+                f"(expected 0 <= x, x + w <= {width}, 0 <= y, y + h <= {height})"
+            )
+
+
+class FixedBoxes:
+    """The same boxes in every frame (the reference's no-detector mode); one track per box."""
+
+    kind = "fixed"
+    boxes_are_visible_boxes = False  # the box says where to look, not where the object ends
+
+    def __init__(self, boxes_Nx4, obj_ids_N):
+        self.boxes_Nx4 = np.asarray(boxes_Nx4, np.float64).reshape(-1, 4)
+        self.obj_ids = np.asarray(obj_ids_N, np.int64).reshape(-1)
+        if len(self.obj_ids) != len(self.boxes_Nx4) or len(self.obj_ids) == 0:
+            raise TrackError(f"{len(self.boxes_Nx4)} boxes and {len(self.obj_ids)} obj_ids: give one id per box")
+
+    def start(self, image_hw) -> None:
+        check_first_boxes(self.boxes_Nx4, image_hw)
+
+    def boxes(self, index: int, image_hw) -> FrameBoxes:
+        n = len(self.obj_ids)
+        return FrameBoxes(np.arange(n), self.obj_ids, self.boxes_Nx4, np.ones(n))
+
+    def update(self, index, frame_boxes, R, t, K, image_hw) -> list[LostTrack]:
+        return []
+
+    def tracks_lost(self) -> int:
+        return 0
+
+    def record(self) -> dict:
+        return {"kind": self.kind, "boxes": self.boxes_Nx4.tolist(), "obj_ids": self.obj_ids.tolist()}
+
+
+class DetectionBoxes:
+    """The boxes of a BOP detections file, image_id = frame index (of one scene_id), each clipped
+    to the image. Tracks (for the smoothing) join each frame's detections of an object to the
+    previous frame's nearest box centre of that object."""
+
+    kind = "detections"
+    boxes_are_visible_boxes = True  # a detector's box ends where the visible part does
+
+    def __init__(self, path, known_obj_ids, scene_id: int | None = None):
+        self.path = str(path)
+        dets = bop_results.load_detections(path)
+        scenes = sorted(set(dets["scene_id"].tolist()))
+        if scene_id is None and len(scenes) > 1:
+            raise TrackError(f"{path}: detections of scenes {scenes}; pick one with --scene-id")
+        keep = np.ones(len(dets["score"]), bool) if scene_id is None else dets["scene_id"] == scene_id
+        if not keep.any():
+            raise TrackError(f"{path}: no detections of scene_id {scene_id} (the file has {scenes})")
+        unknown = sorted(set(dets["obj_id"][keep].tolist()) - {int(o) for o in known_obj_ids})
+        if unknown:
+            raise TrackError(
+                f"{path}: obj_id {unknown[0]}: not in this predictor (it holds {sorted(int(o) for o in known_obj_ids)})"
+            )
+        self.dets = {k: np.asarray(v)[keep] for k, v in dets.items()}
+        self._previous: dict[int, list[tuple[int, np.ndarray]]] = {}  # obj_id -> [(track_id, centre)]
+        self._next_track = 0
+
+    def start(self, image_hw) -> None:
+        pass
+
+    def boxes(self, index: int, image_hw) -> FrameBoxes:
+        height, width = image_hw
+        rows = np.flatnonzero(self.dets["im_id"] == index)
+        kept = [(int(self.dets["obj_id"][r]), clip_box(self.dets["bbox"][r], width, height), r) for r in rows]
+        kept = [(o, b, r) for o, b, r in kept if b is not None]
+        track_ids, current = [], {}
+        for obj_id in sorted({o for o, _, _ in kept}):
+            mine = [(b, r) for o, b, r in kept if o == obj_id]
+            free = list(self._previous.get(obj_id, []))
+            for b, _ in mine:
+                centre = b[:2] + b[2:] / 2
+                if free:
+                    j = int(np.argmin([np.linalg.norm(centre - c) for _, c in free]))
+                    track_id = free.pop(j)[0]
+                else:
+                    track_id, self._next_track = self._next_track, self._next_track + 1
+                track_ids.append(track_id)
+                current.setdefault(obj_id, []).append((track_id, centre))
+        self._previous = current
+        if not kept:
+            return FrameBoxes.empty()
+        order = [r for obj_id in sorted({o for o, _, _ in kept}) for o, _, r in kept if o == obj_id]
+        boxes = [b for obj_id in sorted({o for o, _, _ in kept}) for o, b, _ in kept if o == obj_id]
+        return FrameBoxes(
+            np.array(track_ids, np.int64),
+            self.dets["obj_id"][order].astype(np.int64),
+            np.array(boxes, np.float64),
+            self.dets["score"][order].astype(np.float64),
+        )
+
+    def update(self, index, frame_boxes, R, t, K, image_hw) -> list[LostTrack]:
+        return []
+
+    def tracks_lost(self) -> int:
+        return 0
+
+    def record(self) -> dict:
+        return {"kind": self.kind, "detections": self.path, "count": int(len(self.dets["score"]))}
+
+
+@dataclass(frozen=True)
+class FollowConfig:
+    """The lost-track rule of `--follow`: the box for the next frame is refused (the track is
+    lost from that frame on) when it leaves the image, becomes too small, or is implausible."""
+
+    min_inside: float = 0.5  # least fraction of the box's area inside the image
+    min_side_px: float = 8.0  # least shorter side of the box (clipped to the image), px
+    max_growth: float = 1.5  # most the box's side (sqrt of its area) may grow or shrink in one frame
+    max_shift: float = 0.75  # most the box's centre may move in one frame, in box sides
+    max_aspect: float = 5.0  # most w / h or h / w
+    calibrate: bool = True  # scale each reprojected box by the first frame's box / its reprojection
+
+
+class FollowBoxes:
+    """--follow: the first frame's boxes are given; each next box is the previous pose's
+    reprojection: the bounding box of the object's extent points (its mesh vertices with
+    --models, else its 3D model box) projected with the estimated (smoothed) pose, scaled about
+    its centre by the ratio that the first frame's box had to its own reprojection (so the
+    boxes keep the convention of the first one, tight or loose), then clipped to the image. A
+    track whose next box breaks FollowConfig's rule is lost for good (reported, no more rows)."""
+
+    kind = "follow"
+    boxes_are_visible_boxes = False  # the box says where to look, not where the object ends
+
+    def __init__(self, boxes_Nx4, obj_ids_N, extents: Mapping[int, np.ndarray], config: FollowConfig | None = None):
+        self.first = FixedBoxes(boxes_Nx4, obj_ids_N)
+        self.config = config or FollowConfig()
+        missing = sorted(set(self.first.obj_ids.tolist()) - set(extents))
+        if missing:
+            raise TrackError(
+                f"--follow: no 3D extent for obj_id {missing[0]}: the predictor has no model box for it "
+                "(export it with a models_info.json) and no --models mesh was given"
+            )
+        self.extents = {int(o): np.asarray(p, np.float64) for o, p in extents.items()}
+        self.current = self.first.boxes_Nx4.copy()
+        self.active = np.ones(len(self.current), bool)
+        self.scale = np.full(len(self.current), np.nan)
+        self.lost: list[LostTrack] = []
+
+    def start(self, image_hw) -> None:
+        self.first.start(image_hw)
+
+    def boxes(self, index: int, image_hw) -> FrameBoxes:
+        rows = np.flatnonzero(self.active)
+        return FrameBoxes(rows.astype(np.int64), self.first.obj_ids[rows], self.current[rows], np.ones(len(rows)))
+
+    def reprojection(self, obj_id: int, R, t, K) -> np.ndarray:
+        """The box [x, y, w, h] px around the object's extent points under the pose (unscaled)."""
+        uv = geometry.project_points(self.extents[int(obj_id)], R, t, K)
+        return crop.bbox_from_points(uv)
+
+    def _next_box(self, track: int, R, t, K, image_hw) -> tuple[np.ndarray | None, str]:
+        cfg, height, width = self.config, image_hw[0], image_hw[1]
+        try:
+            raw = self.reprojection(self.first.obj_ids[track], R, t, K)
+        except geometry.GeometryError:
+            return None, "the estimated pose puts part of the object behind the camera"
+        if not (np.all(np.isfinite(raw)) and raw[2] > 0 and raw[3] > 0):
+            return None, "the reprojected box is degenerate"
+        if np.isnan(self.scale[track]):
+            given = self.first.boxes_Nx4[track]
+            ratio = math.sqrt(given[2] * given[3] / (raw[2] * raw[3])) if cfg.calibrate else 1.0
+            self.scale[track] = float(np.clip(ratio, 0.5, 2.0))
+        k = self.scale[track]
+        centre = raw[:2] + raw[2:] / 2
+        box = np.concatenate([centre - k * raw[2:] / 2, k * raw[2:]])
+        inside = clip_box(box, width, height)
+        area = box[2] * box[3]
+        if inside is None or inside[2] * inside[3] < cfg.min_inside * area:
+            return None, f"the box left the image (less than {cfg.min_inside:.0%} of it inside)"
+        if min(inside[2], inside[3]) < cfg.min_side_px:
+            return None, f"the box became too small (a side under {cfg.min_side_px:g} px)"
+        prev = self.current[track]
+        growth = math.sqrt(area / (prev[2] * prev[3]))
+        if not 1.0 / cfg.max_growth <= growth <= cfg.max_growth:
+            return None, f"implausible: the box changed size x{growth:.2f} in one frame"
+        shift = float(np.linalg.norm(centre - (prev[:2] + prev[2:] / 2))) / max(prev[2], prev[3])
+        if shift > cfg.max_shift:
+            return None, f"implausible: the box moved {shift:.2f} of its side in one frame"
+        aspect = max(box[2] / box[3], box[3] / box[2])
+        if aspect > cfg.max_aspect:
+            return None, f"implausible: aspect {aspect:.1f} (at most {cfg.max_aspect:g})"
+        return inside, ""
+
+    def update(self, index: int, frame_boxes: FrameBoxes, R, t, K, image_hw) -> list[LostTrack]:
+        """Next boxes from this frame's poses (R, t rows of frame_boxes; NaN where there is none)."""
+        events = []
+        for row, track in enumerate(frame_boxes.track_ids):
+            if not np.all(np.isfinite(t[row])):
+                box, reason = None, "no pose in this frame"
+            else:
+                box, reason = self._next_box(int(track), R[row], t[row], K, image_hw)
+            if box is None:
+                self.active[track] = False
+                events.append(LostTrack(int(track), int(self.first.obj_ids[track]), index + 1, reason))
+            else:
+                self.current[track] = box
+        self.lost += events
+        return events
+
+    def tracks_lost(self) -> int:
+        """How many of the given tracks are lost (they have no box in the frames after)."""
+        return int((~self.active).sum())
+
+    def record(self) -> dict:
+        return {
+            **self.first.record(),
+            "kind": self.kind,
+            "rule": dataclasses.asdict(self.config),
+            "scale": [None if np.isnan(s) else float(s) for s in self.scale],
+        }
+
+
+def model_extents(predictor: pred.Predictor, meshes: Mapping[int, meshes_lib.DrawMesh] | None = None) -> dict:
+    """{obj_id: extent points (P, 3) mm} for FollowBoxes: the mesh's vertices where a mesh is
+    given, else the 8 corners of the predictor's model box (models_info)."""
+    out = {}
+    for obj_id, obj in predictor.objects.items():
+        if meshes and obj_id in meshes:
+            out[obj_id] = meshes[obj_id].vertices
+        elif obj.model_box is not None:
+            out[obj_id] = geometry.box_corners(obj.model_box.min_xyz, obj.model_box.size_xyz)
+    return out
