@@ -42,7 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--follow",
         action="store_true",
         help="each next box is the previous pose's reprojection (the object's mesh or 3D box), from --box; "
-        "a track is lost when its box leaves the image, becomes too small or jumps implausibly",
+        "a track is lost when its box leaves the image, becomes too small or jumps implausibly. Use it with "
+        "--refine --models: the model-free poses do not see how far a lagging box is off, and the box drifts",
     )
     parser.add_argument(
         "--smooth", action="store_true", help="filter each track's poses: a one-euro filter on SO(3) and translation"
@@ -210,6 +211,11 @@ def run(args: argparse.Namespace) -> int:
     scene = _bop_scene(args.source)
     scene_id = args.scene_id if args.scene_id is not None else (int(scene.name) if scene else 0)
     policy = _policy(args, predictor, meshes, scene_id)
+    if args.follow and not args.refine:
+        print(
+            "track: --follow without --refine: the model-free poses do not measure how far the object sits off a "
+            "lagging box, so the box may drift off a moving object (add --refine --models DIR)"
+        )
     with video.open_source(args.source, fps=args.fps) as source:
         K, camera = _camera(args, source.size)
         print(
