@@ -14,8 +14,8 @@ on as many copies that kept their crops' boxes: heads.augmented_translation; wit
 also on N copies whose visible box an occluder shrank, cut from the training images:
 heads.augmented_occluded_copies, cvmljax.occlusion). The run's own
 heads are the C = 0 row. Every row has the same
-encoders, so the comparison is paired: no autoencoder is retrained, none of the noise of README's
-"how far AP moves by chance".
+encoders, so the comparison is paired: no autoencoder is retrained, none of the noise of docs/experiments.md's
+"How much the figures move by chance".
 
 Scored on the synthetic validation crops, clean, as 4 augmented copies drawn with another
 seed, and as 4 occluded copies (cvmljax.pipeline.encode_occluded, another seed, each with its own

@@ -2,7 +2,7 @@
 
 The autoencoder trains on augmented crops against clean targets, so it learns to map a crop with
 a shifted window, an occluder or another exposure close to the clean crop's latent, but not all
-the way: on photographs the latents drift further (README, Real LM-O images). The rotation MLP
+the way: on photographs the latents drift further (docs/experiments.md, Real LM-O). The rotation MLP
 is fitted on the clean training latents and never sees that drift. These
 functions encode `copies` augmented versions of every crop through the frozen encoder, each
 drawn by the autoencoder's own training input (cvmljax.train.augment_inputs: the same preset,

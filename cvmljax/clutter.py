@@ -1,15 +1,15 @@
 """Procedural clutter for background replacement: random shapes painted over the photo patch.
 
 Why: on the real LM-O images the crops' surroundings (the desk, the marker board, cables and
-objects we have no meshes for) are far brighter and busier than our rooms' (README, "Real LM-O
-images", benchmarks/surroundings_gap.py: the grey level around the object 85 against 52 in our
+objects we have no meshes for) are far brighter and busier than our rooms' (docs/experiments.md, "Where
+the gap sits", benchmarks/surroundings_gap.py: the grey level around the object 85 against 52 in our
 training crops, its spread within a crop 50 against 21), and swapping the surroundings of the
 real crops for the twin render's lowers the median rotation error from 48.6 to 33.6 degrees.
 Domain randomisation's answer (Tobin et al. 2017; the AAE's and CosyPose's distractors):
 surroundings of every brightness, colour and contrast, so that none of them carries
 information. Nothing here is fitted to any test image: colours are uniform over the RGB cube
 (or grey, black to white), sizes and counts span a wide range. Measured on the real images it
-did not close the gap (README: small gains at p 0.5 within a seed's reach, worse at p 1).
+did not close the gap (docs/experiments.md: small gains at p 0.5 within a seed's reach, worse at p 1).
 
 Per sample (`background_kind = "clutter"`; cvmljax.background does the compositing):
 - the base: the sample's photo patch, or with P_FLAT a flat random colour;

@@ -149,7 +149,7 @@ def lmo(arch: str = "base") -> AEConfig:
     45, not the demo's 30: at 30 epochs the synthetic validation loss was still falling (the ape
     214.7 -> 194.4 -> 170.1 per crop at 30 / 45 / 60 epochs). 45 keeps the whole run, synthesis
     included, within its 120 minutes on a 2-core CPU with room for a loaded machine (77 minutes
-    idle from a clean clone; 60 epochs ~95). README: Real LM-O images, stage times."""
+    idle from a clean clone; 60 epochs ~95). docs/results.md: Real LM-O images."""
     cfg = demo(arch)
     return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, augment_preset="real", max_epochs=45))
 

@@ -6,7 +6,7 @@ hide pixels: it shrinks the visible box (bbox_visib) that the crop is cut around
 depth KNN and the centre MLP read. The `real` augmentation's pasted patches, boxes and dropout
 hide pixels inside a box that stays the same, so the read-outs never see a box that an occluder
 shrank; on synthetic validation crops given such an occluder the `lmo` preset's translation is
-off by 143 mm at the median, against 23 mm on the same crops without (README, Real LM-O images).
+off by 143 mm at the median, against 23 mm on the same crops without (docs/experiments.md, Real LM-O).
 
 Each copy of a training instance gets an occluder over one side of its visible object in the
 full training image (left, right, top or bottom, FRACTION of the visible extent across the cut,
@@ -19,7 +19,7 @@ test crop and its bbox_visib would, at the sharpness of a crop cut from the imag
 would leave less than MIN_VISIBLE of the visible pixels is not made: that copy is the clean crop
 with its own box. Arrays and files in, arrays out; the same seed gives the same copies.
 
-Measured on the `lmo` run (README): the read-outs fitted on these copies read occluded synthetic
+Measured on the `lmo` run (docs/experiments.md): the read-outs fitted on these copies read occluded synthetic
 crops far better and the twin better, the clean synthetic crops and the photographs' BOP scores
 worse, so the `lmo` preset leaves the option off. A first version cut the stored 64 px crops on
 the device (bilinear re-cut, photo-patch occluders) and read the photographs worse still, most

@@ -3,7 +3,7 @@
 A Mesh over all devices with one axis "data"; each batch is split along "data", the state is
 replicated, and XLA inserts the gradient and BatchNorm-statistics reductions, so BatchNorm sees
 the global batch exactly as on one device. The same code runs on one CPU, several GPUs of one
-host, or several hosts (the README's "Several GPUs or hosts" says how to launch them).
+host, or several hosts (the README's "GPUs and several hosts" says how to launch them).
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-HELP = "synth -> prep -> autoencoders -> heads -> evaluation -> t-SNE, all under one folder"
+HELP = "synth -> prep -> autoencoders -> heads -> evaluation -> t-SNE -> a tracked video, all under one folder"
 EXAMPLE = "cvml demo --out runs/demo        # or: cvml demo --real-lmo ../shared/data/lmo --out runs/lmo"
 
 
@@ -17,9 +17,9 @@ def add_arguments(parser) -> None:
         "--preset",
         choices=("demo", "medium", "lmo", "lmo-gpu", "bench", "tiny"),  # cvmljax.demo.PRESETS (tested)
         default=None,
-        help="demo (default): 3 objects, ~11 minutes on a 2-core CPU; lmo (default with "
+        help="demo (default): 2 objects, ~14 minutes on a 2-core CPU; lmo (default with "
         "--real-lmo): the 8 LM-O objects, ~1,600 room-recipe crops each, real-image "
-        "augmentation, ~2 hours; lmo-gpu: lmo at the paper's 128 px for an accelerator; "
+        "augmentation, ~80-130 minutes; lmo-gpu: lmo at the paper's 128 px for an accelerator; "
         "medium: 3x the demo's training images, every object; bench: 2 objects with 10,000+ "
         "crops each and a learning curve (47 minutes); tiny: seconds, smoke test",
     )

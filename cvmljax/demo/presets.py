@@ -34,8 +34,8 @@ class DemoPreset:
 
 
 def _demo_ae() -> ae_config.AEConfig:
-    # 32 px crops cost 2.5x less per step than 64 px, which buys 84 epochs instead of 12 (README,
-    # Results). The lr stays constant and anneals over the last 17 epochs: validation losses a
+    # 32 px crops cost 2.5x less per step than 64 px, which buys 84 epochs instead of 12 (docs/experiments.md,
+    # the demo preset). The lr stays constant and anneals over the last 17 epochs: validation losses a
     # little below the plateau controller's and well below a cosine over the whole run; they still
     # fall at 90 epochs (60 -> 72 -> 90: 40.0 -> 37.4 -> 34.3 for the figure, three objects then).
     return ae_config.with_overrides(
@@ -52,7 +52,7 @@ def _size_ratio_heads() -> heads_lib.HeadsConfig:
 def _real_image_heads() -> heads_lib.HeadsConfig:
     # The lmo presets' heads: the size-ratio depth, and the rotation MLP also fitted on 4 augmented
     # copies of each training crop with the object over a photo patch (docs/method.md, Heads and
-    # KNN). Measured paired on the 8 LM-O objects' 45-epoch autoencoders (README, Real LM-O images):
+    # KNN). Measured paired on the 8 LM-O objects' 45-epoch autoencoders (docs/experiments.md, Read-outs and heads):
     # synthetic validation level (19.1 -> 19.0 degrees), its augmented copies 36.3 -> 30.4, the
     # real images 41.6 -> 34.9 degrees and AR_MSPD 0.404 -> 0.438; ~1.5 more minutes per object.
     # The centre MLP and the depth KNN also fit on 4 such copies that keep their boxes
@@ -113,7 +113,7 @@ PRESETS = {
     # Real LM-O (`--real-lmo`): all 8 objects on ~1,600 room-recipe crops each, the real-image
     # augmentation, 45 epochs, the size-ratio depth, the rotation MLP on copies over photo patches;
     # 77 minutes on 2 CPU cores from a clean clone before the copies (+~1.5 per object with them), and
-    # ~2x as long on a slower host (README, Real LM-O images: stage times).
+    # ~2x as long on a slower host (docs/results.md, Real LM-O images).
     "lmo": DemoPreset(
         "lmo",
         synth_preset="lmo",
