@@ -285,6 +285,7 @@ def estimate_poses_refined(
     boxes = check_boxes(boxes_Nx4, None, image.shape)
     K = check_K(K_3x3)
     ids = check_obj_ids(predictor, obj_ids_N, len(boxes))
+    _require_meshes(refiner, ids)
     R_start, t_start = _assemble(
         predictor, ids, lambda obj, rows: cut_crops(image, boxes[rows], obj.image_size), boxes, K, readout
     )
@@ -308,13 +309,17 @@ def refine_poses(
         raise PredictorError(
             f"starting poses: expected ({len(ids)}, 3, 3) and ({len(ids)}, 3), got {R_start.shape} and {t_start.shape}"
         )
+    _require_meshes(refiner, ids)
     return _refine_starts(predictor, refiner, image, boxes, K, ids, R_start, t_start, readout)
 
 
-def _refine_starts(predictor, refiner, image, boxes, K, ids, R_start, t_start, readout):
+def _require_meshes(refiner: Refiner, ids: np.ndarray) -> None:
     missing = sorted(set(ids.tolist()) - set(refiner.meshes))
     if missing:
         raise PredictorError(f"obj_id {missing[0]}: the refiner has no mesh for it")
+
+
+def _refine_starts(predictor, refiner, image, boxes, K, ids, R_start, t_start, readout):
     n = len(ids)
     R_out, t_out, score = R_start.copy(), t_start.copy(), np.full(n, -np.inf)
     for obj_id in sorted(set(ids.tolist())):

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 from pathlib import Path
+
+from cvmljax.commands import image_inputs
 
 HELP = "estimate 6D poses in one RGB image from boxes (or a detections file) and the camera"
 EXAMPLE = (
@@ -79,37 +80,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overlay", metavar="PNG", help="also write the image with the poses drawn")
 
 
-def _parse_box(text: str):
-    try:
-        values = [float(v) for v in text.split(",")]
-    except ValueError:
-        values = []
-    if len(values) != 4:
-        raise ValueError(f"--box {text!r}: expected four numbers X,Y,W,H (px)")
-    return values
-
-
 def _camera(args):
-    import numpy as np
-
     from cvmljax import predictor as pred
 
-    manual = [getattr(args, k) for k in ("fx", "fy", "cx", "cy")]
+    manual = image_inputs.intrinsics(args)
     if args.camera and any(v is not None for v in manual):
         raise ValueError("give either --camera or --fx --fy --cx --cy, not both")
     if args.camera:
-        path = Path(args.camera)
-        try:
-            obj = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise ValueError(f"{path}: no such camera file") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise ValueError(f"{path}: not valid JSON ({err})") from None
-        return pred.camera_from_json(obj, str(path), args.im_id)
+        return pred.camera_from_json(image_inputs.read_camera_json(args.camera), str(Path(args.camera)), args.im_id)
     if any(v is None for v in manual):
         raise ValueError("the camera is needed: --camera CAMERA_JSON or all of --fx --fy --cx --cy")
-    fx, fy, cx, cy = manual
-    return pred.check_K(np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]), "--fx/--fy/--cx/--cy")
+    return image_inputs.camera_from_intrinsics(*manual)
 
 
 def _detections(args, known):
@@ -134,13 +115,7 @@ def _detections(args, known):
         return dets["bbox"][keep], dets["obj_id"][keep], dets["score"][keep]
     if not args.box:
         raise ValueError("no boxes: give --box X,Y,W,H with --obj-id N, or --detections DETS_JSON")
-    boxes = np.array([_parse_box(b) for b in args.box], np.float64)
-    ids = args.obj_id
-    if len(ids) == 1:
-        ids = ids * len(boxes)
-    if len(ids) != len(boxes):
-        raise ValueError(f"{len(boxes)} --box but {len(args.obj_id)} --obj-id: give one id per box (or one for all)")
-    obj_ids = np.array(ids, np.int64)
+    boxes, obj_ids = image_inputs.boxes_with_ids(args.box, args.obj_id)
     if args.skip_unknown_objects:
         keep = np.isin(obj_ids, list(known))
         boxes, obj_ids = boxes[keep], obj_ids[keep]

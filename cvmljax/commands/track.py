@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
+
+from cvmljax.commands import image_inputs
 
 HELP = "estimate 6D poses in every frame of a video, image folder or camera; poses.csv, track.mp4, summary.json"
 EXAMPLE = (
@@ -113,19 +114,14 @@ def _camera(args, size) -> tuple:
 
     from cvmljax import predictor as pred
 
-    manual = [getattr(args, k) for k in ("fx", "fy", "cx", "cy")]
+    manual = image_inputs.intrinsics(args)
     given = [args.camera is not None, any(v is not None for v in manual), args.fov is not None]
     if sum(given) > 1:
         raise ValueError("give one camera: --camera, --fx --fy --cx --cy, or --fov")
     scene = _bop_scene(args.source)
     path = Path(args.camera) if args.camera else (scene / "scene_camera.json" if scene else None)
     if path is not None and (args.camera or path.is_file()):
-        try:
-            obj = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise ValueError(f"{path}: no such camera file") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise ValueError(f"{path}: not valid JSON ({err})") from None
+        obj = image_inputs.read_camera_json(path)
         first = None
         if isinstance(obj, dict) and obj and all(str(k).isdigit() for k in obj):
             first = min(int(k) for k in obj)  # a scene_camera.json: its first frame's camera
@@ -139,34 +135,15 @@ def _camera(args, size) -> tuple:
         return K, f"--fov {args.fov:g}"
     if any(v is None for v in manual):
         raise ValueError("the camera is needed: --camera CAMERA_JSON, all of --fx --fy --cx --cy, or --fov DEG")
-    fx, fy, cx, cy = manual
-    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    return pred.check_K(K, "--fx/--fy/--cx/--cy"), "--fx/--fy/--cx/--cy"
-
-
-def _parse_box(text: str) -> list[float]:
-    try:
-        values = [float(v) for v in text.split(",")]
-    except ValueError:
-        values = []
-    if len(values) != 4:
-        raise ValueError(f"--box {text!r}: expected four numbers X,Y,W,H (px)")
-    return values
+    return image_inputs.camera_from_intrinsics(*manual), "--fx/--fy/--cx/--cy"
 
 
 def _given_boxes(args, predictor):
-    import numpy as np
-
-    boxes = np.array([_parse_box(b) for b in args.box], np.float64).reshape(-1, 4)
-    ids = list(args.obj_id)
-    if len(ids) == 1:
-        ids = ids * len(boxes)
-    if len(ids) != len(boxes):
-        raise ValueError(f"{len(boxes)} --box but {len(args.obj_id)} --obj-id: give one id per box (or one for all)")
-    unknown = sorted(set(ids) - set(predictor.objects))
+    boxes, ids = image_inputs.boxes_with_ids(args.box, args.obj_id)
+    unknown = sorted(set(ids.tolist()) - set(predictor.objects))
     if unknown:
         raise ValueError(f"--obj-id {unknown[0]}: not in this predictor (it holds {predictor.obj_ids})")
-    return boxes, np.array(ids, np.int64)
+    return boxes, ids
 
 
 def _policy(args, predictor, meshes, scene_id):

@@ -264,6 +264,7 @@ def track(
     K = pred.check_K(K_3x3, "camera K")
     width, height = source.size
     policy.start((height, width))
+    refiner = refiner_for(refiner, policy)
     header = {
         "source": {"kind": source.kind, "name": source.name, "fps": source.fps, "width": width, "height": height},
         "frames_in_source": source.count,
@@ -273,13 +274,12 @@ def track(
         "scene_id": int(scene_id),
         "smooth": None if smooth is None else dataclasses.asdict(smooth),
         "mesh_overlay": meshes is not None,
-        "refine": None if refiner is None else dataclasses.asdict(refiner_for(refiner, policy).config),
+        "refine": None if refiner is None else dataclasses.asdict(refiner.config),
         **dict(settings or {}),
     }
     video_path = out_dir / VIDEO_MP4 if video_path is None else Path(video_path)
     outputs = _Outputs(out_dir, scene_id, header, policy, video_path)
     smoother = Smoother(smooth, source.fps)
-    refiner = refiner_for(refiner, policy)
     lost_now: dict[int, str] = {}  # track_id -> caption line, once lost
     recent = collections.deque(maxlen=30)  # the last frames' wall times: the bar's running fps
     total = source.count if max_frames is None else min(source.count or max_frames, max_frames)
