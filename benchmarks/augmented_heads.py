@@ -4,26 +4,26 @@
         [--translation] [--occluded 2] [--splits lmo_real,lmo_twin] [--objects 1,5] [--json FILE]
 
 For every object of a pose run, the heads are refitted with `heads.augmented_copies=C`
-(cvmljax.readout.fit_heads: the rotation MLP on the clean training latents plus C augmented
+(cvmljax.pose.readout.fit_heads: the rotation MLP on the clean training latents plus C augmented
 copies of each, drawn by the autoencoder's own training input and encoded by the run's frozen
-autoencoder, cvmljax.augmented_latents; codebook, centre MLP and depth KNN as before) with
+autoencoder, cvmljax.training.augmented_latents; codebook, centre MLP and depth KNN as before) with
 the run's heads config and seed, for each C of --copies (with --background-prob P, the copies
 also paste the object over the shards' photo patches with probability P:
 heads.augmented_background_prob; with --translation, the centre MLP and the depth KNN also fit
 on as many copies that kept their crops' boxes: heads.augmented_translation; with --occluded N,
 also on N copies whose visible box an occluder shrank, cut from the training images:
-heads.augmented_occluded_copies, cvmljax.occlusion). The run's own
+heads.augmented_occluded_copies, cvmljax.data.occlusion). The run's own
 heads are the C = 0 row. Every row has the same
 encoders, so the comparison is paired: no autoencoder is retrained, none of the noise of docs/experiments.md's
 "How much the figures move by chance".
 
 Scored on the synthetic validation crops, clean, as 4 augmented copies drawn with another
-seed, and as 4 occluded copies (cvmljax.pipeline.encode_occluded, another seed, each with its own
+seed, and as 4 occluded copies (cvmljax.run.heads_copies.encode_occluded, another seed, each with its own
 box) (the selection figures: no test image involved; stored beside the heads' copies, so reused
 by a second invocation), and on each test split (AP(ADD(S)),
 BOP19 AR_MSSD / AR_MSPD, median rotation and translation errors), CVML / codebook. The copies
 the heads fit on are written to RUN_DIR/obj_*/latents_augmented/<split>_c<C>_s<seed>.npz
-(cvmljax.pipeline.encode_augmented), so a later `cvml train-heads --set augmented_copies=C` on the
+(cvmljax.run.heads_copies.encode_augmented), so a later `cvml train-heads --set augmented_copies=C` on the
 run reuses them.
 """
 
@@ -37,22 +37,22 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from cvmljax import atomic, bop, evaluate, heads, pipeline, readout  # noqa: E402
+from cvmljax.bopkit import bop
+from cvmljax.core import atomic
+from cvmljax.pose import heads, readout
+from cvmljax.run import ae_latents, evaluate, heads_copies, pipeline, run_layout
 
 SELECTION_COPIES, SELECTION_SEED = 4, 1_000_003
 VALIDATION = ("synthetic validation", "augmented validation", "occluded validation")
 
 
-def _rows(lat: pipeline.Latents, mu_CxNxL: np.ndarray, rows: np.ndarray) -> pipeline.Latents:
+def _rows(lat: ae_latents.Latents, mu_CxNxL: np.ndarray, rows: np.ndarray) -> ae_latents.Latents:
     """The copies' latents of lat's rows `rows`, metadata repeated per copy."""
     mu, *meta = readout.stack_copies(mu_CxNxL, rows, *lat.meta.values())
-    return pipeline.Latents(mu=mu, meta=dict(zip(lat.meta, meta)), info=lat.info, is_val=None)
+    return ae_latents.Latents(mu=mu, meta=dict(zip(lat.meta, meta)), info=lat.info, is_val=None)
 
 
-def _occluded_rows(lat: pipeline.Latents, mu_CxNxL, boxes_CxNx4, rows) -> pipeline.Latents:
+def _occluded_rows(lat: ae_latents.Latents, mu_CxNxL, boxes_CxNx4, rows) -> ae_latents.Latents:
     """As _rows, each copy with its own box (an occluder shrank it) and the crop scale that goes with it."""
     out = _rows(lat, mu_CxNxL, rows)
     boxes = np.concatenate([b[rows] for b in boxes_CxNx4])
@@ -71,21 +71,21 @@ def _object(
     occluded: int = 0,
 ) -> dict:
     """{(C, split): SplitPoses} for one object."""
-    lat = pipeline.load_latents(run_dir, o, train_split)
+    lat = ae_latents.load_latents(run_dir, o, train_split)
     stored = pipeline.load_heads(run_dir, o)
     heads_cfg = heads.HeadsConfig(**stored.config["heads"])
     seed = int(stored.config.get("seed", 0))
     val_rows = np.flatnonzero(lat.is_val)
     # A stage like the heads' copies (another seed), so a second invocation reuses it.
-    _, selection = pipeline.load_augmented(run_dir, o, train_split, SELECTION_COPIES, SELECTION_SEED)
-    occl_path = pipeline.encode_occluded(run_dir, o, train_split, SELECTION_COPIES, SELECTION_SEED)
-    occl = pipeline.load_npz(occl_path, "occluded selection copies")
+    _, selection = heads_copies.load_augmented(run_dir, o, train_split, SELECTION_COPIES, SELECTION_SEED)
+    occl_path = heads_copies.encode_occluded(run_dir, o, train_split, SELECTION_COPIES, SELECTION_SEED)
+    occl = run_layout.load_npz(occl_path, "occluded selection copies")
     tests = {
         VALIDATION[0]: _rows(lat, lat.mu[None], val_rows),
         VALIDATION[1]: _rows(lat, selection, val_rows),
         VALIDATION[2]: _occluded_rows(lat, occl["mu"], occl["crop_box"], val_rows),
     }
-    tests.update({s: pipeline.load_latents(run_dir, o, s) for s in splits})
+    tests.update({s: ae_latents.load_latents(run_dir, o, s) for s in splits})
     fitted = {0: stored}
     for c in copies_list:
         cfg_c = dataclasses.replace(
@@ -96,7 +96,7 @@ def _object(
             augmented_occluded_copies=occluded,
         )
         t0 = time.time()
-        copies = pipeline.load_heads_copies(run_dir, o, train_split, cfg_c, seed)
+        copies = heads_copies.load_heads_copies(run_dir, o, train_split, cfg_c, seed)
         t_encode = time.time() - t0
         t0 = time.time()
         fit = readout.fit_heads(lat, ~lat.is_val, lat.is_val, cfg_c, obj_id=o, seed=seed, **copies)
@@ -139,7 +139,7 @@ def main(argv=None) -> int:
     if not copies_list or min(copies_list) < 1:
         ap.error(f"--copies: expected numbers >= 1, got {args.copies!r}")
     splits = [s for s in args.splits.split(",") if s]
-    objs = [int(o) for o in args.objects.split(",") if o] or pipeline.run_objects(args.run_dir)
+    objs = [int(o) for o in args.objects.split(",") if o] or run_layout.run_objects(args.run_dir)
     poses = {}
     for o in objs:
         figures = _object(

@@ -1,11 +1,11 @@
-"""Per-layer convolution gradients: lax's own against cvmljax.conv's CPU forms.
+"""Per-layer convolution gradients: lax's own against cvmljax.nn.conv's CPU forms.
 
 For every distinct convolution of an architecture at the paper's 128 px (as the step runs it:
 the fast decoder's 3x3 phase convs), times the forward, the input gradient and the filter
-gradient with lax's own forms, and the alternatives cvmljax.conv can use (the matmul
+gradient with lax's own forms, and the alternatives cvmljax.nn.conv can use (the matmul
 forward, the matmul and phase input gradients, the scanned and one-matmul patches filter
 gradients, Winograd's forward and joint gradients), and marks the form conv2d picks
-on CPU. This is the table behind cvmljax.conv's rules; run it to re-check them on a new CPU or
+on CPU. This is the table behind cvmljax.nn.conv's rules; run it to re-check them on a new CPU or
 jaxlib. Each figure is the median of --repeats calls of one jitted function.
 
     .venv/bin/python benchmarks/conv_grads.py --arch base --batch 32
@@ -16,16 +16,12 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import jax
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from cvmljax import conv  # noqa: E402
-from cvmljax.models import DECODER_WIDTHS, ENCODER_WIDTHS  # noqa: E402
+from cvmljax.nn import conv
+from cvmljax.nn.models import DECODER_WIDTHS, ENCODER_WIDTHS
 
 
 def layers(arch: str, size: int) -> list[tuple[str, int, int, int, int, int]]:

@@ -15,7 +15,7 @@ the depth read-out leaves any rotation read-out (cvml or codebook) with. Three f
   oracle   [c R_gt, w, h, s]: a perfect orientation code in place of mu (c makes its distances
            the size of mu's), what the best possible autoencoder would give the KNN;
   size_ratio  the size-ratio read-out (`train-heads --set depth_readout=size_ratio`,
-           cvmljax.readout.predict_depth): neighbours in [standardised mu, log(w / h)], each
+           cvmljax.pose.readout.predict_depth): neighbours in [standardised mu, log(w / h)], each
            neighbour's t_z times its box diagonal over the query's: depth from "same view,
            other size" instead of a neighbour at the same depth.
 
@@ -26,18 +26,17 @@ Prints a table per split, then `depth_ceiling SPLIT latent=A box=B oracle=C size
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from cvmljax.bopkit import bop
+from cvmljax.core import geometry
+from cvmljax.pose import readout
+from cvmljax.run import ae_latents, evaluate, learning_curve, run_layout
 
-from cvmljax import bop, evaluate, geometry, learning_curve, pipeline, readout  # noqa: E402
 
-
-def _features(kind: str, lat: pipeline.Latents, rot_scale: float) -> np.ndarray:
+def _features(kind: str, lat: ae_latents.Latents, rot_scale: float) -> np.ndarray:
     m = lat.meta
     full = readout.knn_features(lat.mu, m["crop_box"], m["crop_scale"])
     box = full[:, -3:]
@@ -58,10 +57,10 @@ def _typical_distance(x: np.ndarray, rng, pairs: int = 2000) -> float:
 
 def ceiling(run_dir: Path, obj_id: int, sizes, splits, seed: int = 0) -> dict:
     """{split: {kind: [accuracy per size]}}, plus the sizes used, for one object. The subsets are
-    the learning curve's (cvmljax.learning_curve.nested_subsets), then every training crop."""
+    the learning curve's (cvmljax.run.learning_curve.nested_subsets), then every training crop."""
     rng = np.random.default_rng([seed, obj_id])
-    train_lat = pipeline.load_latents(run_dir, obj_id, "train_pbr")
-    tests = {s: pipeline.load_latents(run_dir, obj_id, s) for s in splits}
+    train_lat = ae_latents.load_latents(run_dir, obj_id, "train_pbr")
+    tests = {s: ae_latents.load_latents(run_dir, obj_id, s) for s in splits}
     root = Path(train_lat.info["source_root"])
     info = bop.load_models_info(evaluate.models_dir_for(root) / "models_info.json")[obj_id]
     # A rotation code as far apart as the latents are: mu's typical pair distance over R's.
@@ -100,7 +99,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     sizes = sorted(int(s) for s in args.sizes.split(","))
     splits = [s for s in args.splits.split(",") if s]
-    results = {o: ceiling(args.run_dir, o, sizes, splits) for o in pipeline.run_objects(args.run_dir)}
+    results = {o: ceiling(args.run_dir, o, sizes, splits) for o in run_layout.run_objects(args.run_dir)}
     for s in splits:
         print(
             f"\n{s}: share of test instances with the translation error under 10 % of the diameter "

@@ -23,17 +23,15 @@ import json
 import os
 import platform
 import resource
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import jax
+import numpy as np
+from scipy.spatial.transform import Rotation
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-from scipy.spatial.transform import Rotation  # noqa: E402
-
-from cvmljax import atomic, geometry, heads, readout  # noqa: E402
+from cvmljax.core import atomic, geometry
+from cvmljax.pose import heads, readout
 
 MIN_PAPER_EPOCHS = 14 * 1001 + 1000  # 14 halvings of the lr, then the stop patience
 

@@ -1,13 +1,13 @@
 """Benchmark: the depth KNN against scikit-learn, and BOP19 scoring of a published results file.
 
 KNN (docs/method.md, Heads and KNN): 36,000 x 131 training features against 4,000 queries, every K in 1..19.
-  - cvmljax.knn.predict_all_k: one blocked 19-NN search, then every K from it;
+  - cvmljax.pose.knn.predict_all_k: one blocked 19-NN search, then every K from it;
   - scikit-learn KNeighborsRegressor(weights="distance"): one fit+predict (K = 19), and the
     reference's loop (refit and predict for each K in 1..19);
   and the largest difference between the two predictions over every K (they must agree).
   Features: clustered latents (like an AE's mu: 128 dims) plus box w, h (px) and scale s.
 
-BOP19: cvmljax.bop19.evaluate_results_file on ../shared/data/lmo/results/megapose-cnosfast_lmo-test.csv
+BOP19: cvmljax.bopkit.bop19.evaluate_results_file on ../shared/data/lmo/results/megapose-cnosfast_lmo-test.csv
   (AR_MSSD, AR_MSPD against the official 0.494118 / 0.606713) and its wall time; bop_toolkit's
   scripts are not installed here (their run time on this data is "tens of seconds" per the issue).
 
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cvmljax import knn
+from cvmljax.pose import knn
 
 OFFICIAL = {"bop19_average_recall_mssd": 0.494118, "bop19_average_recall_mspd": 0.606713}
 
@@ -70,7 +70,7 @@ def bench_knn(n_train: int, n_query: int, seed: int) -> None:
 
 
 def bench_bop19(lmo: Path) -> None:
-    from cvmljax import bop19
+    from cvmljax.bopkit import bop19
 
     csv = lmo / "results" / "megapose-cnosfast_lmo-test.csv"
     if not csv.is_file():

@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/pose_oracles.py runs/lmo [--splits lmo_real,lmo_twin]
 
 For every object of a pose run, the poses that `cvml evaluate` scores (RUN_DIR/obj_*/poses, the
-run's heads; cvmljax.pipeline.predict_split) are scored as predicted and with one part replaced
+run's heads; cvmljax.run.pipeline.predict_split) are scored as predicted and with one part replaced
 by its ground truth: the rotation, the whole translation, the depth t_z alone (the predicted 2D
 centre kept: t scaled along its ray), or the 2D centre alone (the predicted t_z kept). A part
 whose oracle row is far above the predicted row is the one that binds. Nothing is refitted; the
@@ -16,15 +16,12 @@ codebook, and the median |t_z error| / t_z.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from cvmljax import bop, evaluate, metrics, pipeline  # noqa: E402
+from cvmljax.bopkit import bop, metrics
+from cvmljax.run import evaluate, pipeline, run_layout
 
 ORACLES = ("predicted", "GT rotation", "GT translation", "GT depth", "GT centre")
 
@@ -67,7 +64,7 @@ def main(argv=None) -> int:
     parser.add_argument("run_dir", type=Path)
     parser.add_argument("--splits", default="lmo_real,lmo_twin")
     args = parser.parse_args(argv)
-    objects = pipeline.run_objects(args.run_dir)
+    objects = run_layout.run_objects(args.run_dir)
     for split in [s for s in args.splits.split(",") if s]:
         r = split_oracles(args.run_dir, split, objects)
         print(f"\n{split}: AP(ADD(S)) % with one part of the pose from the ground truth (cvml / codebook)")

@@ -1,4 +1,4 @@
-"""Inference speed of cvmljax.predictor.estimate_poses on this machine, per architecture.
+"""Inference speed of cvmljax.serve.predictor.estimate_poses on this machine, per architecture.
 
 Paper-size networks (128x128 crops, latent 128, full width) with random weights, paper-size
 heads, and a depth KNN over --knn-points random training features (36,000 ~ the 90 % training
@@ -20,17 +20,17 @@ import os
 import platform
 import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import jax
+import numpy as np
+from flax import nnx
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-from flax import nnx  # noqa: E402
-
-from cvmljax import atomic, heads, knn, models, network, readout  # noqa: E402
-from cvmljax import predictor as pred  # noqa: E402
-from cvmljax.config import ModelConfig  # noqa: E402
+from cvmljax.core import atomic, crop
+from cvmljax.core.config import ModelConfig
+from cvmljax.nn import models
+from cvmljax.pose import heads, knn, readout
+from cvmljax.serve import network
+from cvmljax.serve import predictor as pred
 
 K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 
@@ -90,7 +90,7 @@ def bench_arch(arch: str, image_size: int, knn_points: int, repeats: int, batch:
     part_crop = median_seconds(lambda: pred.cut_crops(image, box, image_size), repeats)
     part_net = median_seconds(lambda: pred.run_network(obj, crop1, box), repeats)
     part_knn = median_seconds(
-        lambda: readout.predict_depth(obj.depth, mu1, box, readout.crop_scale(box, image_size)), repeats
+        lambda: readout.predict_depth(obj.depth, mu1, box, crop.crop_scale(box, image_size)), repeats
     )
     batched = median_seconds(
         lambda: pred.estimate_poses(predictor, image, boxes, K, np.ones(batch, np.int64)), batch_repeats, warmup=1

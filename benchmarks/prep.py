@@ -24,7 +24,6 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 S = 128
 WARMUP = 5
@@ -42,7 +41,7 @@ def _random_poses(n: int, seed: int, distance_mm: float = 700.0):
 def _icosphere_mesh():
     import trimesh
 
-    from cvmljax import bop
+    from cvmljax.bopkit import bop
 
     sphere = trimesh.creation.icosphere(subdivisions=5, radius=60.0)  # 10,242 vertices, mm
     v = np.asarray(sphere.vertices)
@@ -86,8 +85,8 @@ def _target_worker(job, barrier, queue):
 def _crop_worker(job, barrier, queue):
     import cv2
 
-    from cvmljax import crop
-    from cvmljax.images import read_rgb
+    from cvmljax.core import crop
+    from cvmljax.core.images import read_rgb
 
     if job["pool"]:
         cv2.setNumThreads(1)
@@ -144,8 +143,8 @@ def _calibrate(worker, job: dict, seconds: float, cpu_ms: list) -> tuple[int, fl
 def _jpeg_images(lmo: Path, out: Path):
     import cv2
 
-    from cvmljax import bop
-    from cvmljax.images import read_rgb
+    from cvmljax.bopkit import bop
+    from cvmljax.core.images import read_rgb
 
     dataset = bop.load_dataset(lmo, "test")
     table = bop.gt_table(dataset)
@@ -193,7 +192,7 @@ def main(argv=None) -> int:
 
     crops = (float("nan"), float("nan"))
     if (lmo / "test_targets_bop19.json").is_file():
-        from cvmljax import bop
+        from cvmljax.bopkit import bop
 
         dataset = bop.load_dataset(lmo, "test")
         table = bop.gt_table(dataset)

@@ -1,11 +1,11 @@
 """Where one autoencoder training step spends its time: the HLO ops of the compiled step, by time.
 
-Traces cvmljax.train's jitted step with jax.profiler (one step after two warm-up steps), reads
+Traces cvmljax.training.train's jitted step with jax.profiler (one step after two warm-up steps), reads
 the perfetto trace's op events, and prints the time per kind (the jax primitive an op came
 from: conv_general_dilated, dot_general, expm1, ...) and the ops with the most time, each with
 its output shape and the source path XLA kept in its metadata. On this 2-core CPU two ops can
 run at once, so the summed op time may exceed the step's wall time. Used to find the slow
-convolution cases cvmljax.conv handles; run it again after a jaxlib upgrade.
+convolution cases cvmljax.nn.conv handles; run it again after a jaxlib upgrade.
 
     .venv/bin/python benchmarks/profile_step.py --arch resnet18 --batch 32 --top 25
     .venv/bin/python benchmarks/profile_step.py --demo
@@ -19,19 +19,14 @@ import dataclasses
 import gzip
 import json
 import re
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import jax
+import train_step  # benchmarks/train_step.py, beside this script
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import train_step  # noqa: E402  (benchmarks/train_step.py)
-
-from cvmljax import config as config_lib  # noqa: E402
+from cvmljax.core import config as config_lib
 
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT )?(%?[\w.\-]+) = (\S+) (\w[\w\-]*)\(")
 _OP_NAME = re.compile(r'op_name="([^"]*)"')

@@ -1,4 +1,4 @@
-"""Cost of the mesh refinement (cvmljax.refine) on this CPU, and of the ways to draw an outline.
+"""Cost of the mesh refinement (cvmljax.pose.refine) on this CPU, and of the ways to draw an outline.
 
 Per mesh of a BOP models folder (default: the built-in objects, rendered here): one pose's outline
 three ways (the refinement's point splat, cv2.fillPoly over every triangle, a pyrender silhouette
@@ -19,7 +19,9 @@ import time
 import cv2
 import numpy as np
 
-from cvmljax import bop, crop, geometry, refine
+from cvmljax.bopkit import bop
+from cvmljax.core import crop, geometry
+from cvmljax.pose import refine
 
 K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 W, H = 640, 480
@@ -113,7 +115,7 @@ def main() -> None:
         rows.append(row)
         print(" ".join(f"{k}={v:.1f}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
     if args.json:
-        from cvmljax import atomic
+        from cvmljax.core import atomic
 
         atomic.write_json(args.json, rows)
     print(json.dumps({k: float(np.median([r[k] for r in rows])) for k in rows[0] if k != "obj_id"}))

@@ -4,7 +4,7 @@
 
 The runs must hold the same objects and have encoded the same test crops (the same shard rows, in
 the same order; checked per object); typically the same preset with another `train.seed`. For each
-object and split, the poses that `cvml evaluate` scores (cvmljax.pipeline.predict_split, each run's
+object and split, the poses that `cvml evaluate` scores (cvmljax.run.pipeline.predict_split, each run's
 own heads) are combined:
 
 - rotations (each read-out): the chordal mean of the runs' rotations, each rotation first moved to
@@ -22,15 +22,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from cvmljax import atomic, bop, evaluate, geometry, metrics, pipeline, readout  # noqa: E402
+from cvmljax.bopkit import bop, metrics
+from cvmljax.core import atomic, geometry
+from cvmljax.pose import readout
+from cvmljax.run import evaluate, pipeline, run_layout
 
 READOUTS = ("cvml", "codebook")
 _ROW_KEYS = ("scene_id", "im_id", "inst_idx")
@@ -45,7 +44,7 @@ def _check_same_rows(poses: list, where: str) -> None:
 
 def align_to_symmetry(R_ref_Nx3x3, R_Nx3x3, R_sym_Sx3x3) -> np.ndarray:
     """Each R (N, 3, 3) replaced by its symmetry equivalent R S nearest to R_ref, over the object's
-    symmetry rotations S (S, 3, 3), the identity among them (cvmljax.metrics.symmetry_transformations)."""
+    symmetry rotations S (S, 3, 3), the identity among them (cvmljax.bopkit.metrics.symmetry_transformations)."""
     turned = np.einsum("nij,sjk->nsik", R_Nx3x3, R_sym_Sx3x3)  # (N, S, 3, 3)
     closeness = np.einsum("nij,nsij->ns", R_ref_Nx3x3, turned)  # trace(R_ref^T R S): larger is closer
     return turned[np.arange(len(R_Nx3x3)), np.argmax(closeness, axis=1)]
@@ -104,10 +103,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if len(args.runs) < 2:
         parser.error("give two or more runs")
-    objects = pipeline.run_objects(args.runs[0])
+    objects = run_layout.run_objects(args.runs[0])
     for run in args.runs[1:]:
-        if pipeline.run_objects(run) != objects:
-            parser.error(f"{run}: objects {pipeline.run_objects(run)}, the first run has {objects}")
+        if run_layout.run_objects(run) != objects:
+            parser.error(f"{run}: objects {run_layout.run_objects(run)}, the first run has {objects}")
     figures = {}
     for split in [s for s in args.splits.split(",") if s]:
         figures[split] = rows = split_rows(args.runs, split, objects)

@@ -31,12 +31,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from cvmljax import bop, crop, images, metrics, shards  # noqa: E402
-from cvmljax import predictor as predictor_lib  # noqa: E402
-from cvmljax.demo.steps import TWIN_DATASET  # noqa: E402
+from cvmljax.bopkit import bop, metrics
+from cvmljax.core import crop, images
+from cvmljax.data import shards
+from cvmljax.demo.steps import TWIN_DATASET
+from cvmljax.serve import predictor as predictor_lib
 
 VARIANTS = ("real", "twin", "real_obj_twin_bg", "twin_obj_real_bg", "real_obj_black")
 READOUTS = ("cvml", "codebook")

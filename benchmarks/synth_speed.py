@@ -11,15 +11,11 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from data_prep import objects, synth  # noqa: E402
+from data_prep import objects, synth
 
 
 def scene_rate(root: Path, recipe: str) -> float:

@@ -2,7 +2,7 @@
 frame, and --smooth against none (cvmljax.tracking.sequence.track_sequence on a data_prep.sequence scene).
 
 For each of gt-box, gt-box+smooth, follow, follow+smooth (and with --refine the same four with
-every pose refined with the sequence's meshes, cvmljax.refine): per object the median rotation and
+every pose refined with the sequence's meshes, cvmljax.pose.refine): per object the median rotation and
 translation errors, the frame-to-frame jitter (track_seq.pose_jitter: how far the estimated change
 between consecutive frames is from the true change), frames without a pose (and those among
 them where the object is >= 30 % visible), and frames/s. Then the issue's two ratios:
@@ -41,7 +41,7 @@ def main() -> None:
     parser.add_argument("--refine", action="store_true", help="also every run with the mesh refinement")
     args = parser.parse_args()
 
-    from cvmljax import predictor as pred
+    from cvmljax.serve import predictor as pred
     from cvmljax.tracking import sequence as track_seq
     from cvmljax.tracking import smooth as track_smooth
 

@@ -33,8 +33,10 @@ def random_predictor(model_cfg, obj_id: int, K, model_box, centre_px, depth_mm, 
     """A Predictor of one object with model_cfg's architecture, random weights, pinned centre and depth."""
     from flax import nnx
 
-    from cvmljax import heads, knn, models, network
-    from cvmljax import predictor as pred
+    from cvmljax.nn import models
+    from cvmljax.pose import heads, knn
+    from cvmljax.serve import network
+    from cvmljax.serve import predictor as pred
 
     model = models.build_autoencoder(model_cfg, nnx.Rngs(seed))
     L = model_cfg.latent_dim
@@ -67,10 +69,12 @@ def main() -> None:
     parser.add_argument("--nets", nargs="+", default=["demo", "lmo"], choices=["demo", "lmo"])
     args = parser.parse_args()
 
-    from cvmljax import bop, geometry, images, network
-    from cvmljax import config as ae_config
-    from cvmljax import predictor as pred
+    from cvmljax.bopkit import bop
+    from cvmljax.core import config as ae_config
+    from cvmljax.core import geometry, images
     from cvmljax.demo.presets import PRESETS
+    from cvmljax.serve import network
+    from cvmljax.serve import predictor as pred
     from cvmljax.tracking import boxes as track_boxes
     from cvmljax.tracking import loop as track_loop
     from cvmljax.tracking import mesh_overlay as mo

@@ -1,6 +1,6 @@
 """Images per second of one full autoencoder training step (forward, ELBO, backward, AdamW).
 
-Times cvmljax.train's own jitted step (augmentation off by default, as the PyTorch reference
+Times cvmljax.training.train's own jitted step (augmentation off by default, as the PyTorch reference
 has none; --augment [--augment-preset real] to include it) for each architecture, prints a table with the FLOPs per
 image and the fraction of the device's peak, and, when TORCH_REFERENCE_PYTHON names a Python
 with torch, runs ../shared/bench/torch_reference.py on the same configurations right after
@@ -11,7 +11,7 @@ matrix product (forward and backward; the zero taps of input-dilated convs, i.e.
 gradients of strided convs, not counted), elementwise work left out. "model" FLOPs are those of
 the nominal function: the plain decoder (upsample + 5x5 conv) and lax's own gradients; "exec"
 FLOPs those this device executes: the fast decoder (36 instead of 100 MACs per low-res pixel)
-and, on CPU, cvmljax.conv's forms (their real products; the phase form of a strided conv's
+and, on CPU, cvmljax.nn.conv's forms (their real products; the phase form of a strided conv's
 input gradient does 1.44x those of a 5x5 stride-2 conv; Winograd's batched matmuls 4-6.25x
 fewer than the direct conv, its transforms, elementwise, not counted).
 
@@ -38,7 +38,6 @@ import json
 import os
 import statistics
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -47,13 +46,11 @@ import jax
 import numpy as np
 from flax import nnx
 
+from cvmljax.core import atomic
+from cvmljax.core import config as config_lib
+from cvmljax.training import train as train_lib
+
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from cvmljax import atomic  # noqa: E402
-from cvmljax import config as config_lib  # noqa: E402
-from cvmljax import train as train_lib  # noqa: E402
-
 TORCH_REFERENCE = REPO.parent / "shared" / "bench" / "torch_reference.py"
 TORCH_ARCH = {"base": "base", "resnet18": "18", "resnet34": "34"}  # the reference has no AAE
 
@@ -71,7 +68,7 @@ def _sub_jaxprs(eqn):
 def count_macs(jaxpr, platform: str) -> int:
     """Multiply-adds of every conv_general_dilated and dot_general in a jaxpr (recursively).
 
-    Of a per-platform cond (jax.lax.platform_dependent, as in cvmljax.conv's gradients) only the
+    Of a per-platform cond (jax.lax.platform_dependent, as in cvmljax.nn.conv's gradients) only the
     branch that `platform` runs is counted; "default" selects the generic branch.
     """
     total = 0
@@ -159,7 +156,7 @@ def step_on_random_batch(cfg: config_lib.AEConfig):
 
 
 def bench_config(cfg: config_lib.AEConfig, warmup: int, steps: int) -> dict:
-    """Times cvmljax.train's step on random uint8 crops and targets; returns the figures."""
+    """Times cvmljax.training.train's step on random uint8 crops and targets; returns the figures."""
     step, state, data, host, key, mesh, bank = step_on_random_batch(cfg)
     batch = cfg.train.batch_size
 
@@ -248,13 +245,13 @@ def main(argv=None) -> int:
         "--background-prob",
         type=float,
         default=0.0,
-        help="include background replacement with this probability (cvmljax.background; default off)",
+        help="include background replacement with this probability (cvmljax.data.background; default off)",
     )
     p.add_argument(
         "--background-kind",
         default="photos",
         choices=config_lib.BACKGROUND_KINDS,
-        help="with --background-prob: the photo patch, or random clutter over it (cvmljax.clutter)",
+        help="with --background-prob: the photo patch, or random clutter over it (cvmljax.data.clutter)",
     )
     p.add_argument("--warmup", type=int, default=2, help="untimed steps, the first compiles (default 2)")
     p.add_argument("--steps", type=int, default=5, help="timed steps; the median is reported (default 5)")

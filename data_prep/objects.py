@@ -33,7 +33,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull
 
-from cvmljax import atomic, bop
+from cvmljax.bopkit import bop
+from cvmljax.core import atomic
 
 MODELS_DIRS = ("models", "models_eval")
 MAX_EDGE_MM = 6.0  # longest mesh edge: fine enough for the colour patterns

@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cvmljax import images
+from cvmljax.core import images
 
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png")
 MAX_SIDE = 1024  # larger photos are shrunk on load: walls are drawn at a few hundred pixels at most

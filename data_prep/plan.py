@@ -14,7 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cvmljax import bop, bop_results, shards, stages
+from cvmljax.bopkit import bop, bop_results
+from cvmljax.core import stages
+from cvmljax.data import shards
 
 IMAGE_SIZES = (32, 64, 128, 256)
 TARGET_WINDOWS = ("points", "bbox_obj")
@@ -285,7 +287,7 @@ def plan_dataset(root, split: str, obj_ids, out, options: PrepOptions, name: str
             "obj_id": plan.obj_id,
             "image_size": options.image_size,
             "has_targets": render,
-            "with_masks": render,  # training folders cut each crop's mask_visib too (cvmljax.background)
+            "with_masks": render,  # training folders cut each crop's mask_visib too (cvmljax.data.background)
             "source_root": str(root.resolve()),
             "source_fingerprint": fingerprint,
             "arguments": {

@@ -21,8 +21,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cvmljax import atomic, bop, crop, images, readout, shards
-from cvmljax.workers import end_with_parent
+from cvmljax.bopkit import bop
+from cvmljax.core import atomic, crop, images
+from cvmljax.core.workers import end_with_parent
+from cvmljax.data import shards
 from data_prep.plan import (
     MAX_EXAMPLES,
     ObjectPlan,
@@ -120,7 +122,7 @@ def _renderer():
 
 
 def _read_rgb_or_none(path) -> np.ndarray | None:
-    """The image as uint8 (H, W, 3) RGB, or None where cvmljax.images refuses it (a skipped sample)."""
+    """The image as uint8 (H, W, 3) RGB, or None where cvmljax.core.images refuses it (a skipped sample)."""
     try:
         return images.read_rgb(path)
     except images.ImageError:
@@ -180,7 +182,7 @@ def _make_shard(task: dict) -> dict:
                 raise crop.CropError(f"window {window} lies entirely outside the {w}x{h} image {path}")
             crops[j] = crop.crop_and_resize(image, window, S)
             samples["crop_window"][j] = window
-            samples["crop_scale"][j] = readout.crop_scale(samples["crop_box"][j], S)[0]
+            samples["crop_scale"][j] = crop.crop_scale(samples["crop_box"][j], S)[0]
             if targets is not None:
                 renderer = _renderer()
                 R, t, K = samples["cam_R_m2c"][j], samples["cam_t_m2c"][j], samples["K"][j]
@@ -299,7 +301,7 @@ class _Photos:
 
 def background_patches(bank, obj_id: int, size: int) -> np.ndarray:
     """BACKGROUND_PATCHES photo patches (uint8 P x S x S x 3) of a photo bank for one object's
-    folder, seeded by the object id: what cvmljax.background pastes the object over."""
+    folder, seeded by the object id: what cvmljax.data.background pastes the object over."""
     rng = np.random.default_rng([BACKGROUND_SEED, int(obj_id)])
     return np.stack([bank.patch(rng, size, size) for _ in range(BACKGROUND_PATCHES)])
 
@@ -359,7 +361,7 @@ def prep_dataset(
 ) -> PrepReport:
     """Prepare shards of (root, split) for each object id (all objects when empty).
 
-    Writes <out>/<dataset>/<split>/obj_XXXXXX/s<S>/; see cvmljax.shards for the format.
+    Writes <out>/<dataset>/<split>/obj_XXXXXX/s<S>/; see cvmljax.data.shards for the format.
     workers: processes (default all cores); num_shards / shard_index: run only the shards
     i with i % num_shards == shard_index (one piece of an array job); backgrounds: a folder of
     photographs for the training folders' background patches (default: the default photo bank;

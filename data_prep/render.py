@@ -33,7 +33,7 @@ import pyrender  # noqa: E402
 import trimesh  # noqa: E402
 from pyrender.shader_program import ShaderProgramCache  # noqa: E402
 
-from cvmljax import bop  # noqa: E402
+from cvmljax.bopkit import bop  # noqa: E402
 from data_prep.scene import Extra, Light, Material  # noqa: E402
 
 ZNEAR_MM = 10.0

@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cvmljax import bop
+from cvmljax.bopkit import bop
 from data_prep import layouts, rooms
 from data_prep import objects as objects_lib
 from data_prep.layouts import HEIGHT, TRAIN_DEPTH_MM, WIDTH

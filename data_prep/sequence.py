@@ -40,7 +40,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cvmljax import atomic, bop, bop_results
+from cvmljax.bopkit import bop, bop_results
+from cvmljax.core import atomic
 from data_prep import layouts, rooms, scene_job, synth
 from data_prep import objects as objects_lib
 from data_prep.photos import PhotoBank

@@ -47,8 +47,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cvmljax import atomic, bop
-from cvmljax.workers import end_with_parent
+from cvmljax.bopkit import bop
+from cvmljax.core import atomic
+from cvmljax.core.workers import end_with_parent
 from data_prep import objects as objects_lib
 from data_prep import rooms
 from data_prep.layouts import HEIGHT, WIDTH

@@ -47,7 +47,7 @@ def train_shard(tiny_dataset, tmp_path_factory) -> Path:
     patches; read-only for the tests that train on it."""
     from pose_run_fixture import OBJ, SIZE
 
-    from cvmljax import shards
+    from cvmljax.data import shards
     from data_prep import plan, prep
 
     out = tmp_path_factory.mktemp("train_shard")

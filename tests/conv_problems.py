@@ -5,7 +5,7 @@ Import with `from conv_problems import conv_problem`.
 
 import jax
 
-from cvmljax import conv
+from cvmljax.nn import conv
 
 
 def conv_problem(h, w, c, o, k, stride, pad, dtype, seed=0, batch=2):

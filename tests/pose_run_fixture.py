@@ -22,7 +22,7 @@ SPLITS = ("train_pbr", "test", "test_lmo")
 
 
 def ae_config():
-    from cvmljax import config
+    from cvmljax.core import config
 
     return config.with_overrides(
         config.tiny(),
@@ -36,14 +36,15 @@ def ae_config():
 
 
 def heads_config():
-    from cvmljax import heads
+    from cvmljax.pose import heads
 
     return dataclasses.replace(heads.tiny(), max_epochs=300, epochs_per_chunk=300)
 
 
 @pytest.fixture(scope="session")
 def tiny_pose_run(tiny_dataset, tmp_path_factory) -> SimpleNamespace:
-    from cvmljax import evaluate, pipeline, shards
+    from cvmljax.data import shards
+    from cvmljax.run import ae_latents, evaluate, pipeline
     from data_prep import plan, prep
 
     root = Path(tiny_dataset)
@@ -61,10 +62,10 @@ def tiny_pose_run(tiny_dataset, tmp_path_factory) -> SimpleNamespace:
         for o in (OBJ, OTHER_OBJ)
         if (split, o) != ("train_pbr", OTHER_OBJ)
     }
-    pipeline.train_ae(run_dir, OBJ, shard[("train_pbr", OBJ)], ae_config())
+    ae_latents.train_ae(run_dir, OBJ, shard[("train_pbr", OBJ)], ae_config())
     for split in SPLITS:
         # One batch size for every split: one encoder compile.
-        pipeline.encode_split(run_dir, OBJ, shard[(split, OBJ)], split, batch_size=2)
+        ae_latents.encode_split(run_dir, OBJ, shard[(split, OBJ)], split, batch_size=2)
     pipeline.train_heads(run_dir, OBJ, heads_config())
     reports = {
         split: evaluate.evaluate_run(run_dir, split, crops_per_object=4, images=2) for split in ("test", "test_lmo")

@@ -1,4 +1,4 @@
-"""Autoencoders trained side by side (cvmljax.ae_pool): the layout, real worker processes,
+"""Autoencoders trained side by side (cvmljax.run.ae_pool): the layout, real worker processes,
 their results and errors, run.json written once."""
 
 from __future__ import annotations
@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from pose_run_fixture import ae_config
 
-from cvmljax import ae_pool, pipeline, train
-from cvmljax import config as ae_config_lib
+from cvmljax.core import config as ae_config_lib
+from cvmljax.run import ae_pool, run_layout
+from cvmljax.training import train
 
 
 def test_rounds_give_each_job_its_own_cpus():
@@ -34,7 +35,7 @@ def test_rounds_give_each_job_its_own_cpus():
 def _weights(run_dir, obj_id):
     from flax import nnx
 
-    model, _ = train.load_autoencoder(pipeline.ae_dir(run_dir, obj_id))
+    model, _ = train.load_autoencoder(run_layout.ae_dir(run_dir, obj_id))
     return [np.asarray(x) for x in jax.tree.leaves(nnx.state(model))]
 
 
@@ -58,17 +59,17 @@ def test_side_by_side_workers_train_resume_and_agree(train_shard, tmp_path):
     )
     assert sorted(done) == [(2, "max_epochs", 1), (7, "max_epochs", 1)]
     assert set(results) == {2, 7}
-    assert results[2].run_dir == pipeline.ae_dir(run, 2) and len(results[2].history) == 1
-    info = json.loads((run / pipeline.RUN_JSON).read_text())
+    assert results[2].run_dir == run_layout.ae_dir(run, 2) and len(results[2].history) == 1
+    info = json.loads((run / run_layout.RUN_JSON).read_text())
     assert info["objects"] == [2, 7] and set(info["ae"]) == {"2", "7"}
     # Same crops, config and layout (one thread each): the same weights, bit for bit.
     for a, b in zip(_weights(run, 2), _weights(run, 7)):
         np.testing.assert_array_equal(a, b)
     # Finished runs are found, not retrained.
-    lines = (pipeline.ae_dir(run, 2) / "metrics.jsonl").read_text()
+    lines = (run_layout.ae_dir(run, 2) / "metrics.jsonl").read_text()
     again = ae_pool.train_autoencoders(run, [(2, train_shard), (7, train_shard)], cfg, parallel=True, cpus=_two_cpus())
     assert {o: r.stop_reason for o, r in again.items()} == {2: "max_epochs", 7: "max_epochs"}
-    assert (pipeline.ae_dir(run, 2) / "metrics.jsonl").read_text() == lines
+    assert (run_layout.ae_dir(run, 2) / "metrics.jsonl").read_text() == lines
 
 
 def test_a_failing_worker_is_one_line_naming_the_object(train_shard, tmp_path):
@@ -79,7 +80,7 @@ def test_a_failing_worker_is_one_line_naming_the_object(train_shard, tmp_path):
     with pytest.raises(ae_pool.AEPoolError, match=r"obj 3 autoencoder .*PipelineError: .*crops are 32 px") as err:
         ae_pool._run_round(tmp_path, [(3, train_shard)], [tuple(_two_cpus()[:1])], wrong, tqdm(disable=True), None)
     assert "\n" not in str(err.value)
-    with pytest.raises(pipeline.PipelineError, match="crops are 32 px"):  # the parent refuses it first
+    with pytest.raises(run_layout.PipelineError, match="crops are 32 px"):  # the parent refuses it first
         ae_pool.train_autoencoders(tmp_path, [(3, train_shard)], wrong)
 
 

@@ -1,4 +1,4 @@
-"""cvmljax.atomic: whole files or nothing, readable modes, one writer per kind of file."""
+"""cvmljax.core.atomic: whole files or nothing, readable modes, one writer per kind of file."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from cvmljax import atomic, shards
+from cvmljax.core import atomic
+from cvmljax.data import shards
 
 
 def test_each_writer_round_trips(tmp_path):

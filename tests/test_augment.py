@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cvmljax import augment
-from cvmljax.augment import apply_params, augment_batch, sample_params
+from cvmljax.data import augment
+from cvmljax.data.augment import apply_params, augment_batch, sample_params
 
 SIDE = 16
 

@@ -6,7 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cvmljax import augment_real, config
+from cvmljax.core import config
+from cvmljax.data import augment_real
 
 SIDE = 32
 

@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from cvmljax import augmented_latents, config, encode, models
+from cvmljax.core import config
+from cvmljax.nn import models
+from cvmljax.training import augmented_latents, encode
 
 
 @pytest.fixture(scope="module")

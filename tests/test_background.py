@@ -12,7 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cvmljax import background, batches, checkpoint, config, pipeline, shards, train
+from cvmljax.core import config
+from cvmljax.data import background, batches, shards
+from cvmljax.run import ae_latents, run_layout
+from cvmljax.training import checkpoint, train
 
 SIDE, P = 16, 5
 
@@ -85,7 +88,7 @@ def test_training_with_backgrounds_refuses_shards_without_masks(tmp_path):
 def test_the_train_step_replaces_backgrounds_of_inputs_only(tmp_path):
     """Same batch and key: background_prob 1 changes the loss (inputs), while a batch whose masks
     are all object leaves it as p = 0 does (the targets were never touched)."""
-    from cvmljax.sharding import make_mesh
+    from cvmljax.data.sharding import make_mesh
 
     cfg0 = config.with_overrides(config.tiny(), "train.augment=false")
     cfg1 = config.with_overrides(cfg0, "train.background_prob=1.0")
@@ -120,8 +123,8 @@ def test_an_autoencoder_run_trains_on_preps_masks_and_patches(train_shard, tmp_p
     cfg = config.with_overrides(
         ae_config(), "train.background_prob=0.5", "train.background_kind=clutter", "train.lr_schedule=cosine"
     )
-    result = pipeline.train_ae(tmp_path, OBJ, train_shard, cfg)
+    result = ae_latents.train_ae(tmp_path, OBJ, train_shard, cfg)
     assert result.stop_reason == "max_epochs" and np.isfinite(result.best_val_loss)
-    trained = checkpoint.read_config(pipeline.ae_dir(tmp_path, OBJ)).train
+    trained = checkpoint.read_config(run_layout.ae_dir(tmp_path, OBJ)).train
     assert trained.background_prob == 0.5 and trained.background_kind == "clutter"
     assert trained.lr_schedule == "cosine"

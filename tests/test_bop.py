@@ -1,4 +1,4 @@
-"""cvmljax.bop: the real LM-O files, writer -> reader round trips, one clear error per bad input."""
+"""cvmljax.bopkit.bop: the real LM-O files, writer -> reader round trips, one clear error per bad input."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cvmljax import atomic, bop, bop_results
+from cvmljax.bopkit import bop, bop_results
+from cvmljax.core import atomic
 
 K_LM = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 

@@ -8,7 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from cvmljax import atomic, bop, bop19, cli
+from cvmljax import cli
+from cvmljax.bopkit import bop, bop19
+from cvmljax.core import atomic
 
 FX = 572.4114
 K = np.array([[FX, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])

@@ -1,4 +1,4 @@
-"""Procedural clutter (cvmljax.clutter) and background replacement of kind "clutter": shapes
+"""Procedural clutter (cvmljax.data.clutter) and background replacement of kind "clutter": shapes
 painted where and in the order their parameters say, parameters in range and per sample,
 p = 0 the identity, the object's pixels kept and only the others changed."""
 
@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cvmljax import background, clutter, config
+from cvmljax.core import config
+from cvmljax.data import background, clutter
 
 SIDE = 32
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cvmljax import codebook
+from cvmljax.pose import codebook
 
 
 def embed(R_Nx3x3, dim=64, seed=0):

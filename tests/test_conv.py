@@ -1,4 +1,4 @@
-"""cvmljax.conv: the CPU gradient forms equal lax's convolution gradients."""
+"""cvmljax.nn.conv: the CPU gradient forms equal lax's convolution gradients."""
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conv_problems import conv_problem as _problem
 
-from cvmljax import conv
+from cvmljax.nn import conv
 
 
 def _lax_grads(x, kernel, stride, pad, dy):

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cvmljax import crop
+from cvmljax.core import crop
 
 
 @pytest.mark.parametrize(

@@ -134,7 +134,7 @@ def _ae_stage_after(tmp_path, before_cfg, after_cfg, before_record_edit=None):
     returns (whether the folder survived until training, the stage's lines)."""
     import types
 
-    from cvmljax import atomic, stages
+    from cvmljax.core import atomic, stages
     from cvmljax.demo import steps
 
     run_dir = tmp_path / "ae"
@@ -156,7 +156,7 @@ def _ae_stage_after(tmp_path, before_cfg, after_cfg, before_record_edit=None):
 
 
 def test_ae_stage_keeps_runs_of_the_same_config_and_continues_longer_ones(tmp_path):
-    from cvmljax import config
+    from cvmljax.core import config
 
     cfg = config.with_overrides(config.demo(), "train.max_epochs=12")
 
@@ -194,7 +194,7 @@ def test_ae_stage_stopped_mid_training_resumes_next_time(tmp_path):
     checkpoint instead of wiping the folder; another config still trains afresh."""
     import types
 
-    from cvmljax import config
+    from cvmljax.core import config
     from cvmljax.demo import steps
 
     cfg = config.with_overrides(config.demo(), "train.max_epochs=12")
@@ -228,7 +228,7 @@ def test_present_targets_keeps_images_on_disk(lmo_root, tmp_path):
     path, kept, listed = demo.present_targets(
         lmo_root, "test", lmo_root / "test_targets_bop19.json", tmp_path / "t.json"
     )
-    from cvmljax import bop
+    from cvmljax.bopkit import bop
 
     t = bop.load_test_targets(path)
     assert listed == 1445 and 0 < kept < listed

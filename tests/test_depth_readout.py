@@ -1,11 +1,12 @@
-"""The depth read-outs (cvmljax.knn.DEPTH_READOUTS): the reference's KNN and the size-ratio one."""
+"""The depth read-outs (cvmljax.pose.knn.DEPTH_READOUTS): the reference's KNN and the size-ratio one."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from cvmljax import geometry, heads, knn, readout
+from cvmljax.core import crop, geometry
+from cvmljax.pose import heads, knn, readout
 
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 
@@ -25,7 +26,7 @@ def _pinhole_samples(rng, n, depths, views=8, latent_dim=6):
         "cam_t_m2c": t,
         "K": np.repeat(K[None], n, axis=0),
         "crop_box": boxes,
-        "crop_scale": readout.crop_scale(boxes, 64),
+        "crop_scale": crop.crop_scale(boxes, 64),
     }
     return codes[view] + rng.normal(0.0, 0.01, (n, latent_dim)), meta, t_z
 
@@ -52,16 +53,16 @@ def test_size_ratio_features_ignore_box_size_but_not_shape():
     mu = np.random.default_rng(1).normal(size=(3, 4))
     scale = np.full(4, 2.0)
     boxes = np.array([[0.0, 0.0, 40.0, 20.0], [5.0, 5.0, 80.0, 40.0], [0.0, 0.0, 20.0, 40.0]])
-    f = readout.depth_features("size_ratio", mu, boxes, readout.crop_scale(boxes, 64), scale)
+    f = readout.depth_features("size_ratio", mu, boxes, crop.crop_scale(boxes, 64), scale)
     np.testing.assert_allclose(f[:, :4], mu / 2.0)
     assert f[0, 4] == pytest.approx(f[1, 4]) and f[0, 4] == pytest.approx(-f[2, 4])
     assert f[0, 4] == pytest.approx(readout.ASPECT_WEIGHT * np.log(2.0))
-    ref = readout.depth_features("reference", mu, boxes, readout.crop_scale(boxes, 64))
-    np.testing.assert_array_equal(ref, readout.knn_features(mu, boxes, readout.crop_scale(boxes, 64)))
+    ref = readout.depth_features("reference", mu, boxes, crop.crop_scale(boxes, 64))
+    np.testing.assert_array_equal(ref, readout.knn_features(mu, boxes, crop.crop_scale(boxes, 64)))
     with pytest.raises(readout.ReadoutError, match="expected one of"):
-        readout.depth_features("box", mu, boxes, readout.crop_scale(boxes, 64))
+        readout.depth_features("box", mu, boxes, crop.crop_scale(boxes, 64))
     with pytest.raises(readout.ReadoutError, match="needs mu_scale"):
-        readout.depth_features("size_ratio", mu, boxes, readout.crop_scale(boxes, 64))
+        readout.depth_features("size_ratio", mu, boxes, crop.crop_scale(boxes, 64))
 
 
 def test_a_size_ratio_model_saves_and_loads_with_its_kind(tmp_path):

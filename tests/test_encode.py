@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from cvmljax import config, encode, models
+from cvmljax.core import config
+from cvmljax.nn import models
+from cvmljax.training import encode
 
 
 @pytest.fixture(scope="module")

@@ -1,9 +1,10 @@
-"""The LineMod report's error medians (cvmljax.evaluate.linemod_report) on poses with known errors."""
+"""The LineMod report's error medians (cvmljax.run.evaluate.linemod_report) on poses with known errors."""
 
 import numpy as np
 
-from cvmljax import bop, evaluate
-from cvmljax.readout import READOUTS, SplitPoses
+from cvmljax.bopkit import bop
+from cvmljax.pose.readout import READOUTS, SplitPoses
+from cvmljax.run import evaluate
 
 
 def _poses(t_est, t_gt, obj_id=1):

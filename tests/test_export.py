@@ -1,4 +1,4 @@
-"""cvmljax.export and the export / predict commands: identical poses from the run directory, the
+"""cvmljax.serve.export and the export / predict commands: identical poses from the run directory, the
 exported folder (model code) and the serialized jax.export artifacts; refusal of other format
 versions, missing and truncated files; the CLI's outputs and its errors."""
 
@@ -13,10 +13,12 @@ import numpy as np
 import pytest
 from test_predictor import BOXES, K_TEST, OBJ_IDS, build_run  # noqa: E402  (shared fixtures' builder)
 
-from cvmljax import atomic, cli, export, images
-from cvmljax import predictor as pred
+from cvmljax import cli
 from cvmljax.commands import export as export_cmd
 from cvmljax.commands import predict as predict_cmd
+from cvmljax.core import atomic, images
+from cvmljax.serve import export
+from cvmljax.serve import predictor as pred
 
 
 @pytest.fixture(scope="session")

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from cvmljax import geometry, heads, readout
+from cvmljax.core import geometry
+from cvmljax.pose import heads, readout
 
 # Every training test uses 800 training and 200 validation rows and max_epochs = EPOCHS, so the
 # jitted loop compiles once per loss kind (its shapes are the compile key).
@@ -274,7 +275,7 @@ def fake_meta(n, seed=0):
 
 
 class _Latents:
-    """What readout.fit_heads reads of a pipeline.Latents: mu, the shard metadata, the info."""
+    """What readout.fit_heads reads of a ae_latents.Latents: mu, the shard metadata, the info."""
 
     def __init__(self, mu, meta, info):
         self.mu, self.meta, self.info = mu, meta, info

@@ -1,4 +1,4 @@
-"""cvmljax.images.read_rgb: the one image reader refuses what would give a pose from garbage."""
+"""cvmljax.core.images.read_rgb: the one image reader refuses what would give a pose from garbage."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cvmljax import atomic, images
+from cvmljax.core import atomic, images
 
 
 def _photo(h=48, w=64):

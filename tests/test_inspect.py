@@ -1,4 +1,4 @@
-"""`cvml inspect` and cvmljax.dataset_preview on the real LM-O data and on a tiny written dataset."""
+"""`cvml inspect` and cvmljax.viz.dataset_preview on the real LM-O data and on a tiny written dataset."""
 
 from __future__ import annotations
 
@@ -8,8 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
-from cvmljax import bop, cli, dataset_preview
-from cvmljax.geometry import box_corners, project_points
+from cvmljax import cli
+from cvmljax.bopkit import bop
+from cvmljax.core.geometry import box_corners, project_points
+from cvmljax.viz import dataset_preview
 
 
 def test_inspect_prints_the_table(lmo_root, capsys):

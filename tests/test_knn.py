@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from sklearn.neighbors import KNeighborsRegressor
 
-from cvmljax import knn
-from cvmljax.knn import (
+from cvmljax.pose import knn
+from cvmljax.pose.knn import (
     KnnDepthModel,
     KnnError,
     distance_weighted_mean,
@@ -43,7 +43,7 @@ def _data(rng, n=600, q=120, f=131):
 
 def _exact_ties_at_boundary(x, queries, k):
     """Rows where points at exactly the k-th distance are both inside and outside the k set:
-    there, which of them count is a free choice (see cvmljax.knn's docstring)."""
+    there, which of them count is a free choice (see cvmljax.pose.knn's docstring)."""
     d = np.sqrt(((queries[:, None, :] - x[None, :, :]) ** 2).sum(-1))
     s = np.sort(d, axis=1)
     kth = s[:, k - 1 : k]

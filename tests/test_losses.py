@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cvmljax.losses import elbo_loss, kl_divergence, reconstruction_sse
+from cvmljax.nn.losses import elbo_loss, kl_divergence, reconstruction_sse
 
 
 def _example():

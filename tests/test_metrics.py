@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from cvmljax import metrics
-from cvmljax.bop import ModelInfo
+from cvmljax.bopkit import metrics
+from cvmljax.bopkit.bop import ModelInfo
 
 K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 

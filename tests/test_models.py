@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from cvmljax.config import AEConfig, ConfigError, ModelConfig, demo, paper, tiny, with_overrides
-from cvmljax.models import build_autoencoder, count_params
+from cvmljax.core.config import AEConfig, ConfigError, ModelConfig, demo, paper, tiny, with_overrides
+from cvmljax.nn.models import build_autoencoder, count_params
 
 TABLE_3 = {
     "base": 27_774_211,
@@ -162,7 +162,7 @@ def test_fast_decoder_is_exact_in_float64():
     script = textwrap.dedent("""
         import jax, jax.numpy as jnp, numpy as np
         from flax import nnx
-        from cvmljax.models import UpConv
+        from cvmljax.nn.models import UpConv
         rng = np.random.default_rng(0)
         x = jnp.asarray(rng.normal(size=(2, 5, 6, 3)))
         results = []

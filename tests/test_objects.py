@@ -10,7 +10,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import pdist
 
-from cvmljax import bop
+from cvmljax.bopkit import bop
 from data_prep import objects
 
 

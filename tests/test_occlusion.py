@@ -1,4 +1,4 @@
-"""Occluders that shrink the visible box, cut at full resolution (cvmljax.occlusion)."""
+"""Occluders that shrink the visible box, cut at full resolution (cvmljax.data.occlusion)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from cvmljax import atomic, bop, occlusion
+from cvmljax.bopkit import bop
+from cvmljax.core import atomic
+from cvmljax.data import occlusion
 
 H, W = 240, 320
 X0, X1, Y0, Y1 = 60, 139, 80, 129  # the object's visible pixels, inclusive

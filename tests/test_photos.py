@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cvmljax.images import ImageError, read_rgb
+from cvmljax.core.images import ImageError, read_rgb
 from data_prep.photos import DEFAULT_PHOTOS, PhotoBank, PhotoBankError, default_photo_paths
 
 

@@ -10,7 +10,11 @@ import numpy as np
 import pytest
 from pose_run_fixture import tiny_pose_run  # noqa: F401  (session fixture)
 
-from cvmljax import atomic, bop, geometry, pipeline, readout, refine_run, shards, stages
+from cvmljax.bopkit import bop
+from cvmljax.core import atomic, geometry, stages
+from cvmljax.data import shards
+from cvmljax.pose import readout
+from cvmljax.run import ae_latents, heads_copies, pipeline, refine_run, run_layout
 
 
 def _is_rotation(R):
@@ -26,7 +30,7 @@ def test_stages_write_the_run_layout(tiny_pose_run):
     assert set(info["shard_dirs"]) == {"train_pbr", "test", "test_lmo"}
     assert info["versions"]["jax"]
     for split in ("train_pbr", "test", "test_lmo"):
-        lat = pipeline.load_latents(run, o, split)
+        lat = ae_latents.load_latents(run, o, split)
         data = shards.open_shards(tiny_pose_run.shard[(split, o)])
         assert lat.mu.shape == (len(data), 128) and lat.mu.dtype == np.float32
         assert np.all(np.isfinite(lat.mu))
@@ -34,12 +38,12 @@ def test_stages_write_the_run_layout(tiny_pose_run):
             np.testing.assert_array_equal(lat.meta[name], data.meta[name])
         # Only a training split (targets rendered) carries the AE's validation rows.
         assert (lat.is_val is not None) == (split == "train_pbr")
-    lat = pipeline.load_latents(run, o, "train_pbr")
+    lat = ae_latents.load_latents(run, o, "train_pbr")
     data = shards.open_shards(tiny_pose_run.shard[("train_pbr", o)])
-    cfg = pipeline.ae_config_of(run, o)
+    cfg = ae_latents.ae_config_of(run, o)
     _, val_idx = data.split(seed=cfg.train.seed, val_fraction=cfg.train.val_fraction)
     np.testing.assert_array_equal(np.flatnonzero(lat.is_val), val_idx)
-    folder = pipeline.heads_dir(run, o)
+    folder = run_layout.heads_dir(run, o)
     for name in pipeline.HEADS_FILES + ("curves.png",):
         assert (folder / name).is_file(), name
     summary = json.loads((folder / "heads_config.json").read_text())
@@ -54,11 +58,11 @@ def _mtimes(paths):
 
 def test_rerun_skips_finished_stages_and_redoes_changed_ones(tiny_pose_run):
     run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
-    lat = pipeline.latents_path(run, o, "test")
-    heads_files = [pipeline.heads_dir(run, o) / n for n in pipeline.HEADS_FILES]
-    poses = pipeline.poses_path(run, o, "test")
+    lat = run_layout.latents_path(run, o, "test")
+    heads_files = [run_layout.heads_dir(run, o) / n for n in pipeline.HEADS_FILES]
+    poses = run_layout.poses_path(run, o, "test")
     before = _mtimes([lat, poses, *heads_files])
-    pipeline.encode_split(run, o, tiny_pose_run.shard[("test", o)], "test", batch_size=2)
+    ae_latents.encode_split(run, o, tiny_pose_run.shard[("test", o)], "test", batch_size=2)
     pipeline.train_heads(run, o, tiny_pose_run.heads_cfg)
     first = pipeline.predict_split(run, o, "test")
     assert _mtimes([lat, poses, *heads_files]) == before
@@ -67,7 +71,7 @@ def test_rerun_skips_finished_stages_and_redoes_changed_ones(tiny_pose_run):
     # config redoes them again (the fingerprint is of the config, not of "has run once").
     changed = dataclasses.replace(tiny_pose_run.heads_cfg, max_epochs=50)
     pipeline.train_heads(run, o, changed)
-    assert json.loads((pipeline.heads_dir(run, o) / "heads_config.json").read_text())["heads"]["max_epochs"] == 50
+    assert json.loads((run_layout.heads_dir(run, o) / "heads_config.json").read_text())["heads"]["max_epochs"] == 50
     pipeline.predict_split(run, o, "test")
     assert poses.stat().st_mtime_ns != before[poses]
     pipeline.train_heads(run, o, tiny_pose_run.heads_cfg)
@@ -80,7 +84,7 @@ def test_rerun_skips_finished_stages_and_redoes_changed_ones(tiny_pose_run):
 def test_predict_split_gives_every_readout_with_one_translation(tiny_pose_run):
     run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
     poses = pipeline.predict_split(run, o, "test_lmo")
-    n = len(pipeline.load_latents(run, o, "test_lmo"))
+    n = len(ae_latents.load_latents(run, o, "test_lmo"))
     assert set(poses.R) == set(readout.READOUTS)
     for r in readout.READOUTS:
         assert poses.R[r].shape == (n, 3, 3) and _is_rotation(poses.R[r])
@@ -88,7 +92,7 @@ def test_predict_split_gives_every_readout_with_one_translation(tiny_pose_run):
     assert np.allclose(poses.R["mean_rotation"], poses.R["mean_rotation"][0])
     assert not np.allclose(poses.R["chance"], poses.R["cvml"])
     # The codebook answers with training rotations only.
-    train = pipeline.load_latents(run, o, "train_pbr")
+    train = ae_latents.load_latents(run, o, "train_pbr")
     R_train = train.meta["cam_R_m2c"][~train.is_val]
     for R in poses.R["codebook"]:
         assert np.min(np.abs(R_train - R).max(axis=(1, 2))) < 1e-5
@@ -97,7 +101,7 @@ def test_predict_split_gives_every_readout_with_one_translation(tiny_pose_run):
 def test_translation_uses_the_test_camera(tiny_pose_run):
     """Eq. 5-6 with the sample's own K, and t_z scaled by the focal-length ratio (docs/method.md, Heads and KNN)."""
     run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
-    lat = pipeline.load_latents(run, o, "test")
+    lat = ae_latents.load_latents(run, o, "test")
     fitted = pipeline.load_heads(run, o)
     base = readout.estimate_poses(lat, fitted, o, "test")
     K2 = lat.meta["K"].copy()
@@ -131,9 +135,9 @@ def test_symmetry_aware_heads_on_a_symmetric_object(tiny_pose_run, tmp_path):
     import shutil
 
     other = tmp_path / "run"
-    shutil.copytree(pipeline.obj_dir(run, o), pipeline.obj_dir(other, 4))
-    lat_path = pipeline.latents_path(other, 4, "train_pbr")
-    from cvmljax import encode
+    shutil.copytree(run_layout.obj_dir(run, o), run_layout.obj_dir(other, 4))
+    lat_path = run_layout.latents_path(other, 4, "train_pbr")
+    from cvmljax.training import encode
 
     mu, meta = encode.load_latents(lat_path)
     meta["obj_id"] = np.full(len(mu), 4)
@@ -152,12 +156,12 @@ def test_heads_on_augmented_copies(tiny_pose_run, tmp_path):
 
     run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
     other = tmp_path / "run"
-    shutil.copytree(pipeline.obj_dir(run, o), pipeline.obj_dir(other, o))
+    shutil.copytree(run_layout.obj_dir(run, o), run_layout.obj_dir(other, o))
     cfg = dataclasses.replace(tiny_pose_run.heads_cfg, augmented_copies=2, max_epochs=20)
     folder = pipeline.train_heads(other, o, cfg, train_split="train_pbr")
-    path = pipeline.augmented_latents_path(other, o, "train_pbr", 2, 0)
-    lat = pipeline.load_latents(other, o, "train_pbr")
-    mu = pipeline.load_npz(path, "augmented latents")["mu"]
+    path = run_layout.augmented_latents_path(other, o, "train_pbr", 2, 0)
+    lat = ae_latents.load_latents(other, o, "train_pbr")
+    mu = run_layout.load_npz(path, "augmented latents")["mu"]
     assert mu.shape == (2, len(lat), 128) and mu.dtype == np.float32
     # The fixture's autoencoder trained without augmentation, so each copy is the clean latent.
     np.testing.assert_allclose(mu, np.stack([lat.mu, lat.mu]), rtol=1e-5, atol=1e-5)
@@ -169,21 +173,21 @@ def test_heads_on_augmented_copies(tiny_pose_run, tmp_path):
     assert _mtimes([path, folder / "rotation.npz"]) == before
     # Another number of copies is another file (the first one kept) and redoes the heads.
     pipeline.train_heads(other, o, dataclasses.replace(cfg, augmented_copies=1), train_split="train_pbr")
-    one = pipeline.augmented_latents_path(other, o, "train_pbr", 1, 0)
-    assert pipeline.load_npz(one, "augmented latents")["mu"].shape[0] == 1
+    one = run_layout.augmented_latents_path(other, o, "train_pbr", 1, 0)
+    assert run_layout.load_npz(one, "augmented latents")["mu"].shape[0] == 1
     assert _mtimes([path]) == {path: before[path]}
     assert json.loads((folder / "heads_config.json").read_text())["augmented_copies"] == 1
     # load_augmented reuses the current file.
-    again, mu_again = pipeline.load_augmented(other, o, "train_pbr", 2, 0)
+    again, mu_again = heads_copies.load_augmented(other, o, "train_pbr", 2, 0)
     assert again == path and _mtimes([path]) == {path: before[path]}
     np.testing.assert_array_equal(mu_again, mu)
     # Copies over photo patches (heads.augmented_background_prob): a file of their own, latents
     # that move off the clean ones (the background is all that changed), the record says so.
     bg_cfg = dataclasses.replace(cfg, augmented_background_prob=1.0)
     pipeline.train_heads(other, o, bg_cfg, train_split="train_pbr")
-    bg_path = pipeline.augmented_latents_path(other, o, "train_pbr", 2, 0, 1.0)
+    bg_path = run_layout.augmented_latents_path(other, o, "train_pbr", 2, 0, 1.0)
     assert bg_path.name == "train_pbr_c2_s0_bg1.npz" and _mtimes([path]) == {path: before[path]}
-    mu_bg = pipeline.load_npz(bg_path, "augmented latents")["mu"]
+    mu_bg = run_layout.load_npz(bg_path, "augmented latents")["mu"]
     assert mu_bg.shape == mu.shape and np.abs(mu_bg - mu).max() > 1e-3
     summary = json.loads((folder / "heads_config.json").read_text())
     assert summary["augmented_background_prob"] == 1.0 and summary["augmented_copies"] == 2
@@ -192,9 +196,9 @@ def test_heads_on_augmented_copies(tiny_pose_run, tmp_path):
     # on the clean training rows and theirs, the record says so; a second call reuses it all.
     box_cfg = dataclasses.replace(bg_cfg, augmented_translation=True)
     pipeline.train_heads(other, o, box_cfg, train_split="train_pbr")
-    box_path = pipeline.augmented_latents_path(other, o, "train_pbr", 2, 0, 1.0, keep_window=True)
+    box_path = run_layout.augmented_latents_path(other, o, "train_pbr", 2, 0, 1.0, keep_window=True)
     assert box_path.name == "train_pbr_c2_s0_bg1_box.npz"
-    np.testing.assert_array_equal(pipeline.load_npz(box_path, "augmented latents")["mu"], mu_bg)
+    np.testing.assert_array_equal(run_layout.load_npz(box_path, "augmented latents")["mu"], mu_bg)
     assert json.loads(stages.stage_path(box_path).read_text())["inputs"]["keep_window"] is True
     summary = json.loads((folder / "heads_config.json").read_text())
     assert summary["augmented_translation"] is True
@@ -207,9 +211,9 @@ def test_heads_on_augmented_copies(tiny_pose_run, tmp_path):
     # t_z * their own diagonals; the record says so and a second call reuses it all.
     occl_cfg = dataclasses.replace(box_cfg, augmented_occluded_copies=1)
     pipeline.train_heads(other, o, occl_cfg, train_split="train_pbr")
-    occl_path = pipeline.occluded_latents_path(other, o, "train_pbr", 1, 0)
+    occl_path = run_layout.occluded_latents_path(other, o, "train_pbr", 1, 0)
     assert occl_path.name == "train_pbr_c1_s0_occl.npz" and _mtimes([box_path]) == {box_path: before[box_path]}
-    occl = pipeline.load_npz(occl_path, "occluded copies")
+    occl = run_layout.load_npz(occl_path, "occluded copies")
     assert occl["mu"].shape == (1, len(lat), 128) and occl["crop_box"].shape == (1, len(lat), 4)
     clean_box = lat.meta["crop_box"]
     assert (occl["crop_box"][0, :, :2] >= clean_box[:, :2] - 1e-3).all()
@@ -239,7 +243,7 @@ def test_copies_over_photo_patches_refuse_shards_without_masks(tiny_pose_run, tm
 
     run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
     other = tmp_path / "run"
-    shutil.copytree(pipeline.obj_dir(run, o), pipeline.obj_dir(other, o))
+    shutil.copytree(run_layout.obj_dir(run, o), run_layout.obj_dir(other, o))
     old_shards = tmp_path / "old_shards"
     shutil.copytree(tiny_pose_run.shard[("train_pbr", o)], old_shards)
     manifest = json.loads((old_shards / shards.MANIFEST).read_text())
@@ -247,22 +251,22 @@ def test_copies_over_photo_patches_refuse_shards_without_masks(tiny_pose_run, tm
     (old_shards / shards.MANIFEST).write_text(json.dumps(manifest))
     for p in old_shards.glob("*.masks.npy"):
         p.unlink()
-    info_path = pipeline.latents_path(other, o, "train_pbr").with_suffix(".json")
+    info_path = run_layout.latents_path(other, o, "train_pbr").with_suffix(".json")
     info = json.loads(info_path.read_text())
     info_path.write_text(json.dumps({**info, "shard_dir": str(old_shards)}))
-    assert pipeline.encode_augmented(other, o, "train_pbr", 1, 0).is_file()  # plain copies need no masks
+    assert heads_copies.encode_augmented(other, o, "train_pbr", 1, 0).is_file()  # plain copies need no masks
     with pytest.raises(
-        pipeline.PipelineError, match=r"old_shards: heads.augmented_background_prob needs shards with masks"
+        run_layout.PipelineError, match=r"old_shards: heads.augmented_background_prob needs shards with masks"
     ):
-        pipeline.encode_augmented(other, o, "train_pbr", 1, 0, background_prob=1.0, keep_window=True)
-    assert not pipeline.augmented_latents_path(other, o, "train_pbr", 1, 0, 1.0, keep_window=True).exists()
+        heads_copies.encode_augmented(other, o, "train_pbr", 1, 0, background_prob=1.0, keep_window=True)
+    assert not run_layout.augmented_latents_path(other, o, "train_pbr", 1, 0, 1.0, keep_window=True).exists()
 
 
 def test_a_run_with_its_shards_inside_can_be_moved(tiny_pose_run, tmp_path):
     """Paths inside the run folder are recorded relative to it, so a moved run still evaluates."""
     import shutil
 
-    from cvmljax import evaluate
+    from cvmljax.run import evaluate
 
     run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
     first = tmp_path / "first" / "run"
@@ -270,15 +274,15 @@ def test_a_run_with_its_shards_inside_can_be_moved(tiny_pose_run, tmp_path):
     for split in ("train_pbr", "test"):
         inside = first / "shards" / split
         shutil.copytree(tiny_pose_run.shard[(split, o)], inside)
-        pipeline.encode_split(first, o, inside, split, batch_size=2, force=True)
-    recorded = json.loads(pipeline.latents_path(first, o, "test").with_suffix(".json").read_text())
+        ae_latents.encode_split(first, o, inside, split, batch_size=2, force=True)
+    recorded = json.loads(run_layout.latents_path(first, o, "test").with_suffix(".json").read_text())
     assert recorded["shard_dir"] == "shards/test"  # the dataset outside stays absolute
     assert Path(recorded["source_root"]).is_absolute()
     assert json.loads((first / "run.json").read_text())["shard_dirs"]["test"][str(o)] == "shards/test"
     moved = tmp_path / "elsewhere" / "run"
     shutil.move(first, moved)
-    assert pipeline.load_latents(moved, o, "test").info["shard_dir"] == str((moved / "shards" / "test").resolve())
-    assert pipeline.read_run(moved)["shard_dirs"]["train_pbr"][str(o)] == str(
+    assert ae_latents.load_latents(moved, o, "test").info["shard_dir"] == str((moved / "shards" / "test").resolve())
+    assert run_layout.read_run(moved)["shard_dirs"]["train_pbr"][str(o)] == str(
         (moved / "shards" / "train_pbr").resolve()
     )
     report = evaluate.evaluate_run(moved, "test", overlays=True, crops_per_object=2, images=1)
@@ -287,16 +291,16 @@ def test_a_run_with_its_shards_inside_can_be_moved(tiny_pose_run, tmp_path):
 
 def test_stage_errors_name_the_missing_file(tiny_pose_run, tmp_path):
     shard = tiny_pose_run.shard[("test", tiny_pose_run.obj_id)]
-    with pytest.raises(pipeline.PipelineError, match="no trained autoencoder"):
-        pipeline.encode_split(tmp_path / "empty_run", tiny_pose_run.obj_id, shard, "test")
-    with pytest.raises(pipeline.PipelineError, match="holds object"):
+    with pytest.raises(run_layout.PipelineError, match="no trained autoencoder"):
+        ae_latents.encode_split(tmp_path / "empty_run", tiny_pose_run.obj_id, shard, "test")
+    with pytest.raises(run_layout.PipelineError, match="holds object"):
         # The AE of object 2 asked to encode object 4's shards.
         run = tmp_path / "wrong"
         import shutil
 
-        shutil.copytree(pipeline.ae_dir(tiny_pose_run.run_dir, tiny_pose_run.obj_id), pipeline.ae_dir(run, 2))
-        pipeline.encode_split(run, 2, tiny_pose_run.shard[("test", tiny_pose_run.other_obj)], "test")
-    with pytest.raises(pipeline.PipelineError, match="no latents"):
+        shutil.copytree(run_layout.ae_dir(tiny_pose_run.run_dir, tiny_pose_run.obj_id), run_layout.ae_dir(run, 2))
+        ae_latents.encode_split(run, 2, tiny_pose_run.shard[("test", tiny_pose_run.other_obj)], "test")
+    with pytest.raises(run_layout.PipelineError, match="no latents"):
         pipeline.predict_split(tmp_path / "empty_run", 2, "test")
 
 
@@ -342,7 +346,7 @@ def test_refined_split_is_scored_cached_and_drawn(tiny_pose_run, tmp_path):
     report = refine_run.evaluate_refined(run, "test_lmo", models_dir=models, progress=False)
     rows = report["rows"]
     model_free = rows["model-free cvml"]
-    evaluated = json.loads((pipeline.eval_dir(run, "test_lmo") / "report.json").read_text())
+    evaluated = json.loads((run_layout.eval_dir(run, "test_lmo") / "report.json").read_text())
     # the model-free row is the evaluation's own figure
     assert model_free["ap_adds"] == evaluated["linemod"]["mean"]["ap_adds"]["cvml"]
     for name in ("refined cvml", "refined codebook", "refined both", "refined hypotheses"):
@@ -350,7 +354,7 @@ def test_refined_split_is_scored_cached_and_drawn(tiny_pose_run, tmp_path):
         assert 0.0 <= rows[name]["ar_mspd"] <= 1.0
     # the oracle's depth is the truth: its relative depth error is zero
     assert rows["true-depth oracle cvml"]["depth_error_relative_median"] < 1e-9
-    md = (pipeline.eval_dir(run, "test_lmo") / "refined.md").read_text()
+    md = (run_layout.eval_dir(run, "test_lmo") / "refined.md").read_text()
     assert "| refined hypotheses |" in md and "## Basin" in md
     cached = refine_run.refined_path(run, tiny_pose_run.obj_id, "test_lmo")
     before = cached.stat().st_mtime_ns

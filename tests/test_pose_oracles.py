@@ -1,5 +1,5 @@
 """benchmarks/pose_oracles.py's swaps: each oracle replaces exactly one part of the pose by the GT
-(the whole benchmark needs a pose run; the scoring is cvmljax.metrics', tested on its own)."""
+(the whole benchmark needs a pose run; the scoring is cvmljax.bopkit.metrics', tested on its own)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""cvmljax.predictor: a frozen multi-object predictor from a pose run, the translation maths,
+"""cvmljax.serve.predictor: a frozen multi-object predictor from a pose run, the translation maths,
 estimate_poses == estimate_from_crops, read-outs, bad inputs (tiny configs, real jit/orbax)."""
 
 from __future__ import annotations
@@ -11,22 +11,13 @@ import jax
 import numpy as np
 import pytest
 
-from cvmljax import (
-    atomic,
-    bop,
-    checkpoint,
-    codebook,
-    config,
-    crop,
-    geometry,
-    heads,
-    knn,
-    pipeline,
-    readout,
-    sharding,
-    train,
-)
-from cvmljax import predictor as pred
+from cvmljax.bopkit import bop
+from cvmljax.core import atomic, config, crop, geometry
+from cvmljax.data import sharding
+from cvmljax.pose import codebook, heads, knn, readout
+from cvmljax.run import pipeline, run_layout
+from cvmljax.serve import predictor as pred
+from cvmljax.training import checkpoint, train
 
 K_TRAIN = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 K_TEST = np.array([[600.0, 0.0, 320.0], [0.0, 610.0, 240.0], [0.0, 0.0, 1.0]])
@@ -38,7 +29,7 @@ OBJ_IDS = np.array([1, 5, 1])
 
 
 def _save_autoencoder(ae_dir: Path, cfg: config.AEConfig, seed: int) -> None:
-    """A real cvmljax.checkpoint run directory holding a freshly initialised autoencoder whose
+    """A real cvmljax.training.checkpoint run directory holding a freshly initialised autoencoder whose
     BatchNorm statistics are set to random values (so that they must travel with the weights)."""
     mesh = jax.sharding.Mesh(jax.devices()[:1], (sharding.DATA_AXIS,))
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=seed))
@@ -57,8 +48,8 @@ def _save_autoencoder(ae_dir: Path, cfg: config.AEConfig, seed: int) -> None:
 
 
 def build_run(root: Path) -> Path:
-    """A pose run in the layout of cvmljax.pipeline (RUN_DIR/obj_%06d/{ae,heads}, run.json),
-    with random weights: tiny autoencoders, heads, KNN and codebook as cvmljax.pipeline writes them."""
+    """A pose run in the layout of cvmljax.run.pipeline (RUN_DIR/obj_%06d/{ae,heads}, run.json),
+    with random weights: tiny autoencoders, heads, KNN and codebook as cvmljax.run.pipeline writes them."""
     rng = np.random.default_rng(0)
     models_root = root / "dataset"
     bop.write_models_info(
@@ -69,9 +60,9 @@ def build_run(root: Path) -> Path:
         cfg = config.tiny(arch)
         if arch == "aae":
             cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, kl_weight=0.0))
-        _save_autoencoder(pipeline.ae_dir(root, obj_id), cfg, seed)
+        _save_autoencoder(run_layout.ae_dir(root, obj_id), cfg, seed)
         L, S = cfg.model.latent_dim, cfg.model.image_size
-        folder = pipeline.heads_dir(root, obj_id)
+        folder = run_layout.heads_dir(root, obj_id)
         folder.mkdir(parents=True)
         k_rot, k_cen = jax.random.split(jax.random.key(seed))
         heads.save_head(folder / "rotation.npz", heads.init_mlp(k_rot, (L, 64, 32, 16, 6)))
@@ -95,7 +86,7 @@ def build_run(root: Path) -> Path:
             folder / "heads_config.json",
             {"obj_id": obj_id, "image_size": S, "latent_dim": L, "K_train": K_TRAIN.tolist()},
         )
-    pipeline.update_run(root, objects=sorted(RUN_OBJECTS), dataset_root=str(models_root))
+    run_layout.update_run(root, objects=sorted(RUN_OBJECTS), dataset_root=str(models_root))
     return root
 
 
@@ -130,7 +121,7 @@ def test_network_mu_equals_the_autoencoders_own_encode(predictor, run_dir):
     crops = np.random.default_rng(2).integers(0, 256, (8, 32, 32, 3), dtype=np.uint8)
     boxes = np.tile(BOXES[:1], (8, 1))
     for obj_id in predictor.obj_ids:
-        model, _ = train.load_autoencoder(pipeline.ae_dir(run_dir, obj_id))
+        model, _ = train.load_autoencoder(run_layout.ae_dir(run_dir, obj_id))
         want = np.asarray(model.encode(crops.astype(np.float32) / 255.0, train=False)[0])
         mu, R, centre = pred.run_network(predictor.objects[obj_id], crops, boxes)
         np.testing.assert_allclose(mu, want, rtol=1e-5, atol=1e-5)
@@ -148,7 +139,7 @@ def test_heads_and_knn_match_their_own_modules(predictor, run_dir):
     feats = readout.centre_features(mu, BOXES, crop_size=32)
     np.testing.assert_allclose(centre, np.asarray(heads.mlp_apply(fitted.centre, feats)), rtol=1e-5, atol=1e-3)
     kf = readout.knn_features(mu, BOXES, 32 / np.maximum(BOXES[:, 2], BOXES[:, 3]))
-    np.testing.assert_array_equal(readout.knn_features(mu, BOXES, readout.crop_scale(BOXES, 32)), kf)
+    np.testing.assert_array_equal(readout.knn_features(mu, BOXES, crop.crop_scale(BOXES, 32)), kf)
     # The predictor's depth (obj 1: the reference KNN on [mu, w, h, s]) is the fitted KNN's own
     # distance-weighted mean over the same features; with the training camera t_z is that depth.
     _, t = pred.estimate_from_crops(predictor, crops, BOXES, K_TRAIN, 1)
@@ -359,7 +350,7 @@ def test_refiner_refuses_missing_or_wrongly_sized_meshes(predictor, mesh_dir, tm
 
     import trimesh
 
-    from cvmljax import refine
+    from cvmljax.pose import refine
 
     partial = tmp_path / "partial"
     partial.mkdir()

@@ -16,7 +16,9 @@ import numpy as np
 import psutil
 import pytest
 
-from cvmljax import bop, crop, shards
+from cvmljax.bopkit import bop
+from cvmljax.core import crop
+from cvmljax.data import shards
 
 S = 128
 
@@ -200,7 +202,7 @@ def test_prep_reads_back_with_right_metadata(tiny_dataset, tmp_path):
     assert edge.max(axis=-1).mean() < 0.2 * 255
     train, val = s.split(seed=0)
     assert len(train) + len(val) == len(s) and len(val) >= 1
-    # The visible mask, cut with the crop's window (cvmljax.background pastes the object with it).
+    # The visible mask, cut with the crop's window (cvmljax.data.background pastes the object with it).
     mask_png = dataset.mask_path(int(s.meta["scene_id"][i]), int(s.meta["im_id"][i]), int(s.meta["inst_idx"][i]))
     mask = cv2.imread(str(mask_png), cv2.IMREAD_GRAYSCALE)
     np.testing.assert_array_equal(s.masks[i], crop.crop_and_resize(mask[:, :, None], window, S)[:, :, 0])

@@ -1,4 +1,4 @@
-"""cvmljax.refine: the mesh refinement on rendered images with known poses (real pyrender renders
+"""cvmljax.pose.refine: the mesh refinement on rendered images with known poses (real pyrender renders
 of a built-in object over a textured background; the refinement itself is NumPy and OpenCV)."""
 
 from __future__ import annotations
@@ -7,7 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from cvmljax import geometry, refine
+from cvmljax.core import geometry
+from cvmljax.pose import refine
 
 K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 W, H = 640, 480

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from cvmljax import bop
-from cvmljax.geometry import project_points
+from cvmljax.bopkit import bop
+from cvmljax.core.geometry import project_points
 from data_prep.render import Renderer
 from data_prep.scene import Extra, Light
 

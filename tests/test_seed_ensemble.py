@@ -1,5 +1,5 @@
 """benchmarks/seed_ensemble.py's combination of several runs' poses (the whole benchmark needs two
-pose runs; the scoring is cvmljax.evaluate's, tested on its own)."""
+pose runs; the scoring is cvmljax.run.evaluate's, tested on its own)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from cvmljax import bop, geometry, readout
+from cvmljax.bopkit import bop
+from cvmljax.core import geometry
+from cvmljax.pose import readout
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "seed_ensemble.py"
 _spec = importlib.util.spec_from_file_location("seed_ensemble", _PATH)

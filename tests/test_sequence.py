@@ -9,7 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from cvmljax import bop, bop_results, cli, metrics
+from cvmljax import cli
+from cvmljax.bopkit import bop, bop_results, metrics
 from data_prep import layouts, scene_job, sequence
 from data_prep import objects as objects_lib
 

@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from cvmljax import atomic, shards
+from cvmljax.core import atomic
+from cvmljax.data import shards
 
 
 def _meta(n, obj_id, start=0):

@@ -12,8 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from cvmljax import bop
-from cvmljax.geometry import project_points
+from cvmljax.bopkit import bop
+from cvmljax.core.geometry import project_points
 from data_prep import synth
 
 SPLITS = ("train_pbr", "test", "test_lmo")
@@ -219,7 +219,7 @@ def test_cli_help_and_error(tmp_path):
 
 
 def test_cvmljax_command_does_not_import_pyrender():
-    code = "import sys, cvmljax.commands.synth, cvmljax.bop; sys.exit('pyrender' in sys.modules)"
+    code = "import sys, cvmljax.commands.synth, cvmljax.bopkit.bop; sys.exit('pyrender' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 
 

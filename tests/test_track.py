@@ -3,10 +3,10 @@
 on a moving object, the lost-track rule, Ctrl-C and broken frames, every bad input, smoothing.
 
 The predictor is built the way a pose run is, at test size: a tiny autoencoder's encoder
-(random weights, real jitted network), then its rotation and centre MLPs (cvmljax.heads) and
-depth KNN (cvmljax.knn) fitted on crops of this sequence's frames around jittered ground-truth
+(random weights, real jitted network), then its rotation and centre MLPs (cvmljax.pose.heads) and
+depth KNN (cvmljax.pose.knn) fitted on crops of this sequence's frames around jittered ground-truth
 boxes, so that its centre follows the object inside a box that is off by up to a quarter of its
-size; exported and loaded back as users do (cvmljax.export). It is fitted on the frames it is
+size; exported and loaded back as users do (cvmljax.serve.export). It is fitted on the frames it is
 then run on: it tests the tracking, not the method's accuracy.
 """
 
@@ -26,9 +26,13 @@ import jax
 import numpy as np
 import pytest
 
-from cvmljax import bop, bop_results, cli, export, geometry, heads, images, knn, network, readout
-from cvmljax import config as ae_config
-from cvmljax import predictor as pred
+from cvmljax import cli
+from cvmljax.bopkit import bop, bop_results
+from cvmljax.core import config as ae_config
+from cvmljax.core import crop, geometry, images
+from cvmljax.pose import heads, knn, readout
+from cvmljax.serve import export, network
+from cvmljax.serve import predictor as pred
 from cvmljax.tracking import boxes as track_boxes
 from cvmljax.tracking import loop as track_loop
 from cvmljax.tracking import mesh_overlay as mo
@@ -48,7 +52,7 @@ def fit_predictor(seq_root: Path, obj_ids, copies: int = 12, seed: int = 0) -> p
     """The module docstring's predictor: one tiny encoder, heads fitted per object on jittered crops."""
     from flax import nnx
 
-    from cvmljax import models
+    from cvmljax.nn import models
 
     seq = track_seq.load_sequence(seq_root)
     K, rng = seq["K"], np.random.default_rng(seed)
@@ -97,7 +101,7 @@ def fit_predictor(seq_root: Path, obj_ids, copies: int = 12, seed: int = 0) -> p
         centres = np.concatenate([geometry.centre_from_translation(t, K) + m for m in moves])
         tr_m, va_m = (np.concatenate([rows + k * len(mu) for k in range(len(moves))]) for rows in (tr, va))
         cen, _ = heads.train_centre_head(feats[tr_m], centres[tr_m], feats[va_m], centres[va_m], head_cfg, k_cen)
-        depth = knn.KnnDepthModel(readout.knn_features(mu, boxes, readout.crop_scale(boxes, S)), t[:, 2], 5)
+        depth = knn.KnnDepthModel(readout.knn_features(mu, boxes, crop.crop_scale(boxes, S)), t[:, 2], 5)
         objects[obj_id] = dataclasses.replace(
             obj, weights=network.weights_from_model(model, cfg.model, rot, cen), depth=depth
         )
@@ -227,7 +231,7 @@ def test_folder_and_mp4_give_the_same_poses(seq, predictor_dir, tmp_path):
 
 
 def atomic_png(path: Path, image) -> None:
-    from cvmljax import atomic
+    from cvmljax.core import atomic
 
     atomic.write_png(path, image)
 

@@ -15,10 +15,13 @@ import jax
 import numpy as np
 import pytest
 
-from cvmljax import atomic, batches, config, losses, sharding, shards, train
-from cvmljax.checkpoint import RunDir, RunDirError
-from cvmljax.plateau import PlateauConfig, PlateauState, at_floor, plateau_step
-from cvmljax.train import load_autoencoder
+from cvmljax.core import atomic, config
+from cvmljax.data import batches, sharding, shards
+from cvmljax.nn import losses
+from cvmljax.training import train
+from cvmljax.training.checkpoint import RunDir, RunDirError
+from cvmljax.training.plateau import PlateauConfig, PlateauState, at_floor, plateau_step
+from cvmljax.training.train import load_autoencoder
 
 REPO = Path(__file__).resolve().parents[1]
 # The same tiny net everywhere, so the persistent compilation cache below serves most tests.
@@ -214,7 +217,7 @@ def test_init_state_equals_building_the_model_eagerly():
     """The jitted init (one compile, reused in the process) gives the eager build's weights."""
     from flax import nnx
 
-    from cvmljax import models
+    from cvmljax.nn import models
 
     for arch in ("base", "aae"):
         cfg = dataclasses.replace(config.tiny(arch), train=dataclasses.replace(config.tiny().train, seed=3))
@@ -335,7 +338,7 @@ jax.config.update("jax_compilation_cache_dir", sys.argv[1])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 sys.path.insert(0, sys.argv[2])
 from tests.test_train import blob_data, tiny_cfg
-from cvmljax import checkpoint, train
+from cvmljax.training import checkpoint, train
 save = checkpoint.RunDir.save_latest
 
 def save_then_die(self, step, state, host):
@@ -419,7 +422,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 sys.path.insert(0, sys.argv[2])
 from jax.sharding import Mesh
 from tests.test_train import blob_images, tiny_cfg
-from cvmljax import train
+from cvmljax.training import train
 assert jax.device_count() == 4, jax.devices()
 cfg = tiny_cfg()
 out = {}

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cvmljax import bop
+from cvmljax.bopkit import bop
 
 LMO = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo"
 IMAGES = (3, 38)

@@ -1,4 +1,4 @@
-"""cvmljax.winograd: Winograd F(m, r) convolution and its gradients equal lax's convolution."""
+"""cvmljax.nn.winograd: Winograd F(m, r) convolution and its gradients equal lax's convolution."""
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conv_problems import conv_problem
 
-from cvmljax import conv, winograd
+from cvmljax.nn import conv, winograd
 
 
 @pytest.mark.parametrize("m, r", [(2, 3), (4, 3), (2, 5), (4, 5), (4, 4), (6, 3)])

@@ -1,4 +1,4 @@
-"""Pool workers end with the process that started them (cvmljax.workers), as prep's and
+"""Pool workers end with the process that started them (cvmljax.core.workers), as prep's and
 synth's pools use them: a parent killed with SIGKILL leaves no worker behind."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import pytest
 PARENT = r"""
 import multiprocessing, os, signal, sys, time
 sys.path.insert(0, sys.argv[1])
-from cvmljax.workers import end_with_parent
+from cvmljax.core.workers import end_with_parent
 
 if __name__ == "__main__":
     pool = multiprocessing.get_context("spawn").Pool(2, initializer=end_with_parent if sys.argv[2] == "1" else None)

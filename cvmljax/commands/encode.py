@@ -25,7 +25,8 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from cvmljax import pipeline, shards
+    from cvmljax.data import shards
+    from cvmljax.run import ae_latents
 
     for folder in args.shard_dirs:
         data = shards.open_shards(folder)
@@ -35,7 +36,7 @@ def run(args) -> int:
         split = args.split or data.manifest.get("split")
         if not split:
             raise ValueError(f"{folder}: the manifest names no split; pass --split")
-        out = pipeline.encode_split(
+        out = ae_latents.encode_split(
             args.run_dir, objs[0], folder, split, which=args.which, batch_size=args.batch_size, force=args.force
         )
         print(f"encode: obj {objs[0]} split {split}: {len(data)} crops -> {out}", flush=True)

@@ -40,7 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cvmljax import atomic, bop19
+    from cvmljax.bopkit import bop19
+    from cvmljax.core import atomic
 
     if args.run is not None:
         return _run_pose_run(args)
@@ -64,11 +65,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_pose_run(args: argparse.Namespace) -> int:
-    """--run mode (H8's): reports of a trained pose run, see cvmljax.evaluate."""
-    from cvmljax import evaluate, pipeline
+    """--run mode (H8's): reports of a trained pose run, see cvmljax.run.evaluate."""
+    from cvmljax.run import evaluate, run_layout
 
     report = evaluate.evaluate_run(args.run, args.split, method=args.method, overlays=not args.no_overlays)
-    out = pipeline.eval_dir(args.run, args.split)
+    out = run_layout.eval_dir(args.run, args.split)
     print((out / "report.md").read_text())
     print(
         f"reports -> {out / 'report.md'}, {out / 'report.json'}; BOP results: "

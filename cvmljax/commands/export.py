@@ -24,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cvmljax import export
+    from cvmljax.serve import export
 
     out = export.export_predictor(
         args.run_dir, args.out_dir, which=args.which, models_info=args.models_info, overwrite=args.overwrite

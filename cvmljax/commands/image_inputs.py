@@ -53,6 +53,6 @@ def camera_from_intrinsics(fx: float, fy: float, cx: float, cy: float):
     """K (3, 3) of --fx --fy --cx --cy, checked (predictor.check_K)."""
     import numpy as np
 
-    from cvmljax import predictor as pred
+    from cvmljax.serve import predictor as pred
 
     return pred.check_K(np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]), "--fx/--fy/--cx/--cy")

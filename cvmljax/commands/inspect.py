@@ -22,7 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cvmljax import bop, dataset_preview
+    from cvmljax.bopkit import bop
+    from cvmljax.viz import dataset_preview
 
     if args.preview_count < 1:
         raise ValueError(f"--preview-count {args.preview_count}: expected >= 1")

@@ -74,14 +74,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="FIELD=VALUE",
-        help="refinement setting (repeatable), e.g. codebook_hypotheses=0 (cvmljax.refine.RefineConfig)",
+        help="refinement setting (repeatable), e.g. codebook_hypotheses=0 (cvmljax.pose.refine.RefineConfig)",
     )
     parser.add_argument("--out", required=True, help="poses JSON to write")
     parser.add_argument("--overlay", metavar="PNG", help="also write the image with the poses drawn")
 
 
 def _camera(args):
-    from cvmljax import predictor as pred
+    from cvmljax.serve import predictor as pred
 
     manual = image_inputs.intrinsics(args)
     if args.camera and any(v is not None for v in manual):
@@ -96,7 +96,7 @@ def _camera(args):
 def _detections(args, known):
     import numpy as np
 
-    from cvmljax import bop_results
+    from cvmljax.bopkit import bop_results
 
     if args.detections and (args.box or args.obj_id):
         raise ValueError("give either --box/--obj-id or --detections, not both")
@@ -123,8 +123,8 @@ def _detections(args, known):
 
 
 def run(args: argparse.Namespace) -> int:
-    from cvmljax import atomic, images
-    from cvmljax import predictor as pred
+    from cvmljax.core import atomic, images
+    from cvmljax.serve import predictor as pred
 
     if args.refine and not args.models:
         raise ValueError("--refine needs the objects' meshes: --models DIR (obj_%06d.ply per object)")
@@ -138,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
     if args.refine:
         import numpy as np
 
-        from cvmljax import refine
+        from cvmljax.pose import refine
 
         config = refine.with_overrides(refine.RefineConfig(), *args.refine_set)
         refiner = pred.load_refiner(predictor, args.models, config)

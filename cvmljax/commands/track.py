@@ -72,7 +72,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="FIELD=VALUE",
-        help="refinement setting (repeatable), e.g. codebook_hypotheses=0 (cvmljax.refine.RefineConfig)",
+        help="refinement setting (repeatable), e.g. codebook_hypotheses=0 (cvmljax.pose.refine.RefineConfig)",
     )
     parser.add_argument(
         "--side-by-side", action="store_true", help="with --models: the mesh render beside each frame, as the reference"
@@ -112,7 +112,7 @@ def _camera(args, size) -> tuple:
     """(K, where it came from)."""
     import numpy as np
 
-    from cvmljax import predictor as pred
+    from cvmljax.serve import predictor as pred
 
     manual = image_inputs.intrinsics(args)
     given = [args.camera is not None, any(v is not None for v in manual), args.fov is not None]
@@ -164,8 +164,8 @@ def _policy(args, predictor, meshes, scene_id):
 
 
 def run(args: argparse.Namespace) -> int:
-    from cvmljax import predictor as pred
-    from cvmljax import refine
+    from cvmljax.pose import refine
+    from cvmljax.serve import predictor as pred
     from cvmljax.tracking import loop, mesh_overlay, smooth, video
 
     if args.side_by_side and not args.models:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from cvmljax import config
+from cvmljax.core import config
 
 HELP = "train the autoencoder (VAE) on prepared shard folders; writes checkpoints, metrics, plots"
 EXAMPLE = (
@@ -51,7 +51,7 @@ def add_arguments(parser) -> None:
 
 
 def build_config(args):
-    from cvmljax import checkpoint
+    from cvmljax.training import checkpoint
 
     run_dir = Path(args.out)
     if args.resume and (run_dir / checkpoint.CONFIG_NAME).is_file() and args.preset is None:
@@ -70,7 +70,8 @@ def build_config(args):
 
 
 def run(args) -> int:
-    from cvmljax import batches, checkpoint, sharding, shards, train
+    from cvmljax.data import batches, sharding, shards
+    from cvmljax.training import checkpoint, train
 
     sharding.maybe_initialize_distributed()
     cfg = build_config(args)

@@ -47,7 +47,7 @@ def add_arguments(parser) -> None:
 
 
 def build_config(args):
-    from cvmljax import heads
+    from cvmljax.pose import heads
 
     cfg = heads.with_overrides(heads.PRESETS[args.preset](), *args.overrides)
     return dataclasses.replace(cfg, symmetry_aware=True) if args.symmetry_aware else cfg
@@ -56,10 +56,10 @@ def build_config(args):
 def run(args) -> int:
     import json
 
-    from cvmljax import pipeline
+    from cvmljax.run import pipeline, run_layout
 
     cfg = build_config(args)
-    obj_ids = args.obj_ids or pipeline.run_objects(args.run_dir)
+    obj_ids = args.obj_ids or run_layout.run_objects(args.run_dir)
     if not obj_ids:
         raise ValueError(f"{args.run_dir}: no objects in this run (run cvml encode first)")
     for obj_id in obj_ids:

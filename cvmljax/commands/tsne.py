@@ -25,7 +25,8 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    from cvmljax import atomic, tsne
+    from cvmljax.core import atomic
+    from cvmljax.run import tsne
 
     summary = tsne.latent_study(
         args.ae_run_dir,

@@ -8,9 +8,9 @@
 Everything lands under one folder (default runs/demo/):
 
     dataset/          the synthetic BOP dataset (data_prep.synth)
-    shards/           the prepared crops and targets (data_prep.prep, cvmljax.shards)
-    obj_%06d/, eval/  the pose run (cvmljax.pipeline layout) and its reports (cvmljax.evaluate)
-    multi/ae/         the multi-object autoencoder; tsne.png its latent study (cvmljax.tsne)
+    shards/           the prepared crops and targets (data_prep.prep, cvmljax.data.shards)
+    obj_%06d/, eval/  the pose run (cvmljax.run.pipeline layout) and its reports (cvmljax.run.evaluate)
+    multi/ae/         the multi-object autoencoder; tsne.png its latent study (cvmljax.run.tsne)
     sequence/, track/ the synthetic video (data_prep.sequence) and its tracked poses
                       (cvmljax.tracking); track.mp4, track_strip.png
     report.md, summary.json
@@ -33,20 +33,9 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from cvmljax import (
-    ae_pool,
-    atomic,
-    batches,
-    evaluate,
-    learning_curve,
-    pipeline,
-    refine_run,
-    shards,
-    train,
-    tsne,
-)
-from cvmljax import config as ae_config
-from cvmljax import heads as heads_lib
+from cvmljax.core import atomic
+from cvmljax.core import config as ae_config
+from cvmljax.data import batches, shards
 from cvmljax.demo.presets import PRESETS, DemoError, DemoPreset
 from cvmljax.demo.report import report_md, summarise, summary_line, table
 from cvmljax.demo.steps import (
@@ -66,6 +55,9 @@ from cvmljax.demo.steps import (
     tracked_sequence,
     train_ae_stage,
 )
+from cvmljax.pose import heads as heads_lib
+from cvmljax.run import ae_latents, ae_pool, evaluate, learning_curve, pipeline, refine_run, run_layout, tsne
+from cvmljax.training import train
 
 __all__ = ["PRESETS", "DemoError", "DemoPreset", "present_targets", "run_demo", "summary_line", "table"]
 
@@ -90,7 +82,7 @@ def run_demo(
     scene_recipe: the synthetic training scenes (None: the preset's); overrides: config overrides
     on top of the preset's, of the autoencoder ("train.augment_preset=real") or, prefixed
     "heads.", of the read-outs ("heads.depth_readout=size_ratio").
-    refine: also refine every test pose with the object's mesh (cvmljax.refine_run; the meshes
+    refine: also refine every test pose with the object's mesh (cvmljax.run.refine_run; the meshes
     of real_lmo or of the synthetic dataset) and report it beside the model-free poses.
     """
     import os
@@ -185,21 +177,21 @@ def run_demo(
         test_dirs[name] = dict(zip(obj_ids, folders))
 
     # 2. per object: autoencoder -> latents -> heads
-    pipeline.update_run(
+    run_layout.update_run(
         out,
         objects=obj_ids,
-        dataset_root=pipeline.recorded_path(out, data_root),
+        dataset_root=run_layout.recorded_path(out, data_root),
         train_split="train_pbr",
         demo_preset=preset,
     )
-    # The autoencoders side by side, one per CPU core (cvmljax.ae_pool), then each object's read-out.
+    # The autoencoders side by side, one per CPU core (cvmljax.run.ae_pool), then each object's read-out.
     epochs_before = {
-        obj_id: start_ae_stage(log, f"obj {obj_id} autoencoder", pipeline.ae_dir(out, obj_id), ae_cfg, [train_dir])
+        obj_id: start_ae_stage(log, f"obj {obj_id} autoencoder", run_layout.ae_dir(out, obj_id), ae_cfg, [train_dir])
         for obj_id, train_dir in zip(obj_ids, train_dirs)
     }
 
     def ae_done(obj_id, result, seconds):
-        stage, run_dir = f"obj {obj_id} autoencoder", pipeline.ae_dir(out, obj_id)
+        stage, run_dir = f"obj {obj_id} autoencoder", run_layout.ae_dir(out, obj_id)
         end_ae_stage(log, stage, run_dir, epochs_before[obj_id], result, seconds)
 
     ae_jobs, cpus = list(zip(obj_ids, train_dirs)), ae_pool.available_cpus()[:workers]  # --workers 1: one by one
@@ -210,13 +202,13 @@ def run_demo(
             timed_stage(
                 log,
                 f"obj {obj_id} encode {split}",
-                [pipeline.latents_path(out, obj_id, split)],
-                lambda: pipeline.encode_split(out, obj_id, folder, split),
+                [run_layout.latents_path(out, obj_id, split)],
+                lambda: ae_latents.encode_split(out, obj_id, folder, split),
             )
         timed_stage(
             log,
             f"obj {obj_id} heads",
-            [pipeline.heads_dir(out, obj_id) / "heads_config.json"],
+            [run_layout.heads_dir(out, obj_id) / "heads_config.json"],
             lambda: pipeline.train_heads(out, obj_id, heads_cfg, train_split="train_pbr", seed=seed, progress=progress),
         )
 
@@ -230,7 +222,7 @@ def run_demo(
             f"evaluate {split}",
             time.perf_counter() - start,
             False,
-            f"report {pipeline.eval_dir(out, split) / 'report.md'}",
+            f"report {run_layout.eval_dir(out, split) / 'report.md'}",
         )
 
     refined, refined_sheets = {}, {}
@@ -245,7 +237,7 @@ def run_demo(
                 f"refine {split}",
                 time.perf_counter() - start,
                 False,
-                f"report {pipeline.eval_dir(out, split) / 'refined.md'}, crops {sheet}",
+                f"report {run_layout.eval_dir(out, split) / 'refined.md'}, crops {sheet}",
             )
 
     showcase_split = "lmo_real" if "lmo_real" in test_dirs else "test"

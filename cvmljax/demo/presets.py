@@ -5,8 +5,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from cvmljax import config as ae_config
-from cvmljax import heads as heads_lib
+from cvmljax.core import config as ae_config
+from cvmljax.pose import heads as heads_lib
 
 
 class DemoError(ValueError):
@@ -26,7 +26,7 @@ class DemoPreset:
     synth_objects: tuple[str, ...] | None = None  # built-in objects (None: all)
     overlays: bool = True
     notes: tuple[str, ...] = field(default=())
-    learning_curve: tuple[int, ...] = ()  # heads refitted on this many crops per object (cvmljax.learning_curve)
+    learning_curve: tuple[int, ...] = ()  # heads refitted on this many crops per object (cvmljax.run.learning_curve)
     scene_recipe: str = "room"  # data_prep.synth scene recipe of the training images
     # Frames of the synthetic sequence the demo ends with (cvml synth --sequence, then cvml track
     # with the ground-truth boxes and --smooth); 0: none. Not with --real-lmo.
@@ -69,7 +69,7 @@ def _tiny_ae() -> ae_config.AEConfig:
 
 PRESETS = {
     # Two objects of genus 0 and 1 (figure, mug), one autoencoder per CPU core side by side
-    # (cvmljax.ae_pool): a third object (the plate, genus 2) trained after them on both cores, which
+    # (cvmljax.run.ae_pool): a third object (the plate, genus 2) trained after them on both cores, which
     # took the demo to 16-17 minutes when this shared machine ran slow; its time went to more crops
     # of these two (four copies per image, ~1,380 each). Within 15 CPU minutes fewer objects with
     # more crops each beat more objects with fewer. No symmetric object: random rotations score

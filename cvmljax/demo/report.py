@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cvmljax import evaluate, learning_curve, refine_run
 from cvmljax.demo.presets import DemoPreset
 from cvmljax.demo.steps import StageLog
+from cvmljax.run import evaluate, learning_curve, refine_run
 
 
 def table(report: dict, names: dict | None = None) -> str:

@@ -13,24 +13,15 @@ from pathlib import Path
 
 import numpy as np
 
-from cvmljax import (
-    atomic,
-    bop,
-    checkpoint,
-    encode,
-    evaluate,
-    export,
-    images,
-    metrics,
-    overlays,
-    pipeline,
-    shards,
-    stages,
-    train,
-    tsne,
-)
-from cvmljax import predictor as pred
+from cvmljax.bopkit import bop, metrics
+from cvmljax.core import atomic, images, stages
+from cvmljax.data import shards
 from cvmljax.demo.presets import DemoError
+from cvmljax.run import evaluate, pipeline, run_layout, tsne
+from cvmljax.serve import export
+from cvmljax.serve import predictor as pred
+from cvmljax.training import checkpoint, encode, train
+from cvmljax.viz import overlays
 
 SYNTH_DATASET = "dataset"
 TWIN_DATASET = "twin_lmo"  # with --real-lmo: the synthetic twin of its test split (data_prep.twin)
@@ -203,14 +194,14 @@ def timed_stage(log: StageLog, stage: str, outputs: list[Path], fn: Callable[[],
 
 def showcase(out: Path, obj_ids, split: str, names: dict, seed: int, per_object: int = 3) -> Path:
     """out/showcase.png: for a few test crops per object, the input, its reconstruction and the
-    pose boxes of both read-outs (cvmljax.overlays.showcase_sheet)."""
+    pose boxes of both read-outs (cvmljax.viz.overlays.showcase_sheet)."""
     entries = []
     for obj_id in obj_ids:
         poses = pipeline.predict_split(out, obj_id, split, seed=seed)
         crops = shards.open_shards(poses.info["shard_dir"]).crops
         info = bop.load_models_info(evaluate.models_dir_for(Path(poses.info["source_root"])) / "models_info.json")
         rows = overlays.sample_rows(len(poses), per_object, seed)
-        model, _ = train.load_autoencoder(pipeline.ae_dir(out, obj_id))
+        model, _ = train.load_autoencoder(run_layout.ae_dir(out, obj_id))
         recon = encode.reconstruct(model, crops[rows])
         label = names.get(int(obj_id)) or f"obj {obj_id}"
         entries += [(label, crops[i], recon[k], poses, int(i), info[obj_id]) for k, i in enumerate(rows)]
@@ -224,10 +215,10 @@ def export_and_predict(log: StageLog, out: Path, obj_ids, test_sets: dict, seed:
     record = {
         "objects": [int(o) for o in obj_ids],
         "heads": [
-            stages.sha256_file(pipeline.heads_dir(out, o) / ("heads_config.json" + stages.STAGE_SUFFIX))
+            stages.sha256_file(run_layout.heads_dir(out, o) / ("heads_config.json" + stages.STAGE_SUFFIX))
             for o in obj_ids
         ],
-        "ae": [stages.sha256_tree(pipeline.ae_dir(out, o) / "checkpoints" / "best") for o in obj_ids],
+        "ae": [stages.sha256_tree(run_layout.ae_dir(out, o) / "checkpoints" / "best") for o in obj_ids],
     }
     start = time.perf_counter()
     reused = stages.stage_is_current(folder, record) and (folder / export.PREDICTOR_JSON).is_file()

@@ -12,8 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cvmljax import bop_results, crop, geometry
-from cvmljax import predictor as pred
+from cvmljax.bopkit import bop_results
+from cvmljax.core import crop, geometry
+from cvmljax.serve import predictor as pred
 from cvmljax.tracking import TrackError
 from cvmljax.tracking import mesh_overlay as meshes_lib
 

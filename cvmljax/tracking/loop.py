@@ -1,6 +1,6 @@
 """The tracking loop: `track(predictor, source, policy, K, OUT)` runs over a tracking.video source;
 each frame's boxes (from a tracking.boxes policy) are cut into crops and estimated
-(cvmljax.predictor, optionally refined with the meshes), optionally smoothed, drawn (the 3D box
+(cvmljax.serve.predictor, optionally refined with the meshes), optionally smoothed, drawn (the 3D box
 and axes, or the mesh) and appended to OUT/track.mp4. OUT/poses.csv (BOP19 results: scene_id,
 im_id = the frame index), OUT/boxes.csv (the box of every track in every frame) and
 OUT/summary.json (frames, frames/s per stage, lost frames) are rewritten atomically every
@@ -23,8 +23,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cvmljax import atomic, bop_results
-from cvmljax import predictor as pred
+from cvmljax.bopkit import bop_results
+from cvmljax.core import atomic
+from cvmljax.serve import predictor as pred
 from cvmljax.tracking import TrackError, video
 from cvmljax.tracking import mesh_overlay as meshes_lib
 from cvmljax.tracking.boxes import FrameBoxes, LostTrack

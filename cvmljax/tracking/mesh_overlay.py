@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cvmljax import bop
+from cvmljax.bopkit import bop
 
 MAX_FACES = 2500
 _SHIFT = 4  # cv2 fixed-point bits: sub-pixel vertices

@@ -9,8 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cvmljax import atomic, bop, bop_results, metrics
-from cvmljax import predictor as pred
+from cvmljax.bopkit import bop, bop_results, metrics
+from cvmljax.core import atomic
+from cvmljax.serve import predictor as pred
 from cvmljax.tracking import TrackError, loop, video
 from cvmljax.tracking import mesh_overlay as meshes_lib
 from cvmljax.tracking.boxes import DetectionBoxes, FollowBoxes, model_extents
