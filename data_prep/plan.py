@@ -34,7 +34,7 @@ class PrepOptions:
     image_size: int = 128  # S: crops and targets are S x S px
     detections: str | None = None  # BOP detections JSON: crop around the best box per object
     targets_file: str | None = None  # BOP test targets JSON (test splits): which GT instances
-    min_visib_fract: float = 0.1  # GT instances below this are dropped (no targets file)
+    min_visib_fract: float = bop.MIN_VISIB_FRACT  # GT instances below this are dropped (no targets file)
     render_targets: bool | None = None  # None: for training splits (name starts with "train")
     target_window: str = "points"  # "points": projected mesh vertices (exact); or "bbox_obj"
     shard_size: int = 1024  # samples per shard file

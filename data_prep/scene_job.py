@@ -33,7 +33,7 @@ DEPTH_SCALE = 0.1  # mm per depth unit, as BOP's PBR renders: 0.1 mm steps, up t
 K_LINEMOD = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 # The test camera differs slightly (focal +2 %, principal point moved): part of the domain gap.
 K_TEST = np.array([[583.9, 0.0, 319.4], [0.0, 585.0, 245.3], [0.0, 0.0, 1.0]])
-VISIB_MIN = 0.1  # BOP19: a target instance is at least 10 % visible
+VISIB_MIN = bop.MIN_VISIB_FRACT  # BOP19: a target instance is at least 10 % visible
 SPLITS = ("train_pbr", "test", "test_lmo")
 
 

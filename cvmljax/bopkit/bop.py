@@ -30,6 +30,8 @@ IMAGE_KINDS = ("rgb", "depth", "gray")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 # bop_toolkit marks an instance with no visible pixel by this box (bbox_obj and bbox_visib).
 INVISIBLE_BOX = (-1, -1, -1, -1)
+# BOP19: a target instance is at least 10 % visible; the default for every "usable instance" rule here.
+MIN_VISIB_FRACT = 0.1
 
 
 class BopFormatError(ValueError):

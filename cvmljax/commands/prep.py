@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from cvmljax.bopkit import bop
+
 HELP = "cut square crops and render clean targets of a BOP split into memory-mappable shards"
 EXAMPLE = (
     "cvml prep data/lm --split train_pbr --obj-ids 1 5 --size 128 --out shards --workers 8 --preview shards/preview.png"
@@ -41,7 +43,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(default ROOT/test_targets_bop19.json where present)",
     )
     parser.add_argument(
-        "--min-visib", type=float, default=0.1, help="drop GT instances with visib_fract below this (default 0.1)"
+        "--min-visib",
+        type=float,
+        default=bop.MIN_VISIB_FRACT,
+        help=f"drop GT instances with visib_fract below this (default {bop.MIN_VISIB_FRACT:g}, BOP19's)",
     )
     targets = parser.add_mutually_exclusive_group()
     targets.add_argument(

@@ -235,7 +235,7 @@ def export_and_predict(log: StageLog, out: Path, obj_ids, test_sets: dict, seed:
     rows = (
         (table["scene_id"] == scene_id)
         & (table["im_id"] == im_id)
-        & (table["visib_fract"] >= 0.1)
+        & (table["visib_fract"] >= bop.MIN_VISIB_FRACT)
         & np.isin(table["obj_id"], obj_ids)
     )
     image = images.read_rgb(dataset.image_path(scene_id, im_id))

@@ -123,7 +123,7 @@ def plot(path, result: dict) -> Path:
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
     x = result["sizes"]
     for s, curve in result["splits"].items():
-        for r in ("cvml", "codebook"):
+        for r in readout.METHOD_READOUTS:
             style = "-" if r == "cvml" else "--"
             axes[0].plot(x, 100 * np.asarray(curve["ap_adds"][r]), style, marker="o", label=f"{r}, {s}")
             axes[1].plot(x, curve["rotation_error_deg_median"][r], style, marker="o", label=f"{r}, {s}")
@@ -143,13 +143,13 @@ def plot(path, result: dict) -> Path:
 def table(result: dict) -> str:
     """The curve as text: one row per size, AP(ADD(S)) % and rotation median per read-out and split."""
     splits = list(result["splits"])
-    head = f"{'crops/object':>12}" + "".join(f"{s + ' ' + r:>22}" for s in splits for r in ("cvml", "codebook"))
+    head = f"{'crops/object':>12}" + "".join(f"{s + ' ' + r:>22}" for s in splits for r in readout.METHOD_READOUTS)
     head += "".join(f"{s + ' rot cvml/book':>24}" for s in splits)
     lines = [head, "-" * len(head)]
     for i, n in enumerate(result["sizes"]):
         row = f"{n:>12}"
         row += "".join(
-            f"{100 * result['splits'][s]['ap_adds'][r][i]:>21.1f}%" for s in splits for r in ("cvml", "codebook")
+            f"{100 * result['splits'][s]['ap_adds'][r][i]:>21.1f}%" for s in splits for r in readout.METHOD_READOUTS
         )
         row += "".join(
             f"{result['splits'][s]['rotation_error_deg_median']['cvml'][i]:>16.1f} / "

@@ -23,7 +23,7 @@ from tqdm import tqdm
 from cvmljax.bopkit import bop, metrics
 from cvmljax.core import atomic, crop, geometry, images, stages
 from cvmljax.pose import codebook, refine
-from cvmljax.pose.readout import SplitPoses
+from cvmljax.pose.readout import METHOD_READOUTS, SplitPoses
 from cvmljax.run import ae_latents, pipeline, run_layout
 from cvmljax.run.evaluate import bop19_report, linemod_report, models_dir_for
 from cvmljax.viz import overlays
@@ -204,7 +204,7 @@ def evaluate_refined(
     }
 
     rows = {}
-    for r in ("cvml", "codebook"):
+    for r in METHOD_READOUTS:
         rows[f"model-free {r}"] = _row([_with(p, p.R[r], p.t) for p in poses_list], models_info, points)
         rows[f"true-depth oracle {r}"] = _row(
             [_with(p, p.R[r], true_depth_translation(p.t, p.meta["cam_t_m2c"], p.meta["K"])) for p in poses_list],

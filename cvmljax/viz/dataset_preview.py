@@ -15,7 +15,7 @@ from cvmljax.core import atomic, images
 from cvmljax.core.geometry import BOX_EDGES, GeometryError, box_corners, project_points
 
 # docs/method.md, Data and crops: instances below this visible fraction are not used for training.
-MIN_VISIB_FRACT = 0.1
+MIN_VISIB_FRACT = bop.MIN_VISIB_FRACT
 # The distance reported per object: the camera-frame depth of the model origin.
 DISTANCE = "t_z (cam_t_m2c z, mm)"
 TABLE_COLUMNS = (
