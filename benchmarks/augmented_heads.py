@@ -23,7 +23,7 @@ box) (the selection figures: no test image involved; stored beside the heads' co
 by a second invocation), and on each test split (AP(ADD(S)),
 BOP19 AR_MSSD / AR_MSPD, median rotation and translation errors), CVML / codebook. The copies
 the heads fit on are written to RUN_DIR/obj_*/latents_augmented/<split>_c<C>_s<seed>.npz
-(cvmljax.run.heads_copies.encode_augmented), so a later `cvml train-heads --set augmented_copies=C` on the
+(cvmljax.run.heads_copies.encode_augmented), so a later `cvml train-heads --set heads.augmented_copies=C` on the
 run reuses them.
 """
 

@@ -14,7 +14,7 @@ the depth read-out leaves any rotation read-out (cvml or codebook) with. Three f
   box      [w, h, s]: the box alone;
   oracle   [c R_gt, w, h, s]: a perfect orientation code in place of mu (c makes its distances
            the size of mu's), what the best possible autoencoder would give the KNN;
-  size_ratio  the size-ratio read-out (`train-heads --set depth_readout=size_ratio`,
+  size_ratio  the size-ratio read-out (`train-heads --set heads.depth_readout=size_ratio`,
            cvmljax.pose.readout.predict_depth): neighbours in [standardised mu, log(w / h)], each
            neighbour's t_z times its box diagonal over the query's: depth from "same view,
            other size" instead of a neighbour at the same depth.

@@ -293,6 +293,6 @@ def test_the_demo_and_lmo_presets_are_what_the_readme_says():
 
 
 def test_demo_set_reaches_the_heads_and_refuses_unknown_fields(tmp_path):
-    with pytest.raises(demo.DemoError, match="FIELD one of"):
+    with pytest.raises(demo.DemoError, match=r"unknown field heads.depth \(known: learning_rate, "):
         demo.run_demo(tmp_path / "run", preset="tiny", overrides=("heads.depth=1",), progress=False, echo=print)
     assert not (tmp_path / "run").exists()  # refused before any work

@@ -103,10 +103,13 @@ def test_bad_models_and_configs_are_refused():
 
 
 def test_heads_overrides_parse_each_fields_type():
-    cfg = heads.with_overrides(heads.demo(), "depth_readout=size_ratio", "max_epochs=77", "symmetry_aware=yes")
+    items = ("heads.depth_readout=size_ratio", "heads.max_epochs=77", "heads.symmetry_aware=yes")
+    cfg = heads.with_overrides(heads.demo(), *items)
     assert (cfg.depth_readout, cfg.max_epochs, cfg.symmetry_aware) == ("size_ratio", 77, True)
     assert cfg.plateau_patience == heads.demo().plateau_patience
-    with pytest.raises(heads.HeadsError, match="FIELD one of"):
-        heads.with_overrides(heads.demo(), "depth=size_ratio")
-    with pytest.raises(heads.HeadsError, match="expects a value of type int"):
-        heads.with_overrides(heads.demo(), "max_epochs=many")
+    with pytest.raises(heads.HeadsError, match=r"unknown field heads.depth \(known: learning_rate, "):
+        heads.with_overrides(heads.demo(), "heads.depth=size_ratio")
+    with pytest.raises(heads.HeadsError, match="expected SECTION.FIELD=VALUE, e.g. heads."):
+        heads.with_overrides(heads.demo(), "depth_readout=size_ratio")  # the section is part of the grammar
+    with pytest.raises(heads.HeadsError, match="heads.max_epochs: expected int, got 'many'"):
+        heads.with_overrides(heads.demo(), "heads.max_epochs=many")

@@ -328,17 +328,17 @@ def test_commands_encode_and_train_heads(tiny_pose_run, capsys):
                 "--preset",
                 "tiny",
                 "--set",
-                "max_epochs=300",
+                "heads.max_epochs=300",
                 "--set",
-                "epochs_per_chunk=300",
+                "heads.epochs_per_chunk=300",
                 "--no-progress",
             ]
         )
         == 0
     )
     assert "KNN K =" in capsys.readouterr().out
-    assert cli.main(["train-heads", str(run), "--set", "max_epochs=many"]) == 2
-    assert "max_epochs expects a value of type int" in capsys.readouterr().err
+    assert cli.main(["train-heads", str(run), "--set", "heads.max_epochs=many"]) == 2
+    assert "heads.max_epochs: expected int, got 'many'" in capsys.readouterr().err
 
 
 def test_refined_split_is_scored_cached_and_drawn(tiny_pose_run, tmp_path):

@@ -378,7 +378,7 @@ def test_predict_command_refine_errors_exit_2_and_write_nothing(run_dir, image, 
         "--refine needs the objects' meshes": ["--refine"],
         "no such mesh folder": ["--refine", "--models", str(tmp_path / "none")],
         "only apply with --refine": ["--models", str(mesh_dir)],
-        "FIELD one of": ["--refine", "--models", str(mesh_dir), "--refine-set", "nonsense=1"],
+        "unknown field refine.nonsense": ["--refine", "--models", str(mesh_dir), "--refine-set", "refine.nonsense=1"],
     }
     for message, extra in cases.items():
         assert cli.main(base + extra) == 2

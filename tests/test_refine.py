@@ -152,9 +152,11 @@ def test_mesh_in_other_units_or_missing_is_a_one_line_error(tmp_path):
 
 
 def test_config_overrides_name_the_bad_field():
-    cfg = refine.with_overrides(refine.RefineConfig(), "depth_steps=21", "rotation_steps_deg=4,2")
+    cfg = refine.with_overrides(refine.RefineConfig(), "refine.depth_steps=21", "refine.rotation_steps_deg=4,2")
     assert cfg.depth_steps == 21 and cfg.rotation_steps_deg == (4.0, 2.0)
-    with pytest.raises(refine.RefineError, match="expected FIELD=VALUE with FIELD one of"):
-        refine.with_overrides(refine.RefineConfig(), "depth=3")
-    with pytest.raises(refine.RefineError, match="expected a int"):
-        refine.with_overrides(refine.RefineConfig(), "depth_steps=many")
+    with pytest.raises(refine.RefineError, match=r"unknown field refine.depth \(known: "):
+        refine.with_overrides(refine.RefineConfig(), "refine.depth=3")
+    with pytest.raises(refine.RefineError, match="refine.depth_steps: expected int"):
+        refine.with_overrides(refine.RefineConfig(), "refine.depth_steps=many")
+    with pytest.raises(refine.RefineError, match=r"unknown section 'heads' \(known: refine\)"):
+        refine.with_overrides(refine.RefineConfig(), "heads.depth_steps=3")

@@ -486,10 +486,10 @@ def _bad_sources(tmp_path: Path, seq) -> dict:
         ("no boxes", "no boxes: give --box"),
         ("follow detections", "--follow starts from --box boxes"),
         ("bad box", "--box '1,2,3': expected four numbers"),
-        ("smooth set", "--smooth-set 'speed=1': expected FIELD=VALUE"),
+        ("smooth set", "override 'smooth.speed=1': unknown field smooth.speed (known: rot_min_cutoff_hz,"),
         ("refine without models", "--refine needs the objects' meshes: --models DIR"),
         ("refine set alone", "--refine-set only applies with --refine"),
-        ("refine set field", "refine override 'speed=1': expected FIELD=VALUE"),
+        ("refine set field", "override 'speed=1': expected SECTION.FIELD=VALUE, e.g. refine."),
     ],
 )
 def test_bad_inputs_are_one_line_errors(case, message, seq, predictor_dir, tmp_path, capsys):
@@ -512,9 +512,9 @@ def test_bad_inputs_are_one_line_errors(case, message, seq, predictor_dir, tmp_p
         "no boxes": [],
         "follow detections": ["--detections", str(src["dets"]), "--follow"],
         "bad box": ["--box", "1,2,3", "--obj-id", "1"],
-        "smooth set": [*box, "--smooth", "--smooth-set", "speed=1"],
+        "smooth set": [*box, "--smooth", "--smooth-set", "smooth.speed=1"],
         "refine without models": [*box, "--refine"],
-        "refine set alone": [*box, "--refine-set", "truncate_px=3"],
+        "refine set alone": [*box, "--refine-set", "refine.truncate_px=3"],
         "refine set field": [
             *box,
             "--refine",

@@ -73,8 +73,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--refine-set",
         action="append",
         default=[],
-        metavar="FIELD=VALUE",
-        help="refinement setting (repeatable), e.g. codebook_hypotheses=0 (cvmljax.pose.refine.RefineConfig)",
+        metavar="refine.FIELD=VALUE",
+        help="refinement setting (repeatable), e.g. refine.codebook_hypotheses=0 (cvmljax.pose.refine.RefineConfig)",
     )
     parser.add_argument("--out", required=True, help="poses JSON to write")
     parser.add_argument("--overlay", metavar="PNG", help="also write the image with the poses drawn")

@@ -53,8 +53,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--smooth-set",
         action="append",
         default=[],
-        metavar="FIELD=VALUE",
-        help="one-euro setting (repeatable), e.g. rot_min_cutoff_hz=0.5 (cvmljax.tracking.smooth.SmoothConfig)",
+        metavar="smooth.FIELD=VALUE",
+        help="one-euro setting (repeatable), e.g. smooth.rot_min_cutoff_hz=0.5 (cvmljax.tracking.smooth.SmoothConfig)",
     )
     parser.add_argument(
         "--models",
@@ -71,8 +71,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--refine-set",
         action="append",
         default=[],
-        metavar="FIELD=VALUE",
-        help="refinement setting (repeatable), e.g. codebook_hypotheses=0 (cvmljax.pose.refine.RefineConfig)",
+        metavar="refine.FIELD=VALUE",
+        help="refinement setting (repeatable), e.g. refine.codebook_hypotheses=0 (cvmljax.pose.refine.RefineConfig)",
     )
     parser.add_argument(
         "--side-by-side", action="store_true", help="with --models: the mesh render beside each frame, as the reference"

@@ -30,8 +30,8 @@ def add_arguments(parser) -> None:
         dest="overrides",
         action="append",
         default=[],
-        metavar="FIELD=VALUE",
-        help="override a HeadsConfig field, e.g. max_epochs=20000 (repeatable)",
+        metavar="heads.FIELD=VALUE",
+        help="override a HeadsConfig field, e.g. heads.max_epochs=20000 (repeatable)",
     )
     parser.add_argument(
         "--symmetry-aware",

@@ -174,8 +174,13 @@ PRESETS = {"paper": paper, "demo": demo, "bench": bench, "lmo": lmo, "lmo-gpu": 
 
 
 def parse_value(text: str, kind, where: str):
-    """`text` as a value of type `kind` (bool: 1/0, true/false, yes/no, on/off; int, float, str), or
-    a ConfigError naming `where`: the one parser of FIELD=VALUE overrides (these and heads')."""
+    """`text` as a value of type `kind` (bool: 1/0, true/false, yes/no, on/off; int, float, str; a
+    tuple of floats as a comma list), or a ConfigError naming `where`."""
+    if typing.get_origin(kind) is tuple:
+        try:
+            return tuple(float(v) for v in text.split(",") if v.strip())
+        except ValueError:
+            raise ConfigError(f"{where}: expected comma-separated numbers, got {text!r}") from None
     if kind is bool:
         lowered = text.strip().lower()
         if lowered in ("1", "true", "yes", "on"):
@@ -193,27 +198,36 @@ def parse_value(text: str, kind, where: str):
     raise ConfigError(f"{where}: cannot override a field of type {kind}")
 
 
-def with_overrides(cfg: AEConfig, *overrides: str) -> AEConfig:
-    """Returns `cfg` with "section.field=value" overrides applied, e.g. "train.batch_size=32".
-
-    Values are converted to the field's type; an unknown section or field, a missing "=",
-    or an unparsable value raises ConfigError naming it.
-    """
-    sections = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
+def apply_overrides(sections: dict, items, *, error: type[Exception] = ConfigError) -> dict:
+    """The one override grammar of every command, SECTION.FIELD=VALUE ("train.batch_size=32",
+    "heads.max_epochs=77", "refine.depth_steps=21"), applied to frozen dataclasses by section name:
+    returns {section: the dataclass with its fields replaced}. Values are parsed as the field's
+    type (parse_value); a missing "=" or ".", an unknown section or field, or a bad value raises
+    `error` in one line naming the item and the valid names. A config checked in __post_init__
+    raises its own error for a value out of range."""
     changes: dict[str, dict[str, object]] = {name: {} for name in sections}
-    for item in overrides:
+    example = next(iter(sections)) + "." + dataclasses.fields(next(iter(sections.values())))[0].name + "=..."
+    for item in items:
         key, sep, text = item.partition("=")
         section, dot, name = key.strip().partition(".")
         if not sep or not dot:
-            raise ConfigError(f"override {item!r}: expected SECTION.FIELD=VALUE, e.g. train.batch_size=32")
+            raise error(f"override {item!r}: expected SECTION.FIELD=VALUE, e.g. {example}")
         if section not in sections:
-            raise ConfigError(f"override {item!r}: unknown section {section!r} (known: {', '.join(sections)})")
-        sub = sections[section]
-        hints = typing.get_type_hints(type(sub))
+            raise error(f"override {item!r}: unknown section {section!r} (known: {', '.join(sections)})")
+        hints = typing.get_type_hints(type(sections[section]))
         if name not in hints:
-            known = ", ".join(f.name for f in dataclasses.fields(sub))
-            raise ConfigError(f"override {item!r}: unknown field {section}.{name} (known: {known})")
-        changes[section][name] = parse_value(text.strip(), hints[name], f"{section}.{name}")
+            known = ", ".join(f.name for f in dataclasses.fields(sections[section]))
+            raise error(f"override {item!r}: unknown field {section}.{name} (known: {known})")
+        try:
+            changes[section][name] = parse_value(text.strip(), hints[name], f"{section}.{name}")
+        except ConfigError as err:
+            raise error(f"override {item!r}: {err}") from None
+    return {name: dataclasses.replace(sub, **changes[name]) for name, sub in sections.items()}
+
+
+def with_overrides(cfg: AEConfig, *overrides: str) -> AEConfig:
+    """Returns `cfg` with "section.field=value" overrides applied (apply_overrides), e.g.
+    "train.batch_size=32"; sections model and train."""
     return dataclasses.replace(
-        cfg, **{name: dataclasses.replace(sub, **changes[name]) for name, sub in sections.items()}
+        cfg, **apply_overrides({f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}, overrides)
     )

@@ -29,6 +29,7 @@ Real data: `run_demo(..., real_lmo=ROOT)` renders the training set from ROOT's m
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -80,8 +81,8 @@ def run_demo(
     real_lmo: a BOP LM-O root (e.g. ../shared/data/lmo): train on synthetic renders of its meshes
     and evaluate on its real test images with GT boxes, instead of the synthetic test splits.
     scene_recipe: the synthetic training scenes (None: the preset's); overrides: config overrides
-    on top of the preset's, of the autoencoder ("train.augment_preset=real") or, prefixed
-    "heads.", of the read-outs ("heads.depth_readout=size_ratio").
+    on top of the preset's, SECTION.FIELD=VALUE of the autoencoder's sections model and train
+    ("train.augment_preset=real") and the read-outs' heads ("heads.depth_readout=size_ratio").
     refine: also refine every test pose with the object's mesh (cvmljax.run.refine_run; the meshes
     of real_lmo or of the synthetic dataset) and report it beside the model-free poses.
     """
@@ -92,13 +93,17 @@ def run_demo(
     if preset not in PRESETS:
         raise DemoError(f"--preset {preset!r}: expected one of {sorted(PRESETS)}")
     p = PRESETS[preset]
-    heads_items = [o.removeprefix("heads.") for o in overrides if o.startswith("heads.")]
-    ae_items = [o for o in overrides if not o.startswith("heads.")]
-    ae_cfg = ae_config.with_overrides(p.ae(), f"train.seed={seed}", *ae_items)
-    try:
-        heads_cfg = heads_lib.with_overrides(p.heads(), *heads_items)
+    base = p.ae()
+    try:  # one grammar for the autoencoder's sections and the read-outs': SECTION.FIELD=VALUE
+        parts = ae_config.apply_overrides(
+            {"model": base.model, "train": base.train, "heads": p.heads()},
+            (f"train.seed={seed}", *overrides),
+            error=DemoError,
+        )
     except heads_lib.HeadsError as err:
         raise DemoError(str(err)) from None
+    ae_cfg = dataclasses.replace(base, model=parts["model"], train=parts["train"])
+    heads_cfg = parts["heads"]
     out = Path(out)
     compilation_cache(out / ".jax_cache")
     workers = workers or os.cpu_count() or 1

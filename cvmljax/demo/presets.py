@@ -46,7 +46,7 @@ def _demo_ae() -> ae_config.AEConfig:
 def _size_ratio_heads() -> heads_lib.HeadsConfig:
     # The size-ratio depth read-out (docs/method.md, Heads and KNN): on the validation crops of our
     # renders it beats the reference's KNN; the reference stays one `--set heads.depth_readout=reference` away.
-    return heads_lib.with_overrides(heads_lib.demo(), "depth_readout=size_ratio")
+    return heads_lib.with_overrides(heads_lib.demo(), "heads.depth_readout=size_ratio")
 
 
 def _real_image_heads() -> heads_lib.HeadsConfig:
@@ -59,7 +59,10 @@ def _real_image_heads() -> heads_lib.HeadsConfig:
     # (augmented_translation), measured the same way: real AP(ADD(S)) 4.85 -> 10.94 %, AR_MSSD
     # 0.145 -> 0.191, translation 57.4 -> 43.3 mm; synthetic validation AP 31.8 -> 32.9 %.
     return heads_lib.with_overrides(
-        _size_ratio_heads(), "augmented_copies=4", "augmented_background_prob=1.0", "augmented_translation=true"
+        _size_ratio_heads(),
+        "heads.augmented_copies=4",
+        "heads.augmented_background_prob=1.0",
+        "heads.augmented_translation=true",
     )
 
 

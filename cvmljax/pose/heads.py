@@ -23,7 +23,6 @@ import dataclasses
 import functools
 import json
 import math
-import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -34,7 +33,7 @@ import numpy as np
 import optax
 
 from cvmljax.core import atomic
-from cvmljax.core.config import ConfigError, parse_value
+from cvmljax.core.config import apply_overrides
 from cvmljax.core.geometry import rot6d_to_matrix
 from cvmljax.pose.knn import DEPTH_READOUTS
 
@@ -538,22 +537,9 @@ def load_head(path) -> tuple[MLPHead, dict]:
 
 
 def with_overrides(cfg: HeadsConfig, *items: str) -> HeadsConfig:
-    """cfg with FIELD=VALUE overrides ("depth_readout=size_ratio", "max_epochs=20000"), each
-    value parsed as its field's type (cvmljax.core.config.parse_value); an unknown field or a bad
-    value is a one-line HeadsError."""
-    hints = typing.get_type_hints(HeadsConfig)
-    changes = {}
-    for item in items:
-        name, sep, text = item.partition("=")
-        name, text = name.strip(), text.strip()
-        if not sep or name not in hints:
-            known = ", ".join(f.name for f in dataclasses.fields(HeadsConfig))
-            raise HeadsError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {known}")
-        try:
-            changes[name] = parse_value(text, hints[name], name)
-        except ConfigError:
-            raise HeadsError(f"--set {item!r}: {name} expects a value of type {hints[name].__name__}") from None
-    return dataclasses.replace(cfg, **changes)
+    """cfg with heads.FIELD=VALUE overrides ("heads.depth_readout=size_ratio"), the grammar of every
+    command (cvmljax.core.config.apply_overrides); a bad item is a one-line HeadsError."""
+    return apply_overrides({"heads": cfg}, items, error=HeadsError)["heads"]
 
 
 def config_dict(cfg: HeadsConfig) -> dict:

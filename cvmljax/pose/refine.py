@@ -37,6 +37,7 @@ import numpy as np
 
 from cvmljax.bopkit import bop
 from cvmljax.core import crop, geometry
+from cvmljax.core.config import apply_overrides
 
 
 class RefineError(ValueError):
@@ -80,22 +81,9 @@ class RefineConfig:
 
 
 def with_overrides(config: RefineConfig, *items: str) -> RefineConfig:
-    """A copy of the config with FIELD=VALUE overrides; unknown fields are one-line errors."""
-    fields = {f.name: f for f in dataclasses.fields(RefineConfig)}
-    changes = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        if not sep or name not in fields:
-            raise RefineError(f"refine override {item!r}: expected FIELD=VALUE with FIELD one of {sorted(fields)}")
-        current = getattr(config, name)
-        try:
-            if isinstance(current, tuple):
-                changes[name] = tuple(float(v) for v in value.split(",") if v)
-            else:
-                changes[name] = type(current)(value)
-        except ValueError:
-            raise RefineError(f"refine override {item!r}: expected a {type(current).__name__}") from None
-    return dataclasses.replace(config, **changes)
+    """A copy of the config with refine.FIELD=VALUE overrides (cvmljax.core.config.apply_overrides,
+    the grammar of every command); a bad item is a one-line RefineError."""
+    return apply_overrides({"refine": config}, items, error=RefineError)["refine"]
 
 
 @dataclass(frozen=True, eq=False)

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from cvmljax.core.config import apply_overrides
 from cvmljax.tracking import TrackError
 
 
@@ -55,18 +56,9 @@ class SmoothConfig:
 
 
 def smooth_with_overrides(cfg: SmoothConfig, *items: str) -> SmoothConfig:
-    """cfg with FIELD=VALUE overrides (`--smooth-set`); a TrackError names an unknown field."""
-    names = {f.name for f in dataclasses.fields(cfg)}
-    changes = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or key not in names:
-            raise TrackError(f"--smooth-set {item!r}: expected FIELD=VALUE with FIELD one of {sorted(names)}")
-        try:
-            changes[key] = float(value)
-        except ValueError:
-            raise TrackError(f"--smooth-set {item!r}: {value!r} is not a number") from None
-    return dataclasses.replace(cfg, **changes)
+    """cfg with smooth.FIELD=VALUE overrides (`--smooth-set`; cvmljax.core.config.apply_overrides,
+    the grammar of every command); a bad item is a one-line TrackError."""
+    return apply_overrides({"smooth": cfg}, items, error=TrackError)["smooth"]
 
 
 def _alpha(cutoff_hz: float, dt_s: float) -> float:
