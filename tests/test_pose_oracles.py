@@ -1,4 +1,4 @@
-"""benchmarks/pose_oracles.py's swaps: each oracle replaces exactly one part of the pose by the GT
+"""studies/pose_oracles.py's swaps: each oracle replaces exactly one part of the pose by the GT
 (the whole benchmark needs a pose run; the scoring is cvmljax.bopkit.metrics', tested on its own)."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "pose_oracles.py"
+_PATH = Path(__file__).resolve().parents[1] / "studies" / "pose_oracles.py"
 _spec = importlib.util.spec_from_file_location("pose_oracles", _PATH)
 oracles = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(oracles)

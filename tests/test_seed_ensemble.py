@@ -1,4 +1,4 @@
-"""benchmarks/seed_ensemble.py's combination of several runs' poses (the whole benchmark needs two
+"""studies/seed_ensemble.py's combination of several runs' poses (the whole benchmark needs two
 pose runs; the scoring is cvmljax.run.evaluate's, tested on its own)."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from cvmljax.bopkit import bop
 from cvmljax.core import geometry
 from cvmljax.pose import readout
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "seed_ensemble.py"
+_PATH = Path(__file__).resolve().parents[1] / "studies" / "seed_ensemble.py"
 _spec = importlib.util.spec_from_file_location("seed_ensemble", _PATH)
 ensemble = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(ensemble)

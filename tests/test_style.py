@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PATHS = ("cvmljax", "data_prep", "benchmarks", "tests")
+PATHS = ("cvmljax", "data_prep", "benchmarks", "studies", "tests")
 
 
 def _ruff() -> list[str]:

@@ -1,4 +1,4 @@
-"""benchmarks/surroundings_gap.py's mixing of real and twin crops by the twin's mask, and its
+"""studies/surroundings_gap.py's mixing of real and twin crops by the twin's mask, and its
 statistics of the surroundings (the whole benchmark needs the real LM-O images and a run)."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "surroundings_gap.py"
+_PATH = Path(__file__).resolve().parents[1] / "studies" / "surroundings_gap.py"
 _spec = importlib.util.spec_from_file_location("surroundings_gap", _PATH)
 gap = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(gap)

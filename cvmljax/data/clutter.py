@@ -2,7 +2,7 @@
 
 Why: on the real LM-O images the crops' surroundings (the desk, the marker board, cables and
 objects we have no meshes for) are far brighter and busier than our rooms' (docs/experiments.md, "Where
-the gap sits", benchmarks/surroundings_gap.py: the grey level around the object 85 against 52 in our
+the gap sits", studies/surroundings_gap.py: the grey level around the object 85 against 52 in our
 training crops, its spread within a crop 50 against 21), and swapping the surroundings of the
 real crops for the twin render's lowers the median rotation error from 48.6 to 33.6 degrees.
 Domain randomisation's answer (Tobin et al. 2017; the AAE's and CosyPose's distractors):

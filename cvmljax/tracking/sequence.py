@@ -1,6 +1,6 @@
 """Tracking a synthetic sequence (data_prep.sequence, `cvml synth --sequence`) and scoring it
 against its ground truth: the per-frame errors, the frame-to-frame jitter, the frames without a
-pose (the demo's last stage and benchmarks/track_accuracy.py)."""
+pose (the demo's last stage and studies/track_accuracy.py)."""
 
 from __future__ import annotations
 

@@ -37,7 +37,7 @@ class SmoothConfig:
     the speed so that a moving object lags little. Speeds are the filtered derivatives."""
 
     # Defaults set on the 120-frame synthetic sequence with the demo's predictor (GT boxes;
-    # benchmarks/track_accuracy.py): its rotation noise (~2.5 deg/frame) exceeds the true turn
+    # studies/track_accuracy.py): its rotation noise (~2.5 deg/frame) exceeds the true turn
     # (~1.3), so a speed-driven cutoff only let the noise through (rot_beta 0.3: jitter x0.71).
     rot_min_cutoff_hz: float = 0.7  # rotation cutoff at rest (Hz)
     rot_beta: float = 0.0  # rotation cutoff gain (Hz per rad/s of angular speed)

@@ -10,7 +10,7 @@ them where the object is >= 30 % visible), and frames/s. Then the issue's two ra
     follow rotation error / gt-box rotation error     (target <= 1.2)
     smoothed jitter / raw jitter, per box policy      (target <= 0.5)
 
-    python benchmarks/track_accuracy.py --predictor runs/demo --frames 120 [--sequence DIR] [--refine]
+    python studies/track_accuracy.py --predictor runs/demo --frames 120 [--sequence DIR] [--refine]
 """
 
 from __future__ import annotations

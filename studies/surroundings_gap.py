@@ -1,6 +1,6 @@
 """Which part of a real crop costs the rotation: the object's own look or its surroundings?
 
-    .venv/bin/python benchmarks/surroundings_gap.py runs/lmo --real-lmo ../shared/data/lmo
+    .venv/bin/python studies/surroundings_gap.py runs/lmo --real-lmo ../shared/data/lmo
 
 For a `cvml demo --real-lmo` run: every real test crop (the run's `shards/lmo/test` folders),
 and the same window cut from the run's synthetic twin of that image (`twin_lmo`: the same GT

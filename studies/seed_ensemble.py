@@ -1,6 +1,6 @@
 """What a second autoencoder seed gives: each run alone, and the poses of several runs averaged.
 
-    .venv/bin/python benchmarks/seed_ensemble.py runs/lmo runs/lmo_s1 [--splits lmo_real,lmo_twin] [--json FILE]
+    .venv/bin/python studies/seed_ensemble.py runs/lmo runs/lmo_s1 [--splits lmo_real,lmo_twin] [--json FILE]
 
 The runs must hold the same objects and have encoded the same test crops (the same shard rows, in
 the same order; checked per object); typically the same preset with another `train.seed`. For each

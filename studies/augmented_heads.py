@@ -1,6 +1,6 @@
 """Do read-outs fitted on augmented latents read photographs better? Heads refitted, encoders fixed.
 
-    .venv/bin/python benchmarks/augmented_heads.py runs/lmo [--copies 4] [--background-prob 1]
+    .venv/bin/python studies/augmented_heads.py runs/lmo [--copies 4] [--background-prob 1]
         [--translation] [--occluded 2] [--splits lmo_real,lmo_twin] [--objects 1,5] [--json FILE]
 
 For every object of a pose run, the heads are refitted with `heads.augmented_copies=C`

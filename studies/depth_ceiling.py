@@ -1,6 +1,6 @@
 """How far the depth KNN alone lets ADD(S) go, against training crops per object.
 
-    .venv/bin/python benchmarks/depth_ceiling.py runs/bench [--sizes 300,1000,3000] [--splits test,test_lmo]
+    .venv/bin/python studies/depth_ceiling.py runs/bench [--sizes 300,1000,3000] [--splits test,test_lmo]
 
 For each object of a pose run (its encoded latents) and each training-set size n (the learning
 curve's nested random subsets of the training latents, then all of them), the depth KNN of

@@ -1,6 +1,6 @@
 """Which part of the pose decides AP(ADD(S))? Each part swapped for the ground truth, one at a time.
 
-    .venv/bin/python benchmarks/pose_oracles.py runs/lmo [--splits lmo_real,lmo_twin]
+    .venv/bin/python studies/pose_oracles.py runs/lmo [--splits lmo_real,lmo_twin]
 
 For every object of a pose run, the poses that `cvml evaluate` scores (RUN_DIR/obj_*/poses, the
 run's heads; cvmljax.run.pipeline.predict_split) are scored as predicted and with one part replaced
