@@ -11,6 +11,7 @@ them where the object is >= 30 % visible), and frames/s. Then the issue's two ra
     smoothed jitter / raw jitter, per box policy      (target <= 0.5)
 
     python studies/track_accuracy.py --predictor runs/demo --frames 120 [--sequence DIR] [--refine]
+        [--no-previous-pose]
 """
 
 from __future__ import annotations
@@ -39,6 +40,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", help="where the runs go (default: a temporary folder)")
     parser.add_argument("--refine", action="store_true", help="also every run with the mesh refinement")
+    parser.add_argument(
+        "--no-previous-pose", action="store_true", help="refine from the read-outs' rotations only (no temporal prior)"
+    )
     args = parser.parse_args()
 
     from cvmljax.serve import predictor as pred
@@ -64,7 +68,14 @@ def main() -> None:
         ):
             name = name + ("+refine" if refine else "")
             runs[name] = track_seq.track_sequence(
-                predictor, root, work / name, follow=follow, smooth=smooth, refine=refine, strip=0
+                predictor,
+                root,
+                work / name,
+                follow=follow,
+                smooth=smooth,
+                refine=refine,
+                previous_pose=not args.no_previous_pose,
+                strip=0,
             )
     head = ("run", "obj", "rot med", "t med mm", "jit rot", "jit t mm", "no pose", "(>=30%)", "fps")
     print(f"{head[0]:22s} " + " ".join(f"{h:>9s}" for h in head[1:]))

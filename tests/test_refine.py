@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
+from cvmljax.bopkit import metrics
 from cvmljax.core import geometry
 from cvmljax.pose import refine
 
@@ -160,3 +161,22 @@ def test_config_overrides_name_the_bad_field():
         refine.with_overrides(refine.RefineConfig(), "refine.depth_steps=many")
     with pytest.raises(refine.RefineError, match=r"unknown section 'heads' \(known: refine\)"):
         refine.with_overrides(refine.RefineConfig(), "heads.depth_steps=3")
+
+
+def test_each_start_may_bring_its_own_translation(scenes):
+    """A tracker's previous pose is one more start with its own translation: a shared one given
+    per start refines exactly as before, and a start at the true pose is found although the
+    read-out's start is far off in depth and rotation."""
+    cases, mesh = scenes
+    image, R, t, box, _ = cases[0]
+    wrong_R, wrong_t = _rotation(7), _perturbed(t, 1.4)
+    shared = refine.refine_pose(image, box, K, mesh, np.stack([wrong_R, R]), wrong_t)
+    per_start = refine.refine_pose(image, box, K, mesh, np.stack([wrong_R, R]), np.stack([wrong_t, wrong_t]))
+    np.testing.assert_array_equal(shared.R, per_start.R)
+    np.testing.assert_array_equal(shared.t, per_start.t)
+    assert shared.score == per_start.score
+    prior = refine.refine_pose(image, box, K, mesh, np.stack([wrong_R, R]), np.stack([wrong_t, t * 1.02]))
+    assert prior.hypothesis == 1 and abs(prior.t[2] - t[2]) / t[2] < 0.01, (prior.t, t)
+    assert float(metrics.rotation_error_deg(prior.R[None], R[None])[0]) < 3.0
+    with pytest.raises(refine.RefineError, match=r"starting translations: expected \(3,\) or \(2, 3\)"):
+        refine.refine_pose(image, box, K, mesh, np.stack([wrong_R, R]), np.stack([t, t, t]))

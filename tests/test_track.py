@@ -265,33 +265,24 @@ def test_each_row_equals_cvml_predict(seq, seq_root, predictor_dir, tmp_path, ca
 
 
 def test_refined_rows_equal_cvml_predict_refine(seq, seq_root, predictor_dir, tmp_path):
-    """--refine --models with detections (the ground truth's visible boxes): each row is what
-    `cvml predict --refine` gives for that frame and box, and the time goes to its own stage;
-    with fixed or followed boxes the refiner runs without the visible-box rule."""
+    """--refine --models with detections (the ground truth's visible boxes): with
+    --no-previous-pose each row is what `cvml predict --refine` gives for that frame and box, and
+    the time goes to its own stage; by default the first frame's row is still, and later frames
+    also start from the track's previous pose; with fixed or followed boxes the refiner runs
+    without the visible-box rule."""
     dets = tmp_path / "dets.json"
     dets.write_text(json.dumps(bop_results.gt_detections(seq["scene_id"], seq["gt"], seq["info"], [OBJ])))
-    out, models = tmp_path / "out", seq_root / "models"
-    frames = 3
-    assert (
-        run_cli(
-            predictor_dir,
-            seq["rgb"],
-            "--detections",
-            dets,
-            "--refine",
-            "--models",
-            models,
-            "--max-frames",
-            frames,
-            "--out",
-            out,
-        )
-        == 0
-    )
-    res = bop_results.load_results_csv(out / track_loop.POSES_CSV)
-    assert len(res["im_id"]) == frames
-    summary = track_loop.read_summary(out)
-    assert summary["stages"]["refine"]["seconds"] > 0 and summary["refine"]["box_weight"] > 0
+    models, frames = seq_root / "models", 3
+    runs = {}
+    for name, extra in (("alone", ["--no-previous-pose"]), ("prior", [])):
+        out = tmp_path / name
+        argv = [predictor_dir, seq["rgb"], "--detections", dets, "--refine", "--models", models, *extra]
+        assert run_cli(*argv, "--max-frames", frames, "--out", out) == 0
+        runs[name] = bop_results.load_results_csv(out / track_loop.POSES_CSV)
+        assert len(runs[name]["im_id"]) == frames
+        summary = track_loop.read_summary(out)
+        assert summary["stages"]["refine"]["seconds"] > 0 and summary["refine"]["box_weight"] > 0
+        assert summary["refine_from_previous_pose"] == (name == "prior")
     for im_id in (0, frames - 1):
         pose_json = tmp_path / f"predict_{im_id}.json"
         argv = ["predict", str(predictor_dir), str(seq["rgb"] / f"{im_id:06d}.jpg"), "--out", str(pose_json)]
@@ -299,9 +290,10 @@ def test_refined_rows_equal_cvml_predict_refine(seq, seq_root, predictor_dir, tm
         argv += ["--camera", str(seq["scene_dir"] / "scene_camera.json"), "--im-id", str(im_id)]
         assert cli.main(argv) == 0
         (pose,) = json.loads(pose_json.read_text())["poses"]
-        row = np.flatnonzero(res["im_id"] == im_id)
-        np.testing.assert_array_equal(res["R"][row[0]].reshape(9), pose["R"])
-        np.testing.assert_array_equal(res["t"][row[0]], pose["t"])
+        for name in ("alone", "prior") if im_id == 0 else ("alone",):
+            row = np.flatnonzero(runs[name]["im_id"] == im_id)
+            np.testing.assert_array_equal(runs[name]["R"][row[0]].reshape(9), pose["R"])
+            np.testing.assert_array_equal(runs[name]["t"][row[0]], pose["t"])
         assert pose["t"] != pose["model_free"]["t"]  # the refinement did move the pose
     refiner = pred.load_refiner(pred.load_predictor(predictor_dir), models)
     followed = track_loop.refiner_for(refiner, track_boxes.FixedBoxes([gt_box(seq, 0, OBJ)], [OBJ]))
@@ -489,6 +481,7 @@ def _bad_sources(tmp_path: Path, seq) -> dict:
         ("smooth set", "override 'smooth.speed=1': unknown field smooth.speed (known: rot_min_cutoff_hz,"),
         ("refine without models", "--refine needs the objects' meshes: --models DIR"),
         ("refine set alone", "--refine-set only applies with --refine"),
+        ("previous pose alone", "--no-previous-pose only applies with --refine"),
         ("refine set field", "override 'speed=1': expected SECTION.FIELD=VALUE, e.g. refine."),
     ],
 )
@@ -515,6 +508,7 @@ def test_bad_inputs_are_one_line_errors(case, message, seq, predictor_dir, tmp_p
         "smooth set": [*box, "--smooth", "--smooth-set", "smooth.speed=1"],
         "refine without models": [*box, "--refine"],
         "refine set alone": [*box, "--refine-set", "refine.truncate_px=3"],
+        "previous pose alone": [*box, "--no-previous-pose"],
         "refine set field": [
             *box,
             "--refine",

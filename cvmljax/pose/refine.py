@@ -402,16 +402,21 @@ def refine_pose(
     image_HxWx3, box_xywh, K_3x3, mesh: RefineMesh, R_starts_Hx3x3, t_start_3, config: RefineConfig | None = None
 ) -> Refined:
     """The pose that best aligns the mesh's outline with the image's edges, from H starting
-    rotations sharing one starting translation (mm): each rotation gets its best translation
-    (depth along the ray and a small shift), the best of them small rotations about the camera
-    axes. Never scores worse than the best start."""
+    rotations sharing one starting translation (mm), or each with its own (t_start (H, 3): a
+    tracker's previous pose beside the read-outs'): each rotation gets its best translation
+    (depth along the ray and a small shift from its own start), the best of them small rotations
+    about the camera axes. Never scores worse than the best start."""
     config = config or RefineConfig()
     K = np.asarray(K_3x3, np.float64).reshape(3, 3)
     starts = np.asarray(R_starts_Hx3x3, np.float64).reshape(-1, 3, 3)
-    t0 = np.asarray(t_start_3, np.float64).reshape(3)
+    t_starts = np.asarray(t_start_3, np.float64)
+    t_starts = np.broadcast_to(t_starts.reshape(3), (len(starts), 3)) if t_starts.size == 3 else t_starts
     box = np.asarray(box_xywh, np.float64).reshape(4)
-    if not (np.all(np.isfinite(t0)) and t0[2] > 0 and np.all(np.isfinite(starts))):
-        raise RefineError(f"starting pose: expected finite rotations and t_z > 0 mm, got t {t0.tolist()}")
+    if t_starts.shape != (len(starts), 3):
+        raise RefineError(f"starting translations: expected (3,) or ({len(starts)}, 3), got {t_starts.shape}")
+    if not (np.all(np.isfinite(t_starts)) and np.all(t_starts[:, 2] > 0) and np.all(np.isfinite(starts))):
+        raise RefineError(f"starting pose: expected finite rotations and t_z > 0 mm, got t {t_starts[0].tolist()}")
+    t0 = t_starts[0]
     window = refinement_window(box, mesh, starts[0], t0, K, config)
     maps = edge_maps(image_HxWx3, window, K, config)
     k = config.window_size / window[2]
@@ -426,24 +431,27 @@ def refine_pose(
     if not maps.edges_SxS.any():  # nothing in the image to align with: the start stands
         return Refined(starts[0], t0, float("-inf"), float("-inf"), 0)
     Kw = maps.K_window
-    maps = dataclasses.replace(maps, box_window=box_window, start_centre=geometry.centre_from_translation(t0, Kw))
-    start_costs = [pose_cost(mesh, R, t0, maps, config) for R in starts]
+    maps = dataclasses.replace(maps, box_window=box_window)
+    # Each start's centre shift is weighed from its own projected centre.
+    maps_of = [dataclasses.replace(maps, start_centre=geometry.centre_from_translation(t_h, Kw)) for t_h in t_starts]
+    start_costs = [pose_cost(mesh, R, t_h, m, config) for R, t_h, m in zip(starts, t_starts, maps_of)]
     best_start = int(np.argmin(start_costs))
     # Every hypothesis gets its translation from one outline (coarse and fine grids); the best
     # `refit_hypotheses` are redrawn and refitted; the best of those is turned a little.
     quick = dataclasses.replace(config, redraws=0)
     fits = []
     for h, R in enumerate(starts):
-        t, c = _fit_translation(mesh, R, t0, maps, quick, coarse=True, cost=start_costs[h])
+        t, c = _fit_translation(mesh, R, t_starts[h], maps_of[h], quick, coarse=True, cost=start_costs[h])
         fits.append((c, h, t))
     fits.sort(key=lambda fit: fit[:2])
     cost, R, t, h = float("inf"), None, None, best_start
     for c_h, h_h, t_h in fits[: config.refit_hypotheses]:
-        t_h, c_h = _fit_translation(mesh, starts[h_h], t_h, maps, config, coarse=False, cost=c_h)
+        t_h, c_h = _fit_translation(mesh, starts[h_h], t_h, maps_of[h_h], config, coarse=False, cost=c_h)
         if c_h < cost:
             cost, R, t, h = c_h, starts[h_h], t_h, h_h
     if R is None or not np.isfinite(cost):  # no outline anywhere in the window: keep the start
-        return Refined(starts[best_start], t0, -np.inf, -np.inf, best_start)
+        return Refined(starts[best_start], t_starts[best_start], -np.inf, -np.inf, best_start)
+    maps = maps_of[h]
     local = dataclasses.replace(config, redraws=0)  # one search per rotation tried; the last fit redraws
     for step in config.rotation_steps_deg:
         for _ in range(2):  # at most two greedy moves per step size
@@ -460,7 +468,6 @@ def refine_pose(
         t, cost = _fit_translation(mesh, R, t, maps, config, coarse=False, cost=cost)
     start_cost = start_costs[best_start]
     if not cost < start_cost:
-        return Refined(
-            starts[best_start], t0, score_from_cost(start_cost, config), score_from_cost(start_cost, config), best_start
-        )
+        start_score = score_from_cost(start_cost, config)
+        return Refined(starts[best_start], t_starts[best_start], start_score, start_score, best_start)
     return Refined(R, t, score_from_cost(cost, config), score_from_cost(start_cost, config), h)

@@ -296,11 +296,22 @@ def estimate_poses_refined(
 
 
 def refine_poses(
-    predictor: Predictor, refiner: Refiner, image_HxWx3, boxes_Nx4, K_3x3, obj_ids_N, R_start, t_start, readout="cvml"
+    predictor: Predictor,
+    refiner: Refiner,
+    image_HxWx3,
+    boxes_Nx4,
+    K_3x3,
+    obj_ids_N,
+    R_start,
+    t_start,
+    readout="cvml",
+    priors=None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(R, t, fit score) of poses that estimate_poses gave for these boxes (R_start, t_start),
     refined as estimate_poses_refined refines them: for a caller that has the model-free poses
-    already (cvml track, which times the two apart)."""
+    already (cvml track, which times the two apart). priors: (R (N, 3, 3), t (N, 3)) of one more
+    starting pose per row, with its own translation (a tracker's pose of the previous frame), or
+    None; rows of NaN have none."""
     _check_readout(readout)
     image = check_image(image_HxWx3)
     boxes = check_boxes(boxes_Nx4, None, image.shape)
@@ -312,7 +323,11 @@ def refine_poses(
             f"starting poses: expected ({len(ids)}, 3, 3) and ({len(ids)}, 3), got {R_start.shape} and {t_start.shape}"
         )
     _require_meshes(refiner, ids)
-    return _refine_starts(predictor, refiner, image, boxes, K, ids, R_start, t_start, readout)
+    if priors is not None:
+        priors = tuple(np.asarray(p, np.float64) for p in priors)
+        if priors[0].shape != (len(ids), 3, 3) or priors[1].shape != (len(ids), 3):
+            raise PredictorError(f"priors: expected ({len(ids)}, 3, 3) and ({len(ids)}, 3), got {priors[0].shape}")
+    return _refine_starts(predictor, refiner, image, boxes, K, ids, R_start, t_start, readout, priors)
 
 
 def _require_meshes(refiner: Refiner, ids: np.ndarray) -> None:
@@ -321,7 +336,7 @@ def _require_meshes(refiner: Refiner, ids: np.ndarray) -> None:
         raise PredictorError(f"obj_id {missing[0]}: the refiner has no mesh for it")
 
 
-def _refine_starts(predictor, refiner, image, boxes, K, ids, R_start, t_start, readout):
+def _refine_starts(predictor, refiner, image, boxes, K, ids, R_start, t_start, readout, priors=None):
     n = len(ids)
     R_out, t_out, score = R_start.copy(), t_start.copy(), np.full(n, -np.inf)
     for obj_id in sorted(set(ids.tolist())):
@@ -331,7 +346,11 @@ def _refine_starts(predictor, refiner, image, boxes, K, ids, R_start, t_start, r
         for row, hyps in zip(rows, starts):
             # The read-out's own rotation first, exactly as estimate_poses gives it.
             hyps = np.concatenate([R_start[row][None], hyps[1:]])
-            r = refine.refine_pose(image, boxes[row], K, refiner.meshes[obj_id], hyps, t_start[row], refiner.config)
+            t_hyps = t_start[row]
+            if priors is not None and np.all(np.isfinite(priors[0][row])) and np.all(np.isfinite(priors[1][row])):
+                hyps = np.concatenate([hyps, priors[0][row][None]])
+                t_hyps = np.concatenate([np.repeat(t_start[row][None], len(hyps) - 1, axis=0), priors[1][row][None]])
+            r = refine.refine_pose(image, boxes[row], K, refiner.meshes[obj_id], hyps, t_hyps, refiner.config)
             R_out[row], t_out[row], score[row] = r.R, r.t, r.score
     return R_out, t_out, score
 

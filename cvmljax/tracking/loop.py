@@ -47,13 +47,14 @@ STAGES = ("decode", "crop", "network", "refine", "track", "draw", "video", "writ
 
 
 def estimate_frame(
-    predictor: pred.Predictor, image, frame_boxes: FrameBoxes, K, readout: str, times: dict, refiner=None
+    predictor: pred.Predictor, image, frame_boxes: FrameBoxes, K, readout: str, times: dict, refiner=None, priors=None
 ):
     """(R (N, 3, 3), t (N, 3) mm, errors {row: message}) for a frame's boxes, estimated per
     object (pred.cut_crops + pred.estimate_from_crops: the rows `cvml predict` gives for the same
     boxes), then refined with pred.refine_poses where a refiner is given (the rows of `cvml
-    predict --refine`); rows of an object whose estimate failed are NaN. Adds seconds to
-    times["crop"], times["network"], times["refine"]."""
+    predict --refine`, and with priors, (R, t) per row of the previous frame's poses, NaN where
+    none, one more starting pose each); rows of an object whose estimate failed are NaN. Adds
+    seconds to times["crop"], times["network"], times["refine"]."""
     n = len(frame_boxes.obj_ids)
     R, t, errors = np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan), {}
     for obj_id in sorted(set(frame_boxes.obj_ids.tolist())):
@@ -71,11 +72,21 @@ def estimate_frame(
         times["crop"] += mid - start
         times["network"] += end - mid
         if refiner is not None and not any(int(r) in errors for r in rows):
+            prior = None if priors is None else (priors[0][rows], priors[1][rows])
             R[rows], t[rows], _ = pred.refine_poses(
-                predictor, refiner, image, frame_boxes.boxes[rows], K, obj_id, R[rows], t[rows], readout
+                predictor, refiner, image, frame_boxes.boxes[rows], K, obj_id, R[rows], t[rows], readout, prior
             )
             times["refine"] += time.perf_counter() - end
     return R, t, errors
+
+
+def _priors(last_pose: dict, track_ids) -> tuple[np.ndarray, np.ndarray]:
+    """(R (N, 3, 3), t (N, 3)) of each track's last written pose, NaN where it has none yet."""
+    R, t = np.full((len(track_ids), 3, 3), np.nan), np.full((len(track_ids), 3), np.nan)
+    for row, track in enumerate(track_ids):
+        if int(track) in last_pose:
+            R[row], t[row] = last_pose[int(track)]
+    return R, t
 
 
 def refiner_for(refiner: pred.Refiner | None, policy) -> pred.Refiner | None:
@@ -247,6 +258,7 @@ def track(
     settings: Mapping | None = None,
     video_path=None,
     refiner: pred.Refiner | None = None,
+    previous_pose: bool = True,
 ) -> dict:
     """Poses in every frame of source; OUT/poses.csv, boxes.csv, track.mp4 and summary.json.
 
@@ -254,7 +266,8 @@ def track(
     smooth: a SmoothConfig to filter each track's poses (the filtered poses are written and, with
     --follow, reprojected); meshes: {obj_id: DrawMesh} to draw meshes instead of 3D boxes;
     refiner: a pred.Refiner to refine every pose with the object's mesh (refiner_for says how
-    per box policy; the refined poses are written, smoothed and followed);
+    per box policy; the refined poses are written, smoothed and followed); previous_pose: the
+    refinement also starts from each track's last written pose (a temporal prior);
     video_path: where the video goes (default OUT/track.mp4). Returns the summary (as
     summary.json). A frame that cannot be decoded ends the loop (summary["stopped"] says which);
     Ctrl-C (taken between frames) and frames that change size end it too and are raised again;
@@ -276,12 +289,14 @@ def track(
         "smooth": None if smooth is None else dataclasses.asdict(smooth),
         "mesh_overlay": meshes is not None,
         "refine": None if refiner is None else dataclasses.asdict(refiner.config),
+        "refine_from_previous_pose": refiner is not None and previous_pose,
         **dict(settings or {}),
     }
     video_path = out_dir / VIDEO_MP4 if video_path is None else Path(video_path)
     outputs = _Outputs(out_dir, scene_id, header, policy, video_path)
     smoother = Smoother(smooth, source.fps)
     lost_now: dict[int, str] = {}  # track_id -> caption line, once lost
+    last_pose: dict[int, tuple] = {}  # track_id -> (R, t) last written
     recent = collections.deque(maxlen=30)  # the last frames' wall times: the bar's running fps
     total = source.count if max_frames is None else min(source.count or max_frames, max_frames)
     from tqdm import tqdm
@@ -305,9 +320,13 @@ def track(
                 start_pose = time.perf_counter()
                 boxes = policy.boxes(index, (height, width))
                 lost_before = policy.tracks_lost()
-                R, t, errors = estimate_frame(predictor, image, boxes, K, readout, outputs.times, refiner)
+                priors = _priors(last_pose, boxes.track_ids) if refiner is not None and previous_pose else None
+                R, t, errors = estimate_frame(predictor, image, boxes, K, readout, outputs.times, refiner, priors)
                 start = time.perf_counter()
                 smoother(index, boxes, R, t)
+                last_pose.update(
+                    {int(k): (R[r], t[r]) for r, k in enumerate(boxes.track_ids) if np.isfinite(t[r]).all()}
+                )
                 events = policy.update(index, boxes, R, t, K, (height, width))
                 outputs.times["track"] += time.perf_counter() - start
                 seconds = time.perf_counter() - start_pose

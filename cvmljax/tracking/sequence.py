@@ -116,6 +116,7 @@ def track_sequence(
     models_dir=None,
     refine: bool = False,
     refine_config=None,
+    previous_pose: bool = True,
     obj_ids=None,
     max_frames: int | None = None,
     strip: int = 4,
@@ -130,7 +131,8 @@ def track_sequence(
     folder); boxes: with follow, each object's ground-truth box (bbox_visib) in the first frame,
     then FollowBoxes; else the ground-truth box in every frame. models_dir: draw the meshes (the
     sequence's own models/ when None and present); refine: refine every pose with those meshes
-    (pred.load_refiner with refine_config, default refine.RefineConfig(); loop.refiner_for).
+    (pred.load_refiner with refine_config, default refine.RefineConfig(); loop.refiner_for), from
+    each track's previous pose as well unless previous_pose=False.
     Writes out_dir/{poses.csv, boxes.csv, summary.json}, the video (video_path, default
     out_dir/track.mp4) and a strip of `strip` frames side by side (strip_path, default
     out_dir/track_strip.png; strip=0: none).
@@ -172,6 +174,7 @@ def track_sequence(
             out_dir,
             smooth=smooth,
             meshes=meshes,
+            previous_pose=previous_pose,
             scene_id=sequence["scene_id"],
             max_frames=max_frames,
             progress=progress,
