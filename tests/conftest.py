@@ -18,6 +18,21 @@ SHARED = REPO.parent / "shared"
 LMO_ROOT = SHARED / "data" / "lmo"
 
 
+@pytest.fixture(scope="session", autouse=True)
+def shared_compilation_cache(tmp_path_factory):
+    """One persistent jax compilation cache for the whole run, shared by both xdist workers and
+    the subprocesses they start (the same tiny steps compile in many files): a compile is the
+    same executable from the cache as fresh, so no figure depends on it. Tests that set their
+    own cache restore this one."""
+    root = tmp_path_factory.getbasetemp()
+    shared = root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root
+    cache = shared / "jax_compilation_cache"
+    cache.mkdir(exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(cache))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    yield cache
+
+
 @pytest.fixture(scope="session")
 def lmo_root() -> Path:
     """The real LM-O data of ../shared; tests using it skip where it is absent (a user's clone)."""
