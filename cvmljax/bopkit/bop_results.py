@@ -14,15 +14,15 @@ from typing import Any
 
 import numpy as np
 
-from cvmljax.bopkit.bop import (  # the readers' shared checks
+from cvmljax.bopkit.bop_format import (  # the readers' shared checks
     BopFormatError,
-    _check_rotations,
-    _fail,
-    _number_rows,
-    _read_json,
-    _require_file,
-    _require_keys,
-    _scalar_column,
+    check_rotations,
+    fail,
+    number_rows,
+    read_json,
+    require_file,
+    require_keys,
+    scalar_column,
 )
 from cvmljax.core import atomic
 
@@ -34,9 +34,9 @@ def load_detections(path: str | os.PathLike) -> dict[str, np.ndarray]:
     arrays scene_id, im_id, obj_id (int64), bbox (N,4) [x, y, w, h] px, score, time
     (s per image; -1 where the file gives none). im_id / obj_id are accepted as key names."""
     path = Path(path)
-    raw = _read_json(path)
+    raw = read_json(path)
     if not isinstance(raw, list):
-        raise _fail(path, None, "expected a JSON list of {scene_id, image_id, category_id, bbox, score}")
+        raise fail(path, None, "expected a JSON list of {scene_id, image_id, category_id, bbox, score}")
 
     def locate(i: int) -> str:
         return f"detection {i}"
@@ -44,18 +44,18 @@ def load_detections(path: str | os.PathLike) -> dict[str, np.ndarray]:
     im_key = "image_id" if raw and "image_id" in raw[0] else "im_id"
     obj_key = "category_id" if raw and "category_id" in raw[0] else "obj_id"
     for i, det in enumerate(raw):
-        _require_keys(det, ("scene_id", im_key, obj_key, "bbox", "score"), path, locate(i))
+        require_keys(det, ("scene_id", im_key, obj_key, "bbox", "score"), path, locate(i))
     out = {
-        "scene_id": _scalar_column([d["scene_id"] for d in raw], path, "scene_id", locate, True),
-        "im_id": _scalar_column([d[im_key] for d in raw], path, im_key, locate, True),
-        "obj_id": _scalar_column([d[obj_key] for d in raw], path, obj_key, locate, True),
-        "bbox": _number_rows([d["bbox"] for d in raw], 4, path, "bbox", locate),
-        "score": _scalar_column([d["score"] for d in raw], path, "score", locate, False),
-        "time": _scalar_column([d.get("time", -1.0) for d in raw], path, "time", locate, False),
+        "scene_id": scalar_column([d["scene_id"] for d in raw], path, "scene_id", locate, True),
+        "im_id": scalar_column([d[im_key] for d in raw], path, im_key, locate, True),
+        "obj_id": scalar_column([d[obj_key] for d in raw], path, obj_key, locate, True),
+        "bbox": number_rows([d["bbox"] for d in raw], 4, path, "bbox", locate),
+        "score": scalar_column([d["score"] for d in raw], path, "score", locate, False),
+        "time": scalar_column([d.get("time", -1.0) for d in raw], path, "time", locate, False),
     }
     bad = np.flatnonzero((out["bbox"][:, 2] <= 0) | (out["bbox"][:, 3] <= 0))
     if bad.size:
-        raise _fail(
+        raise fail(
             path, locate(int(bad[0])), f"bbox {out['bbox'][bad[0]].tolist()}: expected [x, y, w, h] with w, h > 0"
         )
     return out
@@ -123,7 +123,7 @@ def _check_time_per_image(res: Mapping[str, np.ndarray], source: Any, locate: Ca
     bad = np.flatnonzero(same & (tm[1:] != tm[:-1]))
     if bad.size:
         i = int(order[bad[0] + 1])
-        raise _fail(
+        raise fail(
             source,
             locate(i),
             f"time {res['time'][i]} differs from another row of "
@@ -135,7 +135,7 @@ def _check_time_per_image(res: Mapping[str, np.ndarray], source: Any, locate: Ca
 def _check_results(res: Mapping[str, Any], source: Any, locate: Callable[[int], str]) -> dict[str, np.ndarray]:
     missing = [k for k in ("scene_id", "im_id", "obj_id", "score", "R", "t", "time") if k not in res]
     if missing:
-        raise _fail(source, None, f"results miss key(s) {missing}")
+        raise fail(source, None, f"results miss key(s) {missing}")
     n = len(res["score"])
     out = {k: np.asarray(res[k], np.int64).reshape(-1) for k in ("scene_id", "im_id", "obj_id")}
     out["score"] = np.asarray(res["score"], np.float64).reshape(-1)
@@ -152,12 +152,12 @@ def _check_results(res: Mapping[str, Any], source: Any, locate: Callable[[int], 
         ("t", (n, 3)),
     ):
         if out[k].shape != shape:
-            raise _fail(source, None, f"results {k} has shape {out[k].shape}, expected {shape}")
+            raise fail(source, None, f"results {k} has shape {out[k].shape}, expected {shape}")
     for k in ("score", "time", "R", "t"):
         bad = np.flatnonzero(~np.isfinite(out[k].reshape(n, -1 if n else 1)).all(axis=1))
         if bad.size:
-            raise _fail(source, locate(int(bad[0])), f"{k} must be finite")
-    _check_rotations(out["R"], source, "R", locate)
+            raise fail(source, locate(int(bad[0])), f"{k} must be finite")
+    check_rotations(out["R"], source, "R", locate)
     _check_time_per_image(out, source, locate)
     return out
 
@@ -192,7 +192,7 @@ def write_results_csv(path: str | os.PathLike, results: Mapping[str, Any]) -> No
 def load_results_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """BOP19 results CSV -> arrays scene_id, im_id, obj_id (int64), score, R (N,3,3),
     t (N,3) mm, time (s per image), in file order."""
-    path = _require_file(path)
+    path = require_file(path)
     with open(path, encoding="utf-8-sig") as f:
         lines = f.read().splitlines()
     if not lines or lines[0].strip().replace(" ", "") != RESULTS_HEADER:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from cvmljax.bopkit.bop import ModelInfo
+from cvmljax.bopkit.bop_format import ModelInfo
 
 # Bound on the (P, S, N, 3) intermediates of mssd / mspd, in float64 entries (64 MiB).
 _MAX_ENTRIES = 8 * 2**20
