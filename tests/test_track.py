@@ -330,6 +330,35 @@ def shifted_frames(image, step_px: int, count: int) -> list[np.ndarray]:
     ]
 
 
+def test_follow_holds_the_last_box_through_a_few_implausible_jumps():
+    """A pose that jumps (the box would double) keeps the last box and marks the track held, for
+    at most hold_frames frames in a row; a plausible pose resets the count; one jump more than
+    that loses the track with the reason."""
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    cube = geometry.box_corners(np.full(3, -40.0), np.full(3, 80.0))
+    R, near, far = np.eye(3), np.array([0.0, 0.0, 500.0]), np.array([0.0, 0.0, 250.0])
+    start = crop.bbox_from_points(geometry.project_points(cube, R, near, K))
+    policy = track_boxes.FollowBoxes([start], [1], {1: cube}, track_boxes.FollowConfig(hold_frames=2))
+    policy.start((480, 640))
+
+    def step(index, t):
+        frame = policy.boxes(index, (480, 640))
+        return frame, policy.update(index, frame, R[None], t[None], K, (480, 640))
+
+    step(0, near)
+    kept = policy.current[0].copy()
+    for index in (1, 2):  # two jumps: held, the box unchanged
+        _, events = step(index, far)
+        assert events == [] and policy.held == {0} and np.array_equal(policy.current[0], kept)
+    _, events = step(3, near)  # back: taken, the count reset
+    assert events == [] and policy.held == frozenset()
+    for index in (4, 5):
+        assert step(index, far)[1] == []
+    _, events = step(6, far)  # the third jump in a row: lost
+    assert len(events) == 1 and "implausible: the box changed size" in events[0].reason
+    assert policy.record()["held_frames"] == [[1, 2, 4, 5]] and policy.tracks_lost() == 1
+
+
 def test_lost_track_rule_fires_when_the_object_leaves(seq, predictor_dir, tmp_path):
     """The frame slides left until the object is out: the track follows it to the border and is
     lost, with the reason, when less than half of its box is inside; no rows after that."""

@@ -75,6 +75,7 @@ class FixedBoxes:
 
     kind = "fixed"
     boxes_are_visible_boxes = False  # the box says where to look, not where the object ends
+    held: frozenset = frozenset()  # tracks whose pose this frame was refused (FollowBoxes)
 
     def __init__(self, boxes_Nx4, obj_ids_N):
         self.boxes_Nx4 = np.asarray(boxes_Nx4, np.float64).reshape(-1, 4)
@@ -106,6 +107,7 @@ class DetectionBoxes:
 
     kind = "detections"
     boxes_are_visible_boxes = True  # a detector's box ends where the visible part does
+    held: frozenset = frozenset()
 
     def __init__(self, path, known_obj_ids, scene_id: int | None = None):
         self.path = str(path)
@@ -179,6 +181,9 @@ class FollowConfig:
     max_shift: float = 0.75  # most the box's centre may move in one frame, in box sides
     max_aspect: float = 5.0  # most w / h or h / w
     calibrate: bool = True  # scale each reprojected box by the first frame's box / its reprojection
+    # Frames in a row a track may keep its last box when the next one is implausible (a pose that
+    # jumped: growth, shift or aspect past the limits above) before it is lost.
+    hold_frames: int = 5
 
 
 class FollowBoxes:
@@ -187,7 +192,10 @@ class FollowBoxes:
     --models, else its 3D model box) projected with the estimated (smoothed) pose, scaled about
     its centre by the ratio that the first frame's box had to its own reprojection (so the
     boxes keep the convention of the first one, tight or loose), then clipped to the image. A
-    track whose next box breaks FollowConfig's rule is lost for good (reported, no more rows)."""
+    track whose next box breaks FollowConfig's rule is lost for good (reported, no more rows),
+    except that an implausible box (the pose jumped) keeps the last one for up to hold_frames
+    frames in a row: those tracks are `held` for the frame (the loop does not start the next
+    refinement from their pose), and counted in the record."""
 
     kind = "follow"
     boxes_are_visible_boxes = False  # the box says where to look, not where the object ends
@@ -206,6 +214,9 @@ class FollowBoxes:
         self.active = np.ones(len(self.current), bool)
         self.scale = np.full(len(self.current), np.nan)
         self.lost: list[LostTrack] = []
+        self.held: frozenset = frozenset()
+        self.strikes = np.zeros(len(self.current), np.int64)  # implausible boxes in a row
+        self.held_frames: list[list[int]] = [[] for _ in range(len(self.current))]
 
     def start(self, image_hw) -> None:
         self.first.start(image_hw)
@@ -219,14 +230,15 @@ class FollowBoxes:
         uv = geometry.project_points(self.extents[int(obj_id)], R, t, K)
         return crop.bbox_from_points(uv)
 
-    def _next_box(self, track: int, R, t, K, image_hw) -> tuple[np.ndarray | None, str]:
+    def _next_box(self, track: int, R, t, K, image_hw) -> tuple[np.ndarray | None, str, bool]:
+        """(the next box or None, why not, whether it was refused as implausible)."""
         cfg, height, width = self.config, image_hw[0], image_hw[1]
         try:
             raw = self.reprojection(self.first.obj_ids[track], R, t, K)
         except geometry.GeometryError:
-            return None, "the estimated pose puts part of the object behind the camera"
+            return None, "the estimated pose puts part of the object behind the camera", False
         if not (np.all(np.isfinite(raw)) and raw[2] > 0 and raw[3] > 0):
-            return None, "the reprojected box is degenerate"
+            return None, "the reprojected box is degenerate", False
         if np.isnan(self.scale[track]):
             given = self.first.boxes_Nx4[track]
             ratio = math.sqrt(given[2] * given[3] / (raw[2] * raw[3])) if cfg.calibrate else 1.0
@@ -237,35 +249,40 @@ class FollowBoxes:
         inside = clip_box(box, width, height)
         area = box[2] * box[3]
         if inside is None or inside[2] * inside[3] < cfg.min_inside * area:
-            return None, f"the box left the image (less than {cfg.min_inside:.0%} of it inside)"
+            return None, f"the box left the image (less than {cfg.min_inside:.0%} of it inside)", False
         if min(inside[2], inside[3]) < cfg.min_side_px:
-            return None, f"the box became too small (a side under {cfg.min_side_px:g} px)"
+            return None, f"the box became too small (a side under {cfg.min_side_px:g} px)", False
         prev = self.current[track]
         growth = math.sqrt(area / (prev[2] * prev[3]))
         if not 1.0 / cfg.max_growth <= growth <= cfg.max_growth:
-            return None, f"implausible: the box changed size x{growth:.2f} in one frame"
+            return None, f"implausible: the box changed size x{growth:.2f} in one frame", True
         shift = float(np.linalg.norm(centre - (prev[:2] + prev[2:] / 2))) / max(prev[2], prev[3])
         if shift > cfg.max_shift:
-            return None, f"implausible: the box moved {shift:.2f} of its side in one frame"
+            return None, f"implausible: the box moved {shift:.2f} of its side in one frame", True
         aspect = max(box[2] / box[3], box[3] / box[2])
         if aspect > cfg.max_aspect:
-            return None, f"implausible: aspect {aspect:.1f} (at most {cfg.max_aspect:g})"
-        return inside, ""
+            return None, f"implausible: aspect {aspect:.1f} (at most {cfg.max_aspect:g})", True
+        return inside, "", False
 
     def update(self, index: int, frame_boxes: FrameBoxes, R, t, K, image_hw) -> list[LostTrack]:
         """Next boxes from this frame's poses (R, t rows of frame_boxes; NaN where there is none)."""
-        events = []
+        events, held = [], set()
         for row, track in enumerate(frame_boxes.track_ids):
             if not np.all(np.isfinite(t[row])):
-                box, reason = None, "no pose in this frame"
+                box, reason, implausible = None, "no pose in this frame", False
             else:
-                box, reason = self._next_box(int(track), R[row], t[row], K, image_hw)
-            if box is None:
+                box, reason, implausible = self._next_box(int(track), R[row], t[row], K, image_hw)
+            if box is None and implausible and self.strikes[track] < self.config.hold_frames:
+                self.strikes[track] += 1
+                self.held_frames[track].append(int(index))
+                held.add(int(track))  # the last box stands for the next frame
+            elif box is None:
                 self.active[track] = False
                 events.append(LostTrack(int(track), int(self.first.obj_ids[track]), index + 1, reason))
             else:
-                self.current[track] = box
+                self.current[track], self.strikes[track] = box, 0
         self.lost += events
+        self.held = frozenset(held)
         return events
 
     def tracks_lost(self) -> int:
@@ -278,6 +295,7 @@ class FollowBoxes:
             "kind": self.kind,
             "rule": dataclasses.asdict(self.config),
             "scale": [None if np.isnan(s) else float(s) for s in self.scale],
+            "held_frames": self.held_frames,  # per track: frames whose implausible box was not taken
         }
 
 

@@ -81,7 +81,7 @@ def estimate_frame(
 
 
 def _priors(last_pose: dict, track_ids) -> tuple[np.ndarray, np.ndarray]:
-    """(R (N, 3, 3), t (N, 3)) of each track's last written pose, NaN where it has none yet."""
+    """(R (N, 3, 3), t (N, 3)) of each track's last estimated pose, NaN where it has none yet."""
     R, t = np.full((len(track_ids), 3, 3), np.nan), np.full((len(track_ids), 3), np.nan)
     for row, track in enumerate(track_ids):
         if int(track) in last_pose:
@@ -267,7 +267,7 @@ def track(
     --follow, reprojected); meshes: {obj_id: DrawMesh} to draw meshes instead of 3D boxes;
     refiner: a pred.Refiner to refine every pose with the object's mesh (refiner_for says how
     per box policy; the refined poses are written, smoothed and followed); previous_pose: the
-    refinement also starts from each track's last written pose (a temporal prior);
+    refinement also starts from each track's last estimated pose (a temporal prior);
     video_path: where the video goes (default OUT/track.mp4). Returns the summary (as
     summary.json). A frame that cannot be decoded ends the loop (summary["stopped"] says which);
     Ctrl-C (taken between frames) and frames that change size end it too and are raised again;
@@ -296,7 +296,7 @@ def track(
     outputs = _Outputs(out_dir, scene_id, header, policy, video_path)
     smoother = Smoother(smooth, source.fps)
     lost_now: dict[int, str] = {}  # track_id -> caption line, once lost
-    last_pose: dict[int, tuple] = {}  # track_id -> (R, t) last written
+    last_pose: dict[int, tuple] = {}  # track_id -> (R, t) last estimated (before smoothing)
     recent = collections.deque(maxlen=30)  # the last frames' wall times: the bar's running fps
     total = source.count if max_frames is None else min(source.count or max_frames, max_frames)
     from tqdm import tqdm
@@ -323,11 +323,15 @@ def track(
                 priors = _priors(last_pose, boxes.track_ids) if refiner is not None and previous_pose else None
                 R, t, errors = estimate_frame(predictor, image, boxes, K, readout, outputs.times, refiner, priors)
                 start = time.perf_counter()
+                # The prior is the track's last estimate before smoothing (a smoothed pose lags a
+                # moving object, and a refinement started there settles on the lag), unless the
+                # box policy refused it as a jump.
+                raw = {int(k): (R[r].copy(), t[r].copy()) for r, k in enumerate(boxes.track_ids)}
                 smoother(index, boxes, R, t)
-                last_pose.update(
-                    {int(k): (R[r], t[r]) for r, k in enumerate(boxes.track_ids) if np.isfinite(t[r]).all()}
-                )
                 events = policy.update(index, boxes, R, t, K, (height, width))
+                for track, pose in raw.items():
+                    if track not in policy.held and np.all(np.isfinite(pose[1])):
+                        last_pose[track] = pose
                 outputs.times["track"] += time.perf_counter() - start
                 seconds = time.perf_counter() - start_pose
                 for event in events:
