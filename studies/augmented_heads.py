@@ -159,9 +159,7 @@ def main(argv=None) -> int:
           f"{'AR_MSSD cvml / book':>22}{'AR_MSPD cvml / book':>22}")  # fmt: skip
     for s in (*VALIDATION, *splits):
         root = Path(poses[(0, s)][0].info["source_root"])
-        models_dir = evaluate.models_dir_for(root)
-        info = bop.load_models_info(models_dir / "models_info.json")
-        pts = {o: bop.load_model_points(models_dir, o) for o in objs}
+        info, pts = bop.load_eval_models(root, objs)
         for c in (0, *copies_list):
             lm = evaluate.linemod_report(poses[(c, s)], info, pts, readouts=readout.METHOD_READOUTS)["mean"]
             b19 = None if s in VALIDATION else evaluate.bop19_report(poses[(c, s)], readouts=readout.METHOD_READOUTS)

@@ -33,7 +33,7 @@ import numpy as np
 from cvmljax.bopkit import bop
 from cvmljax.core import geometry
 from cvmljax.pose import readout
-from cvmljax.run import ae_latents, evaluate, learning_curve, run_layout
+from cvmljax.run import ae_latents, learning_curve, run_layout
 
 
 def _features(kind: str, lat: ae_latents.Latents, rot_scale: float) -> np.ndarray:
@@ -62,7 +62,7 @@ def ceiling(run_dir: Path, obj_id: int, sizes, splits, seed: int = 0) -> dict:
     train_lat = ae_latents.load_latents(run_dir, obj_id, "train_pbr")
     tests = {s: ae_latents.load_latents(run_dir, obj_id, s) for s in splits}
     root = Path(train_lat.info["source_root"])
-    info = bop.load_models_info(evaluate.models_dir_for(root) / "models_info.json")[obj_id]
+    info = bop.load_models_info(bop.eval_models_dir(root) / "models_info.json")[obj_id]
     # A rotation code as far apart as the latents are: mu's typical pair distance over R's.
     mu_d = _typical_distance(train_lat.mu, rng)
     R_d = _typical_distance(train_lat.meta["cam_R_m2c"].reshape(len(train_lat), 9), rng)

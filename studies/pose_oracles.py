@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from cvmljax.bopkit import bop, metrics
-from cvmljax.run import evaluate, pipeline, run_layout
+from cvmljax.run import pipeline, run_layout
 
 ORACLES = ("predicted", "GT rotation", "GT translation", "GT depth", "GT centre")
 
@@ -42,9 +42,7 @@ def _swap(oracle: str, R_e, t_e, R_g, t_g):
 def split_oracles(run_dir: Path, split: str, objects) -> dict:
     """{oracle: {read-out: AP(ADD(S)) %}} and the median relative depth error of one split."""
     poses = [pipeline.predict_split(run_dir, o, split) for o in objects]
-    models_dir = evaluate.models_dir_for(Path(poses[0].info["source_root"]))
-    info = bop.load_models_info(models_dir / "models_info.json")
-    points = {o: bop.load_model_points(models_dir, o) for o in objects}
+    info, points = bop.load_eval_models(poses[0].info["source_root"], objects)
     obj_ids = np.concatenate([np.full(len(p), p.obj_id) for p in poses])
     R_g = np.concatenate([p.meta["cam_R_m2c"] for p in poses])
     t_g = np.concatenate([p.meta["cam_t_m2c"] for p in poses])

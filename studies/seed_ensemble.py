@@ -71,9 +71,7 @@ def split_rows(runs: list[Path], split: str, objects) -> dict:
     per_run = [[pipeline.predict_split(run, o, split) for o in objects] for run in runs]
     for i, o in enumerate(objects):
         _check_same_rows([rp[i] for rp in per_run], f"object {o}, split {split}")
-    models_dir = evaluate.models_dir_for(Path(per_run[0][0].info["source_root"]))
-    info = bop.load_models_info(models_dir / "models_info.json")
-    points = {o: bop.load_model_points(models_dir, o) for o in objects}
+    info, points = bop.load_eval_models(per_run[0][0].info["source_root"], objects)
     sets = {f"run {run}": rp for run, rp in zip(runs, per_run)}
     sets["ensemble: translation"] = [combine([rp[i] for rp in per_run], info[o], False) for i, o in enumerate(objects)]
     sets["ensemble"] = [combine([rp[i] for rp in per_run], info[o]) for i, o in enumerate(objects)]

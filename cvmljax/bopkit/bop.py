@@ -102,6 +102,20 @@ def load_model_points(models_dir: str | os.PathLike, obj_id: int) -> np.ndarray:
     return load_ply(Path(models_dir) / f"obj_{obj_id:06d}.ply").vertices
 
 
+def eval_models_dir(root: str | os.PathLike) -> Path:
+    """A dataset's models_eval/ (what BOP's metrics use) where it holds a models_info.json, else its
+    models/ (synthetic datasets, whose meshes are already small; docs/method.md, Metrics and BOP19)."""
+    root = Path(root)
+    return root / "models_eval" if (root / "models_eval" / "models_info.json").is_file() else root / "models"
+
+
+def load_eval_models(root: str | os.PathLike, obj_ids: Iterable[int]) -> tuple[dict[int, ModelInfo], dict]:
+    """(models_info, {obj_id: points (P, 3) mm}) of eval_models_dir(root): what the pose errors of
+    those objects are computed with."""
+    models_dir = eval_models_dir(root)
+    return load_models_info(models_dir / "models_info.json"), {o: load_model_points(models_dir, o) for o in obj_ids}
+
+
 def load_scene_camera(path: str | os.PathLike) -> dict[int, SceneCamera]:
     """scene_camera.json -> {im_id: SceneCamera}."""
     return parse_scene_camera(read_json(Path(path)), Path(path))

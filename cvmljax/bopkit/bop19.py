@@ -404,7 +404,7 @@ def evaluate_results_file(
     vsd_error_fn: VsdErrorFn | None = None,
 ) -> Bop19Scores:
     """Score a BOP19 results CSV against the GT of BOP dataset `bop_root`/`split`, with the
-    models_eval meshes (models/ where there is no models_eval/, as for synthetic data)."""
+    meshes of bop.eval_models_dir (models_eval/, or models/ where it has none, as synthetic data)."""
     root = Path(bop_root)
     results = bop_results.load_results_csv(results_csv)
     targets_path = Path(targets_filename)
@@ -413,9 +413,9 @@ def evaluate_results_file(
     targets = bop.load_test_targets(targets_path)
     scene_ids = sorted(set(targets["scene_id"].tolist()))
     dataset = bop.load_dataset(root, split, scene_ids=scene_ids)
-    models_dir = root / "models_eval" if (root / "models_eval").is_dir() else root / "models"
+    models_dir = bop.eval_models_dir(root)
     info_path = models_dir / "models_info.json"
-    models_info = bop.load_models_info(info_path) if info_path.is_file() else dataset.models_info
+    models_info = bop.load_models_info(info_path)
     obj_ids = sorted(set(targets["obj_id"].tolist()))
     missing = [o for o in obj_ids if o not in models_info]
     if missing:

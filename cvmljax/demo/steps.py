@@ -17,7 +17,7 @@ from cvmljax.bopkit import bop, metrics
 from cvmljax.core import atomic, images, stages
 from cvmljax.data import shards
 from cvmljax.demo.presets import DemoError
-from cvmljax.run import evaluate, pipeline, run_layout, tsne
+from cvmljax.run import pipeline, run_layout, tsne
 from cvmljax.serve import export
 from cvmljax.serve import predictor as pred
 from cvmljax.training import checkpoint, encode, train
@@ -199,7 +199,7 @@ def showcase(out: Path, obj_ids, split: str, names: dict, seed: int, per_object:
     for obj_id in obj_ids:
         poses = pipeline.predict_split(out, obj_id, split, seed=seed)
         crops = shards.open_shards(poses.info["shard_dir"]).crops
-        info = bop.load_models_info(evaluate.models_dir_for(Path(poses.info["source_root"])) / "models_info.json")
+        info = bop.load_models_info(bop.eval_models_dir(poses.info["source_root"]) / "models_info.json")
         rows = overlays.sample_rows(len(poses), per_object, seed)
         model, _ = train.load_autoencoder(run_layout.ae_dir(out, obj_id))
         recon = encode.reconstruct(model, crops[rows])

@@ -36,12 +36,6 @@ class EvaluateError(ValueError):
     """A run or split that cannot be evaluated, in one line."""
 
 
-def models_dir_for(root) -> Path:
-    """models_eval/ (what BOP metrics use) where it exists, else models/ (docs/method.md, Metrics and BOP19)."""
-    root = Path(root)
-    return root / "models_eval" if (root / "models_eval" / "models_info.json").is_file() else root / "models"
-
-
 def _median(x) -> float | None:
     x = np.asarray(x, np.float64)
     return float(np.median(x)) if x.size else None
@@ -156,9 +150,7 @@ def bop19_report(poses_list: list[SplitPoses], readouts=READOUTS) -> dict | None
     if not keep.any():
         return None
     dataset = bop.load_dataset(root, split, scene_ids=sorted(set(run_targets["scene_id"].tolist())))
-    models_dir = models_dir_for(root)
-    models_info = bop.load_models_info(models_dir / "models_info.json")
-    points = {o: bop.load_model_points(models_dir, o) for o in objs}
+    models_info, points = bop.load_eval_models(root, objs)
     width = bop19.image_width_of(Path(root), dataset)
     out = {
         "targets_file": str(targets_file),
@@ -289,9 +281,7 @@ def evaluate_run(
             f"{run_dir}: the latents of split {split!r} come from several or unknown datasets {sorted(map(str, roots))}"
         )
     root = Path(roots.pop())
-    models_dir = models_dir_for(root)
-    models_info = bop.load_models_info(models_dir / "models_info.json")
-    points = {o: bop.load_model_points(models_dir, o) for o in ready}
+    models_info, points = bop.load_eval_models(root, ready)
     out_dir = run_layout.eval_dir(run_dir, split)
     out_dir.mkdir(parents=True, exist_ok=True)
     dataset_name = poses_list[0].info.get("dataset") or root.name
@@ -300,7 +290,7 @@ def evaluate_run(
         "split": split,
         "dataset": dataset_name,
         "source_root": str(root),
-        "models_dir": str(models_dir),
+        "models_dir": str(bop.eval_models_dir(root)),
         "objects": ready,
         "seed": seed,
         "linemod_names": dataset_name.lower() in ("lm", "lmo", "linemod"),

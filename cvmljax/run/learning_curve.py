@@ -94,9 +94,7 @@ def heads_learning_curve(
     }
     for s in test_splits:
         root = Path(poses[("all", s)][0].info["source_root"])
-        models_dir = evaluate.models_dir_for(root)
-        info = bop.load_models_info(models_dir / "models_info.json")
-        pts = {o: bop.load_model_points(models_dir, o) for o in obj_ids}
+        info, pts = bop.load_eval_models(root, obj_ids)
         # A size below some objects' training count but not others' covers only the former:
         # every point of the curve averages over the objects it has.
         reports = [evaluate.linemod_report(poses[(n, s)], info, pts) for n in points]

@@ -25,7 +25,7 @@ from cvmljax.core import atomic, crop, geometry, images, stages
 from cvmljax.pose import codebook, refine
 from cvmljax.pose.readout import METHOD_READOUTS, SplitPoses
 from cvmljax.run import ae_latents, pipeline, run_layout
-from cvmljax.run.evaluate import bop19_report, linemod_report, models_dir_for
+from cvmljax.run.evaluate import bop19_report, linemod_report
 from cvmljax.viz import overlays
 
 # The starting rotations: one read-out's; both read-outs' ranked by the fit; both and the
@@ -83,7 +83,7 @@ def refine_split(
     if stages.stage_is_current(out, record):
         with np.load(out) as z:
             return {k: z[k] for k in z.files}
-    models_info = bop.load_models_info(models_dir_for(root) / "models_info.json")
+    models_info = bop.load_models_info(bop.eval_models_dir(root) / "models_info.json")
     mesh = refine.load_meshes(models_dir, {obj_id: float(models_info[obj_id].diameter)})[obj_id]
     dataset = bop.load_dataset(root, source_split, scene_ids=sorted(set(poses.meta["scene_id"].tolist())))
     n = len(poses)
@@ -194,9 +194,7 @@ def evaluate_refined(
     poses_list = [pipeline.predict_split(run_dir, o, split, seed=seed) for o in ready]
     root = Path(poses_list[0].info["source_root"])
     models_dir = Path(models_dir) if models_dir is not None else root / "models"
-    eval_models = models_dir_for(root)
-    models_info = bop.load_models_info(eval_models / "models_info.json")
-    points = {o: bop.load_model_points(eval_models, o) for o in ready}
+    models_info, points = bop.load_eval_models(root, ready)
     variants = _checked_variants(variants)
     refined = {
         o: refine_split(run_dir, o, split, models_dir, config, seed=seed, variants=variants, progress=progress)
@@ -339,7 +337,7 @@ def refinement_sheet(run_dir, split: str, models_dir, out_png, *, per_object: in
         with np.load(path) as z:
             R_ref, t_ref = z[f"R_{PREDICTOR_VARIANT}"], z[f"t_{PREDICTOR_VARIANT}"]
         root = Path(poses.info["source_root"])
-        models_info = bop.load_models_info(models_dir_for(root) / "models_info.json")
+        models_info = bop.load_models_info(bop.eval_models_dir(root) / "models_info.json")
         mesh = refine.load_meshes(models_dir, {o: float(models_info[o].diameter)})[o]
         dataset = bop.load_dataset(
             root, poses.info["source_split"], scene_ids=sorted(set(poses.meta["scene_id"].tolist()))
