@@ -149,9 +149,10 @@ def render_window_target(renderer, obj_id, cam_R_m2c, cam_t_m2c, K, window, size
 
 def _cut_mask(path: str, window, size: int) -> np.ndarray:
     """A 0/255 mask PNG cut and resized exactly like the crop (soft edges where it is scaled)."""
-    mask = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
-    if mask is None:
-        raise crop.CropError(f"cannot read or decode mask {path}")
+    try:
+        mask = images.read_mask(path)
+    except images.ImageError as err:
+        raise crop.CropError(f"cannot read or decode mask: {err}") from None
     return crop.cut_mask(mask, window, size)
 
 

@@ -78,3 +78,18 @@ def test_sixteen_bit_grey_rgba_and_missing(tmp_path):
         with pytest.raises(images.ImageError) as err:
             images.read_rgb(deep if message == "8-bit" else tmp_path / "absent.png")
         assert "\n" not in str(err.value) and str(tmp_path) in str(err.value)
+
+
+def test_read_mask_gives_the_masks_one_channel_and_refuses_what_is_not_one(tmp_path):
+    mask = np.zeros((5, 7), np.uint8)
+    mask[1:3, 2:6] = 255
+    cv2.imwrite(str(tmp_path / "m.png"), mask)
+    np.testing.assert_array_equal(images.read_mask(tmp_path / "m.png"), mask)
+    cv2.imwrite(str(tmp_path / "m3.png"), np.repeat(mask[:, :, None], 3, axis=2))
+    np.testing.assert_array_equal(images.read_mask(tmp_path / "m3.png"), mask)
+    cv2.imwrite(str(tmp_path / "m16.png"), mask.astype(np.uint16) * 257)
+    with pytest.raises(images.ImageError, match=r"m16\.png: expected an 8-bit mask, got uint16"):
+        images.read_mask(tmp_path / "m16.png")
+    (tmp_path / "empty.png").write_bytes(b"")
+    with pytest.raises(images.ImageError, match="empty file"):
+        images.read_mask(tmp_path / "empty.png")

@@ -29,12 +29,8 @@ def _check_complete(path: Path, data: bytes) -> None:
         raise ImageError(f"{path}: truncated or corrupt PNG (no IEND chunk)")
 
 
-def read_rgb(path, *, allow_gray: bool = False) -> np.ndarray:
-    """An 8-bit image file (PNG, JPEG, ...) as uint8 (H, W, 3) RGB.
-
-    allow_gray: a single-channel 8-bit image is returned with its channel repeated three times
-    (previews of grey datasets); otherwise it is refused like any non-RGB image.
-    """
+def _decode(path) -> np.ndarray:
+    """The image file as OpenCV decodes it (any depth and channel count), or a one-line ImageError."""
     import cv2  # only the readers of images need OpenCV
 
     path = Path(path)
@@ -47,9 +43,28 @@ def read_rgb(path, *, allow_gray: bool = False) -> np.ndarray:
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise ImageError(f"{path}: not a readable image (OpenCV could not decode it)")
+    return image
+
+
+def read_rgb(path, *, allow_gray: bool = False) -> np.ndarray:
+    """An 8-bit image file (PNG, JPEG, ...) as uint8 (H, W, 3) RGB.
+
+    allow_gray: a single-channel 8-bit image is returned with its channel repeated three times
+    (previews of grey datasets); otherwise it is refused like any non-RGB image.
+    """
+    image = _decode(path)
     channels = 1 if image.ndim == 2 else image.shape[2]
     if channels == 1 and allow_gray and image.dtype == np.uint8:
         return np.ascontiguousarray(np.repeat(image.reshape(image.shape[:2] + (1,)), 3, axis=2))
     if image.dtype != np.uint8 or channels not in (3, 4):
         raise ImageError(f"{path}: expected an 8-bit RGB image, got {image.dtype} with {channels} channel(s)")
     return np.ascontiguousarray(image[:, :, 2::-1])
+
+
+def read_mask(path) -> np.ndarray:
+    """A mask PNG (BOP's mask / mask_visib: 0 background, 255 object) as uint8 (H, W); of a
+    3- or 4-channel file its first channel. The one reader of masks (prep, the occluded copies)."""
+    image = _decode(path)
+    if image.dtype != np.uint8:
+        raise ImageError(f"{path}: expected an 8-bit mask, got {image.dtype}")
+    return np.ascontiguousarray(image if image.ndim == 2 else image[:, :, 0])

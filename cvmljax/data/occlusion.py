@@ -133,7 +133,7 @@ def occluded_crops(dataset: bop.BopDataset, meta: dict, copies: int, seed: int, 
     made = np.zeros((copies, n), bool)
     for i in np.lexsort((inst, ims, scenes)):  # image by image, so each is decoded once
         image = read(dataset.image_path(int(scenes[i]), int(ims[i])))
-        mask = images.read_rgb(dataset.mask_path(int(scenes[i]), int(ims[i]), int(inst[i])), allow_gray=True)[:, :, 0]
+        mask = images.read_mask(dataset.mask_path(int(scenes[i]), int(ims[i]), int(inst[i])))
         for c in range(copies):
             other = sources[int(rng.integers(len(sources)))]
             painted, box, ok = occlude_side(image, mask, read(dataset.image_path(*other)), rng)
