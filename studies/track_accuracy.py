@@ -11,7 +11,7 @@ them where the object is >= 30 % visible), and frames/s. Then the issue's two ra
     smoothed jitter / raw jitter, per box policy      (target <= 0.5)
 
     python studies/track_accuracy.py --predictor runs/demo --frames 120 [--sequence DIR] [--refine]
-        [--no-previous-pose]
+        [--previous-pose]
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ def main() -> None:
     parser.add_argument("--out", help="where the runs go (default: a temporary folder)")
     parser.add_argument("--refine", action="store_true", help="also every run with the mesh refinement")
     parser.add_argument(
-        "--no-previous-pose", action="store_true", help="refine from the read-outs' rotations only (no temporal prior)"
+        "--previous-pose", action="store_true", help="refine from each track's previous pose as well (temporal prior)"
     )
     args = parser.parse_args()
 
@@ -74,7 +74,7 @@ def main() -> None:
                 follow=follow,
                 smooth=smooth,
                 refine=refine,
-                previous_pose=not args.no_previous_pose,
+                previous_pose=args.previous_pose,
                 strip=0,
             )
     head = ("run", "obj", "rot med", "t med mm", "jit rot", "jit t mm", "no pose", "(>=30%)", "fps")

@@ -265,16 +265,15 @@ def test_each_row_equals_cvml_predict(seq, seq_root, predictor_dir, tmp_path, ca
 
 
 def test_refined_rows_equal_cvml_predict_refine(seq, seq_root, predictor_dir, tmp_path):
-    """--refine --models with detections (the ground truth's visible boxes): with
-    --no-previous-pose each row is what `cvml predict --refine` gives for that frame and box, and
-    the time goes to its own stage; by default the first frame's row is still, and later frames
-    also start from the track's previous pose; with fixed or followed boxes the refiner runs
-    without the visible-box rule."""
+    """--refine --models with detections (the ground truth's visible boxes): each row is what
+    `cvml predict --refine` gives for that frame and box, and the time goes to its own stage; with
+    --previous-pose the first frame's row is still, and later frames also start from the track's
+    previous pose; with fixed or followed boxes the refiner runs without the visible-box rule."""
     dets = tmp_path / "dets.json"
     dets.write_text(json.dumps(bop_results.gt_detections(seq["scene_id"], seq["gt"], seq["info"], [OBJ])))
     models, frames = seq_root / "models", 3
     runs = {}
-    for name, extra in (("alone", ["--no-previous-pose"]), ("prior", [])):
+    for name, extra in (("alone", []), ("prior", ["--previous-pose"])):
         out = tmp_path / name
         argv = [predictor_dir, seq["rgb"], "--detections", dets, "--refine", "--models", models, *extra]
         assert run_cli(*argv, "--max-frames", frames, "--out", out) == 0
@@ -510,7 +509,7 @@ def _bad_sources(tmp_path: Path, seq) -> dict:
         ("smooth set", "override 'smooth.speed=1': unknown field smooth.speed (known: rot_min_cutoff_hz,"),
         ("refine without models", "--refine needs the objects' meshes: --models DIR"),
         ("refine set alone", "--refine-set only applies with --refine"),
-        ("previous pose alone", "--no-previous-pose only applies with --refine"),
+        ("previous pose alone", "--previous-pose only applies with --refine"),
         ("refine set field", "override 'speed=1': expected SECTION.FIELD=VALUE, e.g. refine."),
     ],
 )
@@ -537,7 +536,7 @@ def test_bad_inputs_are_one_line_errors(case, message, seq, predictor_dir, tmp_p
         "smooth set": [*box, "--smooth", "--smooth-set", "smooth.speed=1"],
         "refine without models": [*box, "--refine"],
         "refine set alone": [*box, "--refine-set", "refine.truncate_px=3"],
-        "previous pose alone": [*box, "--no-previous-pose"],
+        "previous pose alone": [*box, "--previous-pose"],
         "refine set field": [
             *box,
             "--refine",

@@ -75,10 +75,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="refinement setting (repeatable), e.g. refine.codebook_hypotheses=0 (cvmljax.pose.refine.RefineConfig)",
     )
     parser.add_argument(
-        "--no-previous-pose",
+        "--previous-pose",
         action="store_true",
-        help="with --refine: refine each frame from the read-outs' rotations only (default: each track's "
-        "previous pose is one more starting pose)",
+        help="with --refine: each track's previous pose is one more starting pose of the refinement (a "
+        "temporal prior: steadier raw poses, but it can hold on to a wrong pose; off by default)",
     )
     parser.add_argument(
         "--side-by-side", action="store_true", help="with --models: the mesh render beside each frame, as the reference"
@@ -180,8 +180,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--refine needs the objects' meshes: --models DIR (obj_%06d.ply per object)")
     if args.refine_set and not args.refine:
         raise ValueError("--refine-set only applies with --refine")
-    if args.no_previous_pose and not args.refine:
-        raise ValueError("--no-previous-pose only applies with --refine")
+    if args.previous_pose and not args.refine:
+        raise ValueError("--previous-pose only applies with --refine")
     if args.smooth_set and not args.smooth:
         raise ValueError("--smooth-set only applies with --smooth")
     if args.max_frames is not None and args.max_frames < 1:
@@ -218,7 +218,7 @@ def run(args: argparse.Namespace) -> int:
             smooth=smoothing,
             meshes=meshes,
             refiner=refiner,
-            previous_pose=not args.no_previous_pose,
+            previous_pose=args.previous_pose,
             side_by_side=args.side_by_side,
             scene_id=scene_id,
             max_frames=args.max_frames,

@@ -258,7 +258,7 @@ def track(
     settings: Mapping | None = None,
     video_path=None,
     refiner: pred.Refiner | None = None,
-    previous_pose: bool = True,
+    previous_pose: bool = False,
 ) -> dict:
     """Poses in every frame of source; OUT/poses.csv, boxes.csv, track.mp4 and summary.json.
 
@@ -267,7 +267,8 @@ def track(
     --follow, reprojected); meshes: {obj_id: DrawMesh} to draw meshes instead of 3D boxes;
     refiner: a pred.Refiner to refine every pose with the object's mesh (refiner_for says how
     per box policy; the refined poses are written, smoothed and followed); previous_pose: the
-    refinement also starts from each track's last estimated pose (a temporal prior);
+    refinement also starts from each track's last estimated pose (a temporal prior; off by default:
+    on the synthetic sequence it helps raw poses and hurts smoothed ones, docs/experiments.md);
     video_path: where the video goes (default OUT/track.mp4). Returns the summary (as
     summary.json). A frame that cannot be decoded ends the loop (summary["stopped"] says which);
     Ctrl-C (taken between frames) and frames that change size end it too and are raised again;

@@ -116,7 +116,7 @@ def track_sequence(
     models_dir=None,
     refine: bool = False,
     refine_config=None,
-    previous_pose: bool = True,
+    previous_pose: bool = False,
     obj_ids=None,
     max_frames: int | None = None,
     strip: int = 4,
@@ -132,7 +132,7 @@ def track_sequence(
     then FollowBoxes; else the ground-truth box in every frame. models_dir: draw the meshes (the
     sequence's own models/ when None and present); refine: refine every pose with those meshes
     (pred.load_refiner with refine_config, default refine.RefineConfig(); loop.refiner_for), from
-    each track's previous pose as well unless previous_pose=False.
+    each track's previous pose as well with previous_pose=True.
     Writes out_dir/{poses.csv, boxes.csv, summary.json}, the video (video_path, default
     out_dir/track.mp4) and a strip of `strip` frames side by side (strip_path, default
     out_dir/track_strip.png; strip=0: none).
