@@ -18,7 +18,7 @@ import pytest
 from cvmljax.core import atomic, config
 from cvmljax.data import batches, sharding, shards
 from cvmljax.nn import losses
-from cvmljax.training import train
+from cvmljax.training import schedules, train
 from cvmljax.training.checkpoint import RunDir, RunDirError
 from cvmljax.training.plateau import PlateauConfig, PlateauState, at_floor, plateau_step
 from cvmljax.training.train import load_autoencoder
@@ -114,9 +114,9 @@ def test_plateau_cooldown_and_strictness():
 def test_early_stop_needs_the_floor_and_patience():
     cfg = PlateauConfig(factor=0.5, patience=30, threshold=1e-4, min_lr=1e-6)
     floor, above = PlateauState(lr=1e-6), PlateauState(lr=2e-6)
-    assert train.should_stop_early(floor, cfg, epochs_since_best=30, patience=30)
-    assert not train.should_stop_early(floor, cfg, epochs_since_best=29, patience=30)
-    assert not train.should_stop_early(above, cfg, epochs_since_best=100, patience=30)
+    assert schedules.should_stop_early(floor, cfg, epochs_since_best=30, patience=30)
+    assert not schedules.should_stop_early(floor, cfg, epochs_since_best=29, patience=30)
+    assert not schedules.should_stop_early(above, cfg, epochs_since_best=100, patience=30)
 
 
 def test_plateau_paper_numbers_reach_the_floor():
@@ -137,7 +137,7 @@ def test_plateau_paper_numbers_reach_the_floor():
 
 def test_cosine_schedule_is_pytorchs_cosine_annealing_per_epoch():
     t = config.TrainConfig(learning_rate=1e-3, lr_floor=1e-6, max_epochs=12, lr_schedule="cosine")
-    lrs = [train.cosine_lr(t, e) for e in range(13)]
+    lrs = [schedules.cosine_lr(t, e) for e in range(13)]
     assert lrs[0] == pytest.approx(1e-3) and lrs[12] == pytest.approx(1e-6)
     assert lrs[6] == pytest.approx((1e-3 + 1e-6) / 2)
     assert all(a > b for a, b in zip(lrs, lrs[1:]))
@@ -145,8 +145,8 @@ def test_cosine_schedule_is_pytorchs_cosine_annealing_per_epoch():
     assert lrs[3] == pytest.approx(1e-6 + (1e-3 - 1e-6) * (1 + np.cos(np.pi * 3 / 12)) / 2)
     # The plateau schedule's lr is the controller's, whatever the epoch.
     plateau = dataclasses.replace(t, lr_schedule="plateau")
-    assert train.epoch_lr(plateau, 7, PlateauState(lr=2.5e-4)) == 2.5e-4
-    assert train.epoch_lr(t, 7, PlateauState(lr=2.5e-4)) == pytest.approx(lrs[7])
+    assert schedules.epoch_lr(plateau, 7, PlateauState(lr=2.5e-4)) == 2.5e-4
+    assert schedules.epoch_lr(t, 7, PlateauState(lr=2.5e-4)) == pytest.approx(lrs[7])
     with pytest.raises(config.ConfigError, match="train.lr_schedule"):
         config.TrainConfig(lr_schedule="step")
 
@@ -155,20 +155,20 @@ def test_constant_cosine_holds_the_lr_then_anneals_the_last_epochs():
     t = config.TrainConfig(
         learning_rate=1e-3, lr_floor=1e-6, max_epochs=60, lr_schedule="constant_cosine", decay_fraction=0.2
     )
-    lrs = [train.constant_cosine_lr(t, e) for e in range(61)]
+    lrs = [schedules.constant_cosine_lr(t, e) for e in range(61)]
     assert lrs[:49] == [1e-3] * 49  # epochs 0..48 constant; 12 = 0.2 x 60 epochs anneal
     twelve = dataclasses.replace(t, max_epochs=12, lr_schedule="cosine")
-    assert lrs[48:] == pytest.approx([train.cosine_lr(twelve, e) for e in range(13)])
+    assert lrs[48:] == pytest.approx([schedules.cosine_lr(twelve, e) for e in range(13)])
     assert lrs[60] == pytest.approx(1e-6)
-    assert train.epoch_lr(t, 50, PlateauState(lr=2.5e-4)) == pytest.approx(lrs[50])
+    assert schedules.epoch_lr(t, 50, PlateauState(lr=2.5e-4)) == pytest.approx(lrs[50])
     # decay_fraction 1 is the cosine schedule; a tiny one still anneals the last epoch.
     whole = dataclasses.replace(t, decay_fraction=1.0)
-    assert [train.constant_cosine_lr(whole, e) for e in range(61)] == pytest.approx(
-        [train.cosine_lr(t, e) for e in range(61)]
+    assert [schedules.constant_cosine_lr(whole, e) for e in range(61)] == pytest.approx(
+        [schedules.cosine_lr(t, e) for e in range(61)]
     )
     last = dataclasses.replace(t, decay_fraction=0.001)
-    assert train.constant_cosine_lr(last, 58) == 1e-3 and train.constant_cosine_lr(last, 59) == 1e-3
-    assert train.constant_cosine_lr(last, 60) == pytest.approx(1e-6)
+    assert schedules.constant_cosine_lr(last, 58) == 1e-3 and schedules.constant_cosine_lr(last, 59) == 1e-3
+    assert schedules.constant_cosine_lr(last, 60) == pytest.approx(1e-6)
     for bad in (0.0, 1.5):
         with pytest.raises(config.ConfigError, match="train.decay_fraction"):
             config.TrainConfig(decay_fraction=bad)
@@ -183,7 +183,7 @@ def test_a_fixed_schedule_trains_every_epoch_at_its_lr(tmp_path, schedule):
     result = train.train_autoencoder(cfg, tr, va, tmp_path / "run")
     assert result.stop_reason == "max_epochs" and result.epochs_completed == 3
     lines = _metrics(tmp_path / "run")
-    expected = [train.epoch_lr(cfg.train, e, PlateauState(lr=-1.0)) for e in range(4)]
+    expected = [schedules.epoch_lr(cfg.train, e, PlateauState(lr=-1.0)) for e in range(4)]
     assert len(set(expected[:3])) == (3 if schedule == "cosine" else 2)  # constant_cosine: epochs 0 and 1 at the top lr
     assert [ln["lr"] for ln in lines] == pytest.approx(expected[:3])
     assert [ln["next_lr"] for ln in lines] == pytest.approx(expected[1:])
