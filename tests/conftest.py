@@ -18,6 +18,16 @@ SHARED = REPO.parent / "shared"
 LMO_ROOT = SHARED / "data" / "lmo"
 
 
+# The slowest files first: pytest-xdist's loadfile hands out whole files in collection order, so a
+# long file taken last would keep one worker busy after the other has finished.
+SLOWEST_FIRST = ("test_demo.py", "test_train.py", "test_ae_pool.py", "test_pipeline.py", "test_track.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(SLOWEST_FIRST)))  # stable: files keep their order
+
+
 @pytest.fixture(scope="session", autouse=True)
 def shared_compilation_cache(tmp_path_factory):
     """One persistent jax compilation cache for the whole run, shared by both xdist workers and
