@@ -117,9 +117,9 @@ def centre_features(mu_NxL, boxes_Nx4, crop_size: int = 128) -> np.ndarray:
         )
     with np.errstate(divide="ignore"):
         scale = crop.crop_scale(boxes, crop_size, dtype=np.float32)
-    if not np.all(scale > 0) or not np.all(np.isfinite(scale)):
-        bad = int(np.sum(~((scale > 0) & np.isfinite(scale))))
-        raise heads.HeadsError(f"centre_features: {bad} box(es) with max(w, h) <= 0 px")
+    ok = (scale > 0) & np.isfinite(scale)
+    if not ok.all():
+        raise heads.HeadsError(f"centre_features: {int((~ok).sum())} box(es) with max(w, h) <= 0 px")
     return np.concatenate([mu, boxes, scale[:, None]], axis=1)
 
 

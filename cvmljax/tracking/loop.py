@@ -280,6 +280,7 @@ def track(
     width, height = source.size
     policy.start((height, width))
     refiner = refiner_for(refiner, policy)
+    use_prior = refiner is not None and previous_pose  # the last estimates are kept only for this
     header = {
         "source": {"kind": source.kind, "name": source.name, "fps": source.fps, "width": width, "height": height},
         "frames_in_source": source.count,
@@ -290,7 +291,7 @@ def track(
         "smooth": None if smooth is None else dataclasses.asdict(smooth),
         "mesh_overlay": meshes is not None,
         "refine": None if refiner is None else dataclasses.asdict(refiner.config),
-        "refine_from_previous_pose": refiner is not None and previous_pose,
+        "refine_from_previous_pose": use_prior,
         **dict(settings or {}),
     }
     video_path = out_dir / VIDEO_MP4 if video_path is None else Path(video_path)
@@ -321,13 +322,13 @@ def track(
                 start_pose = time.perf_counter()
                 boxes = policy.boxes(index, (height, width))
                 lost_before = policy.tracks_lost()
-                priors = _priors(last_pose, boxes.track_ids) if refiner is not None and previous_pose else None
+                priors = _priors(last_pose, boxes.track_ids) if use_prior else None
                 R, t, errors = estimate_frame(predictor, image, boxes, K, readout, outputs.times, refiner, priors)
                 start = time.perf_counter()
                 # The prior is the track's last estimate before smoothing (a smoothed pose lags a
                 # moving object, and a refinement started there settles on the lag), unless the
                 # box policy refused it as a jump.
-                raw = {int(k): (R[r].copy(), t[r].copy()) for r, k in enumerate(boxes.track_ids)}
+                raw = {int(k): (R[r].copy(), t[r].copy()) for r, k in enumerate(boxes.track_ids)} if use_prior else {}
                 smoother(index, boxes, R, t)
                 events = policy.update(index, boxes, R, t, K, (height, width))
                 for track, pose in raw.items():
