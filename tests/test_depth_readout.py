@@ -113,3 +113,37 @@ def test_heads_overrides_parse_each_fields_type():
         heads.with_overrides(heads.demo(), "depth_readout=size_ratio")  # the section is part of the grammar
     with pytest.raises(heads.HeadsError, match="heads.max_epochs: expected int, got 'many'"):
         heads.with_overrides(heads.demo(), "heads.max_epochs=many")
+
+
+def test_extra_rows_join_the_neighbours_and_change_nothing_else():
+    """readout.DepthRows: other crops' rows are training rows of the KNN (the reference KNN fitted on
+    them as training rows is the same model), K is chosen on the same validation rows, and the
+    size-ratio scaling stays the training rows'."""
+    rng = np.random.default_rng(3)
+    mu, meta, _ = _pinhole_samples(rng, 300, np.array([600.0, 800.0, 1000.0]))
+    rows = np.arange(300)
+    tr, va, extra = rows < 150, (rows >= 150) & (rows < 200), rows >= 200
+    sub = lambda m: {k: v[extra] for k, v in m.items()}  # noqa: E731
+    more = readout.DepthRows(mu=mu[extra], meta=sub(meta))
+    joined, errors, _ = readout.fit_depth(mu, meta, tr, va, "reference", extra_rows=(more,))
+    order = np.concatenate([rows[tr | va], rows[extra]])  # the extra rows after the split's own
+    alone, alone_errors, _ = readout.fit_depth(
+        mu[order], {k: v[order] for k, v in meta.items()}, tr[order] | extra[order], va[order], "reference"
+    )
+    np.testing.assert_array_equal(joined.features, alone.features)
+    np.testing.assert_array_equal(joined.targets, alone.targets)
+    np.testing.assert_array_equal(errors, alone_errors)
+    assert joined.k == alone.k and len(joined.features) == tr.sum() + extra.sum()
+    without, _, _ = readout.fit_depth(mu, meta, tr, va, "size_ratio")
+    with_rows, _, _ = readout.fit_depth(mu, meta, tr, va, "size_ratio", extra_rows=(more,))
+    np.testing.assert_array_equal(with_rows.mu_scale, without.mu_scale)
+    np.testing.assert_array_equal(with_rows.features[: tr.sum()], without.features)
+    # Copies of the extra rows with their own boxes: targets t_z times their own diagonals.
+    boxes = meta["crop_box"][extra] * np.array([1.0, 1.0, 0.5, 0.5])
+    copied = readout.DepthRows(mu=mu[extra], meta=sub(meta), copies=mu[extra][None], copy_boxes=boxes[None])
+    model, _, _ = readout.fit_depth(mu, meta, tr, va, "size_ratio", extra_rows=(copied,))
+    assert len(model.features) == tr.sum() + 2 * extra.sum()
+    t_z = meta["cam_t_m2c"][extra, 2]
+    np.testing.assert_allclose(model.targets[-extra.sum() :], t_z * readout.depth_target_scale("size_ratio", boxes))
+    with pytest.raises(readout.ReadoutError, match="extra rows need latents of 6 numbers"):
+        readout.fit_depth(mu, meta, tr, va, "reference", extra_rows=(readout.DepthRows(mu[extra, :4], sub(meta)),))

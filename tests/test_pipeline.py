@@ -237,6 +237,42 @@ def test_heads_on_augmented_copies(tiny_pose_run, tmp_path):
     assert _mtimes([occl_path, folder / "knn.npz"]) == before
 
 
+def test_heads_with_more_knn_rows(tiny_pose_run, tmp_path):
+    """knn_splits: another encoded split's crops (here the training shards encoded again under
+    another name) join the depth KNN's rows with their box-keeping copies; the MLPs are the same
+    bit for bit, the stage is reused, and dropping the split refits."""
+    import shutil
+
+    run, o = tiny_pose_run.run_dir, tiny_pose_run.obj_id
+    other = tmp_path / "run"
+    shutil.copytree(run_layout.obj_dir(run, o), run_layout.obj_dir(other, o))
+    ae_latents.encode_split(other, o, tiny_pose_run.shard["train_pbr", o], "more_pbr", batch_size=2)
+    cfg = dataclasses.replace(tiny_pose_run.heads_cfg, augmented_copies=1, augmented_translation=True, max_epochs=20)
+    plain = pipeline.train_heads(other, o, cfg, train_split="train_pbr")
+    rotation = (plain / "rotation.npz").read_bytes()
+    n_train = json.loads((plain / "heads_config.json").read_text())["n_train"]
+    folder = pipeline.train_heads(other, o, cfg, train_split="train_pbr", knn_splits=("more_pbr",))
+    summary = json.loads((folder / "heads_config.json").read_text())
+    extra = ae_latents.load_latents(other, o, "more_pbr")
+    assert summary["knn"]["extra_splits"] == ["more_pbr"]
+    assert summary["knn"]["rows"] == 2 * n_train + 2 * len(extra)  # clean + one copy, of each
+    depth = pipeline.load_heads(other, o).depth
+    expected = extra.meta["cam_t_m2c"][:, 2] * readout.depth_target_scale(depth.readout, extra.meta["crop_box"])
+    np.testing.assert_allclose(depth.targets[2 * n_train : 2 * n_train + len(extra)], expected, rtol=1e-9)
+    assert (folder / "rotation.npz").read_bytes() == rotation  # only the KNN changed
+    record = json.loads(stages.stage_path(folder / "heads_config.json").read_text())["inputs"]
+    assert set(record["knn_splits"]["more_pbr"]) == {"latents", "augmented_box_latents"}
+    before = _mtimes([folder / "knn.npz"])
+    pipeline.train_heads(other, o, cfg, train_split="train_pbr", knn_splits=("more_pbr",))
+    assert _mtimes([folder / "knn.npz"]) == before
+    pipeline.train_heads(other, o, cfg, train_split="train_pbr")
+    assert json.loads((folder / "heads_config.json").read_text())["knn"]["rows"] == 2 * n_train
+    with pytest.raises(run_layout.PipelineError, match="no latents of knn split 'nope'"):
+        pipeline.train_heads(other, o, cfg, train_split="train_pbr", knn_splits=("nope",))
+    with pytest.raises(run_layout.PipelineError, match="is the training split itself"):
+        pipeline.train_heads(other, o, cfg, train_split="train_pbr", knn_splits=("train_pbr",))
+
+
 def test_copies_over_photo_patches_refuse_shards_without_masks(tiny_pose_run, tmp_path):
     """Shards made before masks existed: a one-line PipelineError naming the folder, no file written."""
     import shutil

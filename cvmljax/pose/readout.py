@@ -218,8 +218,50 @@ def _reference_camera(K_Nx3x3: np.ndarray) -> np.ndarray:
     return np.asarray(K_Nx3x3[0], np.float64)
 
 
+@dataclass(frozen=True)
+class DepthRows:
+    """More rows for the depth KNN, beyond the training crops (issue: more neighbours): the latents
+    (M, L) of other crops of the same object through the same autoencoder, their shard metadata
+    (the fields fit_depth reads: cam_t_m2c, K, crop_box, crop_scale, ...), and latents of C copies of
+    them (C, M, L) with those copies' boxes (C, M, 4) px (None: the crops' own), as the training
+    rows' translation copies. Every row is a training row: K is still chosen on the validation crops."""
+
+    mu: np.ndarray
+    meta: dict
+    copies: np.ndarray | None = None
+    copy_boxes: np.ndarray | None = None
+
+
+def _depth_blocks(readout: str, mu, meta: dict, copies, copy_boxes, mu_scale):
+    """Depth features of a set of crops and their copies, one block after another, and the
+    metadata of every row (the copies with their own boxes and crop scales)."""
+    copies = [] if copies is None else list(np.asarray(copies, np.float64))
+    clean_boxes = np.asarray(meta["crop_box"], np.float64)
+    if copy_boxes is None:
+        copy_boxes = [clean_boxes] * len(copies)
+    else:
+        copy_boxes = list(np.asarray(copy_boxes, np.float64))
+        if len(copy_boxes) != len(copies):
+            raise ReadoutError(f"fit_depth: {len(copies)} copies but {len(copy_boxes)} sets of copy boxes")
+    blocks = [(np.asarray(mu, np.float64), clean_boxes), *zip(copies, copy_boxes)]
+    scales = [rescaled_crop_scale(meta, b) for _, b in blocks]
+    features = np.concatenate([depth_features(readout, m, b, s, mu_scale) for (m, b), s in zip(blocks, scales)])
+    if len(blocks) > 1:
+        meta = {k: np.concatenate([np.asarray(meta[k])] * len(blocks)) for k in _DEPTH_FIELDS}
+        meta["crop_box"] = np.concatenate([b for _, b in blocks])
+        meta["crop_scale"] = np.concatenate(scales)
+    return features, meta, len(blocks)
+
+
 def fit_depth(
-    mu_NxL, meta: dict, train_rows, val_rows, readout: str = "reference", copies_CxNxL=None, copy_boxes_CxNx4=None
+    mu_NxL,
+    meta: dict,
+    train_rows,
+    val_rows,
+    readout: str = "reference",
+    copies_CxNxL=None,
+    copy_boxes_CxNx4=None,
+    extra_rows: tuple[DepthRows, ...] = (),
 ):
     """The depth KNN of a read-out (cvmljax.pose.knn.DEPTH_READOUTS; docs/method.md, Heads and KNN)
     on latents (N, L) of samples with shard metadata `meta`. Returns as fit_depth_on.
@@ -227,30 +269,30 @@ def fit_depth(
     copies_CxNxL: latents of C augmented copies of the same crops (heads.augmented_translation,
     heads.augmented_occluded_copies): the copies of the training rows join the neighbours with
     their depths and boxes, copy_boxes_CxNx4 (C, N, 4) px where a copy has its own (an occluder
-    shrank it), else their crops'. K is still chosen on the clean validation rows, and mu_scale
-    comes from the clean training latents, so the features of a query do not depend on the copies."""
+    shrank it), else their crops'. extra_rows: DepthRows of other crops that join the neighbours
+    with their copies. K is still chosen on the clean validation rows, and mu_scale comes from the
+    clean training latents, so the features of a query depend on neither the copies nor the extra rows."""
     mu = np.asarray(mu_NxL, np.float64)
     tr, va = _row_mask(train_rows, len(mu)), _row_mask(val_rows, len(mu))
     mu_scale = None
     if readout == "size_ratio":
         mu_scale = mu[tr].std(axis=0) + 1e-6  # no dimension divides by zero
-    copies = [] if copies_CxNxL is None else list(np.asarray(copies_CxNxL, np.float64))
-    clean_boxes = np.asarray(meta["crop_box"], np.float64)
-    if copy_boxes_CxNx4 is None:
-        copy_boxes = [clean_boxes] * len(copies)
-    else:
-        copy_boxes = list(np.asarray(copy_boxes_CxNx4, np.float64))
-        if len(copy_boxes) != len(copies):
-            raise ReadoutError(f"fit_depth: {len(copies)} copies but {len(copy_boxes)} sets of copy boxes")
-    blocks = [(mu, clean_boxes), *zip(copies, copy_boxes)]
-    scales = [rescaled_crop_scale(meta, b) for _, b in blocks]
-    features = np.concatenate([depth_features(readout, m, b, s, mu_scale) for (m, b), s in zip(blocks, scales)])
-    if len(blocks) > 1:
-        meta = {k: np.concatenate([np.asarray(meta[k])] * len(blocks)) for k in _FIT_FIELDS}
-        meta["crop_box"] = np.concatenate([b for _, b in blocks])
-        meta["crop_scale"] = np.concatenate(scales)
-        tr = np.concatenate([tr] * len(blocks))
-        va = np.concatenate([va, np.zeros(len(mu) * (len(blocks) - 1), bool)])
+    features, meta, n_blocks = _depth_blocks(readout, mu, meta, copies_CxNxL, copy_boxes_CxNx4, mu_scale)
+    if n_blocks > 1:
+        tr = np.concatenate([tr] * n_blocks)
+        va = np.concatenate([va, np.zeros(len(mu) * (n_blocks - 1), bool)])
+    for rows in extra_rows:
+        missing = [k for k in _DEPTH_FIELDS if k not in rows.meta]
+        if missing or np.shape(rows.mu)[1:] != mu.shape[1:]:
+            raise ReadoutError(
+                f"fit_depth: extra rows need latents of {mu.shape[1]} numbers and the fields {_DEPTH_FIELDS}; "
+                f"got shape {np.shape(rows.mu)}, missing {missing}"
+            )
+        f, m, _ = _depth_blocks(readout, rows.mu, rows.meta, rows.copies, rows.copy_boxes, mu_scale)
+        features = np.concatenate([features, f])
+        meta = {k: np.concatenate([np.asarray(meta[k]), np.asarray(m[k])]) for k in _DEPTH_FIELDS}
+        tr = np.concatenate([tr, np.ones(len(f), bool)])
+        va = np.concatenate([va, np.zeros(len(f), bool)])
     return fit_depth_on(features, meta, tr, va, readout=readout, mu_scale=mu_scale)
 
 
@@ -296,6 +338,7 @@ def fit_depth_on(features_NxF, meta: dict, train_rows, val_rows, *, readout: str
 
 
 _FIT_FIELDS = ("cam_R_m2c", "cam_t_m2c", "K", "crop_box", "crop_scale")
+_DEPTH_FIELDS = _FIT_FIELDS[1:]  # what fit_depth_on reads
 
 
 def _check_fit_meta(meta: dict, used_N: np.ndarray) -> None:
@@ -332,6 +375,18 @@ def _with_copies(mu_NxL, augmented_CxNxL, rows, *labels):
     return stack_copies([mu_NxL, *np.asarray(augmented_CxNxL, mu_NxL.dtype)], rows, *labels)
 
 
+def translation_copies(mu_NxL, crop_box_Nx4, box_mu_CxNxL=None, occluded_mu_CxNxL=None, occluded_boxes_CxNx4=None):
+    """The copies of a set of crops (latents (N, L), boxes (N, 4) px) that the translation read-outs
+    fit on, a list of (latents (N, L) in mu's dtype, boxes (N, 4)): the box-keeping ones
+    (heads.augmented_translation) with the crops' boxes, then the occluded ones
+    (heads.augmented_occluded_copies) with their own; [] for neither."""
+    dtype, clean_box = np.asarray(mu_NxL).dtype, np.asarray(crop_box_Nx4, np.float64)
+    out = [(b, clean_box) for b in ([] if box_mu_CxNxL is None else np.asarray(box_mu_CxNxL, dtype))]
+    if occluded_mu_CxNxL is not None:
+        out += list(zip(np.asarray(occluded_mu_CxNxL, dtype), np.asarray(occluded_boxes_CxNx4, np.float64)))
+    return out
+
+
 def fit_heads(
     lat,
     train_rows,
@@ -345,6 +400,7 @@ def fit_heads(
     augmented_box_mu=None,
     occluded_mu=None,
     occluded_boxes=None,
+    extra_depth_rows: tuple[DepthRows, ...] = (),
 ) -> FittedHeads:
     """Fit the rotation MLP, centre MLP, depth KNN and codebook on lat's train_rows (boolean or
     index arrays), selecting by val_rows: arrays in, arrays out (pipeline.train_heads writes them).
@@ -361,6 +417,7 @@ def fit_heads(
     and occluded_boxes (C', N, 4) px: latents of heads_cfg.augmented_occluded_copies = C' copies whose
     object an occluder cut so that the visible box shrank, cut anew around it from the training image
     (cvmljax.data.occlusion), and those boxes: the centre MLP and the depth KNN fit on them too, each with its own box.
+    extra_depth_rows: DepthRows of other crops of the object that the depth KNN holds as well (only it).
     """
     tr, va = _row_mask(train_rows, len(lat)), _row_mask(val_rows, len(lat))
     if tr.sum() < 1 or va.sum() < 1 or (tr & va).any():
@@ -399,11 +456,9 @@ def fit_heads(
                 f"fit_heads: augmented_occluded_copies={occluded} needs occluded latents and boxes of shapes "
                 f"{want[0]} and {want[1]}, got {shapes[0]} and {shapes[1]}"
             )
-    # The translation read-outs' copies, each (latents, boxes): box-keeping ones, then occluded ones.
-    clean_box = np.asarray(m["crop_box"], np.float64)
-    translation_copies = [(b, clean_box) for b in ([] if box_copies is None else box_copies)]
-    if occluded:
-        translation_copies += list(zip(np.asarray(occluded_mu, lat.mu.dtype), np.asarray(occluded_boxes, np.float64)))
+    copies_of_translation = translation_copies(
+        lat.mu, m["crop_box"], box_copies, *((occluded_mu, occluded_boxes) if occluded else (None, None))
+    )
     symmetries, rot_cfg = None, heads_cfg
     if heads_cfg.symmetry_aware:
         info = _models_info_for(lat).get(int(obj_id))
@@ -418,7 +473,7 @@ def fit_heads(
     rot_head, rot_hist = heads.train_rotation_head(
         x_tr, R_tr, x_va, R_va, rot_cfg, key_rot, symmetries=symmetries, progress=progress
     )
-    feats = [centre_features(b, box, crop_size=S) for b, box in [(lat.mu, m["crop_box"]), *translation_copies]]
+    feats = [centre_features(b, box, crop_size=S) for b, box in [(lat.mu, m["crop_box"]), *copies_of_translation]]
     centres = geometry.centre_from_translation(m["cam_t_m2c"], m["K"])
     f_tr, c_tr = stack_copies(feats, tr, centres)
     f_va, c_va = stack_copies(feats, va, centres)
@@ -429,8 +484,9 @@ def fit_heads(
         tr,
         va,
         heads_cfg.depth_readout,
-        [b for b, _ in translation_copies] or None,
-        [box for _, box in translation_copies] or None,
+        [b for b, _ in copies_of_translation] or None,
+        [box for _, box in copies_of_translation] or None,
+        extra_rows=tuple(extra_depth_rows),
     )
     book = codebook.build_codebook(lat.mu[tr], m["cam_R_m2c"][tr])
     fitted = Heads(

@@ -13,6 +13,7 @@ import numpy as np
 from cvmljax.bopkit import bop
 from cvmljax.core import atomic, images, stages
 from cvmljax.data import occlusion, shards
+from cvmljax.pose import readout
 from cvmljax.run.ae_latents import ae_fingerprint, latents_info_path, load_latents, read_latents_info
 from cvmljax.run.run_layout import (
     PipelineError,
@@ -177,6 +178,14 @@ def encode_heads_copies(run_dir, obj_id: int, split: str, heads_cfg, seed: int =
     paths = {}
     if copies:
         paths["augmented_mu"] = encode_augmented(run_dir, obj_id, split, copies, seed, background_prob=prob)
+    return {**paths, **encode_translation_copies(run_dir, obj_id, split, heads_cfg, seed)}
+
+
+def encode_translation_copies(run_dir, obj_id: int, split: str, heads_cfg, seed: int = 0) -> dict[str, Path]:
+    """The copies that the translation read-outs (the centre MLP, the depth KNN) fit on, as
+    encode_heads_copies: augmented_box_mu and occluded_mu, where the config has them."""
+    copies, prob = heads_cfg.augmented_copies, heads_cfg.augmented_background_prob
+    paths = {}
     if copies and heads_cfg.augmented_translation:
         paths["augmented_box_mu"] = encode_augmented(
             run_dir, obj_id, split, copies, seed, background_prob=prob, keep_window=True
@@ -205,3 +214,26 @@ def load_heads_copies(run_dir, obj_id: int, split: str, heads_cfg, seed: int = 0
     for the callers that always fit (the learning curve, the benchmarks; train_heads reads them only
     when it refits)."""
     return heads_copies_arrays(encode_heads_copies(run_dir, obj_id, split, heads_cfg, seed))
+
+
+def depth_rows(run_dir, obj_id: int, split: str, copy_paths: dict) -> readout.DepthRows:
+    """An encoded split's crops as more rows of the depth KNN (heads fitted with knn_splits): their
+    latents and metadata, and the translation copies of encode_translation_copies (copy_paths)
+    stacked as the training rows' are (the box-keeping copies, then the occluded ones)."""
+    lat = load_latents(run_dir, obj_id, split)
+    if np.any(np.asarray(lat.meta["inst_idx"]) < 0):
+        raise PipelineError(f"split {split!r} of object {obj_id}: crops without a GT pose cannot be KNN rows")
+    arrays = heads_copies_arrays(copy_paths)
+    pairs = readout.translation_copies(
+        lat.mu,
+        lat.meta["crop_box"],
+        arrays.get("augmented_box_mu"),
+        arrays.get("occluded_mu"),
+        arrays.get("occluded_boxes"),
+    )
+    return readout.DepthRows(
+        mu=lat.mu,
+        meta=lat.meta,
+        copies=np.stack([mu for mu, _ in pairs]) if pairs else None,
+        copy_boxes=np.stack([box for _, box in pairs]) if pairs else None,
+    )

@@ -13,7 +13,13 @@ from cvmljax.core import atomic, stages
 from cvmljax.pose import codebook, heads, knn, readout
 from cvmljax.pose.readout import READOUTS, Heads, SplitPoses
 from cvmljax.run.ae_latents import load_latents
-from cvmljax.run.heads_copies import COPIES_RECORD, encode_heads_copies, heads_copies_arrays
+from cvmljax.run.heads_copies import (
+    COPIES_RECORD,
+    depth_rows,
+    encode_heads_copies,
+    encode_translation_copies,
+    heads_copies_arrays,
+)
 from cvmljax.run.run_layout import PipelineError, heads_dir, latents_path, load_npz, obj_dir, poses_path, read_run
 
 _HEADS_VERSION = 1
@@ -77,13 +83,17 @@ def train_heads(
     seed: int = 0,
     progress: bool = False,
     force: bool = False,
+    knn_splits: tuple[str, ...] = (),
 ) -> Path:
     """Fit the rotation MLP, centre MLP, depth KNN and AAE codebook on the training latents.
 
     Train/validation rows are the autoencoder's own split (`is_val` of the latents file).
     heads_cfg: cvmljax.pose.heads.HeadsConfig (symmetry_aware takes the object's symmetries from
     models_info.json). K of the KNN: 1..min(19, N_train), by the validation translation MAE
-    (docs/method.md, Heads and KNN). Writes RUN_DIR/obj/heads/; skipped when it is current. Returns the folder.
+    (docs/method.md, Heads and KNN). knn_splits: other encoded splits of the object (crops with GT
+    poses, e.g. more renders) whose crops, and their translation copies, the depth KNN holds as well
+    (more neighbours; the MLPs, the codebook and the choice of K stay on the training split).
+    Writes RUN_DIR/obj/heads/; skipped when it is current. Returns the folder.
     """
     split = _train_latents_split(run_dir, obj_id, train_split)
     lat_path = latents_path(run_dir, obj_id, split)
@@ -106,6 +116,19 @@ def train_heads(
     copy_paths = encode_heads_copies(run_dir, obj_id, split, heads_cfg, seed)
     for name, path in copy_paths.items():
         record[COPIES_RECORD[name]] = stages.sha256_file(path)
+    knn_splits = tuple(dict.fromkeys(knn_splits))
+    if split in knn_splits:
+        raise PipelineError(f"knn split {split!r}: is the training split itself; name other encoded splits")
+    extra_copies = {}
+    for extra in knn_splits:
+        extra_path = latents_path(run_dir, obj_id, extra)
+        if not extra_path.is_file():
+            raise PipelineError(f"{extra_path}: no latents of knn split {extra!r}; run cvml encode for it first")
+        extra_copies[extra] = encode_translation_copies(run_dir, obj_id, extra, heads_cfg, seed)
+        record.setdefault("knn_splits", {})[extra] = {
+            "latents": stages.sha256_file(extra_path),
+            **{COPIES_RECORD[n]: stages.sha256_file(p) for n, p in extra_copies[extra].items()},
+        }
     marker = folder / "heads_config.json"
     if not force and stages.stage_is_current(marker, record) and all((folder / f).is_file() for f in HEADS_FILES):
         return folder
@@ -130,6 +153,7 @@ def train_heads(
         obj_id=obj_id,
         seed=seed,
         progress=progress,
+        extra_depth_rows=tuple(depth_rows(run_dir, obj_id, e, paths) for e, paths in extra_copies.items()),
         **copies,
     )
     rot_hist, cen_hist, knn_errors = fitted.rotation_history, fitted.centre_history, fitted.knn_errors
@@ -167,7 +191,13 @@ def train_heads(
         "symmetry_rotations": 0 if fitted.symmetries is None else int(len(fitted.symmetries)),
         "rotation": {k: rot_hist[k] for k in ("best_epoch", "best_val_loss", "epochs", "stopped_early")},
         "centre": {k: cen_hist[k] for k in ("best_epoch", "best_val_loss", "epochs", "stopped_early")},
-        "knn": {"k": fit.depth.k, "k_max": len(knn_errors), "val_translation_mae_mm": knn_errors.tolist()},
+        "knn": {
+            "k": fit.depth.k,
+            "k_max": len(knn_errors),
+            "val_translation_mae_mm": knn_errors.tolist(),
+            "rows": int(len(fit.depth.features)),
+            "extra_splits": list(knn_splits),
+        },
     }
     atomic.write_json(marker, summary)
     stages.write_stage(marker, record)
