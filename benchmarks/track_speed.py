@@ -72,7 +72,7 @@ def main() -> None:
     from cvmljax.bopkit import bop
     from cvmljax.core import config as ae_config
     from cvmljax.core import geometry, images
-    from cvmljax.demo.presets import PRESETS
+    from cvmljax.core.presets import PRESETS
     from cvmljax.serve import network
     from cvmljax.serve import predictor as pred
     from cvmljax.tracking import boxes as track_boxes

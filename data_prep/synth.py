@@ -41,14 +41,15 @@ import os
 import time
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from cvmljax.bopkit import bop
-from cvmljax.core import atomic
+from cvmljax.core import atomic, presets
+from cvmljax.core.presets import SynthPreset
 from cvmljax.core.workers import end_with_parent
 from data_prep import objects as objects_lib
 from data_prep import rooms
@@ -73,94 +74,6 @@ DEFAULT_SCENE_RECIPE = "room"
 LMO_SCENE_ID = 2  # as the real LM-O test scene
 TARGETS_FILES = {"test_lmo": "test_targets_bop19.json", "test": "test_targets_lm.json"}
 POSE_DISTRIBUTIONS = ("upright", "uniform")
-
-
-@dataclass(frozen=True)
-class SynthPreset:
-    """How much to generate; image counts per split."""
-
-    name: str
-    train_scenes: int  # train_pbr scenes
-    images_per_scene: int  # images per train_pbr and test_lmo scene
-    objects_per_image: tuple[int, int]  # train_pbr: annotated objects per image, inclusive range
-    test_images_per_object: int  # LineMod-like test images per object (one scene each)
-    test_lmo_scenes: int  # LM-O-like scenes, every object in each image
-    instances_per_object: int = 1  # train_pbr: copies of each chosen object per image (BOP allows several)
-
-
-PRESETS = {
-    "tiny": SynthPreset(
-        "tiny",
-        train_scenes=2,
-        images_per_scene=3,
-        objects_per_image=(4, 6),
-        test_images_per_object=2,
-        test_lmo_scenes=1,
-    ),
-    # Four copies of each of the demo's two objects in each training image (objects_per_image
-    # (3, 3) takes every object there is, both): ~1,380 visible crops per object from 400
-    # room-recipe images (a room costs more to render than its objects); 100 test crops per
-    # object on each test split: one crop is one point, not ten (rendering and scoring them costs
-    # seconds).
-    "demo": SynthPreset(
-        "demo",
-        train_scenes=16,
-        images_per_scene=25,
-        objects_per_image=(3, 3),
-        test_images_per_object=100,
-        test_lmo_scenes=4,
-        instances_per_object=4,
-    ),
-    # The demo's test splits (100 crops per object on each), three times its training images
-    # (each scene is seeded on its own, so the training images do not depend on the test sizes).
-    "medium": SynthPreset(
-        "medium",
-        train_scenes=48,
-        images_per_scene=25,
-        objects_per_image=(3, 6),
-        test_images_per_object=100,
-        test_lmo_scenes=4,
-    ),
-    "full": SynthPreset(
-        "full",
-        train_scenes=60,
-        images_per_scene=100,
-        objects_per_image=(3, 6),
-        test_images_per_object=200,
-        test_lmo_scenes=2,
-    ),
-    # The real-LM-O preset: twice medium's images with 5-8 of the objects in each (BOP's LM PBR
-    # images hold every object): ~2,000 training instances per object; small synthetic test splits.
-    "lmo": SynthPreset(
-        "lmo",
-        train_scenes=96,
-        images_per_scene=25,
-        objects_per_image=(5, 8),
-        test_images_per_object=10,
-        test_lmo_scenes=1,
-    ),
-    # The real-LM-O preset for an accelerator: 3.3x lmo's images, ~5,400 training instances per
-    # object (render it on a many-core machine: ~1 room image per core-second).
-    "lmo-gpu": SynthPreset(
-        "lmo-gpu",
-        train_scenes=320,
-        images_per_scene=25,
-        objects_per_image=(5, 8),
-        test_images_per_object=10,
-        test_lmo_scenes=1,
-    ),
-    # The demo's bench preset: 10,000+ crops for each of two objects from 3,700 images (three
-    # copies of each object per image), 200 LineMod-like and 100 LM-O-like test images per object.
-    "bench": SynthPreset(
-        "bench",
-        train_scenes=74,
-        images_per_scene=50,
-        objects_per_image=(2, 2),
-        test_images_per_object=200,
-        test_lmo_scenes=2,
-        instances_per_object=3,
-    ),
-}
 
 
 # ------------------------------------------------------------------------------- the dataset
@@ -278,8 +191,10 @@ def generate(
     Summary: {"root", "preset", "seconds", "splits": {split: {"images", "scenes",
     "instances": {obj_id: n}, "visible": {obj_id: n with visib_fract >= 0.1}}}, "rendered", "skipped"}.
     """
-    if preset not in PRESETS:
-        raise SynthError(f"--preset {preset!r}: expected one of {sorted(PRESETS)}")
+    try:
+        spec = presets.preset(preset, "synth").synth
+    except presets.PresetError as err:
+        raise SynthError(str(err)) from None
     if pose_distribution not in POSE_DISTRIBUTIONS:
         raise SynthError(f"--pose-distribution {pose_distribution!r}: expected one of {list(POSE_DISTRIBUTIONS)}")
     if workers < 1:
@@ -294,7 +209,6 @@ def generate(
         PhotoBank.default() if backgrounds is None else PhotoBank.from_dir(backgrounds)
     start = time.perf_counter()
     root = Path(out_root)
-    spec = PRESETS[preset]
     built, obj_ids = _resolve_objects(objects, None if models_dir is None else Path(models_dir))
     preset_fields = asdict(spec)
     if spec.instances_per_object == 1:  # as before the field existed: earlier datasets still match

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from cvmljax import cli, demo
+from cvmljax.core import presets
 
 SUMMARY = re.compile(
     r"^demo summary: lm_cvml=(\S+) lm_codebook=(\S+) lmo_cvml=(\S+) lmo_codebook=(\S+) "
@@ -104,7 +105,7 @@ def test_demo_ends_with_a_tracked_sequence(demo_runs):
     object and frame it is visible in, the video, the strip in report.md and its line printed."""
     out, (first, second) = demo_runs
     tracked = json.loads((out / "summary.json").read_text())["track"]
-    frames = demo.PRESETS["tiny"].track_frames
+    frames = presets.PRESETS["tiny"].demo.track_frames
     assert tracked["frames"] == frames and tracked["lost_frames"] == 0
     assert all(v["poses"] == v["frames"] for v in tracked["per_object"].values())
     assert (out / "track.mp4").stat().st_size > 0 and (out / "track_strip.png").is_file()
@@ -236,45 +237,33 @@ def test_present_targets_keeps_images_on_disk(lmo_root, tmp_path):
     assert len(np.unique(t["im_id"])) <= 40  # 40 of the 200 images are on disk
 
 
-def test_cli_demo_presets_are_the_demo_presets():
-    import argparse
-
-    from cvmljax.commands import demo as demo_command
-
-    parser = argparse.ArgumentParser()
-    demo_command.add_arguments(parser)
-    preset = next(a for a in parser._actions if a.dest == "preset")
-    assert sorted(preset.choices) == sorted(demo.PRESETS)
-
-
 def test_the_demo_and_lmo_presets_are_what_the_readme_says():
     """README "What bin/demo does" and docs/results.md's "Real LM-O images" describe the presets in
     words; each phrase below is built from the preset's own values and must be in the text."""
-    from data_prep import synth
-
     root = Path(__file__).resolve().parent.parent
     readme = " ".join((root / "README.md").read_text().split())
     results = " ".join((root / "docs" / "results.md").read_text().split())
-    d = demo.PRESETS["demo"]
-    ae, sp = d.ae(), synth.PRESETS[d.synth_preset]
-    assert d.synth_objects == ("figure", "mug") and d.scene_recipe == "room"
+    d = presets.PRESETS["demo"]
+    ae, sp = d.ae(), d.synth
+    assert d.demo.synth_objects == ("figure", "mug") and d.demo.scene_recipe == "room"
     assert ae.model.arch == "base" and ae.model.width == 0.25 and d.heads().depth_readout == "size_ratio"
     for phrase in (
-        f"two of the six built-in procedural objects ({d.synth_objects[0]}, genus 0; {d.synth_objects[1]}, genus 1)",
-        f"{sp.train_scenes * sp.images_per_scene} {d.scene_recipe}-recipe training images",
+        f"two of the six built-in procedural objects ({d.demo.synth_objects[0]}, genus 0; "
+        f"{d.demo.synth_objects[1]}, genus 1)",
+        f"{sp.train_scenes * sp.images_per_scene} {d.demo.scene_recipe}-recipe training images",
         f"{sp.test_images_per_object} test crops per object",
         f"CVML-base at quarter width on {ae.model.image_size} px crops, {ae.train.max_epochs} epochs",
         "the size-ratio read-out",
-        f"a {d.track_frames}-frame synthetic video",
+        f"a {d.demo.track_frames}-frame synthetic video",
     ):
         assert phrase in readme, phrase
     assert sp.test_lmo_scenes * sp.images_per_scene == sp.test_images_per_object
-    lmo = demo.PRESETS["lmo"]
-    ae, sp, h = lmo.ae(), synth.PRESETS[lmo.synth_preset], lmo.heads()
-    assert lmo.synth_objects is None and lmo.scene_recipe == "room"  # every mesh of the LM-O root
+    lmo = presets.PRESETS["lmo"]
+    ae, sp, h = lmo.ae(), lmo.synth, lmo.heads()
+    assert lmo.demo.synth_objects is None and lmo.demo.scene_recipe == "room"  # every mesh of the LM-O root
     assert (h.depth_readout, h.augmented_background_prob, h.augmented_translation) == ("size_ratio", 1.0, True)
     for phrase in (
-        f"{sp.train_scenes * sp.images_per_scene:,} {lmo.scene_recipe}-recipe training images with "
+        f"{sp.train_scenes * sp.images_per_scene:,} {lmo.demo.scene_recipe}-recipe training images with "
         f"{sp.objects_per_image[0]}-{sp.objects_per_image[1]} objects each",
         f"{ae.model.image_size} px crops, the quarter-width CVML-base, the `{ae.train.augment_preset}` augmentation, "
         f"{ae.train.max_epochs} epochs at most",
@@ -282,8 +271,8 @@ def test_the_demo_and_lmo_presets_are_what_the_readme_says():
     ):
         assert phrase in results, phrase
     assert ae.model.width == 0.25 and ae.train.lr_schedule == "plateau"
-    gpu = demo.PRESETS["lmo-gpu"]
-    ae, sp = gpu.ae(), synth.PRESETS[gpu.synth_preset]
+    gpu = presets.PRESETS["lmo-gpu"]
+    ae, sp = gpu.ae(), gpu.synth
     assert ae.model.width == 1.0 and ae.train.augment_preset == "real"
     phrase = (
         f"the paper's {ae.model.image_size} px full-width net, {sp.train_scenes * sp.images_per_scene:,} training "

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from cvmljax.bopkit import bop
+from cvmljax.core import presets
 from cvmljax.core.geometry import project_points
 from data_prep import synth
 
@@ -118,13 +119,13 @@ def test_same_seed_same_bytes_and_resume(tiny_dataset, tmp_path):
     assert (
         summary["rendered"] == 1
         and summary["skipped"]
-        == len(synth.plan_jobs(again, synth.PRESETS["tiny"], 0, "upright", (1, 2, 3, 4, 5, 6))) - 1
+        == len(synth.plan_jobs(again, presets.PRESETS["tiny"].synth, 0, "upright", (1, 2, 3, 4, 5, 6))) - 1
     )
     assert _files(again) == first
 
 
 def test_another_seed_gives_another_scene(tiny_dataset, tmp_path):
-    job = synth.plan_jobs(tmp_path, synth.PRESETS["tiny"], 1, "upright", (1, 2, 3, 4, 5, 6))[0]
+    job = synth.plan_jobs(tmp_path, presets.PRESETS["tiny"].synth, 1, "upright", (1, 2, 3, 4, 5, 6))[0]
     from data_prep import objects
 
     objects.write_models(tmp_path, objects.builtin_objects())
@@ -223,24 +224,12 @@ def test_cvmljax_command_does_not_import_pyrender():
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 
 
-def test_cli_presets_are_the_generators():
-    """`cvml synth --preset` lists its choices without importing the renderer: they must match."""
-    import argparse
-
-    from cvmljax.commands import synth as synth_command
-
-    parser = argparse.ArgumentParser()
-    synth_command.add_arguments(parser)
-    preset = next(a for a in parser._actions if a.dest == "preset")
-    assert sorted(preset.choices) == sorted(synth.PRESETS)
-
-
 def test_training_objects_depth_in_range():
     """Every training object's t_z lies in 400-1500 mm, also at the cluster's edge (layouts only)."""
     from data_prep import layouts, objects, scene_job
 
     geo = {i + 1: layouts.ObjectGeometry(np.asarray(o.mesh.vertices)) for i, o in enumerate(objects.builtin_objects())}
-    job = synth.plan_jobs(Path("unused"), synth.PRESETS["demo"], 0, "upright", tuple(geo))[0]
+    job = synth.plan_jobs(Path("unused"), presets.PRESETS["demo"].synth, 0, "upright", tuple(geo))[0]
     rng = np.random.default_rng(0)
     depths = np.array(
         [t[2] for _ in range(150) for _, _, t in scene_job._image_layout(rng, job, geo, synth.K_LINEMOD).objects]

@@ -522,6 +522,8 @@ def test_cli_trains_two_objects_and_writes_the_run(tmp_path, compilation_cache):
         "tiny",
         "--set",
         "train.max_epochs=2",
+        "--set",
+        "train.batch_size=8",  # 5 and 6 steps per epoch: each epoch a new best (below)
         "--no-progress",
         cache=compilation_cache,
     )

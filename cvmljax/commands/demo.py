@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from cvmljax.core import presets
+
 HELP = "synth -> prep -> autoencoders -> heads -> evaluation -> t-SNE -> a tracked video, all under one folder"
 EXAMPLE = "cvml demo --out runs/demo        # or: cvml demo --real-lmo ../shared/data/lmo --out runs/lmo"
 
@@ -15,7 +17,7 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument(
         "--preset",
-        choices=("demo", "medium", "lmo", "lmo-gpu", "bench", "tiny"),  # cvmljax.demo.PRESETS (tested)
+        choices=presets.names("demo"),
         default=None,
         help="demo (default): 2 objects, ~14 minutes on a 2-core CPU; lmo (default with "
         "--real-lmo): the 8 LM-O objects, ~1,600 room-recipe crops each, real-image "

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from cvmljax.core import presets
+
 HELP = "generate a synthetic BOP dataset (train_pbr, LineMod-like test, LM-O-like test_lmo), deterministic from a seed"
 EXAMPLE = (
     "cvml synth data/synth --preset demo --seed 0 --workers 2\n"
@@ -17,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--preset",
         default="demo",
-        choices=("tiny", "demo", "medium", "lmo", "lmo-gpu", "bench", "full"),  # data_prep.synth.PRESETS (tested)
+        choices=presets.names("synth"),
         help="how much to generate: tiny (tests, seconds), demo (default, 400 training "
         "images, a minute), medium (1200), lmo (2400, 5-8 objects each), bench (3700, three copies of each object "
         "per image), full (6000)",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from cvmljax.core import config
+from cvmljax.core import config, presets
 
 HELP = "train the autoencoder (VAE) on prepared shard folders; writes checkpoints, metrics, plots"
 EXAMPLE = (
@@ -23,11 +23,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory to write")
     parser.add_argument(
         "--preset",
-        choices=tuple(config.PRESETS),
+        choices=presets.names("ae"),
         default=None,
-        help="config preset (default: demo; with --resume: the run's own config); lmo: the "
-        "demo's net with the real-image augmentation (augment_real); lmo-gpu: the paper's net "
-        "with it",
+        help="the autoencoder of a preset (cvmljax.core.presets; default: demo, the demo's 32 px net; "
+        "with --resume: the run's own config); paper: the paper's 128 px net; medium: the demo's net "
+        "at 64 px; lmo: that with the real-image augmentation (augment_real); lmo-gpu: the paper's net with it",
     )
     parser.add_argument(
         "--arch", choices=config.ARCHS, default=None, help="autoencoder architecture (default: the preset's, CVML-base)"
@@ -58,7 +58,8 @@ def build_config(args):
         cfg = checkpoint.read_config(run_dir)
     else:
         preset = args.preset or "demo"
-        cfg = config.PRESETS[preset](args.arch) if args.arch else config.PRESETS[preset]()
+        make_config = presets.preset(preset, "ae").ae
+        cfg = make_config(args.arch) if args.arch else make_config()
     overrides = list(args.overrides)
     if args.max_epochs is not None:
         overrides.append(f"train.max_epochs={args.max_epochs}")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from cvmljax.core import presets
+
 HELP = "fit rotation/centre MLPs, the depth KNN and the AAE codebook on a pose run's training latents"
 EXAMPLE = "cvml train-heads runs/lm --preset paper --symmetry-aware"
 
@@ -20,10 +22,11 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument(
         "--preset",
-        choices=("paper", "demo", "tiny"),
+        choices=presets.names("heads"),
         default="paper",
-        help="heads schedule: paper (docs/method.md, Heads and KNN), demo (patience and cap cut for a "
-        "few hundred latents) or tiny (seconds, tests)",
+        help="the heads of a preset (cvmljax.core.presets): paper (default; docs/method.md, Heads and KNN), "
+        "medium and bench (patience and cap cut for a few hundred latents), demo (those with the size-ratio "
+        "depth), lmo and lmo-gpu (that, and the read-outs also fitted on augmented copies) or tiny (seconds, tests)",
     )
     parser.add_argument(
         "--set",
@@ -41,15 +44,24 @@ def add_arguments(parser) -> None:
     parser.add_argument(
         "--train-split", default=None, help="latents split to train on (default: the run's one training split)"
     )
+    parser.add_argument(
+        "--knn-split",
+        action="append",
+        default=[],
+        dest="knn_splits",
+        metavar="SPLIT",
+        help="another encoded split of the object's crops (e.g. more renders) whose crops the depth KNN "
+        "holds as well: more neighbours, nothing else changes (repeatable)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the MLP initialisations")
     parser.add_argument("--force", action="store_true", help="refit even when the heads are current")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def build_config(args):
-    from cvmljax.pose import heads
+    from cvmljax.core import heads_config
 
-    cfg = heads.with_overrides(heads.PRESETS[args.preset](), *args.overrides)
+    cfg = heads_config.with_overrides(presets.preset(args.preset, "heads").heads(), *args.overrides)
     return dataclasses.replace(cfg, symmetry_aware=True) if args.symmetry_aware else cfg
 
 
@@ -71,13 +83,18 @@ def run(args) -> int:
             seed=args.seed,
             progress=not args.no_progress,
             force=args.force,
+            knn_splits=tuple(args.knn_splits),
         )
         summary = json.loads((folder / "heads_config.json").read_text())
+        rows = (
+            f" of {summary['knn']['rows']} rows" if "rows" in summary["knn"] else ""
+        )  # heads fitted before it was said
         print(
             f"train-heads: obj {obj_id}: {summary['n_train']} train / {summary['n_val']} val latents; "
             f"rotation val L1 {summary['rotation']['best_val_loss']:.4f} "
             f"(epoch {summary['rotation']['best_epoch'] + 1}), centre val L1 "
-            f"{summary['centre']['best_val_loss']:.2f} px, KNN K = {summary['knn']['k']} -> {folder}",
+            f"{summary['centre']['best_val_loss']:.2f} px, KNN K = {summary['knn']['k']}"
+            f"{rows} -> {folder}",
             flush=True,
         )
     return 0

@@ -1,6 +1,7 @@
 """Frozen dataclass configs for the autoencoder, presets, and "section.field=value" overrides.
 
-Presets are functions returning configs (big_vision's `get_config`): `paper()` is the paper's
+The autoencoder's parts of the presets are functions returning configs (big_vision's
+`get_config`; the one table of named presets is cvmljax.core.presets): `paper()` is the paper's
 setting (docs/method.md, Architectures; Training and augmentation), `demo()` a small net that
 trains on a laptop CPU in minutes, `tiny()` the smallest thing that runs every code path (tests).
 """
@@ -168,9 +169,6 @@ def tiny(arch: str = "base") -> AEConfig:
         model=ModelConfig(arch=arch, image_size=32, latent_dim=8, width=1 / 16),
         train=TrainConfig(batch_size=8, max_epochs=2, plateau_patience=1, early_stop_patience=1, recon_grid_every=1),
     )
-
-
-PRESETS = {"paper": paper, "demo": demo, "bench": bench, "lmo": lmo, "lmo-gpu": lmo_gpu, "tiny": tiny}
 
 
 def parse_value(text: str, kind, where: str):

@@ -20,8 +20,9 @@ finished scenes and shards, the pose stages skip outputs whose input fingerprint
 an autoencoder run is reused when its config and shard manifest are unchanged (else redone).
 A re-run therefore reuses what is finished and says so per stage.
 
-The package: `presets` (how big each stage is), `steps` (the logged, reusable stages),
-`report` (tables, the summary line, report.md) and `run_demo` here, which strings them together.
+The package: `steps` (the logged, reusable stages),
+`report` (tables, the summary line, report.md) and `run_demo` here, which strings them together;
+how big each stage is comes from the preset's row of cvmljax.core.presets.
 
 Real data: `run_demo(..., real_lmo=ROOT)` renders the training set from ROOT's meshes
 (`cvml synth --models ROOT/models`) and evaluates on ROOT's real test images (GT boxes).
@@ -34,15 +35,15 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from cvmljax.core import atomic
+from cvmljax.core import atomic, heads_config, presets
 from cvmljax.core import config as ae_config
 from cvmljax.data import batches, shards
-from cvmljax.demo.presets import PRESETS, DemoError, DemoPreset
 from cvmljax.demo.report import report_md, summarise, summary_line, table
 from cvmljax.demo.steps import (
     MULTI_AE,
     SYNTH_DATASET,
     TWIN_DATASET,
+    DemoError,
     StageLog,
     compilation_cache,
     end_ae_stage,
@@ -56,11 +57,10 @@ from cvmljax.demo.steps import (
     tracked_sequence,
     train_ae_stage,
 )
-from cvmljax.pose import heads as heads_lib
 from cvmljax.run import ae_latents, ae_pool, evaluate, learning_curve, pipeline, refine_run, run_layout, tsne
 from cvmljax.training import train
 
-__all__ = ["PRESETS", "DemoError", "DemoPreset", "present_targets", "run_demo", "summary_line", "table"]
+__all__ = ["DemoError", "present_targets", "run_demo", "summary_line", "table"]
 
 
 def run_demo(
@@ -90,9 +90,10 @@ def run_demo(
 
     from data_prep import synth
 
-    if preset not in PRESETS:
-        raise DemoError(f"--preset {preset!r}: expected one of {sorted(PRESETS)}")
-    p = PRESETS[preset]
+    try:
+        p = presets.preset(preset, "demo")
+    except presets.PresetError as err:
+        raise DemoError(str(err)) from None
     base = p.ae()
     try:  # one grammar for the autoencoder's sections and the read-outs': SECTION.FIELD=VALUE
         parts = ae_config.apply_overrides(
@@ -100,7 +101,7 @@ def run_demo(
             (f"train.seed={seed}", *overrides),
             error=DemoError,
         )
-    except heads_lib.HeadsError as err:
+    except heads_config.HeadsError as err:
         raise DemoError(str(err)) from None
     ae_cfg = dataclasses.replace(base, model=parts["model"], train=parts["train"])
     heads_cfg = parts["heads"]
@@ -123,12 +124,12 @@ def run_demo(
     start = time.perf_counter()
     summary = synth.generate(
         data_root,
-        preset=p.synth_preset,
+        preset=p.synth.name,
         seed=seed,
         workers=workers,
         models_dir=models_dir,
-        objects=p.synth_objects,
-        scene_recipe=scene_recipe or p.scene_recipe,
+        objects=p.demo.synth_objects,
+        scene_recipe=scene_recipe or p.demo.scene_recipe,
         progress=progress,
     )
     obj_ids = sorted(int(o) for o in summary["splits"]["train_pbr"]["instances"])
@@ -161,7 +162,7 @@ def run_demo(
 
         twin_root = out / TWIN_DATASET
         start = time.perf_counter()
-        recipe = scene_recipe or p.scene_recipe
+        recipe = scene_recipe or p.demo.scene_recipe
         made = twin.generate_twin(
             twin_root,
             real_lmo,
@@ -222,7 +223,7 @@ def run_demo(
     reports = {}
     for split in test_dirs:
         start = time.perf_counter()
-        reports[split] = evaluate.evaluate_run(out, split, overlays=p.overlays, seed=seed)
+        reports[split] = evaluate.evaluate_run(out, split, overlays=p.demo.overlays, seed=seed)
         log.done(
             f"evaluate {split}",
             time.perf_counter() - start,
@@ -256,15 +257,15 @@ def run_demo(
     )
 
     curve = None
-    if p.learning_curve:
+    if p.demo.learning_curve:
         curve = timed_stage(
             log,
             "learning curve",
             [out / learning_curve.CURVE_JSON],
             lambda: learning_curve.heads_learning_curve(
-                out, obj_ids, p.learning_curve, list(test_dirs), heads_cfg, seed=seed, echo=echo
+                out, obj_ids, p.demo.learning_curve, list(test_dirs), heads_cfg, seed=seed, echo=echo
             ),
-            f"heads on {', '.join(map(str, p.learning_curve))} and all training crops per object -> "
+            f"heads on {', '.join(map(str, p.demo.learning_curve))} and all training crops per object -> "
             f"{out / learning_curve.CURVE_PNG}",
         )
 
@@ -273,7 +274,7 @@ def run_demo(
 
     # 5. latent study: one autoencoder over every object
     multi_dir = out / MULTI_AE
-    multi_cfg = ae_config.with_overrides(ae_cfg, f"train.max_epochs={p.multi_max_epochs}")
+    multi_cfg = ae_config.with_overrides(ae_cfg, f"train.max_epochs={p.demo.multi_max_epochs}")
 
     def train_multi():
         data = shards.combine([shards.open_shards(d) for d in train_dirs])
@@ -285,13 +286,13 @@ def run_demo(
     train_ae_stage(log, "multi-object autoencoder", multi_dir, multi_cfg, train_dirs, progress, train_multi)
     start = time.perf_counter()
     study_dirs = [d for split in test_dirs.values() for d in split.values()]
-    study = tsne.latent_study(multi_dir, study_dirs, out / "tsne.png", seed=seed, max_per_object=p.tsne_per_object)
+    study = tsne.latent_study(multi_dir, study_dirs, out / "tsne.png", seed=seed, max_per_object=p.demo.tsne_per_object)
     log.done("t-SNE", time.perf_counter() - start, False, f"{study['points']} test latents -> {study['png']}")
 
     # 6. poses in every frame of a short synthetic video (cvml synth --sequence, cvml track)
     tracked = None
-    if p.track_frames and real_lmo is None:
-        tracked = tracked_sequence(log, out, p.synth_objects, p.track_frames, seed, workers)
+    if p.demo.track_frames and real_lmo is None:
+        tracked = tracked_sequence(log, out, p.demo.synth_objects, p.demo.track_frames, seed, workers)
 
     minutes = (time.perf_counter() - t0) / 60.0
     result = summarise(preset, reports, study, log, minutes, real_lmo, refined)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cvmljax.demo.presets import DemoPreset
+from cvmljax.core.presets import Preset
 from cvmljax.demo.steps import StageLog
 from cvmljax.run import evaluate, learning_curve, refine_run
 
@@ -121,7 +121,7 @@ def summary_line(result: dict) -> str:
 
 
 def report_md(
-    out: Path, p: DemoPreset, result: dict, reports: dict, names: dict, study: dict, synth_summary: dict, log: StageLog
+    out: Path, p: Preset, result: dict, reports: dict, names: dict, study: dict, synth_summary: dict, log: StageLog
 ) -> str:
     lines = [
         f"# cvmljax demo ({p.name} preset)",
@@ -132,7 +132,7 @@ def report_md(
         "render it learned to produce) and the input with the GT box (green) and both read-outs' boxes.",
         "",
         f"Wall time {result['minutes']:.1f} min. Dataset {synth_summary['root']} "
-        f"(synth preset {synth_summary['preset']}). " + " ".join(p.notes),
+        f"(synth preset {synth_summary['preset']}). " + " ".join(p.demo.notes),
         "",
         "## Results (ADD(S) accuracy at 10 % of the diameter, %; GT boxes)",
         "",

@@ -16,12 +16,16 @@ import numpy as np
 from cvmljax.bopkit import bop, metrics
 from cvmljax.core import atomic, images, stages
 from cvmljax.data import shards
-from cvmljax.demo.presets import DemoError
 from cvmljax.run import pipeline, run_layout, tsne
 from cvmljax.serve import export
 from cvmljax.serve import predictor as pred
 from cvmljax.training import checkpoint, encode, train
 from cvmljax.viz import overlays
+
+
+class DemoError(ValueError):
+    """A demo that cannot run as asked, in one line."""
+
 
 SYNTH_DATASET = "dataset"
 TWIN_DATASET = "twin_lmo"  # with --real-lmo: the synthetic twin of its test split (data_prep.twin)

@@ -30,14 +30,15 @@ from threadpoolctl import threadpool_limits
 
 from cvmljax.core import atomic
 from cvmljax.core.geometry import translation_from_centre_depth
+from cvmljax.core.heads_config import DEPTH_READOUTS
 
 # The reference's search range for K (mlp_t.py: range(1, 20)).
 K_MAX = 19
-# What a depth KNN regresses (cvmljax.pose.readout defines the features and targets of each):
+# What a depth KNN regresses, by DEPTH_READOUTS (cvmljax.core.heads_config; cvmljax.pose.readout
+# defines the features and targets of each):
 #   reference   the paper's: features [mu, w, h, s] as they are, target t_z;
 #   size_ratio  ours: features [mu / mu_scale, aspect], target t_z * box diagonal, so that a
 #               neighbour of the same view at another distance gives the right depth.
-DEPTH_READOUTS = ("reference", "size_ratio")
 _FORMAT_VERSION = 2  # 2 added readout and mu_scale; version-1 files are "reference" models
 
 
