@@ -43,9 +43,18 @@ def main() -> None:
     parser.add_argument(
         "--previous-pose", action="store_true", help="refine from each track's previous pose as well (temporal prior)"
     )
+    parser.add_argument(
+        "--follow-set",
+        action="append",
+        default=[],
+        metavar="follow.FIELD=VALUE",
+        help="the followed runs' rule (cvmljax.tracking.boxes.FollowConfig), e.g. follow.max_size_drift=1.3",
+    )
+    parser.add_argument("--only", default="", help="comma-separated run names to do (default: all)")
     args = parser.parse_args()
 
     from cvmljax.serve import predictor as pred
+    from cvmljax.tracking import boxes as track_boxes
     from cvmljax.tracking import sequence as track_seq
     from cvmljax.tracking import smooth as track_smooth
 
@@ -58,6 +67,8 @@ def main() -> None:
         made = sequence.generate_sequence(root, args.frames, seed=args.seed, workers=2, progress=False)
         print(f"sequence: {made['frames']} frames of objects {made['obj_ids']} in {time.perf_counter() - start:.0f} s")
     predictor = pred.load_predictor(args.predictor)
+    follow_config = track_boxes.follow_with_overrides(track_boxes.FollowConfig(), *args.follow_set)
+    only = {n for n in args.only.split(",") if n}
     runs = {}
     for refine in (False, True) if args.refine else (False,):
         for name, follow, smooth in (
@@ -67,6 +78,8 @@ def main() -> None:
             ("follow+smooth", True, track_smooth.SmoothConfig()),
         ):
             name = name + ("+refine" if refine else "")
+            if only and name not in only:
+                continue
             runs[name] = track_seq.track_sequence(
                 predictor,
                 root,
@@ -75,6 +88,7 @@ def main() -> None:
                 smooth=smooth,
                 refine=refine,
                 previous_pose=args.previous_pose,
+                follow_config=follow_config,
                 strip=0,
             )
     head = ("run", "obj", "rot med", "t med mm", "jit rot", "jit t mm", "no pose", "(>=30%)", "fps")
@@ -88,7 +102,9 @@ def main() -> None:
         for event in report["summary"]["lost"]:
             print(f"{'':22s} lost: obj {event['obj_id']} from frame {event['frame']}: {event['reason']}")
     tags = ("", "+refine") if args.refine else ("",)
-    for obj_id, tag in [(o, t) for t in tags for o in runs["gt-box"]["per_object"]]:
+    four = ("gt-box", "gt-box+smooth", "follow", "follow+smooth")
+    tags = [t for t in tags if all(n + t in runs for n in four)]  # the ratios need all four runs
+    for obj_id, tag in [(o, t) for t in tags for o in runs[four[0] + t]["per_object"]]:
 
         def rot(name: str) -> float | None:
             return runs[name + tag]["per_object"][obj_id]["rotation_error_deg_median"]

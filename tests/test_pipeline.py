@@ -237,7 +237,7 @@ def test_heads_on_augmented_copies(tiny_pose_run, tmp_path):
     assert _mtimes([occl_path, folder / "knn.npz"]) == before
 
 
-def test_heads_with_more_knn_rows(tiny_pose_run, tmp_path):
+def test_heads_with_more_knn_rows(tiny_pose_run, tmp_path, capsys):
     """knn_splits: another encoded split's crops (here the training shards encoded again under
     another name) join the depth KNN's rows with their box-keeping copies; the MLPs are the same
     bit for bit, the stage is reused, and dropping the split refits."""
@@ -271,6 +271,12 @@ def test_heads_with_more_knn_rows(tiny_pose_run, tmp_path):
         pipeline.train_heads(other, o, cfg, train_split="train_pbr", knn_splits=("nope",))
     with pytest.raises(run_layout.PipelineError, match="is the training split itself"):
         pipeline.train_heads(other, o, cfg, train_split="train_pbr", knn_splits=("train_pbr",))
+    # The command line: `cvml train-heads --knn-split` (no copies in the tiny preset's heads).
+    from cvmljax import cli
+
+    argv = ["train-heads", str(other), "--preset", "tiny", "--set", "heads.max_epochs=20", "--no-progress"]
+    assert cli.main([*argv, "--train-split", "train_pbr", "--knn-split", "more_pbr"]) == 0
+    assert f"of {n_train + len(extra)} rows ->" in capsys.readouterr().out
 
 
 def test_copies_over_photo_patches_refuse_shards_without_masks(tiny_pose_run, tmp_path):

@@ -26,7 +26,7 @@ import jax
 import numpy as np
 import pytest
 
-from cvmljax import cli
+from cvmljax import cli, tracking
 from cvmljax.bopkit import bop, bop_results
 from cvmljax.core import config as ae_config
 from cvmljax.core import crop, geometry, images
@@ -320,6 +320,25 @@ def test_follow_stays_on_a_moving_object(seq, predictor_dir, tmp_path):
     assert summary["boxes"]["kind"] == "follow" and all(0.5 <= s <= 2.0 for s in summary["boxes"]["scale"])
 
 
+def test_followed_boxes_come_from_the_poses_before_smoothing(seq, predictor_dir, tmp_path):
+    """follow.box_from_raw_pose (the default): the next box is the reprojection of the pose as
+    estimated, so --smooth changes the poses written but not one box; with it off the boxes follow
+    the filtered (lagging) poses."""
+    base = [predictor_dir, seq["rgb"], "--follow", "--box", box_arg(gt_box(seq, 0, OBJ)), "--obj-id", OBJ]
+    runs = {
+        "raw": [],
+        "smooth": ["--smooth"],
+        "smoothed boxes": ["--smooth", "--follow-set", "follow.box_from_raw_pose=false"],
+    }
+    boxes = {}
+    for name, extra in runs.items():
+        assert run_cli(*base, *extra, "--out", tmp_path / name) == 0
+        boxes[name] = (tmp_path / name / "boxes.csv").read_text()
+    assert boxes["smooth"] == boxes["raw"]
+    assert boxes["smoothed boxes"] != boxes["raw"]
+    assert track_loop.read_summary(tmp_path / "smooth")["boxes"]["rule"]["box_from_raw_pose"] is True
+
+
 def shifted_frames(image, step_px: int, count: int) -> list[np.ndarray]:
     """The image moved left by step_px more in each frame (black comes in from the right)."""
     height, width = image.shape[:2]
@@ -337,7 +356,9 @@ def test_follow_holds_the_last_box_through_a_few_implausible_jumps():
     cube = geometry.box_corners(np.full(3, -40.0), np.full(3, 80.0))
     R, near, far = np.eye(3), np.array([0.0, 0.0, 500.0]), np.array([0.0, 0.0, 250.0])
     start = crop.bbox_from_points(geometry.project_points(cube, R, near, K))
-    policy = track_boxes.FollowBoxes([start], [1], {1: cube}, track_boxes.FollowConfig(hold_frames=2))
+    # The size clamp off: it would take a size jump in (as a box 1.3x the last ones), the held box is the rule here.
+    rule = track_boxes.FollowConfig(hold_frames=2, max_size_drift=0.0)
+    policy = track_boxes.FollowBoxes([start], [1], {1: cube}, rule)
     policy.start((480, 640))
 
     def step(index, t):
@@ -356,6 +377,43 @@ def test_follow_holds_the_last_box_through_a_few_implausible_jumps():
     _, events = step(6, far)  # the third jump in a row: lost
     assert len(events) == 1 and "implausible: the box changed size" in events[0].reason
     assert policy.record()["held_frames"] == [[1, 2, 4, 5]] and policy.tracks_lost() == 1
+
+
+def test_follow_keeps_the_box_size_near_its_recent_median():
+    """follow.max_size_drift (on by default): a depth that creeps away frame by frame (each step
+    within the growth limit) shrinks the followed box without bound when off; with it, the side
+    stays within the factor of the last boxes' median, the frames it resized are recorded, and an
+    unchanged size is left alone. Bad overrides are one-line errors."""
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    cube = geometry.box_corners(np.full(3, -40.0), np.full(3, 80.0))
+    R, t0 = np.eye(3), np.array([0.0, 0.0, 500.0])
+    start = crop.bbox_from_points(geometry.project_points(cube, R, t0, K))
+
+    def follow(rule, depths):
+        policy = track_boxes.FollowBoxes([start], [1], {1: cube}, rule)
+        policy.start((480, 640))
+        sides = []
+        for index, z in enumerate(depths):
+            frame = policy.boxes(index, (480, 640))
+            assert policy.update(index, frame, R[None], np.array([[0.0, 0.0, z]]), K, (480, 640)) == []
+            sides.append(float(np.sqrt(policy.current[0][2] * policy.current[0][3])))
+        return policy, np.array(sides)
+
+    creep = 500.0 * 1.15 ** np.arange(8)  # x0.87 per frame: never a jump
+    _, free = follow(track_boxes.FollowConfig(max_size_drift=0.0), creep)
+    assert free[-1] < 0.4 * free[0]
+    rule = track_boxes.FollowConfig()  # max_size_drift 1.3, size_window 10
+    policy, kept = follow(rule, creep)
+    history = np.concatenate([[free[0]], kept])  # the given box's side, then each frame's
+    medians = np.array([np.median(history[max(0, i - 9) : i + 1]) for i in range(len(kept))])
+    np.testing.assert_allclose(kept[2:], medians[2:] / 1.3)  # held at the factor below the median
+    assert kept[-1] > 1.4 * free[-1] and policy.record()["size_clamped_frames"] == [[2, 3, 4, 5, 6, 7]]
+    _, steady = follow(rule, np.full(4, 500.0))
+    np.testing.assert_allclose(steady, free[0])  # an unchanged size is left alone
+    off = track_boxes.follow_with_overrides(track_boxes.FollowConfig(), "follow.max_size_drift=0")
+    assert off.max_size_drift == 0.0 and off.size_window == rule.size_window
+    with pytest.raises(tracking.TrackError, match="unknown field follow.drift"):
+        track_boxes.follow_with_overrides(track_boxes.FollowConfig(), "follow.drift=2")
 
 
 def test_lost_track_rule_fires_when_the_object_leaves(seq, predictor_dir, tmp_path):
@@ -510,6 +568,8 @@ def _bad_sources(tmp_path: Path, seq) -> dict:
         ("refine without models", "--refine needs the objects' meshes: --models DIR"),
         ("refine set alone", "--refine-set only applies with --refine"),
         ("previous pose alone", "--previous-pose only applies with --refine"),
+        ("follow set alone", "--follow-set only applies with --follow"),
+        ("follow set field", "override 'follow.speed=1': unknown field follow.speed (known: min_inside,"),
         ("refine set field", "override 'speed=1': expected SECTION.FIELD=VALUE, e.g. refine."),
     ],
 )
@@ -537,6 +597,8 @@ def test_bad_inputs_are_one_line_errors(case, message, seq, predictor_dir, tmp_p
         "refine without models": [*box, "--refine"],
         "refine set alone": [*box, "--refine-set", "refine.truncate_px=3"],
         "previous pose alone": [*box, "--previous-pose"],
+        "follow set alone": [*box, "--follow-set", "follow.max_size_drift=1.2"],
+        "follow set field": [*box, "--follow", "--follow-set", "follow.speed=1"],
         "refine set field": [
             *box,
             "--refine",

@@ -47,6 +47,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--refine --models: the model-free poses do not see how far a lagging box is off, and the box drifts",
     )
     parser.add_argument(
+        "--follow-set",
+        action="append",
+        default=[],
+        metavar="follow.FIELD=VALUE",
+        help="lost-track rule setting (repeatable), e.g. follow.max_size_drift=1.3 (tracking.boxes.FollowConfig)",
+    )
+    parser.add_argument(
         "--smooth", action="store_true", help="filter each track's poses: a one-euro filter on SO(3) and translation"
     )
     parser.add_argument(
@@ -165,7 +172,8 @@ def _policy(args, predictor, meshes, scene_id):
         raise ValueError("no boxes: give --box X,Y,W,H with --obj-id N (with or without --follow), or --detections")
     given, ids = _given_boxes(args, predictor)
     if args.follow:
-        return boxes.FollowBoxes(given, ids, boxes.model_extents(predictor, meshes))
+        rule = boxes.follow_with_overrides(boxes.FollowConfig(), *args.follow_set)
+        return boxes.FollowBoxes(given, ids, boxes.model_extents(predictor, meshes), rule)
     return boxes.FixedBoxes(given, ids)
 
 
@@ -184,6 +192,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--previous-pose only applies with --refine")
     if args.smooth_set and not args.smooth:
         raise ValueError("--smooth-set only applies with --smooth")
+    if args.follow_set and not args.follow:
+        raise ValueError("--follow-set only applies with --follow")
     if args.max_frames is not None and args.max_frames < 1:
         raise ValueError(f"--max-frames {args.max_frames}: expected >= 1")
     if args.fps is not None and not args.fps > 0:

@@ -14,6 +14,7 @@ import numpy as np
 
 from cvmljax.bopkit import bop_results
 from cvmljax.core import crop, geometry
+from cvmljax.core.config import apply_overrides
 from cvmljax.serve import predictor as pred
 from cvmljax.tracking import TrackError
 from cvmljax.tracking import mesh_overlay as meshes_lib
@@ -75,6 +76,7 @@ class FixedBoxes:
 
     kind = "fixed"
     boxes_are_visible_boxes = False  # the box says where to look, not where the object ends
+    updates_from_raw_poses = False  # update() is told the poses as written (smoothed or not)
     held: frozenset = frozenset()  # tracks whose pose this frame was refused (FollowBoxes)
 
     def __init__(self, boxes_Nx4, obj_ids_N):
@@ -107,6 +109,7 @@ class DetectionBoxes:
 
     kind = "detections"
     boxes_are_visible_boxes = True  # a detector's box ends where the visible part does
+    updates_from_raw_poses = False
     held: frozenset = frozenset()
 
     def __init__(self, path, known_obj_ids, scene_id: int | None = None):
@@ -184,6 +187,21 @@ class FollowConfig:
     # Frames in a row a track may keep its last box when the next one is implausible (a pose that
     # jumped: growth, shift or aspect past the limits above) before it is lost.
     hold_frames: int = 5
+    # The box's side is kept within this factor of its median over the last size_window boxes
+    # (about the reprojected centre): an object's apparent size changes smoothly, while a depth
+    # read from the visible part of an occluded object may shrink the box frame by frame until
+    # the crop no longer holds the object (docs/experiments.md, Tracking). 0: off.
+    max_size_drift: float = 1.3
+    size_window: int = 10
+    # With --smooth: reproject the pose as estimated, before the filter (True), or the filtered one
+    # (False). The filtered pose lags a moving object by design; the box only says where to look.
+    box_from_raw_pose: bool = True
+
+
+def follow_with_overrides(cfg: FollowConfig, *items: str) -> FollowConfig:
+    """cfg with follow.FIELD=VALUE overrides (`--follow-set`; cvmljax.core.config.apply_overrides,
+    the grammar of every command); a bad item is a one-line TrackError."""
+    return apply_overrides({"follow": cfg}, items, error=TrackError)["follow"]
 
 
 class FollowBoxes:
@@ -217,6 +235,14 @@ class FollowBoxes:
         self.held: frozenset = frozenset()
         self.strikes = np.zeros(len(self.current), np.int64)  # implausible boxes in a row
         self.held_frames: list[list[int]] = [[] for _ in range(len(self.current))]
+        # The sides sqrt(w h) of each track's last boxes (the first frame's given one first).
+        self.sides: list[list[float]] = [[math.sqrt(b[2] * b[3])] for b in self.current]
+        self.clamped_frames: list[list[int]] = [[] for _ in range(len(self.current))]
+
+    @property
+    def updates_from_raw_poses(self) -> bool:
+        """Whether update() is told the poses before smoothing (FollowConfig.box_from_raw_pose)."""
+        return self.config.box_from_raw_pose
 
     def start(self, image_hw) -> None:
         self.first.start(image_hw)
@@ -230,48 +256,54 @@ class FollowBoxes:
         uv = geometry.project_points(self.extents[int(obj_id)], R, t, K)
         return crop.bbox_from_points(uv)
 
-    def _next_box(self, track: int, R, t, K, image_hw) -> tuple[np.ndarray | None, str, bool]:
-        """(the next box or None, why not, whether it was refused as implausible)."""
+    def _next_box(self, track: int, R, t, K, image_hw) -> tuple[np.ndarray | None, str, bool, bool]:
+        """(the next box or None, why not, whether it was refused as implausible, whether
+        max_size_drift resized it)."""
         cfg, height, width = self.config, image_hw[0], image_hw[1]
         try:
             raw = self.reprojection(self.first.obj_ids[track], R, t, K)
         except geometry.GeometryError:
-            return None, "the estimated pose puts part of the object behind the camera", False
+            return None, "the estimated pose puts part of the object behind the camera", False, False
         if not (np.all(np.isfinite(raw)) and raw[2] > 0 and raw[3] > 0):
-            return None, "the reprojected box is degenerate", False
+            return None, "the reprojected box is degenerate", False, False
         if np.isnan(self.scale[track]):
             given = self.first.boxes_Nx4[track]
             ratio = math.sqrt(given[2] * given[3] / (raw[2] * raw[3])) if cfg.calibrate else 1.0
             self.scale[track] = float(np.clip(ratio, 0.5, 2.0))
-        k = self.scale[track]
+        k, clamped = self.scale[track], False
+        if cfg.max_size_drift > 0:
+            side = k * math.sqrt(raw[2] * raw[3])
+            median = float(np.median(self.sides[track][-cfg.size_window :]))
+            kept = min(max(side, median / cfg.max_size_drift), median * cfg.max_size_drift)
+            k, clamped = k * kept / side, kept != side
         centre = raw[:2] + raw[2:] / 2
         box = np.concatenate([centre - k * raw[2:] / 2, k * raw[2:]])
         inside = clip_box(box, width, height)
         area = box[2] * box[3]
         if inside is None or inside[2] * inside[3] < cfg.min_inside * area:
-            return None, f"the box left the image (less than {cfg.min_inside:.0%} of it inside)", False
+            return None, f"the box left the image (less than {cfg.min_inside:.0%} of it inside)", False, clamped
         if min(inside[2], inside[3]) < cfg.min_side_px:
-            return None, f"the box became too small (a side under {cfg.min_side_px:g} px)", False
+            return None, f"the box became too small (a side under {cfg.min_side_px:g} px)", False, clamped
         prev = self.current[track]
         growth = math.sqrt(area / (prev[2] * prev[3]))
         if not 1.0 / cfg.max_growth <= growth <= cfg.max_growth:
-            return None, f"implausible: the box changed size x{growth:.2f} in one frame", True
+            return None, f"implausible: the box changed size x{growth:.2f} in one frame", True, clamped
         shift = float(np.linalg.norm(centre - (prev[:2] + prev[2:] / 2))) / max(prev[2], prev[3])
         if shift > cfg.max_shift:
-            return None, f"implausible: the box moved {shift:.2f} of its side in one frame", True
+            return None, f"implausible: the box moved {shift:.2f} of its side in one frame", True, clamped
         aspect = max(box[2] / box[3], box[3] / box[2])
         if aspect > cfg.max_aspect:
-            return None, f"implausible: aspect {aspect:.1f} (at most {cfg.max_aspect:g})", True
-        return inside, "", False
+            return None, f"implausible: aspect {aspect:.1f} (at most {cfg.max_aspect:g})", True, clamped
+        return inside, "", False, clamped
 
     def update(self, index: int, frame_boxes: FrameBoxes, R, t, K, image_hw) -> list[LostTrack]:
         """Next boxes from this frame's poses (R, t rows of frame_boxes; NaN where there is none)."""
         events, held = [], set()
         for row, track in enumerate(frame_boxes.track_ids):
             if not np.all(np.isfinite(t[row])):
-                box, reason, implausible = None, "no pose in this frame", False
+                box, reason, implausible, clamped = None, "no pose in this frame", False, False
             else:
-                box, reason, implausible = self._next_box(int(track), R[row], t[row], K, image_hw)
+                box, reason, implausible, clamped = self._next_box(int(track), R[row], t[row], K, image_hw)
             if box is None and implausible and self.strikes[track] < self.config.hold_frames:
                 self.strikes[track] += 1
                 self.held_frames[track].append(int(index))
@@ -281,6 +313,9 @@ class FollowBoxes:
                 events.append(LostTrack(int(track), int(self.first.obj_ids[track]), index + 1, reason))
             else:
                 self.current[track], self.strikes[track] = box, 0
+                self.sides[track].append(math.sqrt(box[2] * box[3]))
+                if clamped:
+                    self.clamped_frames[track].append(int(index))
         self.lost += events
         self.held = frozenset(held)
         return events
@@ -296,6 +331,7 @@ class FollowBoxes:
             "rule": dataclasses.asdict(self.config),
             "scale": [None if np.isnan(s) else float(s) for s in self.scale],
             "held_frames": self.held_frames,  # per track: frames whose implausible box was not taken
+            "size_clamped_frames": self.clamped_frames,  # per track: frames whose box side max_size_drift kept
         }
 
 

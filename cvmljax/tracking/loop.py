@@ -329,8 +329,9 @@ def track(
                 # moving object, and a refinement started there settles on the lag), unless the
                 # box policy refused it as a jump.
                 raw = {int(k): (R[r].copy(), t[r].copy()) for r, k in enumerate(boxes.track_ids)} if use_prior else {}
+                unfiltered = (R.copy(), t.copy()) if smooth is not None and policy.updates_from_raw_poses else None
                 smoother(index, boxes, R, t)
-                events = policy.update(index, boxes, R, t, K, (height, width))
+                events = policy.update(index, boxes, *(unfiltered or (R, t)), K, (height, width))
                 for track, pose in raw.items():
                     if track not in policy.held and np.all(np.isfinite(pose[1])):
                         last_pose[track] = pose

@@ -117,6 +117,7 @@ def track_sequence(
     refine: bool = False,
     refine_config=None,
     previous_pose: bool = False,
+    follow_config=None,
     obj_ids=None,
     max_frames: int | None = None,
     strip: int = 4,
@@ -132,7 +133,8 @@ def track_sequence(
     then FollowBoxes; else the ground-truth box in every frame. models_dir: draw the meshes (the
     sequence's own models/ when None and present); refine: refine every pose with those meshes
     (pred.load_refiner with refine_config, default refine.RefineConfig(); loop.refiner_for), from
-    each track's previous pose as well with previous_pose=True.
+    each track's previous pose as well with previous_pose=True. follow_config: the FollowConfig of
+    the followed boxes (default FollowConfig()).
     Writes out_dir/{poses.csv, boxes.csv, summary.json}, the video (video_path, default
     out_dir/track.mp4) and a strip of `strip` frames side by side (strip_path, default
     out_dir/track_strip.png; strip=0: none).
@@ -157,7 +159,9 @@ def track_sequence(
             raise TrackError(f"{models_dir}: refine needs the objects' meshes (no models_info.json there)")
         refiner = pred.load_refiner(predictor, models_dir, refine_config)
     if follow:
-        policy = FollowBoxes([b for _, b in first], [o for o, _ in first], model_extents(predictor, meshes))
+        policy = FollowBoxes(
+            [b for _, b in first], [o for o, _ in first], model_extents(predictor, meshes), follow_config
+        )
     else:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
