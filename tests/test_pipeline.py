@@ -383,7 +383,7 @@ def test_commands_encode_and_train_heads(tiny_pose_run, capsys):
     assert "heads.max_epochs: expected int, got 'many'" in capsys.readouterr().err
 
 
-def test_refined_split_is_scored_cached_and_drawn(tiny_pose_run, tmp_path):
+def test_refined_split_is_scored_cached_and_drawn(tiny_pose_run, tmp_path, capsys):
     run, models = tiny_pose_run.run_dir, tiny_pose_run.root / "models"
     report = refine_run.evaluate_refined(run, "test_lmo", models_dir=models, progress=False)
     rows = report["rows"]
@@ -405,3 +405,17 @@ def test_refined_split_is_scored_cached_and_drawn(tiny_pose_run, tmp_path):
     assert np.all(again["score_hypotheses"] >= again["start_score_hypotheses"])
     sheet = refine_run.refinement_sheet(run, "test_lmo", models, tmp_path / "sheet.png", per_object=2)
     assert sheet.is_file() and sheet.stat().st_size > 1000
+    # The command line, on a copy of the run (the cached refinements come along): `cvml evaluate
+    # --run --refine` prints the refined table; --refine without a run is refused in one line.
+    import shutil
+
+    from cvmljax import cli
+
+    other = tmp_path / "run_copy"
+    shutil.copytree(run, other)
+    argv = ["evaluate", "--run", str(other), "--split", "test_lmo", "--no-overlays"]
+    assert cli.main([*argv, "--refine", "--models", str(models)]) == 0
+    out = capsys.readouterr().out
+    assert "| refined hypotheses |" in out and f"refined -> {other}" in out
+    assert cli.main(["evaluate", "--results", "r.csv", "--bop-root", str(tiny_pose_run.root), "--refine"]) == 2
+    assert "--refine and --models only apply with --run" in capsys.readouterr().err

@@ -37,12 +37,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="targets file, a path or a name under --bop-root (default test_targets_bop19.json)",
     )
     parser.add_argument("--json", metavar="OUT_JSON", help="also write the scores as JSON here")
+    parser.add_argument(
+        "--refine",
+        action="store_true",
+        help="with --run: also refine every pose of the split with the meshes (RUN_DIR/eval/SPLIT/refined.md: "
+        "model-free, true-depth oracle and refined rows side by side)",
+    )
+    parser.add_argument(
+        "--models",
+        metavar="DIR",
+        default=None,
+        help="with --refine: the meshes (default the split's dataset's models/)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     from cvmljax.bopkit import bop19
     from cvmljax.core import atomic
 
+    if (args.refine or args.models) and args.run is None:
+        raise ValueError("--refine and --models only apply with --run")
+    if args.models and not args.refine:
+        raise ValueError("--models only applies with --refine")
     if args.run is not None:
         return _run_pose_run(args)
     if args.bop_root is None:
@@ -75,4 +91,10 @@ def _run_pose_run(args: argparse.Namespace) -> int:
         f"reports -> {out / 'report.md'}, {out / 'report.json'}; BOP results: "
         + ", ".join(str(out / name) for name in report["results_csv"].values())
     )
+    if args.refine:
+        from cvmljax.run import refine_run
+
+        refine_run.evaluate_refined(args.run, args.split, models_dir=args.models)
+        print((out / "refined.md").read_text())
+        print(f"refined -> {out / 'refined.md'}, {out / 'refined.json'}")
     return 0
