@@ -7,6 +7,7 @@ import dataclasses
 from pathlib import Path
 
 from cvmljax.commands import image_inputs
+from cvmljax.core.heads_config import METHOD_READOUTS
 
 HELP = "estimate 6D poses in one RGB image from boxes (or a detections file) and the camera"
 EXAMPLE = (
@@ -52,7 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         parser.add_argument(f"--{name}", type=float, help=f"camera {name} in px (instead of --camera)")
     parser.add_argument(
         "--readout",
-        choices=("cvml", "codebook"),
+        choices=METHOD_READOUTS,
         default="cvml",
         help="rotation read-out: the rotation MLP (default) or AAE's codebook",
     )

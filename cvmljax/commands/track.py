@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 from cvmljax.commands import image_inputs
+from cvmljax.core.heads_config import METHOD_READOUTS
 
 HELP = "estimate 6D poses in every frame of a video, image folder or camera; poses.csv, track.mp4, summary.json"
 EXAMPLE = (
@@ -108,7 +109,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--fps", type=float, help="frame rate of an image folder (default 30) or to override a video's")
     parser.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
-    parser.add_argument("--readout", choices=("cvml", "codebook"), default="cvml", help="rotation read-out")
+    parser.add_argument("--readout", choices=METHOD_READOUTS, default="cvml", help="rotation read-out")
     parser.add_argument("--backend", choices=("model", "exported"), default="model", help="how the networks run")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 

@@ -1,5 +1,6 @@
-"""The pose heads' config (cvmljax.pose.heads trains them): plain data, so that the presets table
-(cvmljax.core.presets) and the command line read it without importing jax."""
+"""The pose heads' config (cvmljax.pose.heads trains them) and the read-outs' names: plain data, so
+that the presets table (cvmljax.core.presets), the pictures (cvmljax.viz) and the command line read
+them without importing jax."""
 
 from __future__ import annotations
 
@@ -11,6 +12,11 @@ from cvmljax.core.config import apply_overrides
 # The depth KNN's kinds (cvmljax.pose.knn, cvmljax.pose.readout.depth_features): the reference's
 # [mu, w, h, s] neighbours, and ours, the size ratio (docs/method.md, Heads and KNN).
 DEPTH_READOUTS = ("reference", "size_ratio")
+# The rotation read-outs compared in every report (cvmljax.pose.readout); all share one translation estimate.
+READOUTS = ("cvml", "codebook", "chance", "mean_rotation")
+# The read-outs that are methods: a predictor serves them, BOP results files are written for
+# them; "chance" and "mean_rotation" are baselines, scored in the reports only.
+METHOD_READOUTS = ("cvml", "codebook")
 
 
 class HeadsError(ValueError):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from cvmljax.core.heads_config import METHOD_READOUTS
 from cvmljax.core.presets import Preset
 from cvmljax.demo.steps import StageLog
 from cvmljax.run import evaluate, learning_curve, refine_run
@@ -91,7 +92,7 @@ def summary_line(result: dict) -> str:
     ap, rot, mspd = result["ap_adds"], result.get("rotation_median_deg", {}), result.get("ar_mspd", {})
     if result.get("real_lmo"):
         splits = {"lmo_real": "lmo_real", "lmo_twin": "lmo_twin"}
-        head = [f"lmo_real_{r}={ap['lmo_real'][r]:.4f}" for r in ("cvml", "codebook", "chance")]
+        head = [f"lmo_real_{r}={ap['lmo_real'][r]:.4f}" for r in (*METHOD_READOUTS, "chance")]
         if "lmo_twin" in ap:
             head.append(f"lmo_twin_cvml={ap['lmo_twin']['cvml']:.4f}")
     else:
@@ -108,7 +109,7 @@ def summary_line(result: dict) -> str:
         for name, values, fmt in (("rot", rot, ".1f"), ("mspd", mspd, ".3f")):
             tail += [
                 f"{key}_{name}_{r}={values[split][r]:{fmt}}"
-                for r in ("cvml", "codebook", "chance")
+                for r in (*METHOD_READOUTS, "chance")
                 if split in values and values[split].get(r) is not None
             ]
     for split, key in splits.items():

@@ -21,13 +21,9 @@ import numpy as np
 
 from cvmljax.bopkit import bop, metrics
 from cvmljax.core import crop, geometry
+from cvmljax.core.heads_config import METHOD_READOUTS, READOUTS  # noqa: F401  (their names, re-exported)
 from cvmljax.pose import codebook, heads, knn
 
-# The rotation read-outs compared in every report; all share one translation estimate.
-READOUTS = ("cvml", "codebook", "chance", "mean_rotation")
-# The read-outs that are methods: a predictor serves them, BOP results files are written for
-# them; "chance" and "mean_rotation" are baselines, scored in the reports only.
-METHOD_READOUTS = ("cvml", "codebook")
 READOUT_TITLES = {
     "cvml": "CVML (MLP)",
     "codebook": "codebook (AAE)",

@@ -30,7 +30,7 @@ from cvmljax.viz import overlays
 
 # The starting rotations: one read-out's; both read-outs' ranked by the fit; both and the
 # codebook's next entries (RefineConfig.codebook_hypotheses), ranked by the fit.
-VARIANTS = ("cvml", "codebook", "both", "hypotheses")
+VARIANTS = (*METHOD_READOUTS, "both", "hypotheses")
 PREDICTOR_VARIANT = (
     "hypotheses"  # what the predictor's refinement does (cvmljax.serve.predictor.estimate_poses_refined)
 )

@@ -17,6 +17,7 @@ import numpy as np
 from cvmljax.bopkit import bop
 from cvmljax.core import atomic, crop, geometry
 from cvmljax.core.geometry import BOX_EDGES
+from cvmljax.core.heads_config import METHOD_READOUTS
 from cvmljax.core.images import ImageError, read_rgb
 from cvmljax.data import shards
 
@@ -120,7 +121,7 @@ def sample_rows(n: int, count: int, seed: int = 0) -> np.ndarray:
 
 
 def crop_sheet(
-    poses, crops, info: bop.ModelInfo, rows, readouts=("cvml", "codebook"), scale: int | None = None
+    poses, crops, info: bop.ModelInfo, rows, readouts=METHOD_READOUTS, scale: int | None = None
 ) -> np.ndarray:
     """A labelled grid of crops (rows of `crops`) with GT and read-out boxes, upscaled `scale` x.
 
@@ -145,7 +146,7 @@ def crop_sheet(
     return np.concatenate([legend(readouts, sheet.shape[1]), sheet], axis=0)
 
 
-def image_overlay(image_rgb, entries, readouts=("cvml", "codebook")) -> np.ndarray:
+def image_overlay(image_rgb, entries, readouts=METHOD_READOUTS) -> np.ndarray:
     """All objects of one image: entries = [(ModelInfo, K, (R_gt, t_gt), {readout: (R, t)})]."""
     out = np.asarray(image_rgb, np.uint8)
     for info, K, gt, est in entries:
@@ -153,7 +154,7 @@ def image_overlay(image_rgb, entries, readouts=("cvml", "codebook")) -> np.ndarr
     return np.concatenate([legend(readouts, out.shape[1]), out], axis=0)
 
 
-def showcase_sheet(entries, readouts=("cvml", "codebook"), size: int = 128) -> np.ndarray:
+def showcase_sheet(entries, readouts=METHOD_READOUTS, size: int = 128) -> np.ndarray:
     """One sheet that shows the method working: per entry (label, crop, reconstruction, poses,
     row, info) three tiles, the input crop, the autoencoder's reconstruction of it and the crop
     with the GT and read-out boxes, upscaled to `size` px; entries in rows of up to three."""
@@ -178,7 +179,7 @@ def write_split_overlays(
     *,
     crops_per_object: int = 8,
     images: int = 4,
-    readouts=("cvml", "codebook"),
+    readouts=METHOD_READOUTS,
     seed: int = 0,
 ) -> list[Path]:
     """Crop sheets (one per object) and full-image overlays (a seeded sample of images) as PNGs.
