@@ -247,12 +247,6 @@ def main(argv=None) -> int:
         default=0.0,
         help="include background replacement with this probability (cvmljax.data.background; default off)",
     )
-    p.add_argument(
-        "--background-kind",
-        default="photos",
-        choices=config_lib.BACKGROUND_KINDS,
-        help="with --background-prob: the photo patch, or random clutter over it (cvmljax.data.clutter)",
-    )
     p.add_argument("--warmup", type=int, default=2, help="untimed steps, the first compiles (default 2)")
     p.add_argument("--steps", type=int, default=5, help="timed steps; the median is reported (default 5)")
     p.add_argument(
@@ -273,7 +267,6 @@ def main(argv=None) -> int:
             augment=a.augment,
             augment_preset=a.augment_preset,
             background_prob=a.background_prob,
-            background_kind=a.background_kind,
             kl_weight=0.0 if model.arch == "aae" else cfg.train.kl_weight,
         )
         return dataclasses.replace(cfg, model=model, train=train)

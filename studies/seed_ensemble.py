@@ -31,7 +31,7 @@ from cvmljax.core import atomic, geometry
 from cvmljax.pose import readout
 from cvmljax.run import evaluate, pipeline, run_layout
 
-READOUTS = ("cvml", "codebook")
+READOUTS = readout.METHOD_READOUTS
 _ROW_KEYS = ("scene_id", "im_id", "inst_idx")
 
 

@@ -113,18 +113,25 @@ def test_the_train_step_replaces_backgrounds_of_inputs_only(tmp_path):
 
 
 def test_an_autoencoder_run_trains_on_preps_masks_and_patches(train_shard, tmp_path):
-    """The pipeline's run end to end with background replacement of kind "clutter" (and the
-    cosine schedule): the shards' masks and patches reach the step, the run finishes and records
-    its config. (The "photos" kind's step: the test above.)"""
+    """The pipeline's run end to end with background replacement (and the cosine schedule): the
+    shards' masks and patches reach the step, the run finishes and records its config; a saved
+    config of an earlier version with the retired train.background_kind loads where it says
+    "photos" (what this version trains) and is refused in one line where it says "clutter"."""
+    import json
+
     from pose_run_fixture import OBJ, ae_config
 
     data = shards.open_shards(train_shard)
     assert data.masks is not None and data.backgrounds is not None
-    cfg = config.with_overrides(
-        ae_config(), "train.background_prob=0.5", "train.background_kind=clutter", "train.lr_schedule=cosine"
-    )
+    cfg = config.with_overrides(ae_config(), "train.background_prob=0.5", "train.lr_schedule=cosine")
     result = ae_latents.train_ae(tmp_path, OBJ, train_shard, cfg)
     assert result.stop_reason == "max_epochs" and np.isfinite(result.best_val_loss)
-    trained = checkpoint.read_config(run_layout.ae_dir(tmp_path, OBJ)).train
-    assert trained.background_prob == 0.5 and trained.background_kind == "clutter"
-    assert trained.lr_schedule == "cosine"
+    run = run_layout.ae_dir(tmp_path, OBJ)
+    trained = checkpoint.read_config(run).train
+    assert trained.background_prob == 0.5 and trained.lr_schedule == "cosine"
+    saved = json.loads((run / checkpoint.CONFIG_NAME).read_text())
+    older = {**saved, "train": {**saved["train"], "background_kind": "photos"}}
+    assert checkpoint.config_from_dict(older) == checkpoint.read_config(run)
+    clutter = {**saved, "train": {**saved["train"], "background_kind": "clutter"}}
+    with pytest.raises(checkpoint.RunDirError, match=r"train.background_kind='clutter' is an option of earlier"):
+        checkpoint.config_from_dict(clutter, "old/config.json")

@@ -14,12 +14,15 @@ from dataclasses import dataclass, field
 
 ARCHS = ("base", "resnet18", "resnet34", "aae")
 AUGMENT_PRESETS = ("paper", "real")  # cvmljax.data.augment (the reference's) and cvmljax.data.augment_real
-BACKGROUND_KINDS = ("photos", "clutter")  # cvmljax.data.background: the photo patch, or cvmljax.data.clutter over it
 # cvmljax.training.plateau (the reference's), and ours in cvmljax.training.train (cosine_lr, constant_cosine_lr):
 # "cosine" over the whole run, "constant_cosine" constant and then a cosine over the last
 # train.decay_fraction of it.
 LR_SCHEDULES = ("plateau", "cosine", "constant_cosine")
 DTYPES = ("float32", "bfloat16")
+# Fields of earlier versions, dropped when a saved config (a run's config.json, a predictor) holds
+# their one remaining value: train.background_kind chose "photos" or "clutter" (random shapes over the
+# photo patch), measured no better on real images and retired (docs/experiments.md, Clutter backgrounds).
+RETIRED_FIELDS = {"train": {"background_kind": "photos"}}
 
 
 class ConfigError(ValueError):
@@ -66,7 +69,6 @@ class TrainConfig:
     random_erasing: bool = False  # RandomErasing after the others (tried and dropped by the paper)
     augment_preset: str = "paper"  # "paper": the reference's three at augment_prob; "real": augment_real's list
     background_prob: float = 0.0  # per sample: object pasted over a photo patch (cvmljax.data.background; ours)
-    background_kind: str = "photos"  # "photos": the patch; "clutter": random shapes over it (cvmljax.data.clutter)
     lr_schedule: str = "plateau"  # "plateau": the reference's; "cosine", "constant_cosine": ours (LR_SCHEDULES)
     decay_fraction: float = 0.2  # constant_cosine: the share of max_epochs (the last ones) that the cosine spans
     plateau_factor: float = 0.5  # lr multiplier when the validation loss plateaus
@@ -90,10 +92,6 @@ class TrainConfig:
             raise ConfigError(f"train.lr_schedule: expected one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if not 0.0 <= self.background_prob <= 1.0:
             raise ConfigError(f"train.background_prob: expected a probability in [0, 1], got {self.background_prob}")
-        if self.background_kind not in BACKGROUND_KINDS:
-            raise ConfigError(
-                f"train.background_kind: expected one of {BACKGROUND_KINDS}, got {self.background_kind!r}"
-            )
         if not 0.0 < self.decay_fraction <= 1.0:
             raise ConfigError(f"train.decay_fraction: expected a fraction in (0, 1], got {self.decay_fraction}")
         if not self.checkpoint_every_seconds >= 0:

@@ -8,21 +8,14 @@ occluders in front of the object are outside the visible mask, so they are repla
 leave the object's occlusion holes filled with photograph. Inputs only, never targets; it runs
 before the augmentation preset, so the window shift and the photometric changes apply to the
 composite as they would to a photograph. Off (p = 0) by default: `train.background_prob`.
-
-kind (`train.background_kind`): "photos", the patch as it is; "clutter", random shapes painted
-over it first (cvmljax.data.clutter: surroundings as bright and busy as a real desk).
 """
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-
-from cvmljax.core.config import BACKGROUND_KINDS as KINDS
-from cvmljax.data import clutter
 
 
 class BackgroundParams(NamedTuple):
@@ -51,54 +44,19 @@ def _one(x, mask, patch, replace, flip_lr, flip_ud):
     return jnp.where(replace, m * x + (1.0 - m) * patch, x)
 
 
-class ClutterDraw(NamedTuple):
-    """The clutter of one batch: CLUTTER_PER_BATCH cluttered patches that the samples share."""
-
-    shapes: clutter.ClutterParams  # leading axis C
-    base: jax.Array  # (C,) int32 the bank patch each is painted over
-    slot: jax.Array  # (B,) int32 which of the C each sample takes (then flipped as its own)
-
-
-# Painting costs 2-5 ms per 64 px patch on this project's 2-core CPU (33-84 ms for a batch's 16,
-# beside a ~1 s step): a batch of 64 shares 16 (each flipped per sample), new every step.
-CLUTTER_PER_BATCH = 16
-
-
-@functools.partial(jax.jit, static_argnums=(1, 2, 3))
-def sample_clutter(key: jax.Array, batch: int, n_backgrounds: int, side: int) -> ClutterDraw:
-    n = min(batch, CLUTTER_PER_BATCH)
-    k_shapes, k_base, k_slot = jax.random.split(key, 3)
-    return ClutterDraw(
-        shapes=clutter.sample_params(k_shapes, n, side),
-        base=jax.random.randint(k_base, (n,), 0, n_backgrounds),
-        slot=jax.random.randint(k_slot, (batch,), 0, n),
-    )
-
-
 def _float(patches):
     return patches.astype(jnp.float32) / 255.0 if jnp.issubdtype(patches.dtype, jnp.integer) else patches
 
 
 @jax.jit
-def apply_params(
-    images_BxSxSx3, masks_BxSxS, backgrounds_PxSxSx3, params: BackgroundParams, draw: ClutterDraw | None = None
-):
-    """Float images in [0, 1], float masks in [0, 1], uint8 (or float in [0, 1]) patches; with a
-    ClutterDraw each sample's patch is its slot's cluttered patch instead of params.index's."""
-    if draw is None:
-        patches = _float(backgrounds_PxSxSx3[params.index])
-    else:
-        patches = clutter.apply_params(_float(backgrounds_PxSxSx3[draw.base]), draw.shapes)[draw.slot]
+def apply_params(images_BxSxSx3, masks_BxSxS, backgrounds_PxSxSx3, params: BackgroundParams):
+    """Float images in [0, 1], float masks in [0, 1], uint8 (or float in [0, 1]) patches."""
+    patches = _float(backgrounds_PxSxSx3[params.index])
     return jax.vmap(_one)(images_BxSxSx3, masks_BxSxS, patches, params.replace, params.flip_lr, params.flip_ud)
 
 
-def replace_backgrounds(
-    key: jax.Array, images_BxSxSx3, masks_uint8_BxSxS, backgrounds_PxSxSx3, prob: float, kind: str = "photos"
-):
-    """Composited copies of float images in [0, 1] (jittable); masks uint8 0-255 as in the shards;
-    kind: "photos" or "clutter" (KINDS)."""
-    if kind not in KINDS:
-        raise ValueError(f"background.replace_backgrounds: kind {kind!r}, expected one of {KINDS}")
+def replace_backgrounds(key: jax.Array, images_BxSxSx3, masks_uint8_BxSxS, backgrounds_PxSxSx3, prob: float):
+    """Composited copies of float images in [0, 1] (jittable); masks uint8 0-255 as in the shards."""
     batch, side = images_BxSxSx3.shape[0], images_BxSxSx3.shape[1]
     if masks_uint8_BxSxS.shape != (batch, side, side):
         raise ValueError(
@@ -110,8 +68,5 @@ def replace_backgrounds(
             f"expected (P, {side}, {side}, 3) to match the crops"
         )
     params = sample_params(key, batch, backgrounds_PxSxSx3.shape[0], prob)
-    # The clutter's own key folded from this one: the photos kind draws exactly as before.
-    n_backgrounds = backgrounds_PxSxSx3.shape[0]
-    draw = sample_clutter(jax.random.fold_in(key, 0xC1), batch, n_backgrounds, side) if kind == "clutter" else None
     masks = masks_uint8_BxSxS.astype(jnp.float32) / 255.0
-    return apply_params(images_BxSxSx3.astype(jnp.float32), masks, backgrounds_PxSxSx3, params, draw)
+    return apply_params(images_BxSxSx3.astype(jnp.float32), masks, backgrounds_PxSxSx3, params)

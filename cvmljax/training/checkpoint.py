@@ -30,7 +30,7 @@ from pathlib import Path
 import jax
 
 from cvmljax.core import atomic
-from cvmljax.core.config import AEConfig, ModelConfig, TrainConfig
+from cvmljax.core.config import RETIRED_FIELDS, AEConfig, ModelConfig, TrainConfig
 
 CONFIG_NAME = "config.json"
 METRICS_NAME = "metrics.jsonl"
@@ -55,9 +55,22 @@ def config_to_dict(cfg: AEConfig) -> dict:
 
 
 def config_from_dict(obj: dict, where: str = "config") -> AEConfig:
-    """The AEConfig of config_to_dict's output; unknown or missing sections raise RunDirError."""
+    """The AEConfig of config_to_dict's output; unknown or missing sections raise RunDirError. A
+    retired field (config.RETIRED_FIELDS) is dropped where it holds the value this version trains
+    with, and refused in one line where it holds another."""
     try:
-        return AEConfig(model=ModelConfig(**obj["model"]), train=TrainConfig(**obj["train"]))
+        sections = {name: dict(obj[name]) for name in ("model", "train")}
+    except (KeyError, TypeError) as err:
+        raise RunDirError(f"{where}: not an AEConfig ({err})") from None
+    for name, fields in RETIRED_FIELDS.items():
+        for field, kept in fields.items():
+            if field in sections[name] and sections[name].pop(field) != kept:
+                raise RunDirError(
+                    f"{where}: {name}.{field}={obj[name][field]!r} is an option of earlier versions, retired "
+                    f"(this version trains as {kept!r}); retrain with this version"
+                )
+    try:
+        return AEConfig(model=ModelConfig(**sections["model"]), train=TrainConfig(**sections["train"]))
     except (KeyError, TypeError) as err:
         raise RunDirError(f"{where}: not an AEConfig ({err})") from None
 

@@ -149,9 +149,7 @@ def augment_inputs(
             raise ValueError("augment_inputs: train.background_prob > 0 needs the masks and the background patches")
         # Its own key folded from the augmentation's, so runs without it draw exactly as before.
         bg_key = jax.random.fold_in(key, 0x6B67)
-        crops = background.replace_backgrounds(
-            bg_key, crops, masks_BxSxS, backgrounds, train.background_prob, train.background_kind
-        )
+        crops = background.replace_backgrounds(bg_key, crops, masks_BxSxS, backgrounds, train.background_prob)
     if train.augment and train.augment_preset == "real":
         crops = augment_real.augment_batch(key, crops, keep_window=keep_window)
     elif train.augment:
