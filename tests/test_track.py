@@ -414,6 +414,8 @@ def test_follow_keeps_the_box_size_near_its_recent_median():
     assert off.max_size_drift == 0.0 and off.size_window == rule.size_window
     with pytest.raises(tracking.TrackError, match="unknown field follow.drift"):
         track_boxes.follow_with_overrides(track_boxes.FollowConfig(), "follow.drift=2")
+    with pytest.raises(tracking.TrackError, match="max_size_drift: expected 0 .off. or a factor > 1, got 0.8"):
+        track_boxes.follow_with_overrides(track_boxes.FollowConfig(), "follow.max_size_drift=0.8")
 
 
 def test_lost_track_rule_fires_when_the_object_leaves(seq, predictor_dir, tmp_path):

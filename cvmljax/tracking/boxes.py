@@ -197,6 +197,14 @@ class FollowConfig:
     # (False). The filtered pose lags a moving object by design; the box only says where to look.
     box_from_raw_pose: bool = True
 
+    def __post_init__(self):
+        if not (self.max_size_drift == 0 or self.max_size_drift > 1):
+            raise TrackError(
+                f"FollowConfig.max_size_drift: expected 0 (off) or a factor > 1, got {self.max_size_drift}"
+            )
+        if self.size_window < 1:
+            raise TrackError(f"FollowConfig.size_window: expected >= 1 boxes, got {self.size_window}")
+
 
 def follow_with_overrides(cfg: FollowConfig, *items: str) -> FollowConfig:
     """cfg with follow.FIELD=VALUE overrides (`--follow-set`; cvmljax.core.config.apply_overrides,
