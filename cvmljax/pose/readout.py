@@ -216,7 +216,7 @@ def _reference_camera(K_Nx3x3: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class DepthRows:
-    """More rows for the depth KNN, beyond the training crops (issue: more neighbours): the latents
+    """More rows for the depth KNN beyond the training crops (`cvml train-heads --knn-split`): the latents
     (M, L) of other crops of the same object through the same autoencoder, their shard metadata
     (the fields fit_depth reads: cam_t_m2c, K, crop_box, crop_scale, ...), and latents of C copies of
     them (C, M, L) with those copies' boxes (C, M, 4) px (None: the crops' own), as the training
