@@ -10,6 +10,7 @@ ours), `full` only a dataset size.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -115,6 +116,35 @@ def _real_image_heads() -> HeadsConfig:
 
 # ---------------------------------------------------------------------------------- the table
 
+# Real LM-O (`--real-lmo`): all 8 objects on ~1,600 room-recipe crops each (twice medium's
+# images with 5-8 of the objects in each, as BOP's LM PBR images hold every object: ~2,000
+# training instances per object; small synthetic test splits), the real-image augmentation,
+# 45 epochs, the size-ratio depth, the rotation MLP on copies over photo patches; 77 minutes on
+# 2 CPU cores from a clean clone before the copies (+~1.5 per object with them), and ~2x as long
+# on a slower host (docs/results.md, Real LM-O images).
+_LMO = Preset(
+    "lmo",
+    synth=SynthPreset(
+        "lmo",
+        train_scenes=96,
+        images_per_scene=25,
+        objects_per_image=(5, 8),
+        test_images_per_object=10,
+        test_lmo_scenes=1,
+    ),
+    ae=ae_config.lmo,
+    heads=_real_image_heads,
+    demo=DemoRun(
+        multi_max_epochs=1,
+        tsne_per_object=150,
+        notes=(
+            "Trained only on renders of the LM-O meshes (room recipe), evaluated on real "
+            "LM-O images with ground-truth boxes.",
+        ),
+    ),
+)
+
+
 _ROWS = (
     # The paper's networks and schedules (docs/method.md): 128 px CVML-base, batch 128, the heads'
     # AdamW with plateau patience 1000; the paper trained them on BOP's PBR renders.
@@ -190,52 +220,18 @@ _ROWS = (
             ),
         ),
     ),
-    # Real LM-O (`--real-lmo`): all 8 objects on ~1,600 room-recipe crops each (twice medium's
-    # images with 5-8 of the objects in each, as BOP's LM PBR images hold every object: ~2,000
-    # training instances per object; small synthetic test splits), the real-image augmentation,
-    # 45 epochs, the size-ratio depth, the rotation MLP on copies over photo patches; 77 minutes on
-    # 2 CPU cores from a clean clone before the copies (+~1.5 per object with them), and ~2x as long
-    # on a slower host (docs/results.md, Real LM-O images).
-    Preset(
-        "lmo",
-        synth=SynthPreset(
-            "lmo",
-            train_scenes=96,
-            images_per_scene=25,
-            objects_per_image=(5, 8),
-            test_images_per_object=10,
-            test_lmo_scenes=1,
-        ),
-        ae=ae_config.lmo,
-        heads=_real_image_heads,
-        demo=DemoRun(
-            multi_max_epochs=1,
-            tsne_per_object=150,
-            notes=(
-                "Trained only on renders of the LM-O meshes (room recipe), evaluated on real "
-                "LM-O images with ground-truth boxes.",
-            ),
-        ),
-    ),
+    _LMO,
     # The lmo preset at the paper's size for a user with a GPU: 128 px full-width CVML-base,
     # 8,000 training images (3.3x lmo's, ~5,400 training instances per object: render them on a
     # many-core machine, ~1 room image per core-second), 200 epochs at most. Not run here (no GPU
     # was lent to this project); synth and prep run on the CPU cores.
-    Preset(
-        "lmo-gpu",
-        synth=SynthPreset(
-            "lmo-gpu",
-            train_scenes=320,
-            images_per_scene=25,
-            objects_per_image=(5, 8),
-            test_images_per_object=10,
-            test_lmo_scenes=1,
-        ),
+    dataclasses.replace(
+        _LMO,
+        name="lmo-gpu",
+        synth=dataclasses.replace(_LMO.synth, name="lmo-gpu", train_scenes=320),
         ae=ae_config.lmo_gpu,
-        heads=_real_image_heads,
-        demo=DemoRun(
-            multi_max_epochs=1,
-            tsne_per_object=150,
+        demo=dataclasses.replace(
+            _LMO.demo,
             notes=(
                 "The paper's 128 px CVML-base on renders of the LM-O meshes (room recipe), evaluated on "
                 "real LM-O images with ground-truth boxes.",
