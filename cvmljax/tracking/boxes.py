@@ -5,6 +5,7 @@ FollowConfig). A policy gives a frame's FrameBoxes and is told the poses estimat
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 from collections.abc import Mapping
@@ -243,8 +244,8 @@ class FollowBoxes:
         self.held: frozenset = frozenset()
         self.strikes = np.zeros(len(self.current), np.int64)  # implausible boxes in a row
         self.held_frames: list[list[int]] = [[] for _ in range(len(self.current))]
-        # The sides sqrt(w h) of each track's last boxes (the first frame's given one first).
-        self.sides: list[list[float]] = [[math.sqrt(b[2] * b[3])] for b in self.current]
+        # The sides sqrt(w h) of each track's last size_window boxes (the first frame's given one first).
+        self.sides = [collections.deque([math.sqrt(b[2] * b[3])], maxlen=self.config.size_window) for b in self.current]
         self.clamped_frames: list[list[int]] = [[] for _ in range(len(self.current))]
 
     @property
@@ -281,7 +282,7 @@ class FollowBoxes:
         k, clamped = self.scale[track], False
         if cfg.max_size_drift > 0:
             side = k * math.sqrt(raw[2] * raw[3])
-            median = float(np.median(self.sides[track][-cfg.size_window :]))
+            median = float(np.median(self.sides[track]))
             kept = min(max(side, median / cfg.max_size_drift), median * cfg.max_size_drift)
             k, clamped = k * kept / side, kept != side
         centre = raw[:2] + raw[2:] / 2

@@ -325,16 +325,17 @@ def track(
                 priors = _priors(last_pose, boxes.track_ids) if use_prior else None
                 R, t, errors = estimate_frame(predictor, image, boxes, K, readout, outputs.times, refiner, priors)
                 start = time.perf_counter()
-                # The prior is the track's last estimate before smoothing (a smoothed pose lags a
-                # moving object, and a refinement started there settles on the lag), unless the
-                # box policy refused it as a jump.
-                raw = {int(k): (R[r].copy(), t[r].copy()) for r, k in enumerate(boxes.track_ids)} if use_prior else {}
-                unfiltered = (R.copy(), t.copy()) if smooth is not None and policy.updates_from_raw_poses else None
+                # The poses as estimated, before smoothing (a smoothed pose lags a moving object):
+                # the prior (a refinement started from the lag settles on it; not where the box
+                # policy refused the pose as a jump) and, where the policy asks, the next boxes'.
+                raw_boxes = smooth is not None and policy.updates_from_raw_poses
+                estimated = (R.copy(), t.copy()) if use_prior or raw_boxes else None
                 smoother(index, boxes, R, t)
-                events = policy.update(index, boxes, *(unfiltered or (R, t)), K, (height, width))
-                for track, pose in raw.items():
-                    if track not in policy.held and np.all(np.isfinite(pose[1])):
-                        last_pose[track] = pose
+                events = policy.update(index, boxes, *(estimated if raw_boxes else (R, t)), K, (height, width))
+                if use_prior:
+                    for row, track in enumerate(boxes.track_ids):
+                        if int(track) not in policy.held and np.all(np.isfinite(estimated[1][row])):
+                            last_pose[int(track)] = (estimated[0][row], estimated[1][row])
                 outputs.times["track"] += time.perf_counter() - start
                 seconds = time.perf_counter() - start_pose
                 for event in events:
