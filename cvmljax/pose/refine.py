@@ -93,6 +93,10 @@ class RefineMesh:
     obj_id: int
     points_Nx3: np.ndarray  # float32 mm, model frame
     diameter: float  # mm (models_info)
+    points_3xN: np.ndarray = dataclasses.field(init=False, repr=False)  # the same, laid out for projecting
+
+    def __post_init__(self):
+        object.__setattr__(self, "points_3xN", np.ascontiguousarray(np.asarray(self.points_Nx3, np.float32).T))
 
 
 def mesh_points(vertices_Nx3, diameter: float, cells_per_diameter: int = 80) -> np.ndarray:
@@ -160,6 +164,10 @@ class EdgeMaps:
     K_window: np.ndarray  # (3, 3) intrinsics of the resampled window
     distance_BxSxS: np.ndarray  # float32 window px to the nearest edge of each bin (and its neighbours)
     edges_SxS: np.ndarray  # uint8 0/1, for pictures
+    # The same distances capped at `cap`, (B, S + 1, S + 1) with one more row and column of the cap,
+    # for the coarse search's nearest-pixel reads (_costs; points outside the window or box read there).
+    capped: np.ndarray
+    cap: float
     box_window: np.ndarray | None = None  # (4,) the visible box's corners x0, y0, x1, y1 in window px
     start_centre: np.ndarray | None = None  # (2,) the starting pose's projected centre, window px
 
@@ -180,8 +188,11 @@ def edge_maps(image_HxWx3, window, K, config: RefineConfig) -> EdgeMaps:
     for b in range(nb):
         near = edges & ((bins == b) | (bins == (b + 1) % nb) | (bins == (b - 1) % nb))
         distance[b] = cv2.distanceTransform((~near).astype(np.uint8), cv2.DIST_L2, 3)
+    capped = np.full((nb, S + 1, S + 1), config.truncate_px, np.float32)
+    capped[:, :S, :S] = np.minimum(distance, config.truncate_px)
     x0, y0, side = window
-    return EdgeMaps(window, crop.window_intrinsics(K, x0, y0, side, S), distance, edges.astype(np.uint8))
+    K_window = crop.window_intrinsics(K, x0, y0, side, S)
+    return EdgeMaps(window, K_window, distance, edges.astype(np.uint8), capped, config.truncate_px)
 
 
 def orientation_bin(angle, bins: int) -> np.ndarray:
@@ -202,19 +213,21 @@ def outline_points(mesh: RefineMesh, R, t, K_window, size: int, count: int):
     """(points (count, 2), outward unit normals (count, 2)) evenly along the outer contour of the
     mesh at pose (R, t mm) seen through K_window in a size x size window (px), or None where
     nothing of it lies in front of the camera and inside the window."""
-    X = mesh.points_Nx3 @ np.asarray(R, np.float32).T + np.asarray(t, np.float32)
-    if np.any(X[:, 2] <= 1e-3):
+    # Coordinates as rows (3, N): the projection's arithmetic runs over contiguous arrays.
+    X = np.asarray(R, np.float32) @ mesh.points_3xN + np.asarray(t, np.float32)[:, None]
+    if np.any(X[2] <= 1e-3):
         return None
     # Splat at twice the window's resolution (window px u -> 2u + 0.5) for a sub-pixel outline;
     # the closing joins neighbouring points into one region.
+    n = 2 * size
     K_window = np.asarray(K_window, np.float64)
     f2, c2 = 2 * np.diag(K_window)[:2].astype(np.float32), (2 * K_window[:2, 2] + 0.5).astype(np.float32)
-    ij = np.rint(X[:, :2] / X[:, 2:3] * f2 + c2).astype(np.int32)
-    keep = (ij[:, 0] >= 0) & (ij[:, 0] < 2 * size) & (ij[:, 1] >= 0) & (ij[:, 1] < 2 * size)
+    iu, iv = np.rint(X[:2] / X[2] * f2[:, None] + c2[:, None]).astype(np.int32)
+    keep = (iu >= 0) & (iu < n) & (iv >= 0) & (iv < n)
     if keep.sum() < 4:
         return None
-    mask = np.zeros((2 * size, 2 * size), np.uint8)
-    mask[ij[keep, 1], ij[keep, 0]] = 1
+    mask = np.zeros((n, n), np.uint8)
+    mask.reshape(-1)[(iv * n + iu)[keep]] = 1
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     contours = [c[:, 0, :].astype(np.float64) for c in contours if len(c) >= 8]
@@ -249,57 +262,71 @@ def outline(mesh: RefineMesh, R, t, maps: EdgeMaps, config: RefineConfig) -> Out
     return Outline(points, bins, centre)
 
 
-def _costs(line: Outline, maps: EdgeMaps, scales_C, shifts_Cx2, config: RefineConfig, exact: bool = True) -> np.ndarray:
-    """Cost (C,) of the outline scaled about its centre by scales_C and shifted by shifts_Cx2.
-    exact: the distance maps read bilinearly (sub-pixel), else at the nearest pixel (coarse grids)."""
+def _costs(
+    line: Outline, maps: EdgeMaps, scales_A, shifts_x_B, shifts_y_C, config: RefineConfig, exact: bool = True
+) -> np.ndarray:
+    """Costs (A * B * C,) of the outline scaled about its centre by each of scales_A and shifted by
+    each (shifts_x_B[b], shifts_y_C[c]) window px, in that order (a, b, c; C fastest).
+    exact: the distance maps read bilinearly (sub-pixel), else at the nearest pixel (coarse grids).
+    A point's column depends on its scale and x shift only and its row on the scale and y shift, so
+    both are worked out once per pair and only the reads span the whole grid."""
     S, tau = config.window_size, config.truncate_px
     rel = (line.points_Mx2 - line.centre_2).astype(np.float32)
-    origin = (line.centre_2 + shifts_Cx2).astype(np.float32)  # C, 2
-    scales = np.asarray(scales_C, np.float32)
-    u = origin[:, None, 0] + scales[:, None] * rel[None, :, 0]
-    v = origin[:, None, 1] + scales[:, None] * rel[None, :, 1]
-    outside = (u < 0) | (u > S - 1) | (v < 0) | (v > S - 1)
-    flat_maps = maps.distance_BxSxS.reshape(-1)
-    base = (line.bins_M.astype(np.int32) * (S * S))[None, :]
-    if exact:
-        u, v = np.clip(u, 0, S - 1.001), np.clip(v, 0, S - 1.001)
-        x, y = u.astype(np.int32), v.astype(np.int32)
-        fx, fy = u - x, v - y
-        i = base + y * S + x
-        d = (1 - fy) * ((1 - fx) * flat_maps[i] + fx * flat_maps[i + 1]) + fy * (
-            (1 - fx) * flat_maps[i + S] + fx * flat_maps[i + S + 1]
-        )
-    else:
-        x = np.clip(np.rint(u).astype(np.int32), 0, S - 1)
-        y = np.clip(np.rint(v).astype(np.int32), 0, S - 1)
-        d = flat_maps[base + y * S + x]
-    d = np.minimum(d, tau)
+    scales = np.asarray(scales_A, np.float64)
+    origin_x = (line.centre_2[0] + np.asarray(shifts_x_B, np.float64)).astype(np.float32)
+    origin_y = (line.centre_2[1] + np.asarray(shifts_y_C, np.float64)).astype(np.float32)
+    scales32 = scales.astype(np.float32)[:, None, None]
+    u = origin_x[None, :, None] + scales32 * rel[None, None, :, 0]  # A, B, M
+    v = origin_y[None, :, None] + scales32 * rel[None, None, :, 1]  # A, C, M
+    out_u, out_v = (u < 0) | (u > S - 1), (v < 0) | (v > S - 1)
     if maps.box_window is not None and config.box_margin_px >= 0:
         # The visible part lies inside its box: an outline point outside it is hidden (or out of
         # the image) whatever edge lies there, so it pays the cap, never an occluder's reward.
         m, b = config.box_margin_px, maps.box_window
-        outside |= (u < b[0] - m) | (u > b[2] + m) | (v < b[1] - m) | (v > b[3] + m)
-    d[outside] = tau
-    chamfer = d.mean(axis=1, dtype=np.float64)
-    centre = line.centre_2 + shifts_Cx2
+        out_u |= (u < b[0] - m) | (u > b[2] + m)
+        out_v |= (v < b[1] - m) | (v > b[3] + m)
+    base = line.bins_M.astype(np.int32)
+    if exact:
+        u, v = np.clip(u, 0, S - 1.001), np.clip(v, 0, S - 1.001)
+        x, y = u.astype(np.int32), v.astype(np.int32)
+        fx, fy = (u - x)[:, :, None], (v - y)[:, None]
+        i = (base * (S * S) + y * S)[:, None] + x[:, :, None]  # A, B, C, M
+        flat = maps.distance_BxSxS.reshape(-1)
+        d = (1 - fy) * ((1 - fx) * np.take(flat, i) + fx * np.take(flat, i + 1)) + fy * (
+            (1 - fx) * np.take(flat, i + S) + fx * np.take(flat, i + S + 1)
+        )
+        d = np.minimum(d, tau)
+        d[out_u[:, :, None] | out_v[:, None]] = tau
+    else:
+        # A point outside the window or the box reads the capped maps' extra row or column.
+        if maps.cap != tau:
+            raise RefineError(f"edge maps capped at {maps.cap} px, the config's truncate_px is {tau}")
+        x = np.where(out_u, S, np.clip(np.rint(u).astype(np.int32), 0, S - 1))
+        y = np.where(out_v, S, np.clip(np.rint(v).astype(np.int32), 0, S - 1))
+        i = (base * ((S + 1) * (S + 1)) + y * (S + 1))[:, None] + x[:, :, None]
+        d = np.take(maps.capped.reshape(-1), i)
+    chamfer = d.reshape(-1, len(rel)).mean(axis=1, dtype=np.float64)
+    grid_s, grid_x, grid_y = np.meshgrid(scales, shifts_x_B, shifts_y_C, indexing="ij")
+    scales_G = grid_s.reshape(-1)
+    centre = line.centre_2 + np.stack([grid_x.reshape(-1), grid_y.reshape(-1)], axis=1)
     if maps.start_centre is not None and config.shift_weight > 0:
         chamfer = chamfer + config.shift_weight * np.hypot(*(centre - maps.start_centre).T)
     box_window = maps.box_window
     if box_window is None:
         return chamfer
     # Scaling by a positive factor keeps the extreme points extreme: the outline's box from two corners.
-    lo = centre + np.asarray(scales_C)[:, None] * rel.min(axis=0)
-    hi = centre + np.asarray(scales_C)[:, None] * rel.max(axis=0)
+    lo = centre + scales_G[:, None] * rel.min(axis=0)
+    hi = centre + scales_G[:, None] * rel.max(axis=0)
     overhang = np.maximum(lo - box_window[:2] - 1, 0).sum(axis=1) + np.maximum(box_window[2:] - hi - 1, 0).sum(axis=1)
     return chamfer + config.box_weight * overhang
 
 
-def _grid(config: RefineConfig, depth_range: float, depth_steps: int, shift_px: float, shift_steps: int):
+def _grid(depth_range: float, depth_steps: int, shift_px: float, shift_steps: int):
+    """The grid's axes: depth ratios (log-spaced, about 1) and centre shifts (about 0, both axes)."""
     log_r = np.log1p(depth_range)
     scales = np.exp(np.linspace(-log_r, log_r, depth_steps))
     offsets = np.linspace(-shift_px, shift_px, shift_steps) if shift_steps > 1 else np.zeros(1)
-    s, dx, dy = np.meshgrid(scales, offsets, offsets, indexing="ij")
-    return s.reshape(-1), np.stack([dx.reshape(-1), dy.reshape(-1)], axis=1)
+    return scales, offsets
 
 
 def _search(line: Outline, maps: EdgeMaps, config: RefineConfig, coarse: bool):
@@ -316,11 +343,12 @@ def _search(line: Outline, maps: EdgeMaps, config: RefineConfig, coarse: bool):
     passes.append((np.expm1(step_depth / 4), 5, step_shift / 4, 5))
     best_cost = float("inf")
     for k, (depth_range, depth_steps, shift_px, shift_steps) in enumerate(passes):
-        scales, shifts = _grid(config, depth_range, depth_steps, shift_px, shift_steps)
-        scales, shifts = scales * best_scale, shifts + best_shift
-        costs = _costs(line, maps, scales, shifts, config, exact=not (coarse and k == 0))
+        scales, offsets = _grid(depth_range, depth_steps, shift_px, shift_steps)
+        scales, shifts_x, shifts_y = scales * best_scale, offsets + best_shift[0], offsets + best_shift[1]
+        costs = _costs(line, maps, scales, shifts_x, shifts_y, config, exact=not (coarse and k == 0))
         i = int(np.argmin(costs))
-        best_cost, best_scale, best_shift = float(costs[i]), float(scales[i]), shifts[i].copy()
+        a, b, c = np.unravel_index(i, (len(scales), len(shifts_x), len(shifts_y)))
+        best_cost, best_scale, best_shift = float(costs[i]), float(scales[a]), np.array([shifts_x[b], shifts_y[c]])
     return best_scale, best_shift, best_cost
 
 
@@ -338,7 +366,7 @@ def pose_cost(mesh: RefineMesh, R, t, maps: EdgeMaps, config: RefineConfig) -> f
 
 
 def _pose_cost_of(line: Outline, maps: EdgeMaps, config: RefineConfig) -> float:
-    return float(_costs(line, maps, np.ones(1), np.zeros((1, 2)), config)[0])
+    return float(_costs(line, maps, np.ones(1), np.zeros(1), np.zeros(1), config)[0])
 
 
 def _fit_translation(mesh, R, t, maps, config, coarse: bool, cost: float | None = None):
