@@ -115,6 +115,67 @@ def test_the_fit_is_best_at_the_true_pose_on_a_grid_around_it(scenes):
                 assert refine.pose_cost(mesh, tilted, t, maps, config) > best
 
 
+def _cost_read_point_by_point(line, maps, scale, shift, config, exact):
+    """The cost of one candidate as method.md states it, one outline point at a time: the
+    distance to the nearest edge of the point's orientation (bilinear or nearest pixel), capped;
+    the cap outside the window or the visible box; plus the box term."""
+    S, tau, m, b = config.window_size, config.truncate_px, config.box_margin_px, maps.box_window
+    centre = line.centre_2 + shift
+    total = 0.0
+    for p, k in zip(line.points_Mx2, line.bins_M):
+        u, v = np.float32(centre + np.float32(scale) * (p - line.centre_2).astype(np.float32))
+        if not (0 <= u <= S - 1 and 0 <= v <= S - 1) or not (b[0] - m <= u <= b[2] + m and b[1] - m <= v <= b[3] + m):
+            total += tau
+            continue
+        D = maps.distance_BxSxS[k]
+        if exact:
+            u, v = min(u, S - 1.001), min(v, S - 1.001)
+            x, y = int(u), int(v)
+            fx, fy = u - x, v - y
+            d = (1 - fy) * ((1 - fx) * D[y, x] + fx * D[y, x + 1]) + fy * (
+                (1 - fx) * D[y + 1, x] + fx * D[y + 1, x + 1]
+            )
+        else:
+            d = D[min(int(np.rint(v)), S - 1), min(int(np.rint(u)), S - 1)]
+        total += min(float(d), tau)
+    rel = line.points_Mx2 - line.centre_2
+    lo, hi = centre + scale * rel.min(axis=0), centre + scale * rel.max(axis=0)
+    overhang = np.maximum(lo - b[:2] - 1, 0).sum() + np.maximum(b[2:] - hi - 1, 0).sum()
+    return total / len(line.points_Mx2) + config.box_weight * overhang
+
+
+def test_the_searched_grid_costs_each_candidate_as_read_point_by_point(scenes):
+    """The search reads a whole grid of depths and shifts at once (a point's column from its
+    scale and x shift, its row from its scale and y shift): each candidate's cost, in the grid's
+    order, is the one read point by point."""
+    import dataclasses
+
+    cases, mesh = scenes
+    config = refine.RefineConfig()
+    image, R, t, box, _ = cases[1]
+    window = refine.refinement_window(box, mesh, R, t, K, config)
+    maps = refine.edge_maps(image, window, K, config)
+    k = config.window_size / window[2]
+    box_window = np.array([k * (box[0] - window[0]), k * (box[1] - window[1]), k * (box[0] + box[2] - window[0]), 0.0])
+    box_window[3] = k * (box[1] + box[3] - window[1]) - 6.0  # a box that cuts the outline's bottom off
+    maps = dataclasses.replace(maps, box_window=box_window)
+    line = refine.outline(mesh, R, t * 1.04, maps, config)
+    scales, shifts_x, shifts_y = np.array([0.93, 1.0, 1.06]), np.array([-5.5, 0.0, 2.25, 70.0]), np.array([-3.0, 1.5])
+    for exact in (True, False):
+        costs = refine._costs(line, maps, scales, shifts_x, shifts_y, config, exact=exact)
+        assert costs.shape == (3 * 4 * 2,)
+        expected = [
+            _cost_read_point_by_point(line, maps, s, np.array([dx, dy]), config, exact)
+            for s in scales
+            for dx in shifts_x
+            for dy in shifts_y
+        ]
+        np.testing.assert_allclose(costs, expected, rtol=1e-5, atol=1e-5)
+    other = refine.RefineConfig(truncate_px=6.0)
+    with pytest.raises(refine.RefineError, match="truncate_px"):
+        refine._costs(line, maps, scales, shifts_x, shifts_y, other, exact=False)
+
+
 def test_refinement_never_scores_worse_than_its_start_and_ranks_hypotheses(scenes):
     cases, mesh = scenes
     image, R, t, box, _ = cases[0]
