@@ -222,6 +222,24 @@ def test_config_overrides_name_the_bad_field():
         refine.with_overrides(refine.RefineConfig(), "refine.depth_steps=many")
     with pytest.raises(refine.RefineError, match=r"unknown section 'heads' \(known: refine\)"):
         refine.with_overrides(refine.RefineConfig(), "heads.depth_steps=3")
+    with pytest.raises(refine.RefineError, match="turned_hypotheses >= 1"):
+        refine.with_overrides(refine.RefineConfig(), "refine.turned_hypotheses=0")
+
+
+def test_turning_more_hypotheses_never_fits_worse(scenes):
+    """The local rotation search run from the best k refitted hypotheses keeps the best of them:
+    it holds the one that the search from the best alone returns, so its fit is never worse."""
+    cases, mesh = scenes
+    rng = np.random.default_rng(5)
+    for image, R, t, box, _ in cases[:2]:
+        starts = np.stack([cv2.Rodrigues(rng.normal(size=3) * 0.2)[0] @ R for _ in range(4)])
+        one = refine.refine_pose(
+            image, box, K, mesh, starts, _perturbed(t, 1.06), refine.RefineConfig(turned_hypotheses=1)
+        )
+        three = refine.refine_pose(
+            image, box, K, mesh, starts, _perturbed(t, 1.06), refine.RefineConfig(turned_hypotheses=3)
+        )
+        assert three.score >= one.score and three.score >= three.start_score
 
 
 def test_each_start_may_bring_its_own_translation(scenes):

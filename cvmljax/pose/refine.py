@@ -68,8 +68,12 @@ class RefineConfig:
     shift_weight: float = 0.0  # penalty per window px of centre shift from the start (trust in the centre MLP)
     rotation_steps_deg: tuple[float, ...] = (6.0, 3.0)  # local rotation search around the best hypothesis
     redraws: int = 2  # outline redrawn at the found pose and searched again
-    refit_hypotheses: int = 2  # the best hypotheses after one search each, redrawn and refitted
+    refit_hypotheses: int = 4  # the best hypotheses after one search each, redrawn and refitted
     codebook_hypotheses: int = 6  # the codebook's next-best distinct rotations tried beside both read-outs'
+    turned_hypotheses: int = 3  # the best refitted hypotheses that each get the local rotation search
+    # Each turn tried gets one fine grid of translations and the moved outline's cost (True), or
+    # two grids and a redrawn outline (False); the turned pose is refitted in full either way.
+    quick_turns: bool = True
 
     def __post_init__(self):
         if self.window_size < 32 or self.contour_points < 8 or self.orientation_bins < 2:
@@ -78,6 +82,8 @@ class RefineConfig:
             raise RefineError("refine config: truncate_px > 0, 0 < depth_range < 1, context >= 1")
         if self.depth_steps < 3 or self.shift_steps < 1 or self.redraws < 0:
             raise RefineError("refine config: depth_steps >= 3, shift_steps >= 1, redraws >= 0")
+        if self.refit_hypotheses < 1 or self.turned_hypotheses < 1:
+            raise RefineError("refine config: refit_hypotheses >= 1, turned_hypotheses >= 1")
 
 
 def with_overrides(config: RefineConfig, *items: str) -> RefineConfig:
@@ -329,10 +335,11 @@ def _grid(depth_range: float, depth_steps: int, shift_px: float, shift_steps: in
     return scales, offsets
 
 
-def _search(line: Outline, maps: EdgeMaps, config: RefineConfig, coarse: bool):
-    """(best scale, best shift (2,), its cost): a coarse grid then finer ones around its best.
-    Every grid holds its centre (odd step counts), so each pass's best is at least as good as the
-    last pass's in that pass's own (nearest or bilinear) reading of the maps."""
+def _search(line: Outline, maps: EdgeMaps, config: RefineConfig, coarse: bool, finest: bool = True):
+    """(best scale, best shift (2,), its cost): a coarse grid then finer ones around its best
+    (finest=False: without the last, quarter-step one). Every grid holds its centre (odd step
+    counts), so each pass's best is at least as good as the last pass's in that pass's own
+    (nearest or bilinear) reading of the maps."""
     best_scale, best_shift = 1.0, np.zeros(2)
     passes = []
     if coarse:
@@ -340,7 +347,8 @@ def _search(line: Outline, maps: EdgeMaps, config: RefineConfig, coarse: bool):
     step_depth = 2 * np.log1p(config.depth_range) / (config.depth_steps - 1)
     step_shift = 2 * config.shift_px / max(config.shift_steps - 1, 1)
     passes.append((np.expm1(step_depth), 9, step_shift, 5))
-    passes.append((np.expm1(step_depth / 4), 5, step_shift / 4, 5))
+    if finest:
+        passes.append((np.expm1(step_depth / 4), 5, step_shift / 4, 5))
     best_cost = float("inf")
     for k, (depth_range, depth_steps, shift_px, shift_steps) in enumerate(passes):
         scales, offsets = _grid(depth_range, depth_steps, shift_px, shift_steps)
@@ -396,6 +404,44 @@ def _axis_rotation(axis: int, degrees: float) -> np.ndarray:
     M = np.eye(3)
     M[i, i], M[i, j], M[j, i], M[j, j] = c, -s, s, c
     return M
+
+
+def _turned(mesh, R, t, cost: float, maps: EdgeMaps, config: RefineConfig):
+    """(R, t, cost) after the local rotation search from a fitted pose: small rotations about the
+    camera axes (rotation_steps_deg, at most two greedy moves per step), each with its best
+    translation; the last pose's translation refitted with redraws."""
+    local = dataclasses.replace(config, redraws=0)  # one search per rotation tried; the last fit redraws
+    before = R, t, cost
+    for step in config.rotation_steps_deg:
+        for _ in range(2):
+            moved = False
+            for axis in range(3):
+                for sign in (1.0, -1.0):
+                    R_try = _axis_rotation(axis, sign * step) @ R
+                    if config.quick_turns:
+                        t_try, c_try = _quick_translation(mesh, R_try, t, maps, config)
+                    else:
+                        t_try, c_try = _fit_translation(mesh, R_try, t, maps, local, coarse=False)
+                    if c_try < cost:
+                        cost, R, t, moved = c_try, R_try, t_try, True
+            if not moved:
+                break
+    if config.rotation_steps_deg:
+        # A quick turn's cost is its moved outline's, not its redrawn pose's: measured anew.
+        known = None if config.quick_turns else cost
+        t, cost = _fit_translation(mesh, R, t, maps, config, coarse=False, cost=known)
+    return (R, t, cost) if cost <= before[2] else before
+
+
+def _quick_translation(mesh, R, t, maps: EdgeMaps, config: RefineConfig):
+    """(t, cost) for a turned rotation: one fine grid around t (a small turn moves the best
+    translation little), its cost that of the moved outline, not redrawn (~1 % of its size at
+    LM-O's distances, docs/method.md)."""
+    line = outline(mesh, R, t, maps, config)
+    if line is None:
+        return t, float("inf")
+    scale, shift, cost = _search(line, maps, config, coarse=False, finest=False)
+    return _moved_pose(t, scale, shift, maps), cost
 
 
 @dataclass(frozen=True)
@@ -472,28 +518,18 @@ def refine_pose(
         t, c = _fit_translation(mesh, R, t_starts[h], maps_of[h], quick, coarse=True, cost=start_costs[h])
         fits.append((c, h, t))
     fits.sort(key=lambda fit: fit[:2])
-    cost, R, t, h = float("inf"), None, None, best_start
+    refits = []
     for c_h, h_h, t_h in fits[: config.refit_hypotheses]:
         t_h, c_h = _fit_translation(mesh, starts[h_h], t_h, maps_of[h_h], config, coarse=False, cost=c_h)
-        if c_h < cost:
-            cost, R, t, h = c_h, starts[h_h], t_h, h_h
-    if R is None or not np.isfinite(cost):  # no outline anywhere in the window: keep the start
+        refits.append((c_h, h_h, t_h))
+    refits = [fit for fit in sorted(refits, key=lambda fit: fit[0]) if np.isfinite(fit[0])]  # stable: ties keep order
+    if not refits:  # no outline anywhere in the window: keep the start
         return Refined(starts[best_start], t_starts[best_start], -np.inf, -np.inf, best_start)
-    maps = maps_of[h]
-    local = dataclasses.replace(config, redraws=0)  # one search per rotation tried; the last fit redraws
-    for step in config.rotation_steps_deg:
-        for _ in range(2):  # at most two greedy moves per step size
-            moved = False
-            for axis in range(3):
-                for sign in (1.0, -1.0):
-                    R_try = _axis_rotation(axis, sign * step) @ R
-                    t_try, c_try = _fit_translation(mesh, R_try, t, maps, local, coarse=False)
-                    if c_try < cost:
-                        cost, R, t, moved = c_try, R_try, t_try, True
-            if not moved:
-                break
-    if config.rotation_steps_deg:
-        t, cost = _fit_translation(mesh, R, t, maps, config, coarse=False, cost=cost)
+    cost, R, t, h = float("inf"), None, None, best_start
+    for c_h, h_h, t_h in refits[: config.turned_hypotheses]:
+        R_h, t_h, c_h = _turned(mesh, starts[h_h], t_h, c_h, maps_of[h_h], config)
+        if c_h < cost:
+            cost, R, t, h = c_h, R_h, t_h, h_h
     start_cost = start_costs[best_start]
     if not cost < start_cost:
         start_score = score_from_cost(start_cost, config)
