@@ -21,7 +21,8 @@ Refinement):
   moved in 2-D over a grid of depth ratios and shifts, coarse then fine, then redrawn at the
   best pose and searched again (which removes the approximation). Rotation hypotheses (the
   rotation MLP's, the codebook's, their neighbours) are each searched and ranked by the same
-  score; then small rotations about the camera axes are tried around the best.
+  score; then small rotations about the camera axes are tried around the best few, and the best
+  turned pose wins.
 
 Everything here is NumPy and OpenCV on the host; `refine_pose` never returns a pose that scores
 worse than its best start.
@@ -478,8 +479,9 @@ def refine_pose(
     """The pose that best aligns the mesh's outline with the image's edges, from H starting
     rotations sharing one starting translation (mm), or each with its own (t_start (H, 3): a
     tracker's previous pose beside the read-outs'): each rotation gets its best translation
-    (depth along the ray and a small shift from its own start), the best of them small rotations
-    about the camera axes. Never scores worse than the best start."""
+    (depth along the ray and a small shift from its own start), the best `refit_hypotheses` are
+    refitted and the best `turned_hypotheses` of those turned by small rotations about the camera
+    axes. Never scores worse than the best start."""
     config = config or RefineConfig()
     K = np.asarray(K_3x3, np.float64).reshape(3, 3)
     starts = np.asarray(R_starts_Hx3x3, np.float64).reshape(-1, 3, 3)
@@ -511,7 +513,7 @@ def refine_pose(
     start_costs = [pose_cost(mesh, R, t_h, m, config) for R, t_h, m in zip(starts, t_starts, maps_of)]
     best_start = int(np.argmin(start_costs))
     # Every hypothesis gets its translation from one outline (coarse and fine grids); the best
-    # `refit_hypotheses` are redrawn and refitted; the best of those is turned a little.
+    # `refit_hypotheses` are redrawn and refitted; the best `turned_hypotheses` of those are turned a little.
     quick = dataclasses.replace(config, redraws=0)
     fits = []
     for h, R in enumerate(starts):
