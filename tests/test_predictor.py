@@ -343,6 +343,12 @@ def test_refinement_starts_from_the_model_free_poses_bit_for_bit(predictor, imag
     R2, t2 = pred.estimate_poses(predictor, image, BOXES, K_TEST, OBJ_IDS, refiner=refiner)
     np.testing.assert_array_equal(R2, refined.R)
     np.testing.assert_array_equal(t2, refined.t)
+    # The network's outputs of the model-free poses serve the hypotheses too (it runs once): the
+    # same refined poses as refine_poses, which runs it again on the same crops.
+    R3, t3, score3 = pred.refine_poses(predictor, refiner, image, BOXES, K_TEST, OBJ_IDS, R0, t0)
+    np.testing.assert_array_equal(R3, refined.R)
+    np.testing.assert_array_equal(t3, refined.t)
+    np.testing.assert_array_equal(score3, refined.score)
 
 
 def test_refiner_refuses_missing_or_wrongly_sized_meshes(predictor, mesh_dir, tmp_path):

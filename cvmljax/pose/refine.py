@@ -67,7 +67,7 @@ class RefineConfig:
     # rest pay the cap); negative: everywhere in the window.
     box_margin_px: float = 2.0
     shift_weight: float = 0.0  # penalty per window px of centre shift from the start (trust in the centre MLP)
-    rotation_steps_deg: tuple[float, ...] = (6.0, 3.0)  # local rotation search around the best hypothesis
+    rotation_steps_deg: tuple[float, ...] = (6.0, 3.0)  # local rotation search around the turned hypotheses
     redraws: int = 2  # outline redrawn at the found pose and searched again
     refit_hypotheses: int = 4  # the best hypotheses after one search each, redrawn and refitted
     codebook_hypotheses: int = 6  # the codebook's next-best distinct rotations tried beside both read-outs'

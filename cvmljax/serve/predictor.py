@@ -137,8 +137,11 @@ def run_network(obj: ObjectPredictor, crops_NxSxSx3: np.ndarray, boxes_Nx4: np.n
     return tuple(np.concatenate(a) for a in (mu, R, centre))
 
 
-def _estimate_object(obj: ObjectPredictor, crops, boxes, K, readout: str):
+def _estimate_object(obj: ObjectPredictor, crops, boxes, K, readout: str, outputs=None):
+    """(R, t) of one object's crops; outputs: a dict that also gets the network's (mu, R, centre)."""
     mu, R_gs, centre = run_network(obj, crops, boxes)
+    if outputs is not None:
+        outputs[obj.obj_id] = (mu, R_gs, centre)
     if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(R_gs)) and np.all(np.isfinite(centre))):
         raise PredictorError(f"obj_id {obj.obj_id}: the network gave non-finite outputs (corrupt weights?)")
     if readout == "codebook":
@@ -159,14 +162,14 @@ def _check_readout(readout: str) -> None:
         raise PredictorError(f"readout: expected one of {METHOD_READOUTS}, got {readout!r}")
 
 
-def _assemble(predictor: Predictor, obj_ids: np.ndarray, crops_for, boxes, K, readout):
+def _assemble(predictor: Predictor, obj_ids: np.ndarray, crops_for, boxes, K, readout, outputs=None):
     n = len(obj_ids)
     R_out = np.zeros((n, 3, 3), np.float64)
     t_out = np.zeros((n, 3), np.float64)
     for obj_id in sorted(set(obj_ids.tolist())):
         rows = np.flatnonzero(obj_ids == obj_id)
         obj = predictor.objects[obj_id]
-        R, t = _estimate_object(obj, crops_for(obj, rows), boxes[rows], K, readout)
+        R, t = _estimate_object(obj, crops_for(obj, rows), boxes[rows], K, readout, outputs)
         R_out[rows], t_out[rows] = R, t
     return R_out, t_out
 
@@ -260,10 +263,9 @@ class RefinedPoses:
     t_start: np.ndarray
 
 
-def _hypotheses(obj: ObjectPredictor, crops, boxes, readout: str, config: refine.RefineConfig) -> list:
-    """Per crop, the starting rotations (H, 3, 3): the read-out's first, then the other's, then
-    the codebook's next distinct entries."""
-    mu, R_gs, _ = run_network(obj, crops, boxes)
+def _hypotheses(obj: ObjectPredictor, mu, R_gs, readout: str, config: refine.RefineConfig) -> list:
+    """Per crop, from the network's latents and rotation outputs, the starting rotations (H, 3, 3):
+    the read-out's first, then the other's, then the codebook's next distinct entries."""
     R_mlp = nearest_rotation(R_gs)
     starts = []
     for i in range(len(mu)):
@@ -288,10 +290,13 @@ def estimate_poses_refined(
     K = check_K(K_3x3)
     ids = check_obj_ids(predictor, obj_ids_N, len(boxes))
     _require_meshes(refiner, ids)
+    outputs = {}  # the network runs once: its outputs give the model-free poses and the hypotheses
     R_start, t_start = _assemble(
-        predictor, ids, lambda obj, rows: cut_crops(image, boxes[rows], obj.image_size), boxes, K, readout
+        predictor, ids, lambda obj, rows: cut_crops(image, boxes[rows], obj.image_size), boxes, K, readout, outputs
     )
-    R_out, t_out, score = _refine_starts(predictor, refiner, image, boxes, K, ids, R_start, t_start, readout)
+    R_out, t_out, score = _refine_starts(
+        predictor, refiner, image, boxes, K, ids, R_start, t_start, readout, outputs=outputs
+    )
     return RefinedPoses(R_out, t_out, score, R_start, t_start)
 
 
@@ -336,13 +341,18 @@ def _require_meshes(refiner: Refiner, ids: np.ndarray) -> None:
         raise PredictorError(f"obj_id {missing[0]}: the refiner has no mesh for it")
 
 
-def _refine_starts(predictor, refiner, image, boxes, K, ids, R_start, t_start, readout, priors=None):
+def _refine_starts(predictor, refiner, image, boxes, K, ids, R_start, t_start, readout, priors=None, outputs=None):
+    """outputs: obj_id -> the network's (mu, R, centre) on these boxes' crops, where known."""
     n = len(ids)
     R_out, t_out, score = R_start.copy(), t_start.copy(), np.full(n, -np.inf)
     for obj_id in sorted(set(ids.tolist())):
         rows = np.flatnonzero(ids == obj_id)
         obj = predictor.objects[obj_id]
-        starts = _hypotheses(obj, cut_crops(image, boxes[rows], obj.image_size), boxes[rows], readout, refiner.config)
+        if outputs is not None and obj_id in outputs:
+            mu, R_gs, _ = outputs[obj_id]
+        else:
+            mu, R_gs, _ = run_network(obj, cut_crops(image, boxes[rows], obj.image_size), boxes[rows])
+        starts = _hypotheses(obj, mu, R_gs, readout, refiner.config)
         for row, hyps in zip(rows, starts):
             # The read-out's own rotation first, exactly as estimate_poses gives it.
             hyps = np.concatenate([R_start[row][None], hyps[1:]])
