@@ -115,10 +115,19 @@ def test_the_fit_is_best_at_the_true_pose_on_a_grid_around_it(scenes):
                 assert refine.pose_cost(mesh, tilted, t, maps, config) > best
 
 
+def _bilinear(D, u, v):
+    S = D.shape[0]
+    u, v = min(max(u, 0.0), S - 1.001), min(max(v, 0.0), S - 1.001)
+    x, y = int(u), int(v)
+    fx, fy = u - x, v - y
+    return (1 - fy) * ((1 - fx) * D[y, x] + fx * D[y, x + 1]) + fy * ((1 - fx) * D[y + 1, x] + fx * D[y + 1, x + 1])
+
+
 def _cost_read_point_by_point(line, maps, scale, shift, config, exact):
     """The cost of one candidate as method.md states it, one outline point at a time: the
-    distance to the nearest edge of the point's orientation (bilinear or nearest pixel), capped;
-    the cap outside the window or the visible box; plus the box term."""
+    distance to the nearest edge of the point's orientation (bilinear, bilinear at the nearest
+    point of a grid fine_read_factor times finer, or nearest pixel), capped; the cap outside the
+    window or the visible box; plus the box term."""
     S, tau, m, b = config.window_size, config.truncate_px, config.box_margin_px, maps.box_window
     centre = line.centre_2 + shift
     total = 0.0
@@ -128,13 +137,13 @@ def _cost_read_point_by_point(line, maps, scale, shift, config, exact):
             total += tau
             continue
         D = maps.distance_BxSxS[k]
-        if exact:
-            u, v = min(u, S - 1.001), min(v, S - 1.001)
-            x, y = int(u), int(v)
-            fx, fy = u - x, v - y
-            d = (1 - fy) * ((1 - fx) * D[y, x] + fx * D[y, x + 1]) + fy * (
-                (1 - fx) * D[y + 1, x] + fx * D[y + 1, x + 1]
-            )
+        U = config.fine_read_factor
+        if exact and U:
+            # The fine grid's point j lies at (j + 0.5) / U - 0.5 window px; its map is the capped one's bilinear.
+            u, v = ((np.rint((np.array([u, v]) + 0.5) * U - 0.5) + 0.5) / U - 0.5).tolist()
+            d = _bilinear(np.minimum(D, tau), u, v)
+        elif exact:
+            d = _bilinear(D, u, v)
         else:
             d = D[min(int(np.rint(v)), S - 1), min(int(np.rint(u)), S - 1)]
         total += min(float(d), tau)
@@ -161,19 +170,28 @@ def test_the_searched_grid_costs_each_candidate_as_read_point_by_point(scenes):
     maps = dataclasses.replace(maps, box_window=box_window)
     line = refine.outline(mesh, R, t * 1.04, maps, config)
     scales, shifts_x, shifts_y = np.array([0.93, 1.0, 1.06]), np.array([-5.5, 0.0, 2.25, 70.0]), np.array([-3.0, 1.5])
-    for exact in (True, False):
-        costs = refine._costs(line, maps, scales, shifts_x, shifts_y, config, exact=exact)
+    bilinear = dataclasses.replace(config, fine_read_factor=0)
+    for exact, reading in ((True, config), (True, bilinear), (False, config)):
+        costs = refine._costs(line, maps, scales, shifts_x, shifts_y, reading, exact=exact)
         assert costs.shape == (3 * 4 * 2,)
         expected = [
-            _cost_read_point_by_point(line, maps, s, np.array([dx, dy]), config, exact)
+            _cost_read_point_by_point(line, maps, s, np.array([dx, dy]), reading, exact)
             for s in scales
             for dx in shifts_x
             for dy in shifts_y
         ]
         np.testing.assert_allclose(costs, expected, rtol=1e-5, atol=1e-5)
+    # The fine reads stay within half a fine pixel's step of the bilinear ones (distances change
+    # by at most ~1 px per px), the cap's rounding aside.
+    fine = refine._costs(line, maps, scales, shifts_x, shifts_y, config)
+    exact = refine._costs(line, maps, scales, shifts_x, shifts_y, bilinear)
+    assert np.max(np.abs(fine - exact)) < 1.5 / config.fine_read_factor
     other = refine.RefineConfig(truncate_px=6.0)
     with pytest.raises(refine.RefineError, match="truncate_px"):
         refine._costs(line, maps, scales, shifts_x, shifts_y, other, exact=False)
+    coarser = dataclasses.replace(config, fine_read_factor=3)  # maps made for another factor are refused
+    with pytest.raises(refine.RefineError, match="fine_read_factor 3"):
+        refine._costs(line, maps, scales, shifts_x, shifts_y, coarser)
 
 
 def test_refinement_never_scores_worse_than_its_start_and_ranks_hypotheses(scenes):
@@ -224,22 +242,29 @@ def test_config_overrides_name_the_bad_field():
         refine.with_overrides(refine.RefineConfig(), "heads.depth_steps=3")
     with pytest.raises(refine.RefineError, match="turned_hypotheses >= 1"):
         refine.with_overrides(refine.RefineConfig(), "refine.turned_hypotheses=0")
+    with pytest.raises(refine.RefineError, match="fine_read_factor"):
+        refine.with_overrides(refine.RefineConfig(), "refine.fine_read_factor=-1")
 
 
 def test_turning_more_hypotheses_never_fits_worse(scenes):
     """The local rotation search run from the best k refitted hypotheses keeps the best of them:
-    it holds the one that the search from the best alone returns, so its fit is never worse."""
+    it holds the one that the search from the best alone returns, so its fit is never worse; nor
+    does the winner's polish make it worse."""
     cases, mesh = scenes
     rng = np.random.default_rng(5)
     for image, R, t, box, _ in cases[:2]:
         starts = np.stack([cv2.Rodrigues(rng.normal(size=3) * 0.2)[0] @ R for _ in range(4)])
-        one = refine.refine_pose(
-            image, box, K, mesh, starts, _perturbed(t, 1.06), refine.RefineConfig(turned_hypotheses=1)
-        )
-        three = refine.refine_pose(
-            image, box, K, mesh, starts, _perturbed(t, 1.06), refine.RefineConfig(turned_hypotheses=3)
+        one, three, polished = (
+            refine.refine_pose(image, box, K, mesh, starts, _perturbed(t, 1.06), config)
+            for config in (
+                refine.RefineConfig(turned_hypotheses=1, polish_steps_deg=()),
+                refine.RefineConfig(turned_hypotheses=3, polish_steps_deg=()),
+                refine.RefineConfig(turned_hypotheses=3),
+            )
         )
         assert three.score >= one.score and three.score >= three.start_score
+        # The winner's finer turns (polish_steps_deg) keep it where they find nothing better.
+        assert polished.score >= three.score
 
 
 def test_each_start_may_bring_its_own_translation(scenes):
@@ -255,7 +280,8 @@ def test_each_start_may_bring_its_own_translation(scenes):
     np.testing.assert_array_equal(shared.t, per_start.t)
     assert shared.score == per_start.score
     prior = refine.refine_pose(image, box, K, mesh, np.stack([wrong_R, R]), np.stack([wrong_t, t * 1.02]))
-    assert prior.hypothesis == 1 and abs(prior.t[2] - t[2]) / t[2] < 0.01, (prior.t, t)
+    # The prior's start is 2 % off in depth; renders refine to within 0.0-1.5 % (the sub-pixel reads' grain).
+    assert prior.hypothesis == 1 and abs(prior.t[2] - t[2]) / t[2] < 0.016, (prior.t, t)
     assert float(metrics.rotation_error_deg(prior.R[None], R[None])[0]) < 3.0
     with pytest.raises(refine.RefineError, match=r"starting translations: expected \(3,\) or \(2, 3\)"):
         refine.refine_pose(image, box, K, mesh, np.stack([wrong_R, R]), np.stack([t, t, t]))

@@ -91,6 +91,13 @@ def centre_from_translation(t_3, K) -> np.ndarray:
     """
     t = np.asarray(t_3, dtype=np.float64)
     K = _check_K(K, "centre_from_translation K")
+    if t.shape == (3,) and K.shape == (3, 3):
+        # One pose in plain floats, the same arithmetic (the refinement's search asks thousands of times).
+        t_x, t_y, t_z = t.tolist()
+        if t_z <= 0:
+            raise GeometryError("centre_from_translation: t_z <= 0 mm (object at or behind the camera)")
+        fx, cx, fy, cy = K.item(0, 0), K.item(0, 2), K.item(1, 1), K.item(1, 2)
+        return np.array([fx * t_x / t_z + cx, fy * t_y / t_z + cy])
     if t.shape[-1:] != (3,):
         raise GeometryError(f"centre_from_translation: expected translations ...x3, got shape {t.shape}")
     if np.any(t[..., 2] <= 0):
@@ -109,6 +116,11 @@ def translation_from_centre_depth(c_2, t_z, K) -> np.ndarray:
     c = np.asarray(c_2, dtype=np.float64)
     t_z = np.asarray(t_z, dtype=np.float64)
     K = _check_K(K, "translation_from_centre_depth K")
+    if c.shape == (2,) and t_z.shape == () and K.shape == (3, 3):
+        # One pose in plain floats, the same arithmetic (as centre_from_translation).
+        (x_c, y_c), z = c.tolist(), t_z.item()
+        fx, cx, fy, cy = K.item(0, 0), K.item(0, 2), K.item(1, 1), K.item(1, 2)
+        return np.array([(x_c - cx) * z / fx, (y_c - cy) * z / fy, z])
     if c.shape[-1:] != (2,):
         raise GeometryError(f"translation_from_centre_depth: expected centres ...x2, got shape {c.shape}")
     if t_z.shape != c.shape[:-1]:

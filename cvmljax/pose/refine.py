@@ -21,8 +21,8 @@ Refinement):
   moved in 2-D over a grid of depth ratios and shifts, coarse then fine, then redrawn at the
   best pose and searched again (which removes the approximation). Rotation hypotheses (the
   rotation MLP's, the codebook's, their neighbours) are each searched and ranked by the same
-  score; then small rotations about the camera axes are tried around the best few, and the best
-  turned pose wins.
+  score; then small rotations about the camera axes are tried around the best few, the best
+  turned pose wins, and it alone is turned again by a finer step.
 
 Everything here is NumPy and OpenCV on the host; `refine_pose` never returns a pose that scores
 worse than its best start.
@@ -31,6 +31,7 @@ worse than its best start.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -68,13 +69,18 @@ class RefineConfig:
     box_margin_px: float = 2.0
     shift_weight: float = 0.0  # penalty per window px of centre shift from the start (trust in the centre MLP)
     rotation_steps_deg: tuple[float, ...] = (6.0, 3.0)  # local rotation search around the turned hypotheses
+    polish_steps_deg: tuple[float, ...] = (2.0,)  # then finer turns of the winner alone
     redraws: int = 2  # outline redrawn at the found pose and searched again
-    refit_hypotheses: int = 4  # the best hypotheses after one search each, redrawn and refitted
+    refit_hypotheses: int = 5  # the best hypotheses after one search each, redrawn and refitted
     codebook_hypotheses: int = 6  # the codebook's next-best distinct rotations tried beside both read-outs'
-    turned_hypotheses: int = 3  # the best refitted hypotheses that each get the local rotation search
+    turned_hypotheses: int = 4  # the best refitted hypotheses that each get the local rotation search
     # Each turn tried gets one fine grid of translations and the moved outline's cost (True), or
     # two grids and a redrawn outline (False); the turned pose is refitted in full either way.
     quick_turns: bool = True
+    # The fine grids' sub-pixel reads: from the capped maps upsampled this many times (bilinearly,
+    # once per window), at the nearest of the finer pixels, within 1 / (2 * factor) px of a bilinear
+    # read at about half its cost; 0: each point read bilinearly.
+    fine_read_factor: int = 2
 
     def __post_init__(self):
         if self.window_size < 32 or self.contour_points < 8 or self.orientation_bins < 2:
@@ -85,6 +91,8 @@ class RefineConfig:
             raise RefineError("refine config: depth_steps >= 3, shift_steps >= 1, redraws >= 0")
         if self.refit_hypotheses < 1 or self.turned_hypotheses < 1:
             raise RefineError("refine config: refit_hypotheses >= 1, turned_hypotheses >= 1")
+        if not 0 <= self.fine_read_factor <= 8:
+            raise RefineError("refine config: 0 <= fine_read_factor <= 8")
 
 
 def with_overrides(config: RefineConfig, *items: str) -> RefineConfig:
@@ -175,6 +183,9 @@ class EdgeMaps:
     # for the coarse search's nearest-pixel reads (_costs; points outside the window or box read there).
     capped: np.ndarray
     cap: float
+    # The capped maps upsampled fine_read_factor (U) times, (B, U S + 1, U S + 1) with a pad row and
+    # column of the cap, for the fine grids' reads (None: fine_read_factor 0, bilinear reads).
+    fine: np.ndarray | None = None
     box_window: np.ndarray | None = None  # (4,) the visible box's corners x0, y0, x1, y1 in window px
     start_centre: np.ndarray | None = None  # (2,) the starting pose's projected centre, window px
 
@@ -197,9 +208,15 @@ def edge_maps(image_HxWx3, window, K, config: RefineConfig) -> EdgeMaps:
         distance[b] = cv2.distanceTransform((~near).astype(np.uint8), cv2.DIST_L2, 3)
     capped = np.full((nb, S + 1, S + 1), config.truncate_px, np.float32)
     capped[:, :S, :S] = np.minimum(distance, config.truncate_px)
+    fine, U = None, config.fine_read_factor
+    if U:
+        # cv2.resize puts fine pixel j at (j + 0.5) / U - 0.5 window px: _costs reads the nearest one.
+        fine = np.full((nb, U * S + 1, U * S + 1), config.truncate_px, np.float32)
+        for b in range(nb):
+            fine[b, : U * S, : U * S] = cv2.resize(capped[b, :S, :S], (U * S, U * S), interpolation=cv2.INTER_LINEAR)
     x0, y0, side = window
     K_window = crop.window_intrinsics(K, x0, y0, side, S)
-    return EdgeMaps(window, K_window, distance, edges.astype(np.uint8), capped, config.truncate_px)
+    return EdgeMaps(window, K_window, distance, edges.astype(np.uint8), capped, config.truncate_px, fine)
 
 
 def orientation_bin(angle, bins: int) -> np.ndarray:
@@ -242,20 +259,33 @@ def outline_points(mesh: RefineMesh, R, t, K_window, size: int, count: int):
         return None
     points, normals = [], []
     for c in contours:
-        tangent = np.roll(c, -2, axis=0) - np.roll(c, 2, axis=0)
+        # The tangent over the neighbours two steps either way along the closed contour.
+        tangent = np.empty_like(c)
+        tangent[2:-2] = c[4:] - c[:-4]
+        tangent[:2], tangent[-2:] = c[2:4] - c[-2:], c[:2] - c[-4:-2]
+        normal = np.empty_like(c)
+        normal[:, 0], normal[:, 1] = tangent[:, 1], -tangent[:, 0]
         points.append(c)
-        normals.append(np.stack([tangent[:, 1], -tangent[:, 0]], axis=1))
-    points, normals = np.concatenate(points), np.concatenate(normals)
-    pick = np.linspace(0, len(points), count, endpoint=False).astype(np.int64)
+        normals.append(normal)
+    points, normals = (points[0], normals[0]) if len(points) == 1 else (np.concatenate(points), np.concatenate(normals))
+    pick = _even_picks(len(points), count)
     points, normals = points[pick], normals[pick]
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-9)
     # Outward: the side where the mask is empty. The contour runs through the region's border
     # pixels, inside the silhouette's edge; a quarter of a (2x) pixel out is where renders' Canny
     # edges lie (measured on renders: 0 and 0.5 fit the true depth less well).
-    probe = np.clip(np.rint(points + 2.0 * normals).astype(np.int64), 0, 2 * size - 1)
+    probe = np.minimum(np.maximum(np.rint(points + 2.0 * normals).astype(np.int64), 0), 2 * size - 1)
     normals[mask[probe[:, 1], probe[:, 0]] > 0] *= -1
     points = points + 0.25 * normals
     return (points - 0.5) / 2.0, normals
+
+
+@functools.lru_cache(maxsize=4096)
+def _even_picks(length: int, count: int) -> np.ndarray:
+    """`count` indices evenly over range(length) (read-only: shared between calls)."""
+    pick = np.linspace(0, length, count, endpoint=False).astype(np.int64)
+    pick.setflags(write=False)
+    return pick
 
 
 def outline(mesh: RefineMesh, R, t, maps: EdgeMaps, config: RefineConfig) -> Outline | None:
@@ -274,7 +304,8 @@ def _costs(
 ) -> np.ndarray:
     """Costs (A * B * C,) of the outline scaled about its centre by each of scales_A and shifted by
     each (shifts_x_B[b], shifts_y_C[c]) window px, in that order (a, b, c; C fastest).
-    exact: the distance maps read bilinearly (sub-pixel), else at the nearest pixel (coarse grids).
+    exact: the distance maps read to a sub-pixel (the nearest pixel of the upsampled maps, or
+    bilinearly with fine_read_factor 0), else at the nearest pixel (coarse grids).
     A point's column depends on its scale and x shift only and its row on the scale and y shift, so
     both are worked out once per pair and only the reads span the whole grid."""
     S, tau = config.window_size, config.truncate_px
@@ -293,7 +324,13 @@ def _costs(
         out_u |= (u < b[0] - m) | (u > b[2] + m)
         out_v |= (v < b[1] - m) | (v > b[3] + m)
     base = line.bins_M.astype(np.int32)
-    if exact:
+    if maps.cap != tau:
+        raise RefineError(f"edge maps capped at {maps.cap} px, the config's truncate_px is {tau}")
+    if exact and config.fine_read_factor:
+        if maps.fine is None or maps.fine.shape[1] != config.fine_read_factor * S + 1:
+            raise RefineError(f"edge maps without the fine reads of fine_read_factor {config.fine_read_factor}")
+        d = _capped_reads(maps.fine, config.fine_read_factor, u, v, out_u, out_v, base)
+    elif exact:
         u, v = np.clip(u, 0, S - 1.001), np.clip(v, 0, S - 1.001)
         x, y = u.astype(np.int32), v.astype(np.int32)
         fx, fy = (u - x)[:, :, None], (v - y)[:, None]
@@ -305,17 +342,14 @@ def _costs(
         d = np.minimum(d, tau)
         d[out_u[:, :, None] | out_v[:, None]] = tau
     else:
-        # A point outside the window or the box reads the capped maps' extra row or column.
-        if maps.cap != tau:
-            raise RefineError(f"edge maps capped at {maps.cap} px, the config's truncate_px is {tau}")
-        x = np.where(out_u, S, np.clip(np.rint(u).astype(np.int32), 0, S - 1))
-        y = np.where(out_v, S, np.clip(np.rint(v).astype(np.int32), 0, S - 1))
-        i = (base * ((S + 1) * (S + 1)) + y * (S + 1))[:, None] + x[:, :, None]
-        d = np.take(maps.capped.reshape(-1), i)
+        d = _capped_reads(maps.capped, 1, u, v, out_u, out_v, base)
     chamfer = d.reshape(-1, len(rel)).mean(axis=1, dtype=np.float64)
-    grid_s, grid_x, grid_y = np.meshgrid(scales, shifts_x_B, shifts_y_C, indexing="ij")
-    scales_G = grid_s.reshape(-1)
-    centre = line.centre_2 + np.stack([grid_x.reshape(-1), grid_y.reshape(-1)], axis=1)
+    # Each candidate's scale and centre in the grid's order (a, b, c; C fastest).
+    sx, sy = np.asarray(shifts_x_B, np.float64), np.asarray(shifts_y_C, np.float64)
+    scales_G = np.repeat(scales, len(sx) * len(sy))
+    centre = line.centre_2 + np.stack(
+        [np.tile(np.repeat(sx, len(sy)), len(scales)), np.tile(sy, len(scales) * len(sx))], axis=1
+    )
     if maps.start_centre is not None and config.shift_weight > 0:
         chamfer = chamfer + config.shift_weight * np.hypot(*(centre - maps.start_centre).T)
     box_window = maps.box_window
@@ -328,11 +362,27 @@ def _costs(
     return chamfer + config.box_weight * overhang
 
 
+def _capped_reads(capped_BxNxN, factor: int, u_ABM, v_ACM, out_u, out_v, bins_M) -> np.ndarray:
+    """(A, B, C, M) reads of maps capped and upsampled `factor` times (N = factor S + 1) at the
+    nearest fine pixel; a point outside the window or the box reads the extra row or column."""
+    n = capped_BxNxN.shape[1]
+    last = n - 2
+    # (np.minimum / np.maximum: np.clip's overhead is most of the cost on arrays this small)
+    x = np.where(out_u, n - 1, np.minimum(np.maximum(np.rint((u_ABM + 0.5) * factor - 0.5).astype(np.int32), 0), last))
+    y = np.where(out_v, n - 1, np.minimum(np.maximum(np.rint((v_ACM + 0.5) * factor - 0.5).astype(np.int32), 0), last))
+    i = (bins_M * (n * n) + y * n)[:, None] + x[:, :, None]
+    return np.take(capped_BxNxN.reshape(-1), i)
+
+
+@functools.lru_cache(maxsize=256)
 def _grid(depth_range: float, depth_steps: int, shift_px: float, shift_steps: int):
-    """The grid's axes: depth ratios (log-spaced, about 1) and centre shifts (about 0, both axes)."""
+    """The grid's axes: depth ratios (log-spaced, about 1) and centre shifts (about 0, both axes);
+    read-only, as they are shared between calls (a search asks for the same few grids)."""
     log_r = np.log1p(depth_range)
     scales = np.exp(np.linspace(-log_r, log_r, depth_steps))
     offsets = np.linspace(-shift_px, shift_px, shift_steps) if shift_steps > 1 else np.zeros(1)
+    scales.setflags(write=False)
+    offsets.setflags(write=False)
     return scales, offsets
 
 
@@ -340,7 +390,7 @@ def _search(line: Outline, maps: EdgeMaps, config: RefineConfig, coarse: bool, f
     """(best scale, best shift (2,), its cost): a coarse grid then finer ones around its best
     (finest=False: without the last, quarter-step one). Every grid holds its centre (odd step
     counts), so each pass's best is at least as good as the last pass's in that pass's own
-    (nearest or bilinear) reading of the maps."""
+    (nearest or sub-pixel) reading of the maps."""
     best_scale, best_shift = 1.0, np.zeros(2)
     passes = []
     if coarse:
@@ -481,7 +531,7 @@ def refine_pose(
     tracker's previous pose beside the read-outs'): each rotation gets its best translation
     (depth along the ray and a small shift from its own start), the best `refit_hypotheses` are
     refitted and the best `turned_hypotheses` of those turned by small rotations about the camera
-    axes. Never scores worse than the best start."""
+    axes; the winner is turned again by `polish_steps_deg`. Never scores worse than the best start."""
     config = config or RefineConfig()
     K = np.asarray(K_3x3, np.float64).reshape(3, 3)
     starts = np.asarray(R_starts_Hx3x3, np.float64).reshape(-1, 3, 3)
@@ -532,6 +582,10 @@ def refine_pose(
         R_h, t_h, c_h = _turned(mesh, starts[h_h], t_h, c_h, maps_of[h_h], config)
         if c_h < cost:
             cost, R, t, h = c_h, R_h, t_h, h_h
+    if config.polish_steps_deg and np.isfinite(cost):
+        # Finer turns of the winner alone: precision, not another basin.
+        polish = dataclasses.replace(config, rotation_steps_deg=config.polish_steps_deg)
+        R, t, cost = _turned(mesh, R, t, cost, maps_of[h], polish)
     start_cost = start_costs[best_start]
     if not cost < start_cost:
         start_score = score_from_cost(start_cost, config)
