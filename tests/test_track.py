@@ -418,6 +418,33 @@ def test_follow_keeps_the_box_size_near_its_recent_median():
         track_boxes.follow_with_overrides(track_boxes.FollowConfig(), "follow.max_size_drift=0.8")
 
 
+def test_follow_keeps_the_box_shape_near_its_recent_median():
+    """follow.drift_per_side (on by default): a pose that flips to another view reprojects a box
+    of the same area but another shape; the width and height are each kept within
+    max_size_drift of their own recent medians, where the side rule alone takes the new shape."""
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    bar = geometry.box_corners(np.array([-80.0, -20.0, -20.0]), np.array([160.0, 40.0, 40.0]))
+    t = np.array([0.0, 0.0, 600.0])
+    flat, upright = np.eye(3), cv2.Rodrigues(np.array([0.0, 0.0, np.pi / 2]))[0]
+    start = crop.bbox_from_points(geometry.project_points(bar, flat, t, K))
+
+    def follow(rule):
+        policy = track_boxes.FollowBoxes([start], [1], {1: bar}, rule)
+        policy.start((480, 640))
+        for index, R in enumerate([flat] * 4 + [upright]):
+            frame = policy.boxes(index, (480, 640))
+            assert policy.update(index, frame, R[None], t[None], K, (480, 640)) == []
+        return policy
+
+    sides_only = follow(track_boxes.FollowConfig(drift_per_side=False))
+    w, h = sides_only.current[0][2:]
+    assert h > 3 * w and sides_only.record()["size_clamped_frames"] == [[]]  # the new shape, area unchanged
+    per_side = follow(track_boxes.FollowConfig())
+    w, h = per_side.current[0][2:]
+    np.testing.assert_allclose([w, h], [start[2] / 1.3, start[3] * 1.3])
+    assert per_side.record()["size_clamped_frames"] == [[4]]
+
+
 def test_lost_track_rule_fires_when_the_object_leaves(seq, predictor_dir, tmp_path):
     """The frame slides left until the object is out: the track follows it to the border and is
     lost, with the reason, when less than half of its box is inside; no rows after that."""

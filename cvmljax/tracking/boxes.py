@@ -194,6 +194,10 @@ class FollowConfig:
     # the crop no longer holds the object (docs/experiments.md, Tracking). 0: off.
     max_size_drift: float = 1.3
     size_window: int = 10
+    # The drift rule per side: the width and the height each within max_size_drift of their own
+    # medians (True), or the side sqrt(w h) alone (False). The shape of an object's box changes
+    # smoothly too, while a pose that flipped behind an occluder reprojects to another shape at once.
+    drift_per_side: bool = True
     # With --smooth: reproject the pose as estimated, before the filter (True), or the filtered one
     # (False). The filtered pose lags a moving object by design; the box only says where to look.
     box_from_raw_pose: bool = True
@@ -246,6 +250,7 @@ class FollowBoxes:
         self.held_frames: list[list[int]] = [[] for _ in range(len(self.current))]
         # The sides sqrt(w h) of each track's last size_window boxes (the first frame's given one first).
         self.sides = [collections.deque([math.sqrt(b[2] * b[3])], maxlen=self.config.size_window) for b in self.current]
+        self.shapes = [collections.deque([b[2:].copy()], maxlen=self.config.size_window) for b in self.current]
         self.clamped_frames: list[list[int]] = [[] for _ in range(len(self.current))]
 
     @property
@@ -280,13 +285,19 @@ class FollowBoxes:
             ratio = math.sqrt(given[2] * given[3] / (raw[2] * raw[3])) if cfg.calibrate else 1.0
             self.scale[track] = float(np.clip(ratio, 0.5, 2.0))
         k, clamped = self.scale[track], False
-        if cfg.max_size_drift > 0:
+        size = k * raw[2:]
+        if cfg.max_size_drift > 0 and cfg.drift_per_side:
+            median = np.median(np.stack(self.shapes[track]), axis=0)
+            kept = np.minimum(np.maximum(size, median / cfg.max_size_drift), median * cfg.max_size_drift)
+            size, clamped = kept, bool(np.any(kept != size))
+        elif cfg.max_size_drift > 0:
             side = k * math.sqrt(raw[2] * raw[3])
             median = float(np.median(self.sides[track]))
             kept = min(max(side, median / cfg.max_size_drift), median * cfg.max_size_drift)
             k, clamped = k * kept / side, kept != side
+            size = k * raw[2:]
         centre = raw[:2] + raw[2:] / 2
-        box = np.concatenate([centre - k * raw[2:] / 2, k * raw[2:]])
+        box = np.concatenate([centre - size / 2, size])
         inside = clip_box(box, width, height)
         area = box[2] * box[3]
         if inside is None or inside[2] * inside[3] < cfg.min_inside * area:
@@ -323,6 +334,7 @@ class FollowBoxes:
             else:
                 self.current[track], self.strikes[track] = box, 0
                 self.sides[track].append(math.sqrt(box[2] * box[3]))
+                self.shapes[track].append(box[2:].copy())
                 if clamped:
                     self.clamped_frames[track].append(int(index))
         self.lost += events
@@ -340,7 +352,7 @@ class FollowBoxes:
             "rule": dataclasses.asdict(self.config),
             "scale": [None if np.isnan(s) else float(s) for s in self.scale],
             "held_frames": self.held_frames,  # per track: frames whose implausible box was not taken
-            "size_clamped_frames": self.clamped_frames,  # per track: frames whose box side max_size_drift kept
+            "size_clamped_frames": self.clamped_frames,  # per track: frames whose box size max_size_drift kept
         }
 
 
