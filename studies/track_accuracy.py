@@ -11,7 +11,7 @@ them where the object is >= 30 % visible), and frames/s. Then the issue's two ra
     smoothed jitter / raw jitter, per box policy      (target <= 0.5)
 
     python studies/track_accuracy.py --predictor runs/demo --frames 120 [--sequence DIR] [--refine]
-        [--previous-pose]
+        [--previous-pose] [--refine-set refine.FIELD=VALUE ...] [--follow-set follow.FIELD=VALUE ...]
 """
 
 from __future__ import annotations
@@ -50,9 +50,18 @@ def main() -> None:
         metavar="follow.FIELD=VALUE",
         help="the followed runs' rule (cvmljax.tracking.boxes.FollowConfig), e.g. follow.max_size_drift=1.3",
     )
+    parser.add_argument(
+        "--refine-set",
+        action="append",
+        default=[],
+        metavar="refine.FIELD=VALUE",
+        help="the refinement's settings (cvmljax.pose.refine.RefineConfig), e.g. refine.box_margin_px=-1 "
+        "refine.box_weight=0: the visible-box rule off on the ground-truth boxes too, as for followed ones",
+    )
     parser.add_argument("--only", default="", help="comma-separated run names to do (default: all)")
     args = parser.parse_args()
 
+    from cvmljax.pose import refine as refine_lib
     from cvmljax.serve import predictor as pred
     from cvmljax.tracking import boxes as track_boxes
     from cvmljax.tracking import sequence as track_seq
@@ -68,6 +77,7 @@ def main() -> None:
         print(f"sequence: {made['frames']} frames of objects {made['obj_ids']} in {time.perf_counter() - start:.0f} s")
     predictor = pred.load_predictor(args.predictor)
     follow_config = track_boxes.follow_with_overrides(track_boxes.FollowConfig(), *args.follow_set)
+    refine_config = refine_lib.with_overrides(refine_lib.RefineConfig(), *args.refine_set)
     only = {n for n in args.only.split(",") if n}
     runs = {}
     for refine in (False, True) if args.refine else (False,):
@@ -87,6 +97,7 @@ def main() -> None:
                 follow=follow,
                 smooth=smooth,
                 refine=refine,
+                refine_config=refine_config,
                 previous_pose=args.previous_pose,
                 follow_config=follow_config,
                 strip=0,
