@@ -418,6 +418,35 @@ def test_follow_keeps_the_box_size_near_its_recent_median():
         track_boxes.follow_with_overrides(track_boxes.FollowConfig(), "follow.max_size_drift=0.8")
 
 
+def test_follow_loses_a_track_the_image_no_longer_supports():
+    """follow.min_fit_score / poor_fit_frames: a refined track whose fit score stays under the
+    floor for that many frames in a row is lost, with the reason; a good score in between starts
+    the count again, rows without a score (not refined, NaN) leave it, and 0 turns the rule off."""
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    cube = geometry.box_corners(np.full(3, -40.0), np.full(3, 80.0))
+    R, t = np.eye(3), np.array([0.0, 0.0, 500.0])
+    start = crop.bbox_from_points(geometry.project_points(cube, R, t, K))
+
+    def follow(rule, scores):
+        policy = track_boxes.FollowBoxes([start], [1], {1: cube}, rule)
+        policy.start((480, 640))
+        for index, score in enumerate(scores):
+            frame = policy.boxes(index, (480, 640))
+            events = policy.update(index, frame, R[None], t[None], K, (480, 640), fit_scores=np.array([score]))
+            if events:
+                return index, events[0].reason
+        return None, ""
+
+    rule = track_boxes.FollowConfig(poor_fit_frames=3)  # min_fit_score 0.2
+    index, reason = follow(rule, [0.8, 0.1, -np.inf, 0.5, 0.1, 0.0, 0.15, 0.9])
+    assert index == 6 and "fit score under 0.2 for 3 frames" in reason
+    assert follow(rule, [0.8, 0.1, np.nan, 0.1, 0.5, 0.1, 0.1, 0.9]) == (None, "")  # NaN: no score, no count
+    assert follow(rule, [0.8, 0.1, 0.1, np.nan, 0.1]) == (4, reason)
+    assert follow(track_boxes.FollowConfig(min_fit_score=0.0), [0.0] * 8) == (None, "")
+    with pytest.raises(tracking.TrackError, match="poor_fit_frames: expected >= 1 frames, got 0"):
+        track_boxes.follow_with_overrides(track_boxes.FollowConfig(), "follow.poor_fit_frames=0")
+
+
 def test_follow_keeps_the_box_shape_near_its_recent_median():
     """follow.drift_per_side (on by default): a pose that flips to another view reprojects a box
     of the same area but another shape; the width and height are each kept within

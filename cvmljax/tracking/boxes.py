@@ -93,7 +93,7 @@ class FixedBoxes:
         n = len(self.obj_ids)
         return FrameBoxes(np.arange(n), self.obj_ids, self.boxes_Nx4, np.ones(n))
 
-    def update(self, index, frame_boxes, R, t, K, image_hw) -> list[LostTrack]:
+    def update(self, index, frame_boxes, R, t, K, image_hw, fit_scores=None) -> list[LostTrack]:
         return []
 
     def tracks_lost(self) -> int:
@@ -164,7 +164,7 @@ class DetectionBoxes:
             self.dets["score"][order].astype(np.float64),
         )
 
-    def update(self, index, frame_boxes, R, t, K, image_hw) -> list[LostTrack]:
+    def update(self, index, frame_boxes, R, t, K, image_hw, fit_scores=None) -> list[LostTrack]:
         return []
 
     def tracks_lost(self) -> int:
@@ -198,6 +198,12 @@ class FollowConfig:
     # medians (True), or the side sqrt(w h) alone (False). The shape of an object's box changes
     # smoothly too, while a pose that flipped behind an occluder reprojects to another shape at once.
     drift_per_side: bool = True
+    # With --refine: a track whose fit score (cvmljax.pose.refine; 1 every outline point on an edge of
+    # its orientation, 0 none near one, -inf no edge in the window) stays under min_fit_score for
+    # poor_fit_frames frames in a row is lost: the image no longer holds the object where the track
+    # looks (a followed box cannot find an object that moved away while hidden). 0: off.
+    min_fit_score: float = 0.2
+    poor_fit_frames: int = 5
     # With --smooth: reproject the pose as estimated, before the filter (True), or the filtered one
     # (False). The filtered pose lags a moving object by design; the box only says where to look.
     box_from_raw_pose: bool = True
@@ -209,6 +215,8 @@ class FollowConfig:
             )
         if self.size_window < 1:
             raise TrackError(f"FollowConfig.size_window: expected >= 1 boxes, got {self.size_window}")
+        if self.poor_fit_frames < 1:
+            raise TrackError(f"FollowConfig.poor_fit_frames: expected >= 1 frames, got {self.poor_fit_frames}")
 
 
 def follow_with_overrides(cfg: FollowConfig, *items: str) -> FollowConfig:
@@ -247,6 +255,7 @@ class FollowBoxes:
         self.lost: list[LostTrack] = []
         self.held: frozenset = frozenset()
         self.strikes = np.zeros(len(self.current), np.int64)  # implausible boxes in a row
+        self.poor_fits = np.zeros(len(self.current), np.int64)  # frames in a row under min_fit_score
         self.held_frames: list[list[int]] = [[] for _ in range(len(self.current))]
         # The sides sqrt(w h) of each track's last size_window boxes (the first frame's given one first).
         self.sides = [collections.deque([math.sqrt(b[2] * b[3])], maxlen=self.config.size_window) for b in self.current]
@@ -316,12 +325,23 @@ class FollowBoxes:
             return None, f"implausible: aspect {aspect:.1f} (at most {cfg.max_aspect:g})", True, clamped
         return inside, "", False, clamped
 
-    def update(self, index: int, frame_boxes: FrameBoxes, R, t, K, image_hw) -> list[LostTrack]:
-        """Next boxes from this frame's poses (R, t rows of frame_boxes; NaN where there is none)."""
+    def update(self, index: int, frame_boxes: FrameBoxes, R, t, K, image_hw, fit_scores=None) -> list[LostTrack]:
+        """Next boxes from this frame's poses (R, t rows of frame_boxes; NaN where there is none);
+        fit_scores: the refinement's fit score per row (NaN or None where the pose was not refined)."""
         events, held = [], set()
+        cfg = self.config
         for row, track in enumerate(frame_boxes.track_ids):
+            score = np.nan if fit_scores is None else float(fit_scores[row])
+            if cfg.min_fit_score > 0 and not np.isnan(score):
+                self.poor_fits[track] = self.poor_fits[track] + 1 if score < cfg.min_fit_score else 0
             if not np.all(np.isfinite(t[row])):
                 box, reason, implausible, clamped = None, "no pose in this frame", False, False
+            elif cfg.min_fit_score > 0 and self.poor_fits[track] >= cfg.poor_fit_frames:
+                box, implausible, clamped = None, False, False
+                reason = (
+                    f"the image no longer supports the pose (fit score under {cfg.min_fit_score:g} "
+                    f"for {cfg.poor_fit_frames} frames)"
+                )
             else:
                 box, reason, implausible, clamped = self._next_box(int(track), R[row], t[row], K, image_hw)
             if box is None and implausible and self.strikes[track] < self.config.hold_frames:

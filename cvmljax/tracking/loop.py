@@ -49,14 +49,16 @@ STAGES = ("decode", "crop", "network", "refine", "track", "draw", "video", "writ
 def estimate_frame(
     predictor: pred.Predictor, image, frame_boxes: FrameBoxes, K, readout: str, times: dict, refiner=None, priors=None
 ):
-    """(R (N, 3, 3), t (N, 3) mm, errors {row: message}) for a frame's boxes, estimated per
+    """(R (N, 3, 3), t (N, 3) mm, errors {row: message}, fit scores (N,)) for a frame's boxes, estimated per
     object (pred.cut_crops + pred.estimate_from_crops: the rows `cvml predict` gives for the same
     boxes), then refined with pred.refine_poses where a refiner is given (the rows of `cvml
     predict --refine`, and with priors, (R, t) per row of the previous frame's poses, NaN where
     none, one more starting pose each); rows of an object whose estimate failed are NaN. Adds
-    seconds to times["crop"], times["network"], times["refine"]."""
+    seconds to times["crop"], times["network"], times["refine"]. The fit scores are the
+    refinement's (NaN where a row was not refined)."""
     n = len(frame_boxes.obj_ids)
     R, t, errors = np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan), {}
+    scores = np.full(n, np.nan)
     for obj_id in sorted(set(frame_boxes.obj_ids.tolist())):
         rows = np.flatnonzero(frame_boxes.obj_ids == obj_id)
         start = time.perf_counter()
@@ -73,11 +75,11 @@ def estimate_frame(
         times["network"] += end - mid
         if refiner is not None and not any(int(r) in errors for r in rows):
             prior = None if priors is None else (priors[0][rows], priors[1][rows])
-            R[rows], t[rows], _ = pred.refine_poses(
+            R[rows], t[rows], scores[rows] = pred.refine_poses(
                 predictor, refiner, image, frame_boxes.boxes[rows], K, obj_id, R[rows], t[rows], readout, prior
             )
             times["refine"] += time.perf_counter() - end
-    return R, t, errors
+    return R, t, errors, scores
 
 
 def _priors(last_pose: dict, track_ids) -> tuple[np.ndarray, np.ndarray]:
@@ -323,7 +325,9 @@ def track(
                 boxes = policy.boxes(index, (height, width))
                 lost_before = policy.tracks_lost()
                 priors = _priors(last_pose, boxes.track_ids) if use_prior else None
-                R, t, errors = estimate_frame(predictor, image, boxes, K, readout, outputs.times, refiner, priors)
+                R, t, errors, scores = estimate_frame(
+                    predictor, image, boxes, K, readout, outputs.times, refiner, priors
+                )
                 start = time.perf_counter()
                 # The poses as estimated, before smoothing (a smoothed pose lags a moving object):
                 # the prior (a refinement started from the lag settles on it; not where the box
@@ -331,7 +335,8 @@ def track(
                 raw_boxes = smooth is not None and policy.updates_from_raw_poses
                 estimated = (R.copy(), t.copy()) if use_prior or raw_boxes else None
                 smoother(index, boxes, R, t)
-                events = policy.update(index, boxes, *(estimated if raw_boxes else (R, t)), K, (height, width))
+                pose = estimated if raw_boxes else (R, t)
+                events = policy.update(index, boxes, *pose, K, (height, width), fit_scores=scores)
                 if use_prior:
                     for row, track in enumerate(boxes.track_ids):
                         if int(track) not in policy.held and np.all(np.isfinite(estimated[1][row])):
