@@ -44,7 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--follow",
         action="store_true",
         help="each next box is the previous pose's reprojection (the object's mesh or 3D box), from --box; "
-        "a track is lost when its box leaves the image, becomes too small or jumps implausibly. Use it with "
+        "a track is lost when its box leaves the image, becomes too small or jumps implausibly, or (with "
+        "--refine) when its fit to the image stays poor. Use it with "
         "--refine --models: the model-free poses do not see how far a lagging box is off, and the box drifts",
     )
     parser.add_argument(
