@@ -348,18 +348,26 @@ def shifted_frames(image, step_px: int, count: int) -> list[np.ndarray]:
     ]
 
 
+_FOLLOW_K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+_CUBE = geometry.box_corners(np.full(3, -40.0), np.full(3, 80.0))  # 80 mm, centred on its origin
+
+
+def _followed_cube(rule, t=(0.0, 0.0, 500.0)):
+    """FollowBoxes on the cube seen head-on (R = I) at t mm through _FOLLOW_K, started in a 640 x
+    480 image from the box of its own reprojection."""
+    start = crop.bbox_from_points(geometry.project_points(_CUBE, np.eye(3), np.asarray(t), _FOLLOW_K))
+    policy = track_boxes.FollowBoxes([start], [1], {1: _CUBE}, rule)
+    policy.start((480, 640))
+    return policy
+
+
 def test_follow_holds_the_last_box_through_a_few_implausible_jumps():
     """A pose that jumps (the box would double) keeps the last box and marks the track held, for
     at most hold_frames frames in a row; a plausible pose resets the count; one jump more than
     that loses the track with the reason."""
-    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
-    cube = geometry.box_corners(np.full(3, -40.0), np.full(3, 80.0))
-    R, near, far = np.eye(3), np.array([0.0, 0.0, 500.0]), np.array([0.0, 0.0, 250.0])
-    start = crop.bbox_from_points(geometry.project_points(cube, R, near, K))
+    K, R, near, far = _FOLLOW_K, np.eye(3), np.array([0.0, 0.0, 500.0]), np.array([0.0, 0.0, 250.0])
     # The size clamp off: it would take a size jump in (as a box 1.3x the last ones), the held box is the rule here.
-    rule = track_boxes.FollowConfig(hold_frames=2, max_size_drift=0.0)
-    policy = track_boxes.FollowBoxes([start], [1], {1: cube}, rule)
-    policy.start((480, 640))
+    policy = _followed_cube(track_boxes.FollowConfig(hold_frames=2, max_size_drift=0.0), near)
 
     def step(index, t):
         frame = policy.boxes(index, (480, 640))
@@ -384,14 +392,10 @@ def test_follow_keeps_the_box_size_near_its_recent_median():
     within the growth limit) shrinks the followed box without bound when off; with it, the side
     stays within the factor of the last boxes' median, the frames it resized are recorded, and an
     unchanged size is left alone. Bad overrides are one-line errors."""
-    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
-    cube = geometry.box_corners(np.full(3, -40.0), np.full(3, 80.0))
-    R, t0 = np.eye(3), np.array([0.0, 0.0, 500.0])
-    start = crop.bbox_from_points(geometry.project_points(cube, R, t0, K))
+    K, R = _FOLLOW_K, np.eye(3)
 
     def follow(rule, depths):
-        policy = track_boxes.FollowBoxes([start], [1], {1: cube}, rule)
-        policy.start((480, 640))
+        policy = _followed_cube(rule)
         sides = []
         for index, z in enumerate(depths):
             frame = policy.boxes(index, (480, 640))
@@ -422,14 +426,10 @@ def test_follow_loses_a_track_the_image_no_longer_supports():
     """follow.min_fit_score / poor_fit_frames: a refined track whose fit score stays under the
     floor for that many frames in a row is lost, with the reason; a good score in between starts
     the count again, rows without a score (not refined, NaN) leave it, and 0 turns the rule off."""
-    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
-    cube = geometry.box_corners(np.full(3, -40.0), np.full(3, 80.0))
-    R, t = np.eye(3), np.array([0.0, 0.0, 500.0])
-    start = crop.bbox_from_points(geometry.project_points(cube, R, t, K))
+    K, R, t = _FOLLOW_K, np.eye(3), np.array([0.0, 0.0, 500.0])
 
     def follow(rule, scores):
-        policy = track_boxes.FollowBoxes([start], [1], {1: cube}, rule)
-        policy.start((480, 640))
+        policy = _followed_cube(rule)
         for index, score in enumerate(scores):
             frame = policy.boxes(index, (480, 640))
             events = policy.update(index, frame, R[None], t[None], K, (480, 640), fit_scores=np.array([score]))

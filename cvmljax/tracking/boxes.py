@@ -257,8 +257,7 @@ class FollowBoxes:
         self.strikes = np.zeros(len(self.current), np.int64)  # implausible boxes in a row
         self.poor_fits = np.zeros(len(self.current), np.int64)  # frames in a row under min_fit_score
         self.held_frames: list[list[int]] = [[] for _ in range(len(self.current))]
-        # The sides sqrt(w h) of each track's last size_window boxes (the first frame's given one first).
-        self.sides = [collections.deque([math.sqrt(b[2] * b[3])], maxlen=self.config.size_window) for b in self.current]
+        # The (w, h) of each track's last size_window boxes (the first frame's given one first).
         self.shapes = [collections.deque([b[2:].copy()], maxlen=self.config.size_window) for b in self.current]
         self.clamped_frames: list[list[int]] = [[] for _ in range(len(self.current))]
 
@@ -295,16 +294,18 @@ class FollowBoxes:
             self.scale[track] = float(np.clip(ratio, 0.5, 2.0))
         k, clamped = self.scale[track], False
         size = k * raw[2:]
-        if cfg.max_size_drift > 0 and cfg.drift_per_side:
-            median = np.median(np.stack(self.shapes[track]), axis=0)
-            kept = np.minimum(np.maximum(size, median / cfg.max_size_drift), median * cfg.max_size_drift)
-            size, clamped = kept, bool(np.any(kept != size))
-        elif cfg.max_size_drift > 0:
-            side = k * math.sqrt(raw[2] * raw[3])
-            median = float(np.median(self.sides[track]))
-            kept = min(max(side, median / cfg.max_size_drift), median * cfg.max_size_drift)
-            k, clamped = k * kept / side, kept != side
-            size = k * raw[2:]
+        if cfg.max_size_drift > 0:
+            shapes, drift = np.stack(self.shapes[track]), cfg.max_size_drift
+            if cfg.drift_per_side:
+                median = np.median(shapes, axis=0)
+                kept = np.minimum(np.maximum(size, median / drift), median * drift)
+                size, clamped = kept, bool(np.any(kept != size))
+            else:
+                side = k * math.sqrt(raw[2] * raw[3])
+                median = float(np.median(np.sqrt(shapes[:, 0] * shapes[:, 1])))
+                kept = min(max(side, median / drift), median * drift)
+                k, clamped = k * kept / side, kept != side
+                size = k * raw[2:]
         centre = raw[:2] + raw[2:] / 2
         box = np.concatenate([centre - size / 2, size])
         inside = clip_box(box, width, height)
@@ -353,7 +354,6 @@ class FollowBoxes:
                 events.append(LostTrack(int(track), int(self.first.obj_ids[track]), index + 1, reason))
             else:
                 self.current[track], self.strikes[track] = box, 0
-                self.sides[track].append(math.sqrt(box[2] * box[3]))
                 self.shapes[track].append(box[2:].copy())
                 if clamped:
                     self.clamped_frames[track].append(int(index))
