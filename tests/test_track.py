@@ -36,9 +36,9 @@ from cvmljax.serve import predictor as pred
 from cvmljax.tracking import boxes as track_boxes
 from cvmljax.tracking import loop as track_loop
 from cvmljax.tracking import mesh_overlay as mo
+from cvmljax.tracking import refind, video
 from cvmljax.tracking import sequence as track_seq
 from cvmljax.tracking import smooth as track_smooth
-from cvmljax.tracking import video
 
 FRAMES = 10
 OBJ, OTHER = 1, 2  # figure, mug
@@ -474,6 +474,100 @@ def test_follow_keeps_the_box_shape_near_its_recent_median():
     assert per_side.record()["size_clamped_frames"] == [[4]]
 
 
+def _painted_cube(t, scale: float = 1.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(a 640 x 480 RGB image of a smooth random backdrop with the cube's outline at (R = I, t mm)
+    painted in stripes of orange and blue, the outline's mask); the cube scaled about its centre."""
+    rng = np.random.default_rng(seed)
+    backdrop = cv2.resize(
+        rng.integers(40, 140, (12, 16, 3)).astype(np.uint8), (640, 480), interpolation=cv2.INTER_CUBIC
+    )
+    backdrop[..., 2] = backdrop[..., 1]  # greys and greens: nothing orange or blue behind the cube
+    mask = refind.outline_mask(_CUBE * scale, np.eye(3), np.asarray(t, np.float64), _FOLLOW_K, (480, 640))
+    stripes = np.where((np.arange(640) // 6 % 2)[None, :, None] > 0, [240, 140, 20], [30, 60, 220]).astype(np.uint8)
+    image = np.where(mask[..., None] > 0, np.broadcast_to(stripes, (480, 640, 3)), backdrop)
+    return image, mask
+
+
+def test_colour_proposals_find_the_object_where_it_moved_and_at_another_size():
+    """refind.learn on one frame's outline, refind.proposals on a frame where the object moved 200
+    px and shrank to 0.6 of its size: the best window overlaps it (IoU > 0.5); the second one, on
+    the backdrop, is not near it, and a backdrop alone gives no window at all."""
+    image, mask = _painted_cube((0.0, 0.0, 500.0))
+    box = crop.bbox_from_points(np.argwhere(mask)[:, ::-1].astype(np.float64))
+    model = refind.learn(None, image, mask, box)
+    moved, moved_mask = _painted_cube((160.0, 60.0, 500.0), scale=0.6, seed=1)
+    truth = crop.bbox_from_points(np.argwhere(moved_mask)[:, ::-1].astype(np.float64))
+    found = refind.proposals(model, moved, count=3)
+    assert len(found) >= 1 and iou(found[0], truth) > 0.5, (found, truth)
+    assert all(iou(b, truth) < 0.2 for b in found[1:])
+    backdrop = np.where(moved_mask[..., None] > 0, 90, moved).astype(np.uint8)
+    assert len(refind.proposals(model, backdrop, count=3)) == 0
+
+
+def test_follow_finds_a_lost_track_again_by_its_colours():
+    """follow.refind: a track lost by the fit rule gets candidate boxes (from colours learned in
+    frames that fit well) once it is given frames; accepted() keeps the candidate whose pose fits
+    best if it reaches refind_score, none otherwise (NaN never); the kept row resumes the track
+    (a FoundTrack), then it is followed again. refind off, or no frames given: lost for good."""
+    K, R = _FOLLOW_K, np.eye(3)
+    t0, t1 = np.array([0.0, 0.0, 500.0]), np.array([160.0, 60.0, 500.0])
+    image0, _ = _painted_cube(t0)
+    image1, _ = _painted_cube(t1, seed=1)
+
+    def lose(rule, image):
+        policy = _followed_cube(rule)
+        for index, score in enumerate([0.9, 0.9, 0.1, 0.1]):
+            frame = policy.boxes(index, (480, 640), image)
+            scores = np.full(len(frame.boxes), score)  # the candidates (after a poor fit) fit as poorly
+            kept = policy.accepted(frame, scores)
+            assert frame.track_ids[kept].tolist() == [0] and not np.any(frame.rows(kept).candidate)
+            events = policy.update(index, frame.rows(kept), R[None], t0[None], K, (480, 640), scores[kept], image)
+        assert [type(e) for e in events] == [track_boxes.LostTrack] and policy.tracks_lost() == 1
+        return policy
+
+    rule = track_boxes.FollowConfig(poor_fit_frames=2)
+    policy = lose(rule, image0)
+    frame = policy.boxes(4, (480, 640), image1)
+    assert frame.candidate is not None and frame.candidate.all() and set(frame.track_ids.tolist()) == {0}
+    truth = crop.bbox_from_points(geometry.project_points(_CUBE, R, t1, K))
+    assert iou(frame.boxes[0], truth) > 0.5
+    scores = np.linspace(0.8, 0.3, len(frame.boxes))
+    assert policy.accepted(frame, np.full(len(frame.boxes), 0.5)).tolist() == []  # under refind_score 0.6
+    assert policy.accepted(frame, np.full(len(frame.boxes), np.nan)).tolist() == []
+    assert policy.accepted(frame, scores[::-1]).tolist() == [len(frame.boxes) - 1]
+    kept = policy.accepted(frame, scores)
+    assert kept.tolist() == [0]
+    events = policy.update(4, frame.rows(kept), R[None], t1[None], K, (480, 640), scores[kept], image1)
+    assert [type(e) for e in events] == [track_boxes.FoundTrack] and events[0].frame == 4
+    assert "found again in frame 4 (fit score 0.80)" in events[0].message()
+    assert policy.tracks_lost() == 0 and policy.boxes(5, (480, 640), image1).candidate is None
+    assert iou(policy.current[0], truth) > 0.8  # followed on from the pose found
+    record = policy.record()
+    # Candidates in frame 3 (a second look after the first poor fit) and in frame 4 (lost).
+    assert record["searched_frames"] == [2] and record["found_again"][0]["frame"] == 4
+    for other, image in ((track_boxes.FollowConfig(poor_fit_frames=2, refind=False), image0), (rule, None)):
+        policy = lose(other, image)
+        assert policy.boxes(4, (480, 640), image1).candidate is None and policy.tracks_lost() == 1
+    # A second look before the loss: after one poor fit the candidates come beside the track's own
+    # box; the better-fitting one (over refind_score) takes over, the track never lost.
+    policy = _followed_cube(rule)
+    for index, score in enumerate([0.9, 0.9, 0.1]):
+        policy.update(index, policy.boxes(index, (480, 640), image0), R[None], t0[None], K, (480, 640), [score], image0)
+    frame = policy.boxes(3, (480, 640), image1)
+    assert frame.candidate.tolist() == [False] + [True] * (len(frame.boxes) - 1)
+    scores = np.array([0.3, 0.7] + [0.2] * (len(frame.boxes) - 2))
+    assert policy.accepted(frame, np.array([0.8, 0.7] + [0.2] * (len(frame.boxes) - 2))).tolist() == [0]
+    # Over refind_score but under learn_score: not enough to take over from the track's own box.
+    assert policy.accepted(frame, np.array([0.3, 0.65] + [0.2] * (len(frame.boxes) - 2))).tolist() == [0]
+    kept = policy.accepted(frame, scores)
+    assert kept.tolist() == [1]
+    (event,) = policy.update(3, frame.rows(kept), R[None], t1[None], K, (480, 640), scores[kept], image1)
+    assert isinstance(event, track_boxes.FoundTrack) and not event.was_lost and "better box" in event.message()
+    assert policy.tracks_lost() == 0 and policy.lost == [] and iou(policy.current[0], truth) > 0.8
+    with pytest.raises(tracking.TrackError, match="refind_score, learn_score in"):
+        track_boxes.follow_with_overrides(track_boxes.FollowConfig(), "follow.refind_score=0")
+
+
 def test_lost_track_rule_fires_when_the_object_leaves(seq, predictor_dir, tmp_path):
     """The frame slides left until the object is out: the track follows it to the border and is
     lost, with the reason, when less than half of its box is inside; no rows after that."""
@@ -517,6 +611,42 @@ def test_lost_track_rule_fires_when_the_object_leaves(seq, predictor_dir, tmp_pa
     for k in range(lost["frame"] - 2):
         truth = box - np.array([step * k, 0, 0, 0])
         assert iou(boxes[(k, 0)], track_boxes.clip_box(truth, 640, 480)) > 0.4
+
+
+def test_a_track_whose_object_jumped_away_is_found_again(seq, seq_root, predictor_dir, tmp_path):
+    """--follow --refine: after a few frames of the sequence the picture jumps 200 px left (as an
+    object that moved while hidden): the followed box is left on the backdrop, its fit drops, and
+    the track goes on from a candidate box where the object is (found by its colours, checked by
+    the fit), either at once (a second look after the first poor fit) or after the fit rule lost
+    it (those frames have no rows and count as lost); then it is followed to the end."""
+    jump, before, after = 200, 5, 10
+    frames = sequence_frames(seq)[:before]
+    frames += shifted_frames(frames[-1], jump, 2)[1:] * after
+    write_mp4(tmp_path / "jump.mp4", frames)
+    out = tmp_path / "out"
+    camera = seq["scene_dir"] / "scene_camera.json"
+    args = [predictor_dir, tmp_path / "jump.mp4", "--box", box_arg(gt_box(seq, 0, OBJ)), "--obj-id", OBJ, "--follow"]
+    args += ["--refine", "--models", seq_root / "models", "--camera", camera, "--out", out]
+    # This tiny predictor fits its frames at 0.70-0.74 and the backdrop at 0.27-0.45.
+    rule = ["--follow-set", "follow.min_fit_score=0.5", "--follow-set", "follow.poor_fit_frames=2"]
+    assert run_cli(*args, *rule) == 0
+    summary = track_loop.read_summary(out)
+    (found,) = summary["found_again"]
+    assert before < found["frame"] < len(frames)
+    assert found["fit_score"] >= summary["boxes"]["rule"]["refind_score"]
+    res = bop_results.load_results_csv(out / track_loop.POSES_CSV)
+    missing = sorted(set(range(len(frames))) - set(res["im_id"].tolist()))
+    if summary["lost"]:
+        (lost,) = summary["lost"]
+        assert "no longer supports the pose" in lost["reason"] and found["was_lost"]
+        assert missing == list(range(lost["frame"], found["frame"]))
+    else:
+        assert missing == [] and not found["was_lost"]
+    assert summary["lost_frames"] == len(missing) and summary["boxes"]["searched_frames"][0] >= 1
+    truth = track_boxes.clip_box(gt_box(seq, before - 1, OBJ) - np.array([jump, 0, 0, 0]), 640, 480)
+    boxes = read_boxes(out)
+    for k in range(found["frame"], len(frames)):
+        assert iou(boxes[(k, 0)], truth) > 0.4, (k, boxes[(k, 0)], truth)
 
 
 def test_ctrl_c_leaves_complete_readable_outputs(seq, predictor_dir, tmp_path):

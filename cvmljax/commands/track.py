@@ -45,7 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="each next box is the previous pose's reprojection (the object's mesh or 3D box), from --box; "
         "a track is lost when its box leaves the image, becomes too small or jumps implausibly, or (with "
-        "--refine) when its fit to the image stays poor. Use it with "
+        "--refine) when its fit to the image stays poor; with --refine a lost track (or one whose fit was poor) "
+        "looks for its object again by the colours learned while it fitted well. Use it with "
         "--refine --models: the model-free poses do not see how far a lagging box is off, and the box drifts",
     )
     parser.add_argument(
@@ -182,7 +183,7 @@ def _policy(args, predictor, meshes, scene_id):
 def run(args: argparse.Namespace) -> int:
     from cvmljax.pose import refine
     from cvmljax.serve import predictor as pred
-    from cvmljax.tracking import loop, mesh_overlay, smooth, video
+    from cvmljax.tracking import boxes, loop, mesh_overlay, smooth, video
 
     if args.side_by_side and not args.models:
         raise ValueError("--side-by-side draws the mesh render beside the frame: it needs --models DIR")
@@ -247,6 +248,8 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"  obj {event['obj_id']} (track {event['track_id']}): lost from frame {event['frame']}: {event['reason']}"
         )
+    for event in summary.get("found_again", []):
+        print("  " + boxes.FoundTrack(**event).message())
     print(f"-> {out / loop.POSES_CSV}, {out / loop.VIDEO_MP4}, {out / loop.SUMMARY_JSON}")
     if summary["stopped"] and not summary["complete"] and summary["stopped"].startswith("stopped at a broken frame"):
         print(f"cvml track: {summary['stopped']}")

@@ -1,7 +1,8 @@
 """Where each frame's boxes come from in `cvml track`: FixedBoxes (the same boxes in every frame:
 the reference's no-detector mode), DetectionBoxes (a BOP detections file, image_id = frame index)
 and FollowBoxes (each next box is the previous pose's reprojection, with the lost-track rule of
-FollowConfig). A policy gives a frame's FrameBoxes and is told the poses estimated in them."""
+FollowConfig, and a lost track's candidate boxes from its colours, cvmljax.tracking.refind). A
+policy gives a frame's FrameBoxes and is told the poses estimated in them."""
 
 from __future__ import annotations
 
@@ -17,22 +18,32 @@ from cvmljax.bopkit import bop_results
 from cvmljax.core import crop, geometry
 from cvmljax.core.config import apply_overrides
 from cvmljax.serve import predictor as pred
-from cvmljax.tracking import TrackError
+from cvmljax.tracking import TrackError, refind
 from cvmljax.tracking import mesh_overlay as meshes_lib
 
 
 @dataclass(frozen=True)
 class FrameBoxes:
-    """The boxes of one frame: track ids (N,), obj_ids (N,), boxes (N, 4) [x, y, w, h] px, scores (N,)."""
+    """The boxes of one frame: track ids (N,), obj_ids (N,), boxes (N, 4) [x, y, w, h] px, scores (N,);
+    candidate (N,) bool or None: rows that are candidate boxes for their track (several may share
+    its id, beside its followed box or not; the policy's accepted() keeps at most one row per
+    track once their poses are known)."""
 
     track_ids: np.ndarray
     obj_ids: np.ndarray
     boxes: np.ndarray
     scores: np.ndarray
+    candidate: np.ndarray | None = None
 
     @classmethod
     def empty(cls) -> FrameBoxes:
         return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4)), np.zeros(0))
+
+    def rows(self, rows) -> FrameBoxes:
+        """These rows only (an index array)."""
+        rows = np.asarray(rows, np.int64)
+        candidate = None if self.candidate is None else self.candidate[rows]
+        return FrameBoxes(self.track_ids[rows], self.obj_ids[rows], self.boxes[rows], self.scores[rows], candidate)
 
 
 @dataclass
@@ -46,6 +57,25 @@ class LostTrack:
 
     def message(self) -> str:
         return f"obj {self.obj_id} (track {self.track_id}): lost from frame {self.frame}: {self.reason}"
+
+
+@dataclass
+class FoundTrack:
+    """A track that went on in `frame` from a candidate box (FollowConfig.refind), with the fit score
+    of the pose found there: a lost track found again, or (was_lost False) one whose followed box
+    fitted worse than the candidate."""
+
+    track_id: int
+    obj_id: int
+    frame: int
+    fit_score: float
+    was_lost: bool = True
+
+    def message(self) -> str:
+        what = "found again" if self.was_lost else "moved to a better box (its own fitted poorly)"
+        return (
+            f"obj {self.obj_id} (track {self.track_id}): {what} in frame {self.frame} (fit score {self.fit_score:.2f})"
+        )
 
 
 def clip_box(box_4, width: int, height: int) -> np.ndarray | None:
@@ -89,11 +119,11 @@ class FixedBoxes:
     def start(self, image_hw) -> None:
         check_first_boxes(self.boxes_Nx4, image_hw)
 
-    def boxes(self, index: int, image_hw) -> FrameBoxes:
+    def boxes(self, index: int, image_hw, image=None) -> FrameBoxes:
         n = len(self.obj_ids)
         return FrameBoxes(np.arange(n), self.obj_ids, self.boxes_Nx4, np.ones(n))
 
-    def update(self, index, frame_boxes, R, t, K, image_hw, fit_scores=None) -> list[LostTrack]:
+    def update(self, index, frame_boxes, R, t, K, image_hw, fit_scores=None, image=None) -> list[LostTrack]:
         return []
 
     def tracks_lost(self) -> int:
@@ -134,7 +164,7 @@ class DetectionBoxes:
     def start(self, image_hw) -> None:
         pass
 
-    def boxes(self, index: int, image_hw) -> FrameBoxes:
+    def boxes(self, index: int, image_hw, image=None) -> FrameBoxes:
         height, width = image_hw
         rows = np.flatnonzero(self.dets["im_id"] == index)
         kept = [(int(self.dets["obj_id"][r]), clip_box(self.dets["bbox"][r], width, height), r) for r in rows]
@@ -164,7 +194,7 @@ class DetectionBoxes:
             self.dets["score"][order].astype(np.float64),
         )
 
-    def update(self, index, frame_boxes, R, t, K, image_hw, fit_scores=None) -> list[LostTrack]:
+    def update(self, index, frame_boxes, R, t, K, image_hw, fit_scores=None, image=None) -> list[LostTrack]:
         return []
 
     def tracks_lost(self) -> int:
@@ -204,6 +234,16 @@ class FollowConfig:
     # looks (a followed box cannot find an object that moved away while hidden). 0: off.
     min_fit_score: float = 0.2
     poor_fit_frames: int = 5
+    # With --refine: a lost track looks for its object again (cvmljax.tracking.refind): each frame,
+    # up to refind_candidates boxes where the image's colours are most like those learned while the
+    # track held (frames whose fit score reached learn_score); the track resumes at the candidate
+    # whose refined pose fits best, if that fit score reaches refind_score. A track whose last fit
+    # was under min_fit_score gets the candidates too, beside its own box, and goes on from the best
+    # candidate where that reaches learn_score and fits better than its own. False: lost for good.
+    refind: bool = True
+    refind_score: float = 0.6
+    learn_score: float = 0.7
+    refind_candidates: int = 3
     # With --smooth: reproject the pose as estimated, before the filter (True), or the filtered one
     # (False). The filtered pose lags a moving object by design; the box only says where to look.
     box_from_raw_pose: bool = True
@@ -217,6 +257,11 @@ class FollowConfig:
             raise TrackError(f"FollowConfig.size_window: expected >= 1 boxes, got {self.size_window}")
         if self.poor_fit_frames < 1:
             raise TrackError(f"FollowConfig.poor_fit_frames: expected >= 1 frames, got {self.poor_fit_frames}")
+        if self.refind_candidates < 1 or not (0 < self.refind_score <= 1 and 0 < self.learn_score <= 1):
+            raise TrackError(
+                f"FollowConfig: expected refind_candidates >= 1 and refind_score, learn_score in (0, 1], "
+                f"got {self.refind_candidates}, {self.refind_score}, {self.learn_score}"
+            )
 
 
 def follow_with_overrides(cfg: FollowConfig, *items: str) -> FollowConfig:
@@ -231,10 +276,14 @@ class FollowBoxes:
     --models, else its 3D model box) projected with the estimated (smoothed) pose, scaled about
     its centre by the ratio that the first frame's box had to its own reprojection (so the
     boxes keep the convention of the first one, tight or loose), then clipped to the image. A
-    track whose next box breaks FollowConfig's rule is lost for good (reported, no more rows),
-    except that an implausible box (the pose jumped) keeps the last one for up to hold_frames
-    frames in a row: those tracks are `held` for the frame (the loop does not start the next
-    refinement from their pose), and counted in the record."""
+    track whose next box breaks FollowConfig's rule is lost (reported, no more rows), except that
+    an implausible box (the pose jumped) keeps the last one for up to hold_frames frames in a row:
+    those tracks are `held` for the frame (the loop does not start the next refinement from their
+    pose), and counted in the record. With FollowConfig.refind, a track whose colours were learned
+    (cvmljax.tracking.refind; given the frames and fit scores) gets candidate boxes in each frame
+    given its image while it is lost or its last fit was poor; accepted() keeps the one to go on
+    from, and a lost track is found again there. Without refind (or without fit scores) a lost
+    track stays lost."""
 
     kind = "follow"
     boxes_are_visible_boxes = False  # the box says where to look, not where the object ends
@@ -260,6 +309,9 @@ class FollowBoxes:
         # The (w, h) of each track's last size_window boxes (the first frame's given one first).
         self.shapes = [collections.deque([b[2:].copy()], maxlen=self.config.size_window) for b in self.current]
         self.clamped_frames: list[list[int]] = [[] for _ in range(len(self.current))]
+        self.colours: list[refind.ColourModel | None] = [None] * len(self.current)
+        self.searched_frames = np.zeros(len(self.current), np.int64)  # frames with candidates, per track
+        self.found: list[FoundTrack] = []
 
     @property
     def updates_from_raw_poses(self) -> bool:
@@ -269,14 +321,69 @@ class FollowBoxes:
     def start(self, image_hw) -> None:
         self.first.start(image_hw)
 
-    def boxes(self, index: int, image_hw) -> FrameBoxes:
+    def boxes(self, index: int, image_hw, image=None) -> FrameBoxes:
         rows = np.flatnonzero(self.active)
-        return FrameBoxes(rows.astype(np.int64), self.first.obj_ids[rows], self.current[rows], np.ones(len(rows)))
+        track_ids, boxes, candidate = [rows.astype(np.int64)], [self.current[rows]], [np.zeros(len(rows), bool)]
+        cfg = self.config
+        if image is not None and cfg.refind:
+            # Lost tracks, and followed ones whose last fit was poor (a second look before they are lost).
+            doubtful = ~self.active | (self.active & (self.poor_fits > 0))
+            for track in np.flatnonzero(doubtful):
+                if self.colours[track] is None:
+                    continue
+                found = refind.proposals(self.colours[track], image, cfg.refind_candidates, cfg.min_side_px)
+                if len(found):
+                    track_ids.append(np.full(len(found), track, np.int64))
+                    boxes.append(found)
+                    candidate.append(np.ones(len(found), bool))
+                    self.searched_frames[track] += 1
+        track_ids, boxes, candidate = np.concatenate(track_ids), np.concatenate(boxes), np.concatenate(candidate)
+        candidate = candidate if candidate.any() else None
+        return FrameBoxes(
+            track_ids, self.first.obj_ids[track_ids], boxes.reshape(-1, 4), np.ones(len(track_ids)), candidate
+        )
+
+    def accepted(self, frame_boxes: FrameBoxes, fit_scores) -> np.ndarray:
+        """The rows (indices) to keep once the poses in frame_boxes are known, one per track at most:
+        a track's followed box, unless one of its candidates fits better and reaches learn_score
+        (then the best candidate); a lost track's best candidate if it reaches refind_score, else
+        none (NaN scores never do)."""
+        if frame_boxes.candidate is None:
+            return np.arange(len(frame_boxes.track_ids))
+        scores = np.full(len(frame_boxes.boxes), np.nan) if fit_scores is None else np.asarray(fit_scores, np.float64)
+        scores = np.nan_to_num(scores, nan=-np.inf)
+        keep = []
+        for track in np.unique(frame_boxes.track_ids):
+            rows = np.flatnonzero(frame_boxes.track_ids == track)
+            own = rows[~frame_boxes.candidate[rows]]
+            found = rows[frame_boxes.candidate[rows]]
+            best = found[np.argmax(scores[found])] if len(found) else None
+            # Taking over from the track's own box needs the fit of a frame that teaches colours.
+            floor = max(self.config.refind_score, self.config.learn_score) if len(own) else self.config.refind_score
+            if best is not None and scores[best] >= floor and all(scores[best] > scores[own]):
+                keep.append(int(best))
+            else:
+                keep += own.tolist()
+        return np.array(sorted(keep), np.int64)
 
     def reprojection(self, obj_id: int, R, t, K) -> np.ndarray:
         """The box [x, y, w, h] px around the object's extent points under the pose (unscaled)."""
         uv = geometry.project_points(self.extents[int(obj_id)], R, t, K)
         return crop.bbox_from_points(uv)
+
+    def settled_box(self, track: int, R, t, K, image_hw) -> np.ndarray | None:
+        """For a candidate's pose (a track found again): the box its reprojection gives, scaled as
+        the track's boxes are, inside the image (None where there is none): the box the track would
+        follow with, a better crop than the colours' window."""
+        try:
+            raw = self.reprojection(self.first.obj_ids[track], R, t, K)
+        except geometry.GeometryError:
+            return None
+        if not (np.all(np.isfinite(raw)) and raw[2] > 0 and raw[3] > 0) or np.isnan(self.scale[track]):
+            return None
+        size = self.scale[track] * raw[2:]
+        box = clip_box(np.concatenate([raw[:2] + raw[2:] / 2 - size / 2, size]), image_hw[1], image_hw[0])
+        return None if box is None or min(box[2], box[3]) < self.config.min_side_px else box
 
     def _next_box(self, track: int, R, t, K, image_hw) -> tuple[np.ndarray | None, str, bool, bool]:
         """(the next box or None, why not, whether it was refused as implausible, whether
@@ -326,13 +433,25 @@ class FollowBoxes:
             return None, f"implausible: aspect {aspect:.1f} (at most {cfg.max_aspect:g})", True, clamped
         return inside, "", False, clamped
 
-    def update(self, index: int, frame_boxes: FrameBoxes, R, t, K, image_hw, fit_scores=None) -> list[LostTrack]:
+    def update(
+        self, index: int, frame_boxes: FrameBoxes, R, t, K, image_hw, fit_scores=None, image=None
+    ) -> list[LostTrack | FoundTrack]:
         """Next boxes from this frame's poses (R, t rows of frame_boxes; NaN where there is none);
-        fit_scores: the refinement's fit score per row (NaN or None where the pose was not refined)."""
+        fit_scores: the refinement's fit score per row (NaN or None where the pose was not refined);
+        image: the frame (RGB), where the lost tracks' colours are to be learned (refind). A row of
+        a candidate box (accepted) goes on from there: a FoundTrack event, then followed on."""
         events, held = [], set()
         cfg = self.config
         for row, track in enumerate(frame_boxes.track_ids):
             score = np.nan if fit_scores is None else float(fit_scores[row])
+            if frame_boxes.candidate is not None and frame_boxes.candidate[row]:
+                was_lost = not self.active[track]
+                self._resume(int(track), frame_boxes.boxes[row])
+                events.append(FoundTrack(int(track), int(self.first.obj_ids[track]), int(index), score, was_lost))
+            if image is not None and cfg.refind and score >= cfg.learn_score:
+                mask = refind.outline_mask(self.extents[int(self.first.obj_ids[track])], R[row], t[row], K, image_hw)
+                if mask is not None:
+                    self.colours[track] = refind.learn(self.colours[track], image, mask, frame_boxes.boxes[row])
             if cfg.min_fit_score > 0 and not np.isnan(score):
                 self.poor_fits[track] = self.poor_fits[track] + 1 if score < cfg.min_fit_score else 0
             if not np.all(np.isfinite(t[row])):
@@ -357,9 +476,17 @@ class FollowBoxes:
                 self.shapes[track].append(box[2:].copy())
                 if clamped:
                     self.clamped_frames[track].append(int(index))
-        self.lost += events
+        self.lost += [e for e in events if isinstance(e, LostTrack)]
+        self.found += [e for e in events if isinstance(e, FoundTrack)]
         self.held = frozenset(held)
         return events
+
+    def _resume(self, track: int, box) -> None:
+        """A track starts again from a candidate box: its histories start afresh there."""
+        self.active[track] = True
+        self.current[track] = np.asarray(box, np.float64).copy()
+        self.strikes[track], self.poor_fits[track] = 0, 0
+        self.shapes[track] = collections.deque([self.current[track][2:].copy()], maxlen=self.config.size_window)
 
     def tracks_lost(self) -> int:
         """How many of the given tracks are lost (they have no box in the frames after)."""
@@ -373,6 +500,8 @@ class FollowBoxes:
             "scale": [None if np.isnan(s) else float(s) for s in self.scale],
             "held_frames": self.held_frames,  # per track: frames whose implausible box was not taken
             "size_clamped_frames": self.clamped_frames,  # per track: frames whose box size max_size_drift kept
+            "searched_frames": self.searched_frames.tolist(),  # per track: frames with candidate boxes (refind)
+            "found_again": [dataclasses.asdict(e) for e in self.found],
         }
 
 

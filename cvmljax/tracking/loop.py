@@ -28,7 +28,7 @@ from cvmljax.core import atomic
 from cvmljax.serve import predictor as pred
 from cvmljax.tracking import TrackError, video
 from cvmljax.tracking import mesh_overlay as meshes_lib
-from cvmljax.tracking.boxes import FrameBoxes, LostTrack
+from cvmljax.tracking.boxes import FoundTrack, FrameBoxes, LostTrack
 from cvmljax.tracking.smooth import SmoothConfig, Smoother
 
 FLUSH_EVERY = 25  # frames between rewrites of poses.csv, boxes.csv and summary.json
@@ -80,6 +80,29 @@ def estimate_frame(
             )
             times["refine"] += time.perf_counter() - end
     return R, t, errors, scores
+
+
+SETTLE_PASSES = 2  # re-estimates of a track found again, each in its last pose's reprojected box
+
+
+def _settle(predictor, image, frame_boxes: FrameBoxes, R, t, scores, K, readout, times, refiner, policy):
+    """In place, for the rows from candidate boxes (frame_boxes.candidate): the pose estimated anew in
+    the box its reprojection gives (policy.settled_box), up to SETTLE_PASSES times, each kept only
+    where its fit score is higher. The colours' window is only roughly where and how large the
+    object is; the crop the network was trained on is cut around the whole object."""
+    height, width = image.shape[:2]
+    for row in np.flatnonzero(frame_boxes.candidate):
+        track = int(frame_boxes.track_ids[row])
+        for _ in range(SETTLE_PASSES):
+            box = policy.settled_box(track, R[row], t[row], K, (height, width))
+            if box is None:
+                break
+            pick = slice(row, row + 1)
+            one = FrameBoxes(frame_boxes.track_ids[pick], frame_boxes.obj_ids[pick], box[None], np.ones(1))
+            R1, t1, errors, s1 = estimate_frame(predictor, image, one, K, readout, times, refiner)
+            if errors or not s1[0] > scores[row]:
+                break
+            frame_boxes.boxes[row], R[row], t[row], scores[row] = box, R1[0], t1[0], s1[0]
 
 
 def _priors(last_pose: dict, track_ids) -> tuple[np.ndarray, np.ndarray]:
@@ -164,6 +187,7 @@ class _Outputs:
         self.frames = 0
         self.lost_frames = 0
         self.lost: list[LostTrack] = []
+        self.found: list[FoundTrack] = []
         self.errors: list[str] = []
         self.times = dict.fromkeys(STAGES, 0.0)
         self.wall = 0.0
@@ -210,6 +234,7 @@ class _Outputs:
             "stages": stages,
             "lost_frames": self.lost_frames,
             "lost": [dataclasses.asdict(e) for e in self.lost],
+            "found_again": [dataclasses.asdict(e) for e in self.found],
             "estimate_errors": self.errors[:20],
             "stopped": stopped,
             "complete": complete,
@@ -322,13 +347,18 @@ def track(
                     break
                 index, image = frame.index, frame.image
                 start_pose = time.perf_counter()
-                boxes = policy.boxes(index, (height, width))
+                boxes = policy.boxes(index, (height, width), image)
                 lost_before = policy.tracks_lost()
                 priors = _priors(last_pose, boxes.track_ids) if use_prior else None
                 R, t, errors, scores = estimate_frame(
                     predictor, image, boxes, K, readout, outputs.times, refiner, priors
                 )
                 start = time.perf_counter()
+                if boxes.candidate is not None:  # candidate boxes (refind): one row per track at most
+                    rows = policy.accepted(boxes, scores)
+                    errors = {new: errors[old] for new, old in enumerate(rows.tolist()) if old in errors}
+                    boxes, R, t, scores = boxes.rows(rows), R[rows], t[rows], scores[rows]
+                    _settle(predictor, image, boxes, R, t, scores, K, readout, outputs.times, refiner, policy)
                 # The poses as estimated, before smoothing (a smoothed pose lags a moving object):
                 # the prior (a refinement started from the lag settles on it; not where the box
                 # policy refused the pose as a jump) and, where the policy asks, the next boxes'.
@@ -336,7 +366,7 @@ def track(
                 estimated = (R.copy(), t.copy()) if use_prior or raw_boxes else None
                 smoother(index, boxes, R, t)
                 pose = estimated if raw_boxes else (R, t)
-                events = policy.update(index, boxes, *pose, K, (height, width), fit_scores=scores)
+                events = policy.update(index, boxes, *pose, K, (height, width), fit_scores=scores, image=image)
                 if use_prior:
                     for row, track in enumerate(boxes.track_ids):
                         if int(track) not in policy.held and np.all(np.isfinite(estimated[1][row])):
@@ -345,7 +375,10 @@ def track(
                 seconds = time.perf_counter() - start_pose
                 for event in events:
                     say(event.message())
-                    lost_now[event.track_id] = f"obj {event.obj_id} lost: {event.reason}"
+                    if isinstance(event, LostTrack):
+                        lost_now[event.track_id] = f"obj {event.obj_id} lost: {event.reason}"
+                    else:
+                        lost_now.pop(event.track_id, None)
 
                 start = time.perf_counter()
                 caption = "\n".join([f"frame {index}", *lost_now.values()])
@@ -359,8 +392,10 @@ def track(
                 # Booked after the frame is in the video: every output ends at the same frame.
                 outputs.add(index, boxes, R, t, seconds)
                 outputs.errors += [f"frame {index} obj {boxes.obj_ids[r]}: {m}" for r, m in errors.items()]
-                outputs.lost += events
-                outputs.lost_frames += int(bool(errors) or lost_before > 0)
+                outputs.lost += [e for e in events if isinstance(e, LostTrack)]
+                outputs.found += [e for e in events if isinstance(e, FoundTrack)]
+                found = sum(isinstance(e, FoundTrack) and e.was_lost for e in events)  # found again: a pose here
+                outputs.lost_frames += int(bool(errors) or lost_before - found > 0)
                 now = time.perf_counter()
                 outputs.wall = now - t_start
                 recent.append(now)
