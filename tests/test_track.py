@@ -508,7 +508,8 @@ def test_follow_finds_a_lost_track_again_by_its_colours():
     """follow.refind: a track lost by the fit rule gets candidate boxes (from colours learned in
     frames that fit well) once it is given frames; accepted() keeps the candidate whose pose fits
     best if it reaches refind_score, none otherwise (NaN never); the kept row resumes the track
-    (a FoundTrack), then it is followed again. refind off, or no frames given: lost for good."""
+    (a FoundTrack), then it is followed again. refind off, or no frames given: lost for good. A
+    followed track whose last fit was doubtful gets the candidates beside its own box."""
     K, R = _FOLLOW_K, np.eye(3)
     t0, t1 = np.array([0.0, 0.0, 500.0]), np.array([160.0, 60.0, 500.0])
     image0, _ = _painted_cube(t0)
@@ -564,8 +565,17 @@ def test_follow_finds_a_lost_track_again_by_its_colours():
     (event,) = policy.update(3, frame.rows(kept), R[None], t1[None], K, (480, 640), scores[kept], image1)
     assert isinstance(event, track_boxes.FoundTrack) and not event.was_lost and "better box" in event.message()
     assert policy.tracks_lost() == 0 and policy.lost == [] and iou(policy.current[0], truth) > 0.8
+    # The second look comes from a fit under look_below (0.6), above the lost rule's floor; 0: never.
+    for look, expect in ((0.6, True), (0.0, False)):
+        policy = _followed_cube(dataclasses.replace(rule, look_below=look))
+        for index, score in enumerate([0.9, 0.9, 0.5]):
+            frame = policy.boxes(index, (480, 640), image0)
+            policy.update(index, frame, R[None], t0[None], K, (480, 640), [score], image0)
+        assert (policy.boxes(3, (480, 640), image1).candidate is not None) == expect
     with pytest.raises(tracking.TrackError, match="refind_score, learn_score in"):
         track_boxes.follow_with_overrides(track_boxes.FollowConfig(), "follow.refind_score=0")
+    with pytest.raises(tracking.TrackError, match="look_below: expected a fit score in"):
+        track_boxes.follow_with_overrides(track_boxes.FollowConfig(), "follow.look_below=2")
 
 
 def test_lost_track_rule_fires_when_the_object_leaves(seq, predictor_dir, tmp_path):

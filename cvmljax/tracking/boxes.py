@@ -237,12 +237,14 @@ class FollowConfig:
     # With --refine: a lost track looks for its object again (cvmljax.tracking.refind): each frame,
     # up to refind_candidates boxes where the image's colours are most like those learned while the
     # track held (frames whose fit score reached learn_score); the track resumes at the candidate
-    # whose refined pose fits best, if that fit score reaches refind_score. A track whose last fit
-    # was under min_fit_score gets the candidates too, beside its own box, and goes on from the best
-    # candidate where that reaches learn_score and fits better than its own. False: lost for good.
+    # whose refined pose fits best, if that fit score reaches refind_score. A followed track whose
+    # last fit was under look_below gets the candidates too (a second look), beside its own box, and
+    # goes on from the best one where that reaches learn_score and fits better than its own box's
+    # pose (0: no second look). refind False: a lost track stays lost.
     refind: bool = True
     refind_score: float = 0.6
     learn_score: float = 0.7
+    look_below: float = 0.6
     refind_candidates: int = 3
     # With --smooth: reproject the pose as estimated, before the filter (True), or the filtered one
     # (False). The filtered pose lags a moving object by design; the box only says where to look.
@@ -262,6 +264,8 @@ class FollowConfig:
                 f"FollowConfig: expected refind_candidates >= 1 and refind_score, learn_score in (0, 1], "
                 f"got {self.refind_candidates}, {self.refind_score}, {self.learn_score}"
             )
+        if not 0 <= self.look_below <= 1:
+            raise TrackError(f"FollowConfig.look_below: expected a fit score in [0, 1], got {self.look_below}")
 
 
 def follow_with_overrides(cfg: FollowConfig, *items: str) -> FollowConfig:
@@ -305,6 +309,7 @@ class FollowBoxes:
         self.held: frozenset = frozenset()
         self.strikes = np.zeros(len(self.current), np.int64)  # implausible boxes in a row
         self.poor_fits = np.zeros(len(self.current), np.int64)  # frames in a row under min_fit_score
+        self.last_fit = np.full(len(self.current), np.nan)  # each track's last fit score (NaN: none)
         self.held_frames: list[list[int]] = [[] for _ in range(len(self.current))]
         # The (w, h) of each track's last size_window boxes (the first frame's given one first).
         self.shapes = [collections.deque([b[2:].copy()], maxlen=self.config.size_window) for b in self.current]
@@ -326,8 +331,8 @@ class FollowBoxes:
         track_ids, boxes, candidate = [rows.astype(np.int64)], [self.current[rows]], [np.zeros(len(rows), bool)]
         cfg = self.config
         if image is not None and cfg.refind:
-            # Lost tracks, and followed ones whose last fit was poor (a second look before they are lost).
-            doubtful = ~self.active | (self.active & (self.poor_fits > 0))
+            # Lost tracks, and followed ones whose last fit was doubtful (a second look before they are lost).
+            doubtful = ~self.active | (self.active & (self.last_fit < cfg.look_below))
             for track in np.flatnonzero(doubtful):
                 if self.colours[track] is None:
                     continue
@@ -454,6 +459,7 @@ class FollowBoxes:
                     self.colours[track] = refind.learn(self.colours[track], image, mask, frame_boxes.boxes[row])
             if cfg.min_fit_score > 0 and not np.isnan(score):
                 self.poor_fits[track] = self.poor_fits[track] + 1 if score < cfg.min_fit_score else 0
+            self.last_fit[track] = score
             if not np.all(np.isfinite(t[row])):
                 box, reason, implausible, clamped = None, "no pose in this frame", False, False
             elif cfg.min_fit_score > 0 and self.poor_fits[track] >= cfg.poor_fit_frames:

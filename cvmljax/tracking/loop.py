@@ -82,6 +82,23 @@ def estimate_frame(
     return R, t, errors, scores
 
 
+def estimate_apart(predictor, image, frame_boxes: FrameBoxes, K, readout, times, refiner=None, priors=None):
+    """estimate_frame, with a frame's candidate boxes (FrameBoxes.candidate) estimated apart from
+    the others: the network's outputs move in their last bits with its batch, and a followed
+    track's poses must not depend on whether candidates were tried beside it."""
+    if frame_boxes.candidate is None:
+        return estimate_frame(predictor, image, frame_boxes, K, readout, times, refiner, priors)
+    n = len(frame_boxes.track_ids)
+    R, t, scores, errors = np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan), np.full(n, np.nan), {}
+    for group in (np.flatnonzero(~frame_boxes.candidate), np.flatnonzero(frame_boxes.candidate)):
+        if len(group):
+            prior = None if priors is None else (priors[0][group], priors[1][group])
+            found = estimate_frame(predictor, image, frame_boxes.rows(group), K, readout, times, refiner, prior)
+            R[group], t[group], scores[group] = found[0], found[1], found[3]
+            errors.update({int(group[row]): message for row, message in found[2].items()})
+    return R, t, errors, scores
+
+
 SETTLE_PASSES = 2  # re-estimates of a track found again, each in its last pose's reprojected box
 
 
@@ -350,7 +367,7 @@ def track(
                 boxes = policy.boxes(index, (height, width), image)
                 lost_before = policy.tracks_lost()
                 priors = _priors(last_pose, boxes.track_ids) if use_prior else None
-                R, t, errors, scores = estimate_frame(
+                R, t, errors, scores = estimate_apart(
                     predictor, image, boxes, K, readout, outputs.times, refiner, priors
                 )
                 start = time.perf_counter()
