@@ -544,8 +544,9 @@ def test_follow_finds_a_lost_track_again_by_its_colours():
     assert policy.tracks_lost() == 0 and policy.boxes(5, (480, 640), image1).candidate is None
     assert iou(policy.current[0], truth) > 0.8  # followed on from the pose found
     record = policy.record()
-    # Candidates in frame 3 (a second look after the first poor fit) and in frame 4 (lost).
-    assert record["searched_frames"] == [2] and record["found_again"][0]["frame"] == 4
+    # Frame 3's second look (after the first poor fit) found only the track's own box, not tried again;
+    # frame 4 (lost) searched.
+    assert record["searched_frames"] == [1] and record["found_again"][0]["frame"] == 4
     for other, image in ((track_boxes.FollowConfig(poor_fit_frames=2, refind=False), image0), (rule, None)):
         policy = lose(other, image)
         assert policy.boxes(4, (480, 640), image1).candidate is None and policy.tracks_lost() == 1

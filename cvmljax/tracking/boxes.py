@@ -88,6 +88,18 @@ def clip_box(box_4, width: int, height: int) -> np.ndarray | None:
     return np.array([x0, y0, x1 - x0, y1 - y0])
 
 
+def box_iou(a_4, b_4) -> float:
+    """Intersection over union of two [x, y, w, h] boxes."""
+    x0, y0 = max(a_4[0], b_4[0]), max(a_4[1], b_4[1])
+    x1, y1 = min(a_4[0] + a_4[2], b_4[0] + b_4[2]), min(a_4[1] + a_4[3], b_4[1] + b_4[3])
+    inter = max(0.0, x1 - x0) * max(0.0, y1 - y0)
+    union = a_4[2] * a_4[3] + b_4[2] * b_4[3] - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
+SECOND_LOOK_IOU = 0.3  # a followed track's candidates overlapping its own box more than this are not tried
+
+
 def check_first_boxes(boxes_Nx4, image_hw) -> None:
     """Every given box inside the first frame (0 <= x, x + w <= W, likewise y) with w, h > 0."""
     height, width = image_hw
@@ -337,6 +349,10 @@ class FollowBoxes:
                 if self.colours[track] is None:
                     continue
                 found = refind.proposals(self.colours[track], image, cfg.refind_candidates, cfg.min_side_px)
+                if self.active[track]:
+                    # A second look is for the object elsewhere (where the track's own box is, it looks
+                    # already), and only at the likeliest place: it costs a refinement per candidate.
+                    found = found[[box_iou(box, self.current[track]) < SECOND_LOOK_IOU for box in found]][:1]
                 if len(found):
                     track_ids.append(np.full(len(found), track, np.int64))
                     boxes.append(found)
