@@ -893,6 +893,30 @@ def test_one_euro_filter_on_so3():
     assert lag[0.0] == pytest.approx(2.0 * (1 - alpha) / alpha, rel=0.02)
 
 
+def test_smoother_restarts_a_track_that_went_on_from_a_candidate_box():
+    """The Smoother filters a track frame after frame, and starts afresh (the pose as given) where the
+    track went on from a candidate box: a track found elsewhere does not inherit the filter of the
+    pose it left."""
+    smoother = track_smooth.Smoother(track_smooth.SmoothConfig(), fps=30)
+    R0, R1 = np.eye(3), track_smooth.so3_exp([0.0, 0.0, 1.0])
+    t0, t1 = np.array([0.0, 0.0, 700.0]), np.array([200.0, 0.0, 700.0])
+
+    def frame(index, R, t, candidate):
+        boxes = track_boxes.FrameBoxes(np.zeros(1, np.int64), np.ones(1, np.int64), np.zeros((1, 4)), np.ones(1))
+        boxes = dataclasses.replace(boxes, candidate=np.array([candidate]))
+        R, t = R[None].copy(), t[None].copy()
+        smoother(index, boxes, R, t)
+        return R[0], t[0]
+
+    for index in range(3):
+        frame(index, R0, t0, False)
+    R, t = frame(3, R1, t1, False)
+    assert np.linalg.norm(t - t1) > 50.0  # filtered: it trails the jump
+    R, t = frame(4, R1, t1, True)
+    np.testing.assert_array_equal(t, t1)
+    np.testing.assert_array_equal(R, R1)
+
+
 def test_pose_jitter_of_hand_worked_sequences():
     """An estimate that moves exactly as the truth has no jitter, whatever its constant offset;
     one alternating +-1 deg about a still truth has 2 deg; NaN frames break the pairs."""

@@ -97,7 +97,7 @@ class OneEuroPose:
 
 class Smoother:
     """One OneEuroPose per track (none without a SmoothConfig), restarted when a track misses a
-    frame; filters the rows of a frame in place."""
+    frame or goes on from a candidate box (FrameBoxes.candidate); filters the rows of a frame in place."""
 
     def __init__(self, cfg: SmoothConfig | None, fps: float):
         self.cfg, self.fps = cfg, fps
@@ -107,10 +107,12 @@ class Smoother:
     def __call__(self, index: int, frame_boxes, R, t) -> None:
         if self.cfg is None:
             return
+        moved = frame_boxes.candidate
         for row, track_id in enumerate(frame_boxes.track_ids.tolist()):
             if not np.all(np.isfinite(t[row])):
                 continue
-            if self.last_seen.get(track_id) != index - 1:
+            # A track that went on from a candidate box (found elsewhere) starts its filter afresh too.
+            if self.last_seen.get(track_id) != index - 1 or (moved is not None and moved[row]):
                 self.filters[track_id] = OneEuroPose(self.cfg, self.fps)
             R[row], t[row] = self.filters[track_id](R[row], t[row])
             self.last_seen[track_id] = index
