@@ -82,18 +82,35 @@ def estimate_frame(
     return R, t, errors, scores
 
 
+# A candidate box is first checked by a quick search (the two read-outs' rotations, the best one
+# turned, no polish: about a third of the full one's time); the candidate kept is searched in full.
+CANDIDATE_SEARCH = {"codebook_hypotheses": 0, "refit_hypotheses": 2, "turned_hypotheses": 1, "polish_steps_deg": ()}
+
+
+def candidate_refiner(refiner: pred.Refiner | None) -> pred.Refiner | None:
+    """The refiner with CANDIDATE_SEARCH's quick search, for checking candidate boxes."""
+    if refiner is None:
+        return None
+    return dataclasses.replace(refiner, config=dataclasses.replace(refiner.config, **CANDIDATE_SEARCH))
+
+
 def estimate_apart(predictor, image, frame_boxes: FrameBoxes, K, readout, times, refiner=None, priors=None):
     """estimate_frame, with a frame's candidate boxes (FrameBoxes.candidate) estimated apart from
-    the others: the network's outputs move in their last bits with its batch, and a followed
-    track's poses must not depend on whether candidates were tried beside it."""
+    the others, by the quick search of candidate_refiner: the network's outputs move in their last
+    bits with its batch, and a followed track's poses must not depend on whether candidates were
+    tried beside it."""
     if frame_boxes.candidate is None:
         return estimate_frame(predictor, image, frame_boxes, K, readout, times, refiner, priors)
     n = len(frame_boxes.track_ids)
     R, t, scores, errors = np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan), np.full(n, np.nan), {}
-    for group in (np.flatnonzero(~frame_boxes.candidate), np.flatnonzero(frame_boxes.candidate)):
+    quick = candidate_refiner(refiner)
+    for group, search in (
+        (np.flatnonzero(~frame_boxes.candidate), refiner),
+        (np.flatnonzero(frame_boxes.candidate), quick),
+    ):
         if len(group):
             prior = None if priors is None else (priors[0][group], priors[1][group])
-            found = estimate_frame(predictor, image, frame_boxes.rows(group), K, readout, times, refiner, prior)
+            found = estimate_frame(predictor, image, frame_boxes.rows(group), K, readout, times, search, prior)
             R[group], t[group], scores[group] = found[0], found[1], found[3]
             errors.update({int(group[row]): message for row, message in found[2].items()})
     return R, t, errors, scores
@@ -103,18 +120,22 @@ SETTLE_PASSES = 2  # re-estimates of a track found again, each in its last pose'
 
 
 def _settle(predictor, image, frame_boxes: FrameBoxes, R, t, scores, K, readout, times, refiner, policy):
-    """In place, for the rows from candidate boxes (frame_boxes.candidate): the pose estimated anew in
-    the box its reprojection gives (policy.settled_box), up to SETTLE_PASSES times, each kept only
-    where its fit score is higher. The colours' window is only roughly where and how large the
-    object is; the crop the network was trained on is cut around the whole object."""
+    """In place, for the rows from candidate boxes (frame_boxes.candidate): the pose searched in full
+    in the candidate's box (it was checked by the quick search), then estimated anew in the box its
+    reprojection gives (policy.settled_box), up to SETTLE_PASSES times, each kept only where its fit
+    score is higher. The colours' window is only roughly where and how large the object is; the
+    crop the network was trained on is cut around the whole object."""
     height, width = image.shape[:2]
     for row in np.flatnonzero(frame_boxes.candidate):
         track = int(frame_boxes.track_ids[row])
+        pick = slice(row, row + 1)
+        full = estimate_frame(predictor, image, frame_boxes.rows([row]), K, readout, times, refiner)
+        if not full[2] and full[3][0] >= scores[row]:
+            R[pick], t[pick], scores[pick] = full[0], full[1], full[3]
         for _ in range(SETTLE_PASSES):
             box = policy.settled_box(track, R[row], t[row], K, (height, width))
             if box is None:
                 break
-            pick = slice(row, row + 1)
             one = FrameBoxes(frame_boxes.track_ids[pick], frame_boxes.obj_ids[pick], box[None], np.ones(1))
             R1, t1, errors, s1 = estimate_frame(predictor, image, one, K, readout, times, refiner)
             if errors or not s1[0] > scores[row]:
