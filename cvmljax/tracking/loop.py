@@ -391,12 +391,12 @@ def track(
                 R, t, errors, scores = estimate_apart(
                     predictor, image, boxes, K, readout, outputs.times, refiner, priors
                 )
-                start = time.perf_counter()
                 if boxes.candidate is not None:  # candidate boxes (refind): one row per track at most
                     rows = policy.accepted(boxes, scores)
                     errors = {new: errors[old] for new, old in enumerate(rows.tolist()) if old in errors}
                     boxes, R, t, scores = boxes.rows(rows), R[rows], t[rows], scores[rows]
                     _settle(predictor, image, boxes, R, t, scores, K, readout, outputs.times, refiner, policy)
+                start = time.perf_counter()  # the estimates' time is booked by estimate_frame
                 # The poses as estimated, before smoothing (a smoothed pose lags a moving object):
                 # the prior (a refinement started from the lag settles on it; not where the box
                 # policy refused the pose as a jump) and, where the policy asks, the next boxes'.
