@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from cvmljax.bopkit import bop, bop_results
-from cvmljax.core import stages
+from cvmljax.core import crop, stages
 from cvmljax.data import shards
 
 IMAGE_SIZES = (32, 64, 128, 256)
@@ -110,17 +110,6 @@ def _select_targets(table, targets, obj_id: int) -> np.ndarray:
     return keep
 
 
-def _iou_xywh(a, b_Nx4) -> np.ndarray:
-    b = np.asarray(b_Nx4, np.float64).reshape(-1, 4)
-    x1 = np.maximum(a[0], b[:, 0])
-    y1 = np.maximum(a[1], b[:, 1])
-    x2 = np.minimum(a[0] + a[2], b[:, 0] + b[:, 2])
-    y2 = np.minimum(a[1] + a[3], b[:, 1] + b[:, 3])
-    inter = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
-    union = a[2] * a[3] + b[:, 2] * b[:, 3] - inter
-    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
-
-
 def _detection_rows(dataset, table, dets, obj_id: int) -> dict[str, np.ndarray]:
     """Samples from the best detection per (scene, image) of one object, each matched to the
     GT instance of that object with the highest bbox_visib IoU (inst_idx -1 where none)."""
@@ -141,7 +130,7 @@ def _detection_rows(dataset, table, dets, obj_id: int) -> dict[str, np.ndarray]:
             s["K"][j] = scene.camera[im_id].K
         gt = np.nonzero(is_obj & (table["scene_id"] == scene_id) & (table["im_id"] == im_id))[0]
         if len(gt):
-            iou = _iou_xywh(box, table["bbox_visib"][gt])
+            iou = crop.box_iou(box, table["bbox_visib"][gt])
             if iou.max() > 0:
                 g = gt[int(np.argmax(iou))]
                 for name in ("inst_idx", "cam_R_m2c", "cam_t_m2c", "K"):

@@ -546,7 +546,7 @@ def test_follow_finds_a_lost_track_again_by_its_colours():
     record = policy.record()
     # Frame 3's second look (after the first poor fit) found only the track's own box, not tried again;
     # frame 4 (lost) searched.
-    assert record["searched_frames"] == [1] and record["found_again"][0]["frame"] == 4
+    assert record["searched_frames"] == [1] and [e.frame for e in policy.found] == [4]
     for other, image in ((track_boxes.FollowConfig(poor_fit_frames=2, refind=False), image0), (rule, None)):
         policy = lose(other, image)
         assert policy.boxes(4, (480, 640), image1).candidate is None and policy.tracks_lost() == 1

@@ -248,7 +248,7 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"  obj {event['obj_id']} (track {event['track_id']}): lost from frame {event['frame']}: {event['reason']}"
         )
-    for event in summary.get("found_again", []):
+    for event in summary["found_again"]:
         print("  " + boxes.FoundTrack(**event).message())
     print(f"-> {out / loop.POSES_CSV}, {out / loop.VIDEO_MP4}, {out / loop.SUMMARY_JSON}")
     if summary["stopped"] and not summary["complete"] and summary["stopped"].startswith("stopped at a broken frame"):

@@ -52,6 +52,18 @@ def bbox_from_points(uv_Nx2) -> np.ndarray:
     return np.array([lo[0] + 0.5, lo[1] + 0.5, hi[0] - lo[0], hi[1] - lo[1]])
 
 
+def box_iou(a_4, b_Nx4) -> np.ndarray:
+    """(N,) intersection over union of box a [x, y, w, h] with each of boxes b (N, 4); 0 where both are empty."""
+    b = np.asarray(b_Nx4, np.float64).reshape(-1, 4)
+    x1 = np.maximum(a_4[0], b[:, 0])
+    y1 = np.maximum(a_4[1], b[:, 1])
+    x2 = np.minimum(a_4[0] + a_4[2], b[:, 0] + b[:, 2])
+    y2 = np.minimum(a_4[1] + a_4[3], b[:, 1] + b[:, 3])
+    inter = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
+    union = a_4[2] * a_4[3] + b[:, 2] * b[:, 3] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+
+
 def window_overlaps_image(window, width: int, height: int) -> bool:
     """True when the window (x0, y0, side) px covers at least part of a width x height image."""
     x0, y0, side = (float(v) for v in window)

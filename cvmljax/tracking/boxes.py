@@ -88,15 +88,6 @@ def clip_box(box_4, width: int, height: int) -> np.ndarray | None:
     return np.array([x0, y0, x1 - x0, y1 - y0])
 
 
-def box_iou(a_4, b_4) -> float:
-    """Intersection over union of two [x, y, w, h] boxes."""
-    x0, y0 = max(a_4[0], b_4[0]), max(a_4[1], b_4[1])
-    x1, y1 = min(a_4[0] + a_4[2], b_4[0] + b_4[2]), min(a_4[1] + a_4[3], b_4[1] + b_4[3])
-    inter = max(0.0, x1 - x0) * max(0.0, y1 - y0)
-    union = a_4[2] * a_4[3] + b_4[2] * b_4[3] - inter
-    return float(inter / union) if union > 0 else 0.0
-
-
 SECOND_LOOK_IOU = 0.3  # a followed track's candidates overlapping its own box more than this are not tried
 
 
@@ -344,7 +335,7 @@ class FollowBoxes:
         cfg = self.config
         if image is not None and cfg.refind:
             # Lost tracks, and followed ones whose last fit was doubtful (a second look before they are lost).
-            doubtful = ~self.active | (self.active & (self.last_fit < cfg.look_below))
+            doubtful = ~self.active | (self.last_fit < cfg.look_below)
             for track in np.flatnonzero(doubtful):
                 if self.colours[track] is None:
                     continue
@@ -352,7 +343,7 @@ class FollowBoxes:
                 if self.active[track]:
                     # A second look is for the object elsewhere (where the track's own box is, it looks
                     # already), and only at the likeliest place: it costs a refinement per candidate.
-                    found = found[[box_iou(box, self.current[track]) < SECOND_LOOK_IOU for box in found]][:1]
+                    found = found[crop.box_iou(self.current[track], found) < SECOND_LOOK_IOU][:1]
                 if len(found):
                     track_ids.append(np.full(len(found), track, np.int64))
                     boxes.append(found)
@@ -392,15 +383,22 @@ class FollowBoxes:
         uv = geometry.project_points(self.extents[int(obj_id)], R, t, K)
         return crop.bbox_from_points(uv)
 
+    def _reprojected(self, track: int, R, t, K) -> tuple[np.ndarray | None, str]:
+        """(the track's object's reprojection under the pose, unscaled, or None, why not)."""
+        try:
+            raw = self.reprojection(self.first.obj_ids[track], R, t, K)
+        except geometry.GeometryError:
+            return None, "the estimated pose puts part of the object behind the camera"
+        if not (np.all(np.isfinite(raw)) and raw[2] > 0 and raw[3] > 0):
+            return None, "the reprojected box is degenerate"
+        return raw, ""
+
     def settled_box(self, track: int, R, t, K, image_hw) -> np.ndarray | None:
         """For a candidate's pose (a track found again): the box its reprojection gives, scaled as
         the track's boxes are, inside the image (None where there is none): the box the track would
         follow with, a better crop than the colours' window."""
-        try:
-            raw = self.reprojection(self.first.obj_ids[track], R, t, K)
-        except geometry.GeometryError:
-            return None
-        if not (np.all(np.isfinite(raw)) and raw[2] > 0 and raw[3] > 0) or np.isnan(self.scale[track]):
+        raw, _ = self._reprojected(track, R, t, K)
+        if raw is None or np.isnan(self.scale[track]):
             return None
         size = self.scale[track] * raw[2:]
         box = clip_box(np.concatenate([raw[:2] + raw[2:] / 2 - size / 2, size]), image_hw[1], image_hw[0])
@@ -410,12 +408,9 @@ class FollowBoxes:
         """(the next box or None, why not, whether it was refused as implausible, whether
         max_size_drift resized it)."""
         cfg, height, width = self.config, image_hw[0], image_hw[1]
-        try:
-            raw = self.reprojection(self.first.obj_ids[track], R, t, K)
-        except geometry.GeometryError:
-            return None, "the estimated pose puts part of the object behind the camera", False, False
-        if not (np.all(np.isfinite(raw)) and raw[2] > 0 and raw[3] > 0):
-            return None, "the reprojected box is degenerate", False, False
+        raw, reason = self._reprojected(track, R, t, K)
+        if raw is None:
+            return None, reason, False, False
         if np.isnan(self.scale[track]):
             given = self.first.boxes_Nx4[track]
             ratio = math.sqrt(given[2] * given[3] / (raw[2] * raw[3])) if cfg.calibrate else 1.0
@@ -523,7 +518,6 @@ class FollowBoxes:
             "held_frames": self.held_frames,  # per track: frames whose implausible box was not taken
             "size_clamped_frames": self.clamped_frames,  # per track: frames whose box size max_size_drift kept
             "searched_frames": self.searched_frames.tolist(),  # per track: frames with candidate boxes (refind)
-            "found_again": [dataclasses.asdict(e) for e in self.found],
         }
 
 

@@ -136,7 +136,7 @@ def _settle(predictor, image, frame_boxes: FrameBoxes, R, t, scores, K, readout,
             box = policy.settled_box(track, R[row], t[row], K, (height, width))
             if box is None:
                 break
-            one = FrameBoxes(frame_boxes.track_ids[pick], frame_boxes.obj_ids[pick], box[None], np.ones(1))
+            one = dataclasses.replace(frame_boxes.rows([row]), boxes=box[None], candidate=None)
             R1, t1, errors, s1 = estimate_frame(predictor, image, one, K, readout, times, refiner)
             if errors or not s1[0] > scores[row]:
                 break
